@@ -1,0 +1,12 @@
+"""The hardware abstraction: interfaces (`hal.interfaces`) and real backends.
+
+Importing `hal` is cheap: backends (python-can, OpenCV) load only when chosen, through
+`hal.registry.load_backend`.
+"""
+from hal.interfaces import (BallSample, BallSensor, Clock, DriveFault, DriveStatus,
+                            EncoderSample, HalError, HalTimeout, MonotonicClock,
+                            MotorDriver, SimClock)
+
+__all__ = ["BallSample", "BallSensor", "Clock", "DriveFault", "DriveStatus",
+           "EncoderSample", "HalError", "HalTimeout", "MonotonicClock", "MotorDriver",
+           "SimClock"]
