@@ -1,0 +1,191 @@
+"""The offline design pipeline: model -> orbit -> linearization -> periodic LQR -> n, b.
+
+`design(params, orbit_spec, design_cfg)` returns a `Design` result object holding every
+intermediate (for reports and tests) and converts to a `GainTable` for the run time.
+Pure numerics: no files, no clocks other than the timing it reports.
+"""
+from __future__ import annotations
+
+import math
+import time
+from dataclasses import dataclass, field
+from typing import Callable
+
+import numpy as np
+
+from gains.models.butterfly import Butterfly, ButterflyParams
+from gains.orbit import Orbit, OrbitSpec, build_orbit
+from gains.riccati import (HamiltonianFlow, PeriodicLQRResult, RiccatiError,
+                           controllability_gramian, periodic_lqr)
+from gains.strict import require_finite, require_positive
+from gains.sync import SyncTerms, hermite_gain, riccati_derivative, solve_n, sync_terms
+from gains.transverse import TransverseModel
+
+
+@dataclass(frozen=True)
+class DesignConfig:
+    """LQR weights and numerics of a design.
+
+    Q: diagonal of the xi weight (paper: 20, 1, 1); R: input weight (paper: 2e4);
+    q_h: weight on the lateness h in the extended design for law (17);
+    cells: number of uniform phase cells (= gain-table grid); b_min: Theorem 1 threshold
+    on min |b(theta)|; method: Riccati method used for the table ("schur" or "sweep"; the
+    other one is always run as a cross-check).
+    """
+
+    Q: tuple[float, float, float] = (20.0, 1.0, 1.0)
+    R: float = 2.0e4
+    q_h: float = 0.1
+    cells: int = 2048
+    b_min: float = 1.0
+    method: str = "schur"
+
+    def __post_init__(self):
+        require_finite("Q", *self.Q)
+        if min(self.Q) < 0:
+            raise ValueError(f"Q must be positive semidefinite (all diagonal entries >= 0), got {self.Q}")
+        require_positive("R", self.R)
+        require_positive("q_h", self.q_h)
+        if self.cells < 64 or self.cells % 32:
+            raise ValueError(f"cells must be a multiple of 32, >= 64, got {self.cells}")
+        require_positive("b_min", self.b_min)
+        if self.method not in ("schur", "sweep"):
+            raise ValueError(f"method must be 'schur' or 'sweep', got {self.method!r}")
+
+
+@dataclass
+class Design:
+    """Everything a design produced. Arrays are on the node grid theta (N,)."""
+
+    params: ButterflyParams
+    orbit_spec: OrbitSpec
+    config: DesignConfig
+    orbit: Orbit
+    theta: np.ndarray
+    A_xi: np.ndarray
+    B_xi: np.ndarray
+    A_h: np.ndarray
+    B_h: np.ndarray
+    lqr: PeriodicLQRResult
+    lqr_extended: PeriodicLQRResult
+    sync: SyncTerms
+    riccati_methods_rel_diff: float
+    gramian_min_eig: float
+    gramian_min_eig_extended: float
+    timings_s: dict = field(default_factory=dict)
+
+    @property
+    def K(self) -> np.ndarray:
+        """K(theta) of law (11)/(21), (N, 3)."""
+        return self.lqr.K[:, 0, :]
+
+    @property
+    def K_xi(self) -> np.ndarray:
+        return self.lqr_extended.K[:, 0, :3]
+
+    @property
+    def K_h(self) -> np.ndarray:
+        return self.lqr_extended.K[:, 0, 3]
+
+    def summary(self) -> dict:
+        o = self.orbit
+        return {
+            "period_s": o.period_s,
+            "dvarphi0": o.dvarphi0,
+            "reachable_period_s": list(o.reachable_period_s),
+            "max_abs_u_ff": float(np.max(np.abs(o.u_star))),
+            "dvarphi_range": [float(np.min(o.dtheta_dt)), float(np.max(o.dtheta_dt))],
+            "normal_force_min_n": o.normal_force_min_n,
+            "floquet_abs_max": self.lqr.floquet_abs_max,
+            "floquet_abs": sorted(np.abs(self.lqr.floquet).tolist(), reverse=True),
+            "floquet_abs_max_extended": self.lqr_extended.floquet_abs_max,
+            "floquet_abs_extended": sorted(np.abs(self.lqr_extended.floquet).tolist(), reverse=True),
+            "min_abs_b": self.sync.min_abs_b,
+            "max_abs_b": float(np.max(np.abs(self.sync.b))),
+            "sup_inv_b": self.sync.sup_inv_b,
+            "gramian_min_eig": self.gramian_min_eig,
+            "gramian_min_eig_extended": self.gramian_min_eig_extended,
+            "riccati_methods_rel_diff": self.riccati_methods_rel_diff,
+            "K_abs_max": np.max(np.abs(self.K), axis=0).tolist(),
+            "K_h_range": [float(np.min(self.K_h)), float(np.max(self.K_h))],
+            "synthesis_s": self.timings_s.get("total", float("nan")),
+            "timings_s": dict(self.timings_s),
+        }
+
+
+def _closed_loop_sync(tm: TransverseModel, lqr: PeriodicLQRResult, Q, R: float):
+    """Callables A1(theta), A2(theta) of (18) with K interpolated (Hermite, exact P')."""
+    M = tm.matrices(lqr.theta)
+    dP = riccati_derivative(M.A_xi, M.B_xi, lqr.P, Q, np.array([[1.0 / R]]))
+    P_of = hermite_gain(lqr.theta, lqr.P, dP)
+
+    def K_of(s):
+        Ms = tm.matrices(s)
+        return Ms, -(Ms.B_xi[:, None, :] @ P_of(s))[:, 0, :] / R
+
+    def A1(s):
+        Ms, K = K_of(s)
+        return Ms.A_xi + Ms.B_xi[:, :, None] * K[:, None, :]
+
+    def A2(s):
+        Ms, K = K_of(s)
+        return Ms.A_h + Ms.B_h[:, None] * K
+
+    return A1, A2
+
+
+def design(params: ButterflyParams | None = None, orbit_spec: OrbitSpec = OrbitSpec(),
+           config: DesignConfig = DesignConfig(), progress: Callable[[str], None] | None = None) -> Design:
+    """Run the whole synthesis. Raises OrbitError / RiccatiError / SyncDesignError with reasons."""
+    say = progress or (lambda msg: None)
+    params = params or ButterflyParams()
+    t0 = time.perf_counter()
+    timings = {}
+    model = Butterfly(params)
+    say("orbit: solving the reduced dynamics for the requested period")
+    orbit = build_orbit(model, orbit_spec)
+    timings["orbit"] = time.perf_counter() - t0
+    tm = TransverseModel(orbit)
+    N = config.cells
+    theta = np.arange(N) * (2 * math.pi / N)
+    mats = tm.matrices(theta)
+    Q = np.diag(config.Q)
+    R = np.array([[config.R]])
+    Af = lambda s: tm.matrices(s).A_xi
+    Bf = lambda s: tm.matrices(s).B_xi
+    say("riccati: periodic LQR on (A_xi, B_xi), two methods")
+    t1 = time.perf_counter()
+    flow = HamiltonianFlow(Af, Bf, Q, R, n_cells=N)
+    other = "sweep" if config.method == "schur" else "schur"
+    lqr = periodic_lqr(Af, Bf, Q, R, flow=flow, method=config.method)
+    lqr_check = periodic_lqr(Af, Bf, Q, R, flow=flow, method=other)
+    rel = float(np.max(np.abs(lqr.P - lqr_check.P)) / np.max(np.abs(lqr.P)))
+    timings["riccati"] = time.perf_counter() - t1
+    say("riccati: extended (xi, h) design for law (17)")
+    t2 = time.perf_counter()
+    Ae = lambda s: tm.matrices(s).extended()[0]
+    Be = lambda s: tm.matrices(s).extended()[1]
+    Qe = np.diag(list(config.Q) + [config.q_h])
+    flow_e = HamiltonianFlow(Ae, Be, Qe, R, n_cells=N)
+    lqr_e = periodic_lqr(Ae, Be, Qe, R, flow=flow_e, method=config.method)
+    lqr_e_check = periodic_lqr(Ae, Be, Qe, R, flow=flow_e, method=other)
+    rel_e = float(np.max(np.abs(lqr_e.P - lqr_e_check.P)) / np.max(np.abs(lqr_e.P)))
+    timings["riccati_extended"] = time.perf_counter() - t2
+    say("sync: periodic n(theta) of (19) and b(theta)")
+    t3 = time.perf_counter()
+    A1, A2 = _closed_loop_sync(tm, lqr, Q, config.R)
+    n = solve_n(A1, A2, n_cells=N)
+    sync = sync_terms(theta, n, mats.B_xi, mats.B_h, b_min=config.b_min)
+    timings["sync"] = time.perf_counter() - t3
+    t4 = time.perf_counter()
+    _, W_eig = controllability_gramian(Af, Bf, n_cells=N)
+    _, We_eig = controllability_gramian(Ae, Be, n_cells=N)
+    timings["gramian"] = time.perf_counter() - t4
+    timings["total"] = time.perf_counter() - t0
+    return Design(params=params, orbit_spec=orbit_spec, config=config, orbit=orbit,
+                  theta=theta, A_xi=mats.A_xi, B_xi=mats.B_xi, A_h=mats.A_h, B_h=mats.B_h,
+                  lqr=lqr, lqr_extended=lqr_e, sync=sync,
+                  riccati_methods_rel_diff=max(rel, rel_e),
+                  gramian_min_eig=float(W_eig[0]),
+                  gramian_min_eig_extended=float(We_eig[0]),
+                  timings_s=timings)

@@ -1,0 +1,256 @@
+"""The reference orbit: one-directional rolling on a virtual holonomic constraint.
+
+vartheta = Theta(varphi) = varphi - atan(r'/r) + c1 sin 2 varphi + c2 sin 4 varphi.
+On it the unactuated row gives alpha varphi'' + beta varphi'^2 + gamma = 0; with
+Y = varphi'^2, dY/dvarphi = p Y + q, p = -2 beta/alpha, q = -2 gamma/alpha. That linear
+equation is solved in closed form on a uniform grid with spectral integration:
+Y = exp(P) (Y0 + int exp(-P) q), and Y0 = dvarphi(0)^2 is chosen by root finding so that
+the period T = int dvarphi / sqrt(Y) is the requested one.
+
+The phase is theta = pi(x) = varphi; the orbit is reparametrised by theta on [0, 2 pi).
+"""
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass, field
+
+import numpy as np
+from scipy.optimize import brentq
+
+from gains.models.butterfly import Butterfly
+from gains.spectral import PeriodicInterpolant, cumulative_integral, uniform_grid
+from gains.strict import require_finite, require_positive
+
+TWO_PI = 2.0 * math.pi
+
+
+class OrbitError(ValueError):
+    """The requested orbit cannot be built (unreachable period, singular constraint)."""
+
+
+@dataclass(frozen=True)
+class OrbitSpec:
+    """What orbit to build.
+
+    period_s: requested period T.
+    c1, c2: the lab's correction terms of the constraint.
+    grid: number of uniform phase samples used for the spectral solution.
+    dphi_min_rad_s: the slowest ball speed accepted (monotonicity margin of (4)).
+    """
+
+    period_s: float = 4.77
+    c1: float = 0.008
+    c2: float = -0.016
+    grid: int = 4096
+    dphi_min_rad_s: float = 0.1
+
+    def __post_init__(self):
+        require_positive("period_s", self.period_s)
+        require_finite("c1/c2", self.c1, self.c2)
+        if self.grid < 256 or self.grid % 2:
+            raise ValueError(f"orbit grid must be an even number >= 256, got {self.grid}")
+        require_positive("dphi_min_rad_s", self.dphi_min_rad_s)
+
+
+class Constraint:
+    """Theta(varphi) and its first two derivatives (vectorised, exact)."""
+
+    def __init__(self, model: Butterfly, c1: float, c2: float):
+        self.model, self.c1, self.c2 = model, c1, c2
+
+    def eval(self, phi):
+        """(Theta, Theta', Theta'') at phi."""
+        r, r1, r2, r3 = self.model.path.derivs(phi, 3)
+        D = r * r + r1 * r1
+        N = r * r2 - r1 * r1
+        dN = r * r3 - r1 * r2
+        dD = 2 * r * r1 + 2 * r1 * r2
+        c1, c2 = self.c1, self.c2
+        th = phi - np.arctan2(r1, r) + c1 * np.sin(2 * phi) + c2 * np.sin(4 * phi)
+        th1 = 1 - N / D + 2 * c1 * np.cos(2 * phi) + 4 * c2 * np.cos(4 * phi)
+        th2 = -(dN * D - N * dD) / (D * D) - 4 * c1 * np.sin(2 * phi) - 16 * c2 * np.sin(4 * phi)
+        return th, th1, th2
+
+
+def reduced_coefficients(model: Butterfly, con: Constraint, phi):
+    """alpha, beta, gamma of the reduced dynamics at phi, and the constraint terms."""
+    mt = model.mass_terms(phi)
+    th, th1, th2 = con.eval(phi)
+    pt = mt["pt"]
+    mg = model.m * model.grav
+    d = phi - th
+    alpha = mt["M12"] * th1 + mt["M22"]
+    beta = mt["M12"] * th2 - 0.5 * mt["dM11"] * th1 ** 2 + 0.5 * mt["dM22"]
+    gamma = mg * (pt.r1 * np.cos(d) - pt.r * np.sin(d))
+    return alpha, beta, gamma, (th, th1, th2), mt
+
+
+@dataclass
+class Orbit:
+    """The reference orbit on a uniform phase grid, with periodic interpolation.
+
+    theta: (N,) grid on [0, 2 pi); x_star: (N, 4); u_star: (N,); dtheta_dt: (N,) the
+    phase rate dvarphi*/dt; t_star: (N,) theta_*^{-1}(theta) in s; period_s: T;
+    dvarphi0: dvarphi at theta = 0. Evaluate anywhere with `at(theta)`.
+    """
+
+    spec: OrbitSpec
+    model: Butterfly
+    theta: np.ndarray
+    x_star: np.ndarray
+    u_star: np.ndarray
+    dtheta_dt: np.ndarray
+    t_star: np.ndarray
+    period_s: float
+    dvarphi0: float
+    reachable_period_s: tuple[float, float]
+    normal_force_min_n: float
+    _Y: PeriodicInterpolant = field(repr=False, default=None)
+    _tp: PeriodicInterpolant = field(repr=False, default=None)
+
+    def Y(self, theta):
+        """dvarphi*^2 at any theta."""
+        return self._Y(theta)
+
+    def at(self, theta):
+        """Exact-to-interpolation orbit quantities at any theta (array).
+
+        Returns dict: theta (wrapped), x (…,4), u, dtheta_dt, ddtheta (dvarphi*/dtheta),
+        t (theta_*^{-1} on [0, T)), th1, th2 (Theta', Theta'').
+        """
+        theta = np.mod(np.asarray(theta, dtype=float), TWO_PI)
+        con = Constraint(self.model, self.spec.c1, self.spec.c2)
+        alpha, beta, gamma, (th, th1, th2), mt = reduced_coefficients(self.model, con, theta)
+        Y = self._Y(theta)
+        dphi = np.sqrt(Y)
+        ddphi = -(beta * Y + gamma) / alpha           # varphi'' = (dY/dvarphi) / 2
+        u = ((mt["M11"] * th1 + mt["M12"]) * ddphi
+             + (mt["M11"] * th2 + mt["dM11"] * th1 + mt["dM12"]) * Y
+             + self.model.m * self.model.grav * mt["pt"].r * np.sin(theta - th))
+        x = np.stack([th, theta, th1 * dphi, dphi], axis=-1)
+        t = theta * (self.period_s / TWO_PI) + self._tp(theta)
+        return {"theta": theta, "x": x, "u": u, "dtheta_dt": dphi,
+                "ddtheta": ddphi / dphi, "ddphi_dt2": ddphi, "t": t, "th1": th1, "th2": th2}
+
+    def state_at_time(self, t):
+        """x*(t) for any time t (array), by inverting t*(theta) (Newton on the phase)."""
+        t = np.asarray(t, dtype=float)
+        T = self.period_s
+        k = np.floor(t / T)
+        tau = t - k * T
+        theta = tau * (TWO_PI / T)
+        for _ in range(30):
+            ev = self.at(theta)
+            err = (theta * (T / TWO_PI) + self._tp(theta)) - tau
+            theta = theta - err * ev["dtheta_dt"]
+            if np.max(np.abs(err)) < 1e-13:
+                break
+        ev = self.at(theta)
+        x = ev["x"].copy()
+        turns = k * TWO_PI + (theta - ev["theta"])     # undo at()'s wrap of theta
+        x[..., 0] += turns
+        x[..., 1] += turns
+        return x, ev["u"]
+
+
+def _solve_Y(p: np.ndarray, q: np.ndarray):
+    """Y = e^P (Y0 + Qi): returns (P, Qi) with P = int p, Qi = int e^{-P} q on the grid."""
+    P = cumulative_integral(p)
+    Qi = cumulative_integral(np.exp(-P) * q)
+    return P, Qi
+
+
+def build_orbit(model: Butterfly, spec: OrbitSpec = OrbitSpec()) -> Orbit:
+    """Find the one-directional rolling orbit of the requested period.
+
+    Raises OrbitError for a singular constraint (alpha changes sign or vanishes), a
+    constraint that admits no family of periodic orbits, or an unreachable period (the
+    message gives the reachable range).
+    """
+    n = spec.grid
+    phi = uniform_grid(n)
+    con = Constraint(model, spec.c1, spec.c2)
+    alpha, beta, gamma, (th, th1, th2), mt = reduced_coefficients(model, con, phi)
+    if not (np.all(np.isfinite(alpha)) and np.all(np.isfinite(beta)) and np.all(np.isfinite(gamma))):
+        raise OrbitError("singular constraint: non-finite reduced dynamics coefficients")
+    amin, amax = float(np.min(alpha)), float(np.max(alpha))
+    if amin * amax <= 0 or min(abs(amin), abs(amax)) < 1e-9 * max(abs(amin), abs(amax)):
+        raise OrbitError(f"singular constraint: alpha(varphi) = M12 Theta' + M22 changes sign or "
+                         f"vanishes (range {amin:.3e} .. {amax:.3e}); the reduced dynamics are "
+                         f"not defined there")
+    p, q = -2 * beta / alpha, -2 * gamma / alpha
+    P, Qi = _solve_Y(p, q)
+    # periodic family: Y(2pi) = Y(0) for every Y0 requires int p = 0 and int e^-P q = 0
+    Pend = float(np.mean(p) * TWO_PI)
+    Qend = float(np.mean(np.exp(-P) * q) * TWO_PI)
+    if abs(Pend) > 1e-8 or abs(Qend) > 1e-8 * float(np.max(np.abs(Qi)) + 1e-300):
+        raise OrbitError(f"constraint admits no family of rotating orbits (int p = {Pend:.2e}, "
+                         f"int e^-P q = {Qend:.2e})")
+    eP = np.exp(P)
+
+    def Y_of(Y0):
+        return eP * (Y0 + Qi)
+
+    Y0_floor = float(np.max(-Qi))                     # Y >= 0 everywhere iff Y0 > this
+
+    def period(Y0):
+        Y = Y_of(Y0)
+        return float(np.mean(1.0 / np.sqrt(Y)) * TWO_PI)   # trapezoid: spectral on periodic
+
+    def min_dphi(Y0):
+        return float(np.sqrt(np.min(Y_of(Y0))))
+
+    def normal_min(Y0):
+        Y = Y_of(Y0)
+        dphi = np.sqrt(Y)
+        ddphi = -(beta * Y + gamma) / alpha
+        dth = th1 * dphi
+        ddth = th1 * ddphi + th2 * Y
+        return float(np.min(model.normal_force_vec(th, phi, dth, dphi, ddth, ddphi)))
+
+    # slowest acceptable orbit: min dvarphi = dphi_min
+    Y0_slow = brentq(lambda y: min_dphi(y) - spec.dphi_min_rad_s,
+                     Y0_floor + 1e-15, Y0_floor + 1e4 * (1 + abs(Y0_floor)), xtol=1e-14)
+    T_max = period(Y0_slow)
+    # fastest: the ball stays on the rim (normal force > 0)
+    hi = Y0_slow + 1.0
+    while normal_min(hi) > 0 and hi < 1e6:
+        hi *= 2
+    if normal_min(hi) > 0:
+        T_min = period(hi)
+    else:
+        Y0_fast = brentq(normal_min, Y0_slow, hi, xtol=1e-12)
+        T_min = period(Y0_fast)
+    if not (T_min < spec.period_s < T_max):
+        raise OrbitError(
+            f"period {spec.period_s:g} s is not reachable on this constraint: reachable range is "
+            f"{T_min:.4g} s < T < {T_max:.4g} s (longer periods make dvarphi touch "
+            f"{spec.dphi_min_rad_s:g} rad/s - the ball nearly stops; shorter ones lift the ball "
+            f"off the rim)")
+    Y0 = brentq(lambda y: period(y) - spec.period_s, Y0_slow, hi, xtol=1e-15, rtol=1e-15)
+    Y = Y_of(Y0)
+    T = period(Y0)
+    dphi = np.sqrt(Y)
+    inv = 1.0 / dphi
+    t_star = cumulative_integral(inv)
+    t_periodic = t_star - phi * (T / TWO_PI)
+    orbit = Orbit(spec=spec, model=model, theta=phi, x_star=np.empty((n, 4)), u_star=np.empty(n),
+                  dtheta_dt=dphi, t_star=t_star, period_s=T, dvarphi0=float(dphi[0]),
+                  reachable_period_s=(T_min, T_max), normal_force_min_n=normal_min(Y0),
+                  _Y=PeriodicInterpolant(Y), _tp=PeriodicInterpolant(t_periodic))
+    ev = orbit.at(phi)
+    orbit.x_star = ev["x"]
+    orbit.u_star = ev["u"]
+    return orbit
+
+
+def period_for_dvarphi0(model: Butterfly, dvarphi0: float, spec: OrbitSpec = OrbitSpec()) -> float:
+    """The period of the orbit through dvarphi(0) = dvarphi0 (for cross-checks)."""
+    phi = uniform_grid(spec.grid)
+    con = Constraint(model, spec.c1, spec.c2)
+    alpha, beta, gamma, _, _ = reduced_coefficients(model, con, phi)
+    P, Qi = _solve_Y(-2 * beta / alpha, -2 * gamma / alpha)
+    Y = np.exp(P) * (dvarphi0 ** 2 + Qi)
+    if np.min(Y) <= 0:
+        raise OrbitError(f"dvarphi0 = {dvarphi0} does not give a rotating orbit")
+    return float(np.mean(1.0 / np.sqrt(Y)) * TWO_PI)

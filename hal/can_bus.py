@@ -1,0 +1,285 @@
+"""Opening a python-can bus from typed config, with non-blocking drain and recording.
+
+`CanLink` wraps one `can.BusABC` for a single user thread (the control loop):
+
+- `send(msg)` transmits (and records); a failing bus raises `CanLinkError`.
+- `drain()` returns every frame that has arrived, without blocking.
+- optional recording of all traffic (rx and tx) with python-can's `can.Logger`
+  (`.blf`, `.asc`, `.log`, `.csv`, `.trc`), flushed on `close()`.
+
+Most interfaces (virtual, socketcan) answer `recv(timeout=0)` with a whole frame at
+once; python-can's `slcan` reads its serial line one byte per call with a zero timeout,
+so for it a small reader thread fills a queue instead (`rx_thread="auto"`). For slcan
+over TCP the channel is a pyserial URL, `socket://127.0.0.1:PORT` (loopback only).
+
+python-can is imported when a bus is opened, not when this module is imported.
+"""
+from __future__ import annotations
+
+import collections
+import threading
+import time
+import urllib.parse
+from dataclasses import dataclass
+from typing import Literal
+
+from gains.strict import require_positive
+from hal.interfaces import BackendUnavailable, HalError
+
+LOOPBACK_HOSTS = ("127.0.0.1", "localhost", "::1")
+RECORD_SUFFIXES = (".blf", ".asc", ".log", ".csv", ".trc")
+#: interfaces whose recv() reads partial frames with a zero timeout
+_THREADED_BY_DEFAULT = ("slcan",)
+
+
+class CanLinkError(HalError):
+    """The bus could not be opened, or failed while sending / receiving."""
+
+
+@dataclass(frozen=True)
+class CanBusConfig:
+    """Which python-can bus to open.
+
+    interface: python-can interface name ("virtual", "socketcan", "slcan", ...).
+    channel: interface channel: virtual channel name, "vcan0"/"can0", or for slcan a
+      serial port or `socket://127.0.0.1:PORT`.
+    bitrate: nominal bit rate, bit/s (ignored by virtual; socketcan takes it from
+      `ip link`).
+    record_path: if not empty, record all traffic to this file (.blf/.asc/.log/.csv/.trc).
+    rx_thread: "auto" (a reader thread for slcan only), "on" or "off".
+    slcan_sleep_after_open_s: python-can waits this long after opening an slcan serial
+      port (USB adapters that reset on open need ~2 s; a TCP socket needs 0).
+    """
+
+    interface: str = "virtual"
+    channel: str = "bfly"
+    bitrate: int = 1_000_000
+    record_path: str = ""
+    rx_thread: Literal["auto", "on", "off"] = "auto"
+    slcan_sleep_after_open_s: float = 0.0
+
+    def __post_init__(self) -> None:
+        if not self.interface:
+            raise ValueError("interface must not be empty")
+        if not self.channel:
+            raise ValueError("channel must not be empty")
+        if isinstance(self.bitrate, bool) or self.bitrate <= 0:
+            raise ValueError(f"bitrate must be > 0 bit/s, got {self.bitrate!r}")
+        if self.rx_thread not in ("auto", "on", "off"):
+            raise ValueError(f"rx_thread must be auto/on/off, got {self.rx_thread!r}")
+        require_positive("slcan_sleep_after_open_s", self.slcan_sleep_after_open_s,
+                         allow_zero=True)
+        if self.record_path and not self.record_path.lower().endswith(RECORD_SUFFIXES):
+            raise ValueError(f"record_path {self.record_path!r}: suffix must be one of "
+                             f"{', '.join(RECORD_SUFFIXES)}")
+        check_loopback_url(self.channel)
+
+    @property
+    def uses_rx_thread(self) -> bool:
+        if self.rx_thread == "auto":
+            return self.interface in _THREADED_BY_DEFAULT
+        return self.rx_thread == "on"
+
+
+def check_loopback_url(channel: str) -> None:
+    """Refuse a `socket://HOST:PORT` channel whose host is not loopback (ValueError)."""
+    if not channel.startswith("socket://"):
+        return
+    parts = urllib.parse.urlsplit(channel)
+    if parts.hostname not in LOOPBACK_HOSTS:
+        raise ValueError(f"channel {channel!r}: only loopback hosts "
+                         f"({', '.join(LOOPBACK_HOSTS)}) are allowed")
+    if parts.port is None:
+        raise ValueError(f"channel {channel!r}: expected socket://127.0.0.1:PORT")
+
+
+def _import_can():
+    try:
+        import can
+    except ImportError as exc:  # pragma: no cover - depends on the environment
+        raise BackendUnavailable("the CAN backend needs python-can: pip install python-can") from exc
+    return can
+
+
+def open_python_can_bus(cfg: CanBusConfig):
+    """A raw `can.BusABC` for `cfg` (CanLinkError if it cannot be opened)."""
+    can = _import_can()
+    kwargs: dict = {"interface": cfg.interface, "channel": cfg.channel}
+    if cfg.interface == "slcan":
+        kwargs.update(bitrate=cfg.bitrate, sleep_after_open=cfg.slcan_sleep_after_open_s)
+    elif cfg.interface not in ("virtual", "socketcan"):
+        kwargs["bitrate"] = cfg.bitrate
+    try:
+        return can.Bus(**kwargs)
+    except (can.CanError, OSError, ValueError, ImportError) as exc:
+        raise CanLinkError(f"cannot open CAN bus {cfg.interface}:{cfg.channel}: {exc}") from exc
+
+
+def _shutdown_bus(bus) -> None:
+    """bus.shutdown(), also releasing slcan's serial port if its goodbye ('C') fails."""
+    try:
+        bus.shutdown()
+    except Exception:  # noqa: BLE001 - a dead peer must not leak the port
+        port = getattr(bus, "serialPortOrig", None)
+        if port is not None:
+            try:
+                port.close()
+            except Exception:  # noqa: BLE001
+                pass
+
+
+class CanLink:
+    """One python-can bus for one user thread: send, non-blocking drain, recording.
+
+    bus: an open `can.BusABC`. owns_bus: shut it down on `close()`.
+    rx_thread: read in a background thread (needed for slcan, see module doc).
+    record_path: record every received and sent frame with `can.Logger`.
+    """
+
+    RX_QUEUE_MAX = 100_000
+    RX_THREAD_POLL_S = 0.05
+
+    def __init__(self, bus, *, owns_bus: bool = False, rx_thread: bool = False,
+                 record_path: str = "", description: str = "") -> None:
+        self._bus = bus
+        self._owns_bus = owns_bus
+        self.description = description or str(getattr(bus, "channel_info", "can"))
+        self._failed: str | None = None
+        self._closed = False
+        self._stats = collections.Counter()
+        self._logger = _import_can().Logger(record_path) if record_path else None
+        self._queue: collections.deque | None = None
+        self._stop = threading.Event()
+        self._thread: threading.Thread | None = None
+        if rx_thread:
+            self._queue = collections.deque()
+            self._thread = threading.Thread(target=self._rx_loop, daemon=True,
+                                            name=f"CanLink rx {self.description}")
+            self._thread.start()
+
+    @classmethod
+    def open(cls, cfg: CanBusConfig) -> "CanLink":
+        """Open the bus `cfg` names (CanLinkError / BackendUnavailable on failure)."""
+        bus = open_python_can_bus(cfg)
+        try:
+            return cls(bus, owns_bus=True, rx_thread=cfg.uses_rx_thread,
+                       record_path=cfg.record_path,
+                       description=f"{cfg.interface}:{cfg.channel}")
+        except Exception:
+            _shutdown_bus(bus)
+            raise
+
+    # -- traffic -----------------------------------------------------------------------
+    @property
+    def bus(self):
+        return self._bus
+
+    @property
+    def failed(self) -> str | None:
+        """Why the bus stopped working (send or receive error), or None."""
+        return self._failed
+
+    def send(self, msg) -> None:
+        """Transmit `msg` (CanLinkError if the link is closed or the bus fails)."""
+        if self._closed:
+            raise CanLinkError(f"CAN link {self.description} is closed")
+        try:
+            self._bus.send(msg)
+        except Exception as exc:  # can.CanError, serial errors, OSError
+            self._stats["tx_errors"] += 1
+            self._failed = self._failed or f"send failed on {self.description}: {exc}"
+            raise CanLinkError(self._failed) from exc
+        self._stats["tx"] += 1
+        if self._logger is not None:
+            msg.timestamp = time.time()
+            self._logger.on_message_received(msg)
+
+    def drain(self, max_frames: int = 10_000) -> list:
+        """All frames received since the last call (at most max_frames); never blocks.
+
+        A receive failure is recorded in `failed` (and the frames so far returned).
+        """
+        if self._closed:
+            return []
+        out = self._drain_queue(max_frames) if self._queue is not None else self._poll(max_frames)
+        self._stats["rx"] += len(out)
+        if self._logger is not None:
+            for msg in out:
+                self._logger.on_message_received(msg)
+        return out
+
+    def _drain_queue(self, max_frames: int) -> list:
+        out = []
+        q = self._queue
+        while q and len(out) < max_frames:
+            out.append(q.popleft())
+        return out
+
+    def _poll(self, max_frames: int) -> list:
+        out = []
+        while len(out) < max_frames and self._failed is None:
+            try:
+                msg = self._bus.recv(timeout=0)
+            except Exception as exc:  # noqa: BLE001
+                self._stats["rx_errors"] += 1
+                self._failed = f"receive failed on {self.description}: {exc}"
+                break
+            if msg is None:
+                break
+            out.append(msg)
+        return out
+
+    def _rx_loop(self) -> None:
+        while not self._stop.is_set():
+            try:
+                msg = self._bus.recv(timeout=self.RX_THREAD_POLL_S)
+            except Exception as exc:  # noqa: BLE001 - the link is dead; report, stop
+                if not self._stop.is_set():
+                    self._stats["rx_errors"] += 1
+                    self._failed = f"receive failed on {self.description}: {exc}"
+                return
+            if msg is not None:
+                if len(self._queue) >= self.RX_QUEUE_MAX:
+                    self._queue.popleft()
+                    self._stats["rx_overflow"] += 1
+                self._queue.append(msg)
+                self._stats["rx_received"] += 1
+
+    @property
+    def rx_received(self) -> int:
+        """Frames taken off the bus so far (by the reader thread, or by drain)."""
+        return self._stats["rx_received"] if self._queue is not None else self._stats["rx"]
+
+    @property
+    def stats(self) -> dict:
+        """Counters: tx, rx (drained), rx_received, tx_errors, rx_errors, rx_overflow."""
+        out = {k: 0 for k in ("tx", "rx", "tx_errors", "rx_errors", "rx_overflow")}
+        out.update(self._stats)
+        out["rx_received"] = self.rx_received
+        return out
+
+    # -- lifecycle -------------------------------------------------------------------
+    def close(self) -> None:
+        """Stop the reader, flush the recording, shut the bus down if owned. Idempotent."""
+        if self._closed:
+            return
+        self._closed = True
+        self._stop.set()
+        try:
+            if self._thread is not None:   # returns within RX_THREAD_POLL_S
+                self._thread.join(timeout=2.0)
+            if self._owns_bus:
+                _shutdown_bus(self._bus)
+        finally:
+            if self._logger is not None:
+                self._logger.stop()
+
+    @property
+    def is_closed(self) -> bool:
+        return self._closed
+
+    def __enter__(self) -> "CanLink":
+        return self
+
+    def __exit__(self, *exc) -> None:
+        self.close()

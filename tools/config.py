@@ -1,0 +1,70 @@
+"""The project's one strict, typed configuration schema (TOML).
+
+Every `bfly` command takes `--config FILE`; the file holds tables named after the
+sections below, every key typed and with units in its name. Unknown tables or keys and
+wrong types are errors naming the key. Command-line options override the file.
+"""
+from __future__ import annotations
+
+import dataclasses
+from dataclasses import dataclass, field
+
+from gains.design import DesignConfig
+from gains.models.butterfly import ButterflyParams
+from gains.orbit import OrbitSpec
+from gains.strict import ConfigError, from_dict, load_toml
+
+SECTIONS: dict[str, type] = {}
+
+
+def section(name: str):
+    """Register a dataclass as config table [name]."""
+    def deco(cls):
+        SECTIONS[name] = cls
+        return cls
+    return deco
+
+
+section("plant")(ButterflyParams)
+section("orbit")(OrbitSpec)
+section("design")(DesignConfig)
+
+
+class Config:
+    """All sections, each a frozen dataclass (defaults where the file is silent)."""
+
+    def __init__(self, sections: dict[str, object]):
+        self._s = sections
+
+    def __getattr__(self, name):
+        try:
+            return self._s[name]
+        except KeyError:
+            raise AttributeError(name) from None
+
+    def replace(self, name: str, **changes) -> "Config":
+        """A copy with some keys of one section changed (validated again)."""
+        s = dict(self._s)
+        try:
+            s[name] = dataclasses.replace(s[name], **changes)
+        except (ValueError, TypeError) as exc:
+            raise ConfigError(f"{name}: {exc}") from None
+        return Config(s)
+
+    def as_dict(self) -> dict:
+        from gains.strict import to_dict
+        return {k: to_dict(v) for k, v in self._s.items()}
+
+
+def load_config(path: str | None = None) -> Config:
+    """Defaults, overridden by the TOML file at `path` if given."""
+    data = load_toml(path) if path else {}
+    unknown = sorted(set(data) - set(SECTIONS))
+    if unknown:
+        raise ConfigError(f"unknown config table{'s' if len(unknown) > 1 else ''} "
+                          f"{', '.join('[' + u + ']' for u in unknown)}; known: "
+                          f"{', '.join('[' + s + ']' for s in sorted(SECTIONS))}")
+    out = {}
+    for name, cls in SECTIONS.items():
+        out[name] = from_dict(cls, data.get(name, {}), name)
+    return Config(out)
