@@ -65,7 +65,7 @@ def test_non_finite_refused_even_with_valid_checksum(saved):
         a["K_0"] = a["K_0"].copy()
         a["K_0"][5] = np.nan
     _rewrite(saved, mutate_cols=poison, keep_checksum=False)
-    with pytest.raises(GainTableError, match="non-finite.*K_0"):
+    with pytest.raises(GainTableError, match="K_0 has a non-finite"):
         GainTable.load(saved)
 
 
