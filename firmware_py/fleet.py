@@ -343,8 +343,10 @@ class PeerView:
     """A snapshot of what we know about one peer at time `now` (s).
 
     tau_s: last accepted tau; tau_now_s: extrapolated to now (tau + (age + latency comp) *
-    rate_used); age_s: now - receive time of that message. active: counts in the reference
-    (alive, trusted, fresh, contributing status).
+    rate_used); age_s: now - receive time of that message. alive: liveliness token seen.
+    trusted: id not flagged. fresh: age <= peer_timeout_s. verified: tau's rate checked over
+    >= rate_baseline_s. active: counts in the reference (alive or liveliness not required,
+    trusted, fresh, verified, contributing status).
     """
 
     robot_id: int
@@ -366,7 +368,7 @@ class PeerView:
 
 @dataclass(slots=True)
 class _Last:
-    """The last message received on a robot's stream (accepted or not, schema-valid)."""
+    """What the stream checks remember of one received message (accepted or pending)."""
 
     boot_id: int
     seq: int
@@ -428,7 +430,7 @@ class _Robot:
         self.seq_high = -1
 
 
-def pending_msg(pending: _Last, like: SelfTimeMessage) -> SelfTimeMessage:
+def _pending_msg(pending: _Last, like: SelfTimeMessage) -> SelfTimeMessage:
     """The message `pending` recorded (fields not kept are taken from `like`)."""
     return SelfTimeMessage(like.fleet, like.robot_id, pending.seq, pending.boot_id,
                            pending.sender_time_s, pending.tau_s, pending.status, like.dtau_dt)
@@ -624,7 +626,7 @@ class FleetExchange:
             # them; the peer counts again once its rate is verified.
             self._count_locked("rebases")
             rec.reset_stream()
-            self._accept(rec, pending_msg(pending, msg), pending.receive_time_s)
+            self._accept(rec, _pending_msg(pending, msg), pending.receive_time_s)
             self._accept(rec, msg, now)
             return True
         return self._inconsistent(rec, now, reason)

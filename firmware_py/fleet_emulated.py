@@ -91,6 +91,8 @@ class EmulatedNetwork:
         rid = config.robot_id
         if rid in self._nodes:
             raise ValueError(f"robot {rid} is already on the emulated network")
+        if boot_id is None:          # from the seeded network, so a run is reproducible
+            boot_id = self._rng.getrandbits(32)
         ex = FleetExchange(config, boot_id=boot_id)
         ex.set_sender(lambda payload, t, _src=rid: self._broadcast(_src, payload, t))
         at = now + self.config.join_detect_s

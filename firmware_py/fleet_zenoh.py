@@ -31,7 +31,6 @@ import socket
 import statistics
 import sys
 import threading
-import time
 
 from firmware_py.fleet import FleetConfig, FleetExchange, PeerStatus, ROBOT_ID_MAX
 from hal.interfaces import BackendUnavailable, Clock, MonotonicClock
@@ -77,8 +76,10 @@ def zenoh_config(config: FleetConfig):
     c.insert_json5("listen/endpoints", json.dumps([config.listen_endpoint]))
     c.insert_json5("listen/exit_on_failure", "true")
     c.insert_json5("connect/endpoints", json.dumps(list(config.connect_endpoints)))
-    c.insert_json5("connect/exit_on_failure", "false")   # peers may start later
-    c.insert_json5("connect/timeout_ms", "0")            # do not block open()
+    # peers may start later: keep retrying (at most 1 s apart). Note: connect/timeout_ms
+    # = 0 would stop zenoh 1.x from retrying at all; with the default, open() waits up to
+    # ~0.5 s for an absent connect endpoint, then connects in the background.
+    c.insert_json5("connect/exit_on_failure", "false")
     c.insert_json5("connect/retry", json.dumps(
         {"period_init_ms": 100, "period_max_ms": 1000, "period_increase_factor": 2}))
     c.insert_json5("scouting/multicast/enabled", "false")
@@ -237,7 +238,13 @@ def measure_age(n_messages: int = 300, publish_rate_hz: float = 60.0,
     Returns {"transport": stats of receive - publish time, "use": stats of (first tick
     that sees a message) - publish time, "extrapolation_error": stats of |tau extrapolated
     - true tau| at use, "received", "sent", "lost", ...}; each stats dict has n, median_s,
-    p99_s, max_s. Takes about n_messages / publish_rate_hz seconds.
+    p99_s, max_s. Takes about n_messages / publish_rate_hz seconds (+ ~0.3 s to connect).
+
+    Caveat: publisher and consumer share one loop here, so a message published at tick k
+    is first used at tick k+1 and "use" is the transport age rounded up to one loop period
+    (2 ms at 500 Hz). Two controllers with independent loops would see transport + U(0,
+    period) instead. The extrapolation error is the uncompensated transport delay (see
+    `FleetConfig.latency_compensation_s`).
     """
     clock = MonotonicClock()
     p0, p1 = free_loopback_port(), free_loopback_port()

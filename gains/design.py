@@ -39,6 +39,7 @@ class DesignConfig:
     cells: int = 2048
     b_min: float = 1.0
     method: str = "schur"
+    Q_tvlqr: tuple[float, float, float, float] = (20.0, 20.0, 1.0, 1.0)
 
     def __post_init__(self):
         require_finite("Q", *self.Q)
@@ -49,6 +50,9 @@ class DesignConfig:
         if self.cells < 64 or self.cells % 32:
             raise ValueError(f"cells must be a multiple of 32, >= 64, got {self.cells}")
         require_positive("b_min", self.b_min)
+        require_finite("Q_tvlqr", *self.Q_tvlqr)
+        if min(self.Q_tvlqr) < 0:
+            raise ValueError(f"Q_tvlqr must be positive semidefinite, got {self.Q_tvlqr}")
         if self.method not in ("schur", "sweep"):
             raise ValueError(f"method must be 'schur' or 'sweep', got {self.method!r}")
 
@@ -72,6 +76,7 @@ class Design:
     riccati_methods_rel_diff: float
     gramian_min_eig: float
     gramian_min_eig_extended: float
+    tvlqr: PeriodicLQRResult | None = None
     timings_s: dict = field(default_factory=dict)
 
     @property
@@ -108,6 +113,7 @@ class Design:
             "riccati_methods_rel_diff": self.riccati_methods_rel_diff,
             "K_abs_max": np.max(np.abs(self.K), axis=0).tolist(),
             "K_h_range": [float(np.min(self.K_h)), float(np.max(self.K_h))],
+            "floquet_abs_max_tvlqr": self.tvlqr.floquet_abs_max if self.tvlqr else None,
             "synthesis_s": self.timings_s.get("total", float("nan")),
             "timings_s": dict(self.timings_s),
         }
@@ -177,15 +183,20 @@ def design(params: ButterflyParams | None = None, orbit_spec: OrbitSpec = OrbitS
     n = solve_n(A1, A2, n_cells=N)
     sync = sync_terms(theta, n, mats.B_xi, mats.B_h, b_min=config.b_min)
     timings["sync"] = time.perf_counter() - t3
+    say("tvlqr: time-indexed baseline (periodic Riccati in t)")
+    t5 = time.perf_counter()
+    from gains.tvlqr import design_tvlqr
+    tv = design_tvlqr(model, orbit, config.Q_tvlqr, config.R, cells=N, method=config.method)
+    timings["tvlqr"] = time.perf_counter() - t5
     t4 = time.perf_counter()
-    _, W_eig = controllability_gramian(Af, Bf, n_cells=N)
-    _, We_eig = controllability_gramian(Ae, Be, n_cells=N)
+    _, W_eig = controllability_gramian(Af, Bf, n_cells=N // 2)   # a report: grid-independent to ~1e-5
+    _, We_eig = controllability_gramian(Ae, Be, n_cells=N // 2)
     timings["gramian"] = time.perf_counter() - t4
     timings["total"] = time.perf_counter() - t0
     return Design(params=params, orbit_spec=orbit_spec, config=config, orbit=orbit,
                   theta=theta, A_xi=mats.A_xi, B_xi=mats.B_xi, A_h=mats.A_h, B_h=mats.B_h,
                   lqr=lqr, lqr_extended=lqr_e, sync=sync,
-                  riccati_methods_rel_diff=max(rel, rel_e),
+                  riccati_methods_rel_diff=max(rel, rel_e), tvlqr=tv,
                   gramian_min_eig=float(W_eig[0]),
                   gramian_min_eig_extended=float(We_eig[0]),
                   timings_s=timings)

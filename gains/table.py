@@ -38,7 +38,10 @@ COLUMNS = (
     "Kx_0", "Kx_1", "Kx_2", "K_h",                      # law (17)
     "n_0", "n_1", "n_2", "b",                           # law (21)
     "B_0", "B_1", "B_2",                                # B_xi (for Remark 2 bounds)
+    # the time-indexed baseline on its own grid t_k = k T / N:
+    "tv_x_0", "tv_x_1", "tv_x_2", "tv_x_3", "tv_u", "tv_K_0", "tv_K_1", "tv_K_2", "tv_K_3",
 )
+TV_COLUMNS = COLUMNS[COLUMNS.index("tv_x_0"):]
 IDX = {name: i for i, name in enumerate(COLUMNS)}
 
 
@@ -93,6 +96,8 @@ class GainTable:
             data[:N, i] = col
         data[N] = data[0]
         data[N, IDX["t_star"]] = data[0, IDX["t_star"]] + float(meta["period_s"])
+        for c in ("x_star_0", "x_star_1", "tv_x_0", "tv_x_1"):   # angles continue by 2 pi
+            data[N, IDX[c]] = data[0, IDX[c]] + TWO_PI
         return cls(data, meta)
 
     @classmethod
@@ -110,6 +115,12 @@ class GainTable:
             cols[f"B_{i}"] = d.B_xi[:, i]
         cols["K_h"] = d.K_h
         cols["b"] = d.sync.b
+        tv = d.tvlqr
+        xt, ut = o.state_at_time(tv.theta)
+        for i in range(4):
+            cols[f"tv_x_{i}"] = xt[:, i]
+            cols[f"tv_K_{i}"] = tv.K[:, 0, i]
+        cols["tv_u"] = ut
         meta = {
             "format": FORMAT, "version": VERSION, "grid": N,
             "period_s": o.period_s,
@@ -122,6 +133,8 @@ class GainTable:
             "solver": {"riccati": d.config.method, "integrator": "magnus4", "cells": N},
             "floquet": [[float(z.real), float(z.imag)] for z in d.lqr.floquet],
             "floquet_extended": [[float(z.real), float(z.imag)] for z in d.lqr_extended.floquet],
+            "floquet_tvlqr": [[float(z.real), float(z.imag)] for z in tv.floquet],
+            "Q_tvlqr": list(d.config.Q_tvlqr),
             "summary": d.summary(),
         }
         return cls.from_columns(cols, meta)
@@ -246,6 +259,20 @@ class GainTable:
         O(1): one index computation and one fused row blend.
         """
         s = (theta % TWO_PI) * self._scale
+        k = int(s)
+        if k >= self.N:
+            k = self.N - 1
+        f = s - k
+        r = self._rows
+        return r[k] + f * (r[k + 1] - r[k])
+
+    def lookup_time(self, t: float) -> np.ndarray:
+        """All columns at time t on the time grid (for the TV-LQR baseline), (C,).
+
+        Only the tv_* entries are meaningful; angles tv_x_0/1 are continued across
+        periods by the caller (x*(t + k T) = x*(t) + 2 pi k on both angles).
+        """
+        s = (t % self.period_s) * (self.N / self.period_s)
         k = int(s)
         if k >= self.N:
             k = self.N - 1

@@ -387,10 +387,10 @@ class SimCameraSensor(BallSensor):
         frames are delivered in exposure order and a frame waits for its predecessors)."""
         fps = self.config.fps_hz
         if self._next_k is None:
-            self._next_k = max(0, math.ceil((now - self.config.latency_s
-                                             - self.config.latency_jitter_s) * fps - 1e-9)) \
-                if now > 0 else 0
-            # start at the first frame that is not already long past
+            # start a few frames before the newest one that may be available already
+            c = self.config
+            k0 = math.floor((now - c.latency_s) * fps + 1e-9) - c.max_backlog_frames
+            self._next_k = max(0, k0)
         ks = []
         k = self._next_k
         while k / fps + self._latency(k) <= now:

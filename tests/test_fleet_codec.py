@@ -9,7 +9,7 @@ import pytest
 from hypothesis import given, settings, strategies as st
 
 from firmware_py.fleet import (
-    HEADER_SIZE, MESSAGE_MAX, FleetConfig, FleetExchange, MessageRejected, PeerStatus,
+    HEADER_SIZE, MESSAGE_MAX, REJECT_REASONS, FleetConfig, FleetExchange, MessageRejected, PeerStatus,
     SelfTimeMessage, check_endpoint, decode, encode, peek_robot_id)
 
 # A reference message and its bytes, written out field by field (see fleet.py's table).
@@ -163,6 +163,7 @@ def test_exchange_never_raises_on_wild_input_and_counts_every_message(blobs):
     assert c.get("rejected.internal_error", 0) == 0
     assert c.get("received", 0) == (c.get("accepted", 0) + c.get("own_echo", 0)
                                     + sum(ex.rejected().values()))
+    assert set(ex.rejected()) <= set(REJECT_REASONS)
     for tau in ex.peer_taus(0.01 * len(blobs)).values():
         assert math.isfinite(tau)
 

@@ -141,7 +141,8 @@ class ToyRobot:
     sliding-mode correction of law (21) in one dimension. Period T for the join rule."""
 
     def __init__(self, rid, exchange, scheme, rate, tau0, k=0.2, period_s=1.0):
-        self.id, self.ex, self.rate, self.tau, self.k, self.T = rid, exchange, rate, tau0, k, period_s
+        self.id, self.ex, self.rate, self.tau = rid, exchange, rate, tau0
+        self.k, self.T = k, period_s
         self.ref = Reference(scheme)
         self.joined = False
 

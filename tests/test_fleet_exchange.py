@@ -376,3 +376,21 @@ def test_on_message_never_raises_on_junk_arguments():
 def test_config_replace_keeps_validation():
     with pytest.raises(ValueError):
         dataclasses.replace(FleetConfig(), robot_id=256)
+
+
+def test_a_clone_with_the_same_boot_id_and_another_tau_is_flagged_inconsistent():
+    # a forger copying robot 1's boot id and sequence numbers but claiming another tau
+    clock = SimClock()
+    rx, tx, _ = pair()
+    run(clock, 0.5, lambda t: tx.publish(t, t, PeerStatus.ACTIVE))
+    assert rx.active_peers(clock.now()) == (1,)
+
+    def tick(t):
+        if tx.publish(t, t, PeerStatus.ACTIVE):
+            rx.on_message(_forge(tx, tx._seq, t + 0.001, t + 3.0), t + 0.001)
+
+    run(clock, 1.5, tick)
+    now = clock.now()
+    assert rx.counters()["flags.inconsistent_stream"] == 1
+    assert rx.untrusted_ids(now) == (1,) and rx.active_peers(now) == ()
+    assert rx.counters().get("rebases", 0) == 0       # never re-based onto the forgery

@@ -185,16 +185,25 @@ class BallTracker:
         self._levels = None        # (ball, outside_hi, bg) of the last fit
         self._missed = 0
         self._frame_no = 0
+        self._dt_typ = None        # typical time between consecutive detections
 
     # -- public ------------------------------------------------------------------------
     def predict(self, t_s: float | None = None):
-        """Predicted centre (u, v) at t_s (frame count if None), or None when lost."""
-        if self._last is None or self._missed > self.config.max_coast_frames:
-            return None
+        """Predicted centre (u, v) at t_s (frame count if None), or None when lost
+        (no track, or more than max_coast_frames frame intervals since the last hit)."""
+        if self._last is None or self._dt_typ is None:
+            return None                    # lost, or one detection only (no motion yet)
         t = self._frame_no if t_s is None else t_s
+        if self._frames_since(t) > self.config.max_coast_frames:
+            return None
         u, v, t0 = self._last
         dt = t - t0
         return (u + self._vel[0] * dt, v + self._vel[1] * dt)
+
+    def _frames_since(self, t: float) -> float:
+        """Frame intervals elapsed since the last detection (1 = the next frame)."""
+        dt_typ = self._dt_typ or math.inf
+        return max(self._missed + 1.0, (t - self._last[2]) / dt_typ)
 
     def track(self, frame: np.ndarray, t_s: float | None = None,
               accept: Accept | None = None) -> Detection | None:
@@ -209,11 +218,11 @@ class BallTracker:
         if fit is None:
             mode = "full"
             self.full_searches += 1
-            fit = self._search_full(gray, pred, accept)
+            fit = self._search_full(gray, pred, t, accept)
         if fit is None:
             self.misses += 1
             self._missed += 1
-            if self._missed > self.config.max_coast_frames:
+            if self._last is not None and self._frames_since(t) > self.config.max_coast_frames:
                 self._last = None
             return None
         if mode == "roi":
@@ -227,6 +236,9 @@ class BallTracker:
             u0, v0, t0 = self._last
             dt = t - t0
             if dt > 0:
+                if self._missed == 0:
+                    self._dt_typ = dt if self._dt_typ is None else \
+                        min(dt, 0.8 * self._dt_typ + 0.2 * dt)
                 vu, vv = (fit.u - u0) / dt, (fit.v - v0) / dt
                 if self._missed == 0:
                     self._vel = (0.3 * self._vel[0] + 0.7 * vu, 0.3 * self._vel[1] + 0.7 * vv)
@@ -247,16 +259,22 @@ class BallTracker:
         return Detection(f.u, f.v, f.r, float(q_in * q_res * q_rad), mode, f.n_in,
                          f.n_edges, f.rms)
 
-    def _gate_px(self) -> float:
+    def _gate_px(self, t: float, wide: bool = False) -> float:
+        """Max distance of a detection from the prediction, px: gate_frac R, plus half
+        the predicted displacement, plus 1.5 R per frame interval missed; the full-frame
+        search (wide) allows twice that plus 2 R."""
         R = self.config.ball_radius_px
-        return self.config.gate_frac * R + 1.5 * R * self._missed
+        step = math.hypot(*self._vel) * max(0.0, t - self._last[2])
+        g = self.config.gate_frac * R + 0.5 * step + 1.5 * R * (self._frames_since(t) - 1.0)
+        return 2.0 * g + 2.0 * R if wide else g
 
     # -- search --------------------------------------------------------------------------
     def _search_roi(self, gray, pred, t, accept) -> _Fit | None:
         c = self.config
         R = c.ball_radius_px
         speed = math.hypot(*self._vel) * max(0.0, t - self._last[2])
-        half = int(math.ceil(1.9 * R + c.roi_margin_px + 0.5 * speed + 1.5 * R * self._missed))
+        grow = 1.5 * R * (self._frames_since(t) - 1.0)
+        half = int(math.ceil(1.9 * R + c.roi_margin_px + 0.5 * speed + grow))
         H, W = gray.shape
         x0, y0 = max(0, int(pred[0]) - half), max(0, int(pred[1]) - half)
         x1, y1 = min(W, int(pred[0]) + half + 1), min(H, int(pred[1]) + half + 1)
@@ -270,14 +288,14 @@ class BallTracker:
         # last resort: rays from the prediction itself (the ball merged with a neighbour
         # or split by an occluder, so no blob has the ball's size)
         cands.append(tuple(pred))
-        return self._fit_candidates(gray, cands, pred, accept)
+        return self._fit_candidates(gray, cands, pred, t, accept, wide=False)
 
-    def _search_full(self, gray, pred, accept) -> _Fit | None:
+    def _search_full(self, gray, pred, t, accept) -> _Fit | None:
         ds = self.config.acquire_downsample
         small = cv2.pyrDown(gray) if ds == 2 else gray
         thr = two_stage_threshold(small)
         cands = self._candidates(small, thr, ds, (0, 0), pred)
-        return self._fit_candidates(gray, cands, pred, accept)
+        return self._fit_candidates(gray, cands, pred, t, accept, wide=True)
 
     def _candidates(self, img, thr, ds, offset, pred):
         """Blob centroids (full-res px) whose size fits the ball, nearest `pred` first."""
@@ -305,10 +323,10 @@ class BallTracker:
             order = np.argsort(np.abs(area[idx] / disc - 0.8))
         return [tuple(pts[i]) for i in order[: c.max_candidates]]
 
-    def _fit_candidates(self, gray, cands, pred, accept) -> _Fit | None:
+    def _fit_candidates(self, gray, cands, pred, t, accept, wide) -> _Fit | None:
         c = self.config
         R = c.ball_radius_px
-        gate = self._gate_px() if pred is not None else math.inf
+        gate = self._gate_px(t, wide) if pred is not None else math.inf
         for (u0, v0) in cands:
             if pred is not None and math.hypot(u0 - pred[0], v0 - pred[1]) > gate + R:
                 continue                                  # centroid too far to be it

@@ -1,0 +1,116 @@
+"""The robot's controller: estimator -> phase -> reference time -> law -> output.
+
+Implements the loop's `Controller` protocol (`firmware_py.loop`): `ready()` during ARMED,
+`step()` during ACTIVE, both given the tick time and the latest timestamped samples. The
+reference time comes from a callable `t_ref_of(t)` (the clock, or the fleet); when it
+returns None the robot has no schedule to keep and runs orbital stabilization only (the
+sync term off), and says so in its telemetry (`sync_active` = 0).
+"""
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+from gains.models.butterfly import Butterfly, ButterflyParams
+from gains.models.butterfly_fast import FastButterfly
+from gains.strict import require_positive
+from gains.table import IDX
+from firmware_py.estimate import EstimatorConfig, StateEstimator
+from firmware_py.laws import LawConfig, make_law
+from firmware_py.loop import ControlOutput
+from firmware_py.phase import PhaseTracker
+
+
+@dataclass(frozen=True)
+class ControllerConfig:
+    """tube_*: leaving |xi1| > tube_xi1_rad or |xi3| > tube_xi3_rad_s stops the robot;
+    ready_*: torque is enabled only with |xi| inside these and `ready_ball_samples`
+    ball samples used by the estimator."""
+
+    tube_xi1_rad: float = 0.8
+    tube_xi3_rad_s: float = 2.0
+    ready_xi1_rad: float = 0.3
+    ready_xi3_rad_s: float = 0.6
+    ready_ball_samples: int = 5
+
+    def __post_init__(self):
+        for k in ("tube_xi1_rad", "tube_xi3_rad_s", "ready_xi1_rad", "ready_xi3_rad_s"):
+            require_positive(k, getattr(self, k))
+
+
+FIELDS = ("est_vartheta", "est_varphi", "est_dvartheta", "est_dvarphi", "theta", "xi1", "xi2",
+          "xi3", "nu", "tau", "t_ref", "h", "s", "u_ff", "u_stab", "u_sync", "sync_active",
+          "ball_innovation")
+
+
+class Controller:
+    """One robot's run-time controller, built from a GainTable."""
+
+    telemetry_fields = FIELDS
+
+    def __init__(self, table, law_cfg: LawConfig = LawConfig(), est_cfg: EstimatorConfig = EstimatorConfig(),
+                 params: ButterflyParams | None = None, t_ref_of=None,
+                 cfg: ControllerConfig = ControllerConfig(), nu0: int = 0):
+        params = params or ButterflyParams()
+        table.check_plant(params)
+        self.table = table
+        self.law = make_law(table, law_cfg)
+        self.estimator = StateEstimator(FastButterfly(Butterfly(params)), est_cfg)
+        iv = IDX["x_star_3"]
+        self.estimator.dphi_prior = lambda ph: float(table.lookup(ph)[iv])
+        self.tracker = PhaseTracker(table, nu0)
+        self.t_ref_of = t_ref_of or (lambda t: t)
+        self.cfg = cfg
+        self.u_prev = 0.0
+        self.last = None          # (phase, LawOutput) of the last step
+
+    @property
+    def name(self) -> str:
+        return f"bfly.{self.law.name}"
+
+    def _estimate(self, t, enc, ball):
+        return self.estimator.update(t, enc, ball, self.u_prev)
+
+    def ready(self, t, enc, ball) -> tuple[bool, str]:
+        x = self._estimate(t, enc, ball)
+        self.u_prev = 0.0
+        if x is None:
+            return False, "waiting for encoder and ball samples"
+        ph = self.tracker.update(x)
+        if self.estimator.ball_used < self.cfg.ready_ball_samples:
+            return False, "estimator converging"
+        xi = ph.xi
+        if abs(xi[0]) > self.cfg.ready_xi1_rad or abs(xi[2]) > self.cfg.ready_xi3_rad_s:
+            return False, f"not near the orbit (xi1 = {xi[0]:.3f} rad, xi3 = {xi[2]:.3f} rad/s)"
+        return True, "near the orbit"
+
+    def step(self, t, enc, ball) -> ControlOutput:
+        x = self._estimate(t, enc, ball)
+        if x is None:
+            return ControlOutput(0.0, {}, "no estimate (missing encoder or ball samples)")
+        ph = self.tracker.update(x)
+        t_ref = self.t_ref_of(t)
+        sync_active = t_ref is not None
+        law = self.law
+        if not sync_active:
+            t_ref = ph.tau                      # no schedule: h = 0, sync term silent
+        enabled = getattr(law, "sync_enabled", None)
+        out = law(ph, t_ref, x)
+        self.u_prev = out.torque_nm
+        self.last = (ph, out)
+        xi = ph.xi
+        stop = None
+        if self.estimator.ball_lost:
+            stop = f"ball lost (no valid camera sample for > {self.estimator.cfg.max_ball_gap_s:g} s)"
+        elif abs(xi[0]) > self.cfg.tube_xi1_rad or abs(xi[2]) > self.cfg.tube_xi3_rad_s:
+            stop = f"left the tube around the orbit (xi1 = {xi[0]:.3f} rad, xi3 = {xi[2]:.3f} rad/s)"
+        fields = {
+            "est_vartheta": x[0], "est_varphi": x[1], "est_dvartheta": x[2], "est_dvarphi": x[3],
+            "theta": ph.theta, "xi1": xi[0], "xi2": xi[1], "xi3": xi[2], "nu": float(ph.nu),
+            "tau": ph.tau, "t_ref": t_ref if sync_active else math.nan,
+            "h": out.h if sync_active else math.nan, "s": out.s, "u_ff": out.u_ff,
+            "u_stab": out.u_stab, "u_sync": out.u_sync,
+            "sync_active": 1.0 if (sync_active and enabled is not False) else 0.0,
+            "ball_innovation": self.estimator.innovation,
+        }
+        return ControlOutput(out.torque_nm, fields, stop)

@@ -1,0 +1,183 @@
+"""State estimation: x = (vartheta, varphi, dvartheta, dvarphi) at every tick.
+
+The encoder (every tick, current) gives vartheta and the drive's dvartheta. The ball
+(camera) is slow and late: each sample is stamped at its exposure time t_c < now. The
+estimator keeps a model prediction running (the same plant model the gains were designed
+on, one Heun step per tick with the torque actually applied) and corrects it:
+
+- compensated (default): the innovation of a ball sample is formed against the estimate
+  *at its exposure time* (from a short history), and the correction is carried to now
+  through the delay (phi += a e + b e d, dphi += b e, d = now - t_c);
+- uncompensated (for comparison): the late sample is treated as current.
+
+Velocities come from the model and the observer gains, not from differentiating noisy
+positions. Samples are used once (by timestamp); outliers beyond a gate are rejected and
+counted. Camera gaps up to `max_ball_gap_s` are bridged by prediction; longer gaps set
+`ball_lost`. Runs in the control loop; never blocks, never reads a clock.
+"""
+from __future__ import annotations
+
+import math
+from collections import deque
+from dataclasses import dataclass
+
+from gains.strict import require_positive
+
+TWO_PI = 2.0 * math.pi
+
+
+@dataclass(frozen=True)
+class EstimatorConfig:
+    """mode: compensated | uncompensated; observer_bandwidth_rad_s: correction bandwidth
+    of the ball channel; gate_rad: innovations beyond it are rejected; history_s: how far
+    back exposure times may lie; max_ball_gap_s: longest camera gap bridged by prediction."""
+
+    mode: str = "compensated"
+    observer_bandwidth_rad_s: float = 25.0
+    gate_rad: float = 0.35
+    history_s: float = 0.3
+    max_ball_gap_s: float = 0.3
+    max_step_s: float = 0.0025
+
+    def __post_init__(self):
+        if self.mode not in ("compensated", "uncompensated"):
+            raise ValueError(f"estimator mode must be compensated or uncompensated, got {self.mode!r}")
+        for k in ("observer_bandwidth_rad_s", "gate_rad", "history_s", "max_ball_gap_s", "max_step_s"):
+            require_positive(k, getattr(self, k))
+
+
+class StateEstimator:
+    """Fuses encoder and delayed ball samples into x at each tick.
+
+    `model`: a FastButterfly (prediction). `update(t, enc, ball, u_applied)` -> x (list of
+    4 floats) or None until both sensors have spoken. `ball_age(t)` is the age of the newest
+    ball sample used; `ball_lost` turns True once it exceeds max_ball_gap_s.
+    """
+
+    def __init__(self, model, cfg: EstimatorConfig = EstimatorConfig()):
+        self.model, self.cfg = model, cfg
+        self.x = None
+        self.t = None
+        self._enc_t = None
+        self._ball_t = None
+        self._last_ball_t = None
+        self._hist: deque = deque()
+        self.rejected = 0
+        self.ball_used = 0
+        self.ball_lost = False
+        self.innovation = 0.0
+
+    # ------------------------------------------------------------------ helpers
+    def _theta_at(self, tc: float, which: int) -> float | None:
+        """Estimated component `which` (0: vartheta, 1: varphi) at time tc from the history."""
+        h = self._hist
+        if not h or tc > h[-1][0] + 1e-9 or tc < h[0][0] - 1e-9:
+            return None
+        for i in range(len(h) - 1, 0, -1):
+            t1 = h[i - 1][0]
+            if t1 <= tc:
+                t0r, t1r = h[i - 1], h[i]
+                dt = t1r[0] - t0r[0]
+                f = 0.0 if dt <= 0 else (tc - t0r[0]) / dt
+                return t0r[1 + which] + f * (t1r[1 + which] - t0r[1 + which])
+        return h[0][1 + which]
+
+    def _predict(self, t: float, u: float) -> None:
+        dt = t - self.t
+        if dt <= 0:
+            return
+        n = max(1, int(math.ceil(dt / self.cfg.max_step_s - 1e-9)))
+        h = dt / n
+        x = self.x
+        for _ in range(n):
+            x = self.model.heun(x, u, h)
+        self.x = x
+        self.t = t
+
+    def _ball_varphi(self, ball, tc: float, ref: float) -> float | None:
+        """varphi of a ball sample, on the branch nearest `ref`."""
+        if ball.varphi_rad is not None and math.isfinite(ball.varphi_rad):
+            v = ball.varphi_rad
+        else:
+            if not (math.isfinite(ball.x_m) and math.isfinite(ball.y_m)):
+                return None
+            th = self._theta_at(tc, 0)
+            if th is None:
+                th = self.x[0]
+            v = th + math.atan2(ball.x_m, ball.y_m)
+        return v + TWO_PI * round((ref - v) / TWO_PI)
+
+    # ------------------------------------------------------------------ the update
+    def update(self, t: float, enc, ball, u_applied: float):
+        cfg = self.cfg
+        if self.x is None:
+            return self._initialise(t, enc, ball)
+        self._predict(t, u_applied)
+        x = self.x
+        if enc is not None and enc.t != self._enc_t and math.isfinite(enc.angle_rad):
+            self._enc_t = enc.t
+            age = t - enc.t
+            x[0] = enc.angle_rad + enc.velocity_rad_s * age
+            x[2] = enc.velocity_rad_s
+        self._hist.append((t, x[0], x[1]))
+        while self._hist and self._hist[0][0] < t - cfg.history_s:
+            self._hist.popleft()
+        if ball is not None and ball.t != self._ball_t:
+            self._ball_t = ball.t
+            self._apply_ball(t, ball)
+        if self._last_ball_t is not None and t - self._last_ball_t > cfg.max_ball_gap_s:
+            self.ball_lost = True
+        return self.x
+
+    def _apply_ball(self, t: float, ball) -> None:
+        cfg, x = self.cfg, self.x
+        tc = ball.t
+        if tc > t + 1e-9:
+            return
+        comp = cfg.mode == "compensated"
+        ref = self._theta_at(tc, 1) if comp else x[1]
+        if ref is None:
+            if t - tc > cfg.history_s:
+                self.rejected += 1
+                return
+            ref = x[1]
+        v = self._ball_varphi(ball, tc, ref)
+        if v is None:
+            self.rejected += 1
+            return
+        e = v - ref
+        if abs(e) > cfg.gate_rad:
+            self.rejected += 1
+            return
+        gap = tc - self._last_ball_t if self._last_ball_t is not None else 0.02
+        gap = min(max(gap, 1e-3), 0.05)
+        w = cfg.observer_bandwidth_rad_s
+        a = min(0.9, 2.0 * w * gap)
+        b = w * w * gap
+        d = (t - tc) if comp else 0.0
+        x[1] += a * e + b * e * d
+        x[3] += b * e
+        self.innovation = e
+        self.ball_used += 1
+        self._last_ball_t = tc
+        self.ball_lost = False
+
+    def _initialise(self, t: float, enc, ball):
+        if enc is None or ball is None:
+            return None
+        th = enc.angle_rad
+        if ball.varphi_rad is not None and math.isfinite(ball.varphi_rad):
+            ph = ball.varphi_rad
+        elif math.isfinite(ball.x_m) and math.isfinite(ball.y_m):
+            ph = th + math.atan2(ball.x_m, ball.y_m)
+        else:
+            return None
+        self.x = [th, ph, enc.velocity_rad_s, self.initial_dphi(ph)]
+        self.t = t
+        self._enc_t, self._ball_t, self._last_ball_t = enc.t, ball.t, ball.t
+        self._hist.append((t, th, ph))
+        return self.x
+
+    def initial_dphi(self, varphi: float) -> float:
+        """Prior for dvarphi before the observer converges: 0 unless told (see Controller)."""
+        return self.dphi_prior(varphi) if hasattr(self, "dphi_prior") else 0.0

@@ -1,0 +1,179 @@
+"""The control laws, pure functions of (phase, lateness) and a GainTable.
+
+- `SyncLaw`   (21): u*(theta) + K xi - k sat(s/eps) / b(theta), s = n^T xi + h, with
+  separate gains for s > 0 (late, `k_late`) and s < 0 (early, `k_early`); eps = 0 is sign().
+- `LqrLaw`    (17): u*(theta) + K_xi xi + K_h sat(h, -h_max, h_max) (h_max = inf: unsaturated).
+- `OrbitalLaw`(11): u*(theta) + K xi.
+- `TvLqrLaw`  baseline: u*(t) + K(t) (x - x*(t)) at the reference time t (angle errors
+  wrapped to (-pi, pi], the most forgiving form of the time-indexed tracker).
+
+Every output is clipped to +-torque_limit_nm and says whether it was. A law never reads the
+clock: the reference time t_ref arrives as an argument. Runs in the control loop: no
+allocation beyond one small result record, never blocks.
+"""
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+from gains.strict import require_finite, require_positive
+from gains.table import IDX
+
+TWO_PI = 2.0 * math.pi
+_UFF, _K0, _K1, _K2 = IDX["u_star"], IDX["K_0"], IDX["K_1"], IDX["K_2"]
+_KX0, _KX1, _KX2, _KH = IDX["Kx_0"], IDX["Kx_1"], IDX["Kx_2"], IDX["K_h"]
+_N0, _N1, _N2, _B = IDX["n_0"], IDX["n_1"], IDX["n_2"], IDX["b"]
+
+
+@dataclass(frozen=True, slots=True)
+class LawOutput:
+    """torque_nm (clipped), request_nm (before clipping), clipped, and the terms (N*m):
+    u_ff, u_stab, u_sync; s: the sliding variable (s), NaN where not used; h: lateness (s)."""
+
+    torque_nm: float
+    request_nm: float
+    clipped: bool
+    u_ff: float
+    u_stab: float
+    u_sync: float
+    s: float
+    h: float
+
+
+def _clip(u: float, lim: float):
+    if u > lim:
+        return lim, True
+    if u < -lim:
+        return -lim, True
+    return u, False
+
+
+@dataclass(frozen=True)
+class LawConfig:
+    """Law choice and parameters.
+
+    law: sync | lqr | orbital | tvlqr. k_late_s_per_rad / k_early_s_per_rad: sync gains
+    for s > 0 / s < 0 (s/rad); eps_s: boundary layer of sign(s) (s; 0 = exact sign);
+    h_max_s: saturation of h in law (17) (inf = none); torque_limit_nm: output clamp;
+    sync_enabled: the sync term can be switched off at run time (orbital only).
+    """
+
+    law: str = "sync"
+    k_late_s_per_rad: float = 0.4
+    k_early_s_per_rad: float = 0.2
+    eps_s: float = 0.15
+    h_max_s: float = math.inf
+    torque_limit_nm: float = 0.1
+
+    def __post_init__(self):
+        if self.law not in LAWS:
+            raise ValueError(f"unknown law {self.law!r}; choose one of {sorted(LAWS)}")
+        require_positive("k_late_s_per_rad", self.k_late_s_per_rad, allow_zero=True)
+        require_positive("k_early_s_per_rad", self.k_early_s_per_rad, allow_zero=True)
+        require_positive("eps_s", self.eps_s, allow_zero=True)
+        if not (self.h_max_s > 0):
+            raise ValueError(f"h_max_s must be > 0 (inf for none), got {self.h_max_s!r}")
+        require_positive("torque_limit_nm", self.torque_limit_nm)
+
+
+class OrbitalLaw:
+    """(11): u = u*(theta) + K(theta) xi."""
+
+    name = "orbital"
+
+    def __init__(self, table, cfg: LawConfig):
+        self.table, self.lim = table, cfg.torque_limit_nm
+
+    def __call__(self, phase, t_ref: float, x=None) -> LawOutput:
+        r, xi = phase.row, phase.xi
+        uff = r[_UFF]
+        ust = r[_K0] * xi[0] + r[_K1] * xi[1] + r[_K2] * xi[2]
+        req = uff + ust
+        u, c = _clip(req, self.lim)
+        return LawOutput(u, req, c, uff, ust, 0.0, math.nan, t_ref - phase.tau)
+
+
+class SyncLaw(OrbitalLaw):
+    """(21) with asymmetric gains and a boundary layer; `sync_enabled` may be toggled."""
+
+    name = "sync"
+
+    def __init__(self, table, cfg: LawConfig):
+        super().__init__(table, cfg)
+        self.k_late, self.k_early, self.eps = cfg.k_late_s_per_rad, cfg.k_early_s_per_rad, cfg.eps_s
+        self.sync_enabled = True
+
+    def __call__(self, phase, t_ref: float, x=None) -> LawOutput:
+        r, xi = phase.row, phase.xi
+        h = t_ref - phase.tau
+        uff = r[_UFF]
+        ust = r[_K0] * xi[0] + r[_K1] * xi[1] + r[_K2] * xi[2]
+        s = r[_N0] * xi[0] + r[_N1] * xi[1] + r[_N2] * xi[2] + h
+        usy = 0.0
+        if self.sync_enabled and math.isfinite(s):
+            sat = (1.0 if s > 0 else -1.0 if s < 0 else 0.0) if self.eps == 0 else max(-1.0, min(1.0, s / self.eps))
+            k = self.k_late if s > 0 else self.k_early
+            usy = -k * sat / r[_B]
+        req = uff + ust + usy
+        u, c = _clip(req, self.lim)
+        return LawOutput(u, req, c, uff, ust, usy, s, h)
+
+
+class LqrLaw(OrbitalLaw):
+    """(17): u*(theta) + K_xi xi + K_h sat(h, +-h_max)."""
+
+    name = "lqr"
+
+    def __init__(self, table, cfg: LawConfig):
+        super().__init__(table, cfg)
+        self.h_max = cfg.h_max_s
+
+    def __call__(self, phase, t_ref: float, x=None) -> LawOutput:
+        r, xi = phase.row, phase.xi
+        h = t_ref - phase.tau
+        hs = max(-self.h_max, min(self.h_max, h))
+        uff = r[_UFF]
+        ust = r[_KX0] * xi[0] + r[_KX1] * xi[1] + r[_KX2] * xi[2]
+        usy = r[_KH] * hs
+        req = uff + ust + usy
+        u, c = _clip(req, self.lim)
+        return LawOutput(u, req, c, uff, ust, usy, math.nan, h)
+
+
+class TvLqrLaw(OrbitalLaw):
+    """Time-indexed TV-LQR: u*(t) + K(t) (x - x*(t)) with t = t_ref (needs the state x)."""
+
+    name = "tvlqr"
+
+    def __init__(self, table, cfg: LawConfig):
+        super().__init__(table, cfg)
+        self._ix = [IDX[f"tv_x_{i}"] for i in range(4)]
+        self._ik = [IDX[f"tv_K_{i}"] for i in range(4)]
+        self._iu = IDX["tv_u"]
+
+    def __call__(self, phase, t_ref: float, x=None) -> LawOutput:
+        r = self.table.lookup_time(t_ref)
+        e0 = (x[0] - r[self._ix[0]] + math.pi) % TWO_PI - math.pi
+        e1 = (x[1] - r[self._ix[1]] + math.pi) % TWO_PI - math.pi
+        e2 = x[2] - r[self._ix[2]]
+        e3 = x[3] - r[self._ix[3]]
+        k = self._ik
+        uff = r[self._iu]
+        ust = r[k[0]] * e0 + r[k[1]] * e1 + r[k[2]] * e2 + r[k[3]] * e3
+        req = uff + ust
+        u, c = _clip(req, self.lim)
+        return LawOutput(u, req, c, uff, ust, 0.0, math.nan, t_ref - phase.tau)
+
+
+LAWS = {"sync": SyncLaw, "lqr": LqrLaw, "orbital": OrbitalLaw, "tvlqr": TvLqrLaw}
+
+
+def make_law(table, cfg: LawConfig):
+    """The law named by cfg.law, built from a GainTable."""
+    return LAWS[cfg.law](table, cfg)
+
+
+def sync_torque_bound(table, k: float) -> float:
+    """k * sup 1/|b|: the largest torque the sync term can add (N*m)."""
+    b = table.column("b")
+    return float(k * max(1.0 / abs(v) for v in b))

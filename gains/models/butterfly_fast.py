@@ -1,0 +1,134 @@
+"""A fast scalar evaluation of the Butterfly right-hand side for time stepping.
+
+Same model as `gains.models.butterfly` (that class stays the reference). The centre path's
+r, r', r'' come from a cubic-Hermite table on [0, pi) (r is pi-periodic) built from the
+exact series with exact derivatives, so the interpolation error is ~1e-14 m; everything
+else is plain float arithmetic, a few microseconds per call in CPython.
+
+Optional generalised friction forces on both joints (viscous + smoothed Coulomb) are part
+of the right-hand side so the simulator can model unmodelled dissipation.
+"""
+from __future__ import annotations
+
+import math
+
+import numpy as np
+
+from gains.models.butterfly import Butterfly
+
+PI = math.pi
+
+
+class FastButterfly:
+    """Scalar x' = f(x) + g(x) u (+ friction) for a `Butterfly` model.
+
+    Friction (all default 0): viscous_nms[i] * qd_i + coulomb_nm[i] * tanh(qd_i / v0)
+    opposing joint i's relative velocity (0: frame, 1: ball on the frame).
+    """
+
+    def __init__(self, model: Butterfly, table_points: int = 4096,
+                 viscous_nms=(0.0, 0.0), coulomb_nm=(0.0, 0.0), coulomb_v0_rad_s: float = 0.05):
+        self.model = model
+        n = table_points
+        self._n = n
+        self._scale = n / PI
+        self._h = PI / n
+        phi = np.arange(n + 1) * self._h
+        d = model.path.derivs(phi, 3)
+        self._t = [d[j].tolist() for j in range(4)]
+        self.m, self.Jf, self.Jb, self.Rb = model.m, model.Jf, model.Jb, model.Rb
+        self.mb, self.mg = model.mb, model.m * model.grav
+        self.bv = tuple(float(v) for v in viscous_nms)
+        self.cc = tuple(float(v) for v in coulomb_nm)
+        self.v0 = float(coulomb_v0_rad_s)
+        self.friction = any(self.bv) or any(self.cc)
+
+    def path(self, ph: float):
+        """(r, r', r'') at ph (float), Hermite interpolation of the exact table."""
+        s = (ph % PI) * self._scale
+        k = int(s)
+        if k >= self._n:
+            k = self._n - 1
+        f = s - k
+        f2 = f * f
+        f3 = f2 * f
+        h00 = 2 * f3 - 3 * f2 + 1
+        h10 = (f3 - 2 * f2 + f) * self._h
+        h01 = -2 * f3 + 3 * f2
+        h11 = (f3 - f2) * self._h
+        t0, t1, t2, t3 = self._t
+        k1 = k + 1
+        r = h00 * t0[k] + h10 * t1[k] + h01 * t0[k1] + h11 * t1[k1]
+        r1 = h00 * t1[k] + h10 * t2[k] + h01 * t1[k1] + h11 * t2[k1]
+        r2 = h00 * t2[k] + h10 * t3[k] + h01 * t2[k1] + h11 * t3[k1]
+        return r, r1, r2
+
+    def accel(self, th: float, ph: float, dth: float, dph: float, u: float):
+        """(ddvartheta, ddvarphi) at the state, torque u (N*m)."""
+        r, r1, r2 = self.path(ph)
+        m, Jb, Rb, mb, mg = self.m, self.Jb, self.Rb, self.mb, self.mg
+        s1 = math.sqrt(r * r + r1 * r1)
+        s2 = (r * r1 + r1 * r2) / s1
+        rr = r * r
+        M11 = self.Jf + Jb + m * rr
+        M12 = -m * rr - Jb * s1 / Rb
+        M22 = mb * s1 * s1
+        a11 = 2.0 * m * r * r1
+        a12 = -a11 - Jb * s2 / Rb
+        a22 = 2.0 * mb * s1 * s2
+        d = ph - th
+        sn, cs = math.sin(d), math.cos(d)
+        n1 = a11 * dth * dph + a12 * dph * dph + mg * r * sn
+        n2 = -0.5 * a11 * dth * dth + 0.5 * a22 * dph * dph + mg * (r1 * cs - r * sn)
+        if self.friction:
+            v0 = self.v0
+            n1 += self.bv[0] * dth + self.cc[0] * math.tanh(dth / v0)
+            n2 += self.bv[1] * dph + self.cc[1] * math.tanh(dph / v0)
+        det = M11 * M22 - M12 * M12
+        e1 = u - n1
+        return (M22 * e1 + M12 * n2) / det, (-M12 * e1 - M11 * n2) / det
+
+    def rk4(self, x, u: float, dt: float):
+        """One classical RK4 step of length dt with u held; x a 4-sequence -> list."""
+        th, ph, dth, dph = x
+        acc = self.accel
+        a1, b1 = acc(th, ph, dth, dph, u)
+        h2 = 0.5 * dt
+        a2, b2 = acc(th + h2 * dth, ph + h2 * dph, dth + h2 * a1, dph + h2 * b1, u)
+        a3, b3 = acc(th + h2 * (dth + h2 * a1), ph + h2 * (dph + h2 * b1),
+                     dth + h2 * a2, dph + h2 * b2, u)
+        a4, b4 = acc(th + dt * (dth + h2 * a2), ph + dt * (dph + h2 * b2),
+                     dth + dt * a3, dph + dt * b3, u)
+        s = dt / 6.0
+        return [th + s * (dth + 2 * (dth + h2 * a1) + 2 * (dth + h2 * a2) + (dth + dt * a3)),
+                ph + s * (dph + 2 * (dph + h2 * b1) + 2 * (dph + h2 * b2) + (dph + dt * b3)),
+                dth + s * (a1 + 2 * a2 + 2 * a3 + a4),
+                dph + s * (b1 + 2 * b2 + 2 * b3 + b4)]
+
+    def heun(self, x, u: float, dt: float):
+        """One 2nd-order (Heun) step; cheaper, for the estimator's prediction."""
+        th, ph, dth, dph = x
+        a1, b1 = self.accel(th, ph, dth, dph, u)
+        pth, pph, pdth, pdph = th + dt * dth, ph + dt * dph, dth + dt * a1, dph + dt * b1
+        a2, b2 = self.accel(pth, pph, pdth, pdph, u)
+        h = 0.5 * dt
+        return [th + h * (dth + pdth), ph + h * (dph + pdph), dth + h * (a1 + a2), dph + h * (b1 + b2)]
+
+
+def normal_force(fm: FastButterfly, th, ph, dth, dph, ddth, ddph) -> float:
+    """Rim reaction on the ball along the centre path's outward normal (scalar), N."""
+    r, r1, r2 = fm.path(ph)
+    sp, cp = math.sin(ph), math.cos(ph)
+    e0, e1, de0, de1 = sp, cp, cp, -sp
+    rho0, rho1_ = r * e0, r * e1
+    t0, t1 = r1 * e0 + r * de0, r1 * e1 + r * de1            # rho'
+    q0, q1 = (r2 - r) * e0 + 2 * r1 * de0, (r2 - r) * e1 + 2 * r1 * de1   # rho''
+    acc0 = -rho0 * dth * dth - rho1_ * ddth - 2 * dth * dph * t1 + q0 * dph * dph + t0 * ddph
+    acc1 = -rho1_ * dth * dth + rho0 * ddth + 2 * dth * dph * t0 + q1 * dph * dph + t1 * ddph
+    g = fm.model.grav
+    gx, gy = g * math.sin(th), g * math.cos(th)
+    nrm = math.hypot(t0, t1)
+    n0, n1 = t1 / nrm, -t0 / nrm
+    if n0 * rho0 + n1 * rho1_ < 0:
+        n0, n1 = -n0, -n1
+    return fm.m * ((acc0 + gx) * n0 + (acc1 + gy) * n1)

@@ -1,0 +1,138 @@
+"""The simulated Butterfly robot: the design model integrated between control ticks.
+
+Zero-order hold: the torque is held over each `step(torque, dt)`, integrated with RK4 in
+substeps of at most `max_substep_s` (default 2 ms; the local error is ~1e-12 per step).
+Optional unmodelled effects, all off by default: viscous and Coulomb friction on both
+joints, parameter error (the plant's parameters differ from the design's), torque noise
+(seeded). The ball leaving the rim (normal force <= 0) is detected after every step and
+raises `BallOff`; the plant is not integrated further.
+
+Implements `sim_hal.plant_protocol.FramePlant` (for the simulated drive and camera) and
+keeps a short history of its state for delayed sensors.
+"""
+from __future__ import annotations
+
+import math
+from collections import deque
+from dataclasses import dataclass, replace
+
+import numpy as np
+
+from gains.models.butterfly import Butterfly, ButterflyParams
+from gains.models.butterfly_fast import FastButterfly, normal_force
+from gains.strict import require_finite, require_positive
+
+
+class BallOff(RuntimeError):
+    """The ball left the rim (normal force <= 0) or the state became non-finite."""
+
+
+@dataclass(frozen=True)
+class PlantConfig:
+    """Unmodelled effects of the simulated robot (all off by default).
+
+    friction: use the friction values below; viscous_*_nms: viscous coefficients (N*m*s/rad);
+    coulomb_*_nm: Coulomb torques (N*m), smoothed by tanh(v / 0.05 rad/s);
+    inertia_error: relative error of the frame inertia (0.1 = +10 %); mass_error: of the
+    ball mass; torque_noise_nm: std of white torque noise per step; max_substep_s; seed.
+    """
+
+    friction: bool = False
+    viscous_frame_nms: float = 2.0e-4
+    coulomb_frame_nm: float = 2.2e-3
+    viscous_ball_nms: float = 2.0e-6
+    coulomb_ball_nm: float = 2.0e-5
+    inertia_error: float = 0.0
+    mass_error: float = 0.0
+    torque_noise_nm: float = 0.0
+    max_substep_s: float = 0.002
+    history_s: float = 0.5
+    seed: int = 0
+
+    def __post_init__(self):
+        for k in ("viscous_frame_nms", "coulomb_frame_nm", "viscous_ball_nms", "coulomb_ball_nm",
+                  "torque_noise_nm"):
+            require_positive(k, getattr(self, k), allow_zero=True)
+        require_finite("inertia_error", self.inertia_error)
+        require_finite("mass_error", self.mass_error)
+        if not (-0.9 < self.inertia_error < 10 and -0.9 < self.mass_error < 10):
+            raise ValueError("parameter errors must lie in (-90 %, +1000 %)")
+        require_positive("max_substep_s", self.max_substep_s)
+
+
+class ButterflyPlant:
+    """State x = [vartheta, varphi, dvartheta, dvarphi] of the simulated robot."""
+
+    def __init__(self, params: ButterflyParams, x0, cfg: PlantConfig = PlantConfig(), t0: float = 0.0):
+        p = replace(params, frame_inertia_kgm2=params.frame_inertia_kgm2 * (1 + cfg.inertia_error),
+                    ball_mass_kg=params.ball_mass_kg * (1 + cfg.mass_error))
+        fr = cfg.friction
+        self.fm = FastButterfly(Butterfly(p),
+                                viscous_nms=(cfg.viscous_frame_nms, cfg.viscous_ball_nms) if fr else (0, 0),
+                                coulomb_nm=(cfg.coulomb_frame_nm, cfg.coulomb_ball_nm) if fr else (0, 0))
+        self.cfg = cfg
+        self.x = [float(v) for v in x0]
+        self._t = float(t0)
+        self._rng = np.random.default_rng(cfg.seed)
+        self.torque_nm = 0.0
+        self.normal_force_n = math.nan
+        self.hist: deque = deque()
+        self._record()
+
+    def _record(self):
+        self.hist.append((self._t, *self.x))
+        while self.hist[0][0] < self._t - self.cfg.history_s:
+            self.hist.popleft()
+
+    def step(self, torque_nm: float, dt_s: float) -> None:
+        """Advance by dt_s with torque held (plus noise if configured). Raises BallOff."""
+        if dt_s <= 0:
+            return
+        u = torque_nm
+        if self.cfg.torque_noise_nm:
+            u += float(self._rng.normal(0.0, self.cfg.torque_noise_nm))
+        self.torque_nm = u
+        n = max(1, int(math.ceil(dt_s / self.cfg.max_substep_s - 1e-9)))
+        h = dt_s / n
+        x = self.x
+        for _ in range(n):
+            x = self.fm.rk4(x, u, h)
+        self.x = x
+        self._t += dt_s
+        if not all(math.isfinite(v) for v in x):
+            raise BallOff(f"plant state became non-finite at t = {self._t:.3f} s")
+        a, b = self.fm.accel(x[0], x[1], x[2], x[3], u)
+        self.normal_force_n = normal_force(self.fm, x[0], x[1], x[2], x[3], a, b)
+        self._record()
+        if self.normal_force_n <= 0.0:
+            raise BallOff(f"the ball left the rim at t = {self._t:.3f} s "
+                          f"(normal force {self.normal_force_n * 1e3:.2f} mN)")
+
+    def state_at(self, t: float):
+        """The state at a past time t within the history (linear interpolation), list of 4."""
+        h = self.hist
+        if t >= h[-1][0]:
+            return list(h[-1][1:])
+        for i in range(len(h) - 1, 0, -1):
+            if h[i - 1][0] <= t:
+                a, b = h[i - 1], h[i]
+                f = (t - a[0]) / (b[0] - a[0]) if b[0] > a[0] else 0.0
+                return [a[j] + f * (b[j] - a[j]) for j in range(1, 5)]
+        return list(h[0][1:])
+
+    # FramePlant protocol
+    @property
+    def t_s(self) -> float:
+        return self._t
+
+    @property
+    def frame_angle_rad(self) -> float:
+        return self.x[0]
+
+    @property
+    def frame_velocity_rad_s(self) -> float:
+        return self.x[2]
+
+    @property
+    def ball_angle_rad(self) -> float:
+        return self.x[1]

@@ -1,0 +1,225 @@
+"""The closed-loop simulator behind `bfly sim` and `bfly compare`.
+
+The robot's own controller (`firmware_py.controller.Controller`: estimator, phase, law)
+runs against the simulated plant (`sim_hal.plant`) with simple sensor models: the encoder
+every tick (quantised and noisy with --noise), the ball channel at the camera rate and
+late by --delay (varphi only, as a camera gives it). Time is simulated (lock-step), the
+torque held between ticks. The robot starts on the orbit (x*(theta0) plus xi0) with its
+schedule offset by h0: t_ref(t) = t + h0 (positive = late).
+"""
+from __future__ import annotations
+
+import math
+import time
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from firmware_py.controller import Controller, ControllerConfig
+from firmware_py.estimate import EstimatorConfig
+from firmware_py.laws import LawConfig
+from gains.models.butterfly import ButterflyParams
+from gains.strict import require_finite, require_positive
+from gains.table import IDX, GainTable
+from hal.interfaces import BallSample, DriveStatus, EncoderSample
+from sim_hal.plant import BallOff, ButterflyPlant, PlantConfig
+
+TWO_PI = 2 * math.pi
+
+
+@dataclass(frozen=True)
+class SimConfig:
+    """One simulated run. Units in names; see `bfly sim --help`."""
+
+    h0_s: float = 15.0
+    xi0: tuple[float, float, float] = (0.0, 0.0, 0.0)
+    theta0_rad: float = 0.0
+    duration_s: float = 120.0
+    rate_hz: float = 500.0
+    delay_s: float = 0.0
+    camera_rate_hz: float = 0.0            # 0: the ball channel at the control rate
+    noise: bool = False
+    encoder_counts_per_rev: int = 32768
+    encoder_velocity_noise_rad_s: float = 0.005
+    ball_noise_rad: float = 0.0035
+    seed: int = 0
+    record_every: int = 5
+    sync_off_at_s: float = math.inf
+
+    def __post_init__(self):
+        require_finite("h0_s", self.h0_s)
+        require_finite("xi0", *self.xi0)
+        require_positive("duration_s", self.duration_s)
+        require_positive("rate_hz", self.rate_hz)
+        if self.rate_hz > 20000:
+            raise ValueError(f"rate_hz {self.rate_hz} is absurd (max 20 kHz)")
+        require_positive("delay_s", self.delay_s, allow_zero=True)
+        if self.delay_s > 0.2:
+            raise ValueError("delay_s above 0.2 s is outside the estimator's history")
+        require_positive("camera_rate_hz", self.camera_rate_hz, allow_zero=True)
+        if self.record_every < 1:
+            raise ValueError("record_every must be >= 1")
+
+
+@dataclass
+class SimResult:
+    """Metrics (`metrics` dict, the JSON of `bfly sim`) and decimated time series."""
+
+    metrics: dict
+    series: dict = field(repr=False)
+
+
+class _Sensors:
+    """Encoder and delayed ball channel of the simulated robot."""
+
+    def __init__(self, plant: ButterflyPlant, sc: SimConfig):
+        self.plant, self.sc = plant, sc
+        self.rng = np.random.default_rng(sc.seed + 1)
+        self.q = TWO_PI / sc.encoder_counts_per_rev
+        self.cam_dt = 1.0 / (sc.camera_rate_hz or sc.rate_hz)
+        self.next_exposure = 0.0
+        self.pending: list = []
+        self.ball = None
+
+    def encoder(self, t: float) -> EncoderSample:
+        x = self.plant.x
+        th, dth = x[0], x[2]
+        if self.sc.noise:
+            th = round(th / self.q) * self.q
+            dth += float(self.rng.normal(0, self.sc.encoder_velocity_noise_rad_s))
+        return EncoderSample(t, th, dth, DriveStatus.ARMED, 0)
+
+    def ball_sample(self, t: float):
+        sc = self.sc
+        while self.next_exposure <= t + 1e-12:
+            te = self.next_exposure
+            self.pending.append(te)
+            self.next_exposure = te + self.cam_dt
+        while self.pending and self.pending[0] + sc.delay_s <= t + 1e-12:
+            te = self.pending.pop(0)
+            ph = self.plant.state_at(te)[1]
+            if sc.noise:
+                ph += float(self.rng.normal(0, sc.ball_noise_rad))
+            self.ball = BallSample(te, math.nan, math.nan, 1.0, ph)
+        return self.ball
+
+
+def run_sim(table: GainTable, law_cfg: LawConfig, sc: SimConfig,
+            plant_cfg: PlantConfig = PlantConfig(), est_cfg: EstimatorConfig = EstimatorConfig(),
+            params: ButterflyParams | None = None, progress=None,
+            ctl_cfg: ControllerConfig = ControllerConfig()) -> SimResult:
+    """Simulate one robot; returns metrics and time series. Never raises on divergence."""
+    params = params or ButterflyParams()
+    dt = 1.0 / sc.rate_hz
+    row = table.lookup(sc.theta0_rad)
+    x0 = [row[IDX["x_star_0"]] + sc.xi0[0], sc.theta0_rad,
+          row[IDX["x_star_2"]] + sc.xi0[1], row[IDX["x_star_3"]] + sc.xi0[2]]
+    plant = ButterflyPlant(params, x0, plant_cfg)
+    tau0 = row[IDX["t_star"]]
+    h0 = sc.h0_s
+    sync_off = sc.sync_off_at_s
+    ctl = Controller(table, law_cfg, est_cfg, params, t_ref_of=lambda t: t + h0 + tau0, cfg=ctl_cfg)
+    sens = _Sensors(plant, sc)
+    n = int(round(sc.duration_s * sc.rate_hz))
+    rec = {k: [] for k in ("t", "h", "s", "xi1", "xi2", "xi3", "dtheta", "u", "theta_unwrapped",
+                           "x0", "x1", "x2", "x3", "t_ref", "u_sync")}
+    clipped = 0
+    active = 0
+    u = 0.0
+    diverged, reason = False, None
+    t_wall = time.perf_counter()
+    max_abs_u = 0.0
+    max_xi = [0.0, 0.0, 0.0]
+    abs_h = []
+    law = ctl.law
+    for k in range(n):
+        t = k * dt
+        enc = sens.encoder(t)
+        ball = sens.ball_sample(t)
+        if k and t >= sync_off and getattr(law, "sync_enabled", False):
+            law.sync_enabled = False
+        if not active:
+            ok, why = ctl.ready(t, enc, ball)
+            u = 0.0
+            if ok:
+                active = k + 1
+        else:
+            out = ctl.step(t, enc, ball)
+            u = out.torque_nm
+            ph, lo = ctl.last
+            if lo.clipped:
+                clipped += 1
+            if out.stop_reason:
+                diverged, reason = True, out.stop_reason
+                break
+            if k % sc.record_every == 0:
+                x = plant.x
+                for key, v in (("t", t), ("h", lo.h), ("s", lo.s), ("xi1", ph.xi[0]), ("xi2", ph.xi[1]),
+                               ("xi3", ph.xi[2]), ("dtheta", x[3]), ("u", u),
+                               ("theta_unwrapped", x[1]), ("x0", x[0]), ("x1", x[1]), ("x2", x[2]),
+                               ("x3", x[3]), ("t_ref", t + h0 + tau0), ("u_sync", lo.u_sync)):
+                    rec[key].append(v)
+            max_abs_u = max(max_abs_u, abs(u))
+            for i in range(3):
+                a = abs(ph.xi[i])
+                if a > max_xi[i]:
+                    max_xi[i] = a
+        try:
+            plant.step(u, dt)
+        except BallOff as exc:
+            diverged, reason = True, str(exc)
+            break
+        if progress and k % int(10 * sc.rate_hz) == 0 and k:
+            progress(f"t = {t:6.1f} s / {sc.duration_s:g} s   h = {rec['h'][-1] if rec['h'] else float('nan'):+.3f} s")
+    wall = time.perf_counter() - t_wall
+    series = {k: np.asarray(v) for k, v in rec.items()}
+    metrics = _metrics(series, law_cfg, sc, diverged, reason, clipped, active, k + 1, max_abs_u,
+                       max_xi, ctl, wall, dt)
+    return SimResult(metrics, series)
+
+
+def _metrics(s, law_cfg, sc, diverged, reason, clipped, active, ticks, max_abs_u, max_xi, ctl, wall, dt):
+    t, h = s["t"], s["h"]
+    t_conv = None
+    if t.size and not diverged:
+        bad = np.nonzero(~(np.abs(h) < 0.01))[0]
+        if bad.size == 0:
+            t_conv = float(t[0])
+        elif bad[-1] + 1 < t.size:
+            t_conv = float(t[bad[-1] + 1])
+    rms_after = None
+    if t_conv is not None:
+        m = t >= t_conv
+        xi = np.stack([s["xi1"][m], s["xi2"][m], s["xi3"][m]])
+        rms_after = np.sqrt(np.mean(xi ** 2, axis=1)).tolist()
+    n_active = max(1, ticks - active + 1) if active else 1
+    return {
+        "law": law_cfg.law, "h0": sc.h0_s, "duration_s": float(t[-1]) if t.size else 0.0,
+        "requested_duration_s": sc.duration_s,
+        "final_abs_h": float(abs(h[-1])) if h.size else None,
+        "t_converge_s": t_conv,
+        "max_abs_xi": [float(v) for v in max_xi],
+        "rms_xi_after_converge": rms_after,
+        "max_abs_u": float(max_abs_u),
+        "saturated_fraction": clipped / n_active,
+        "diverged": bool(diverged), "divergence_reason": reason,
+        "periods": int(ctl.tracker.counter.nu),
+        "rate_hz": sc.rate_hz, "delay_s": sc.delay_s, "noise": sc.noise,
+        "k_late": law_cfg.k_late_s_per_rad, "k_early": law_cfg.k_early_s_per_rad,
+        "eps": law_cfg.eps_s, "h_max": law_cfg.h_max_s if math.isfinite(law_cfg.h_max_s) else None,
+        "estimator_rejected": ctl.estimator.rejected,
+        "wall_s": wall, "speed_x_realtime": (ticks * dt) / wall if wall > 0 else None,
+    }
+
+
+def tracking_error(table: GainTable, series: dict) -> np.ndarray:
+    """x - x*(t_ref) for the recorded samples (angles on the same turn), (k, 4)."""
+    out = np.empty((series["t"].size, 4))
+    ix = [IDX[f"tv_x_{i}"] for i in range(4)]
+    for j, (tr, x0, x1, x2, x3) in enumerate(zip(series["t_ref"], series["x0"], series["x1"],
+                                                 series["x2"], series["x3"])):
+        r = table.lookup_time(tr)
+        e0 = (x0 - r[ix[0]] + math.pi) % TWO_PI - math.pi
+        e1 = (x1 - r[ix[1]] + math.pi) % TWO_PI - math.pi
+        out[j] = (e0, e1, x2 - r[ix[2]], x3 - r[ix[3]])
+    return out

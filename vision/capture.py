@@ -1,0 +1,301 @@
+"""A real camera behind `BallSensor`: cv2.VideoCapture + the tracker, in its own threads.
+
+Source (`CaptureConfig.source`): a device index ("0"), a video file path, or a GStreamer
+pipeline (any string containing "!", needs OpenCV built with GStreamer).
+
+Threads: a reader grabs frames as fast as the source delivers them and keeps only the
+newest (a frame overwritten before it was processed counts as dropped: no queue of stale
+frames); a processor tracks the newest frame and publishes the newest BallSample.
+`latest()` never blocks.
+
+Timestamps (on the injected monotonic `Clock`), `CaptureConfig.timestamps`:
+- "auto": the driver timestamp (CAP_PROP_POS_MSEC, seconds on the same monotonic base as
+  the clock, e.g. V4L2) when it is valid (positive, increasing, and 0 <= arrival - it
+  <= max_driver_age_s), else arrival - latency_s;
+- "driver" / "arrival": only that one (driver falls back to arrival when invalid);
+- "media": open time + CAP_PROP_POS_MSEC (for video files: their own time line).
+Statistics (`stats()`): frames read/processed/dropped, fps, latency mean/max,
+processing time, timestamp source counts.
+"""
+from __future__ import annotations
+
+import math
+import os
+import threading
+import time
+from dataclasses import dataclass
+from typing import Callable, Literal
+
+import cv2
+import numpy as np
+
+from hal.interfaces import BallSample, BallSensor, Clock, HalError, MonotonicClock
+from vision.geometry import CameraCalibration
+from vision.pipeline import FrameProcessor
+from vision.tracker import BallTracker, TrackerConfig
+
+
+@dataclass(frozen=True)
+class CaptureConfig:
+    """source: "0" (device), a file path, or a GStreamer pipeline (contains "!").
+    latency_s: exposure -> arrival, used when no valid driver timestamp.
+    timestamps: "auto" | "driver" | "arrival" | "media" (see module doc).
+    max_driver_age_s: a driver timestamp older than this at arrival is invalid.
+    width_px / height_px / fps_hz: requested from the device (0 = leave).
+    pace_file: deliver a file's frames at its own fps (like a camera) instead of at once.
+    ball_radius_m: for the tracker's expected radius. open_timeout_s: first-frame wait.
+    """
+
+    source: str = "0"
+    latency_s: float = 0.015
+    timestamps: Literal["auto", "driver", "arrival", "media"] = "auto"
+    max_driver_age_s: float = 1.0
+    width_px: int = 0
+    height_px: int = 0
+    fps_hz: float = 0.0
+    pace_file: bool = True
+    ball_radius_m: float = 0.017
+    open_timeout_s: float = 5.0
+
+    def __post_init__(self):
+        if not self.source:
+            raise ValueError("source must be a device index, a file path or a pipeline")
+        if self.latency_s < 0 or self.max_driver_age_s <= 0:
+            raise ValueError("latency_s must be >= 0 and max_driver_age_s > 0")
+        if self.width_px < 0 or self.height_px < 0 or self.fps_hz < 0:
+            raise ValueError("width_px, height_px, fps_hz must be >= 0")
+
+
+def open_capture(source: str) -> tuple[cv2.VideoCapture, str]:
+    """Open a VideoCapture for a device index, file or GStreamer pipeline.
+
+    Returns (capture, kind) with kind "device" | "file" | "gstreamer"; raises HalError
+    with the reason when it cannot be opened.
+    """
+    s = source.strip()
+    if s.isdigit():
+        cap, kind = cv2.VideoCapture(int(s)), "device"
+    elif "!" in s:
+        if "GStreamer:                   YES" not in cv2.getBuildInformation():
+            raise HalError("GStreamer pipeline given but this OpenCV has no GStreamer support")
+        cap, kind = cv2.VideoCapture(s, cv2.CAP_GSTREAMER), "gstreamer"
+    else:
+        if not os.path.exists(s):
+            raise HalError(f"video source not found: {s}")
+        cap, kind = cv2.VideoCapture(s), "file"
+    if not cap.isOpened():
+        cap.release()
+        raise HalError(f"cannot open video source {source!r} ({kind})")
+    return cap, kind
+
+
+class CameraBallSensor(BallSensor):
+    """BallSensor over a cv2.VideoCapture source.
+
+    config: CaptureConfig; calibration: CameraCalibration for this camera (its size must
+    match the frames); clock: monotonic Clock (default MonotonicClock);
+    vartheta_at(t) -> float | None: optional frame angle at exposure, so samples carry
+    varphi; path: optional CentrePath for the on-path prior.
+    """
+
+    def __init__(self, config: CaptureConfig, calibration: CameraCalibration,
+                 clock: Clock | None = None, *,
+                 vartheta_at: Callable[[float], float | None] | None = None,
+                 path=None, tracker_config: TrackerConfig | None = None) -> None:
+        self.config = config
+        self.calibration = calibration
+        self.clock = clock or MonotonicClock()
+        self.vartheta_at = vartheta_at
+        tc = tracker_config or TrackerConfig.for_camera(calibration, config.ball_radius_m)
+        self.processor = FrameProcessor(BallTracker(tc), calibration, path=path)
+        self._cap = None
+        self._kind = None
+        self._lock = threading.Lock()
+        self._new = threading.Condition(self._lock)
+        self._stop = threading.Event()
+        self._threads: list[threading.Thread] = []
+        self._slot = None            # newest unprocessed (frame, t_exposure, t_arrival)
+        self._latest: BallSample | None = None
+        self._eof = False
+        self._error: BaseException | None = None
+        self._processing = False
+        self._reset_stats()
+
+    def _reset_stats(self):
+        self._n_read = self._n_processed = self._n_dropped = self._n_samples = 0
+        self._n_driver_ts = self._n_arrival_ts = 0
+        self._lat_sum = self._lat_max = 0.0
+        self._proc_sum = self._proc_max = 0.0
+        self._t_first = self._t_last = None
+        self._last_ts = None
+
+    # -- lifecycle -------------------------------------------------------------------------
+    def open(self) -> None:
+        if self._threads:
+            return
+        cap, kind = open_capture(self.config.source)
+        c = self.config
+        if kind == "device":
+            cap.set(cv2.CAP_PROP_BUFFERSIZE, 1)
+            if c.width_px:
+                cap.set(cv2.CAP_PROP_FRAME_WIDTH, c.width_px)
+            if c.height_px:
+                cap.set(cv2.CAP_PROP_FRAME_HEIGHT, c.height_px)
+            if c.fps_hz:
+                cap.set(cv2.CAP_PROP_FPS, c.fps_hz)
+        self._cap, self._kind = cap, kind
+        self._file_fps = cap.get(cv2.CAP_PROP_FPS) if kind == "file" else 0.0
+        self._t_open = self.clock.now()
+        self._stop.clear()
+        self._eof = False
+        self._threads = [threading.Thread(target=self._reader, name="bfly-cam-read", daemon=True),
+                         threading.Thread(target=self._processor, name="bfly-cam-track",
+                                          daemon=True)]
+        for t in self._threads:
+            t.start()
+
+    def close(self) -> None:
+        """Stop both threads and release the device. Idempotent."""
+        self._stop.set()
+        with self._new:
+            self._new.notify_all()
+        for t in self._threads:
+            t.join(timeout=5.0)
+        self._threads = []
+        if self._cap is not None:
+            self._cap.release()
+            self._cap = None
+
+    # -- BallSensor ------------------------------------------------------------------------
+    def latest(self) -> BallSample | None:
+        """The newest sample (t = exposure) or None. Raises HalError if the capture failed."""
+        with self._lock:
+            if self._error is not None:
+                raise HalError(f"camera capture failed: {self._error}") from self._error
+            return self._latest
+
+    @property
+    def t_open(self) -> float | None:
+        """Clock time at open() (the origin of "media" timestamps), or None."""
+        return getattr(self, "_t_open", None)
+
+    @property
+    def finished(self) -> bool:
+        """True when a file source reached its end and its last frame was processed."""
+        with self._lock:
+            return self._eof and self._slot is None and not self._processing
+
+    def stats(self) -> dict:
+        """Counters and timing: frames_read, frames_processed, frames_dropped, samples,
+        fps (read rate over the run), latency_mean_s / latency_max_s (arrival - exposure),
+        processing_mean_s / processing_max_s, driver_timestamps, arrival_timestamps."""
+        with self._lock:
+            span = (self._t_last - self._t_first) if self._t_first is not None else 0.0
+            n = max(self._n_read, 1)
+            return {
+                "frames_read": self._n_read, "frames_processed": self._n_processed,
+                "frames_dropped": self._n_dropped, "samples": self._n_samples,
+                "fps": (self._n_read - 1) / span if span > 0 else 0.0,
+                "latency_mean_s": self._lat_sum / n, "latency_max_s": self._lat_max,
+                "processing_mean_s": self._proc_sum / max(self._n_processed, 1),
+                "processing_max_s": self._proc_max,
+                "driver_timestamps": self._n_driver_ts, "arrival_timestamps": self._n_arrival_ts,
+            }
+
+    # -- threads ---------------------------------------------------------------------------
+    def _exposure_time(self, arrival: float) -> float:
+        c = self.config
+        pos_ms = self._cap.get(cv2.CAP_PROP_POS_MSEC)
+        if c.timestamps == "media":
+            self._n_driver_ts += 1
+            return self._t_open + pos_ms / 1000.0
+        if c.timestamps in ("auto", "driver") and math.isfinite(pos_ms) and pos_ms > 0:
+            t = pos_ms / 1000.0
+            if 0.0 <= arrival - t <= c.max_driver_age_s and (self._last_ts is None
+                                                            or t > self._last_ts):
+                self._n_driver_ts += 1
+                return t
+        self._n_arrival_ts += 1
+        return arrival - c.latency_s
+
+    def _reader(self) -> None:
+        k = 0
+        try:
+            while not self._stop.is_set():
+                if self._kind == "file" and self.config.pace_file and self._file_fps > 0:
+                    self.clock.sleep_until(self._t_open + k / self._file_fps)
+                ok, frame = self._cap.read()
+                arrival = self.clock.now()
+                if not ok:
+                    if self._kind == "file":
+                        break
+                    raise HalError("the camera stopped delivering frames")
+                k += 1
+                t_exp = self._exposure_time(arrival)
+                self._last_ts = t_exp
+                with self._new:
+                    if self._slot is not None:
+                        self._n_dropped += 1           # overwritten before processing
+                    self._slot = (frame, t_exp, arrival)
+                    self._n_read += 1
+                    lat = arrival - t_exp
+                    self._lat_sum += lat
+                    self._lat_max = max(self._lat_max, lat)
+                    self._t_first = arrival if self._t_first is None else self._t_first
+                    self._t_last = arrival
+                    self._new.notify()
+        except BaseException as exc:  # reported through latest()
+            with self._lock:
+                self._error = exc
+        finally:
+            with self._new:
+                self._eof = True
+                self._new.notify_all()
+
+    def _processor(self) -> None:
+        try:
+            while True:
+                with self._new:
+                    while self._slot is None and not self._stop.is_set() and not self._eof:
+                        self._new.wait(0.1)
+                    if self._stop.is_set() or (self._slot is None and self._eof):
+                        return
+                    frame, t_exp, _ = self._slot
+                    self._slot = None
+                    self._processing = True
+                t0 = time.perf_counter()
+                th = self.vartheta_at(t_exp) if self.vartheta_at is not None else None
+                sample = self.processor.process(frame, t_exp, th)
+                dt = time.perf_counter() - t0
+                with self._lock:
+                    self._processing = False
+                    self._n_processed += 1
+                    self._proc_sum += dt
+                    self._proc_max = max(self._proc_max, dt)
+                    if sample is not None:
+                        self._n_samples += 1
+                        self._latest = sample
+        except BaseException as exc:
+            with self._lock:
+                self._processing = False
+                self._error = exc
+
+
+def write_video(path: str, frames, fps: float, fourcc: str = "MJPG") -> None:
+    """Write grey or BGR uint8 frames to a video file (cv2.VideoWriter). For tests/tools."""
+    frames = iter(frames)
+    first = next(frames)
+    h, w = first.shape[:2]
+    vw = cv2.VideoWriter(path, cv2.VideoWriter_fourcc(*fourcc), fps, (w, h), True)
+    if not vw.isOpened():
+        raise HalError(f"cannot open video writer for {path} ({fourcc})")
+    try:
+        for f in _chain(first, frames):
+            vw.write(cv2.cvtColor(f, cv2.COLOR_GRAY2BGR) if f.ndim == 2 else f)
+    finally:
+        vw.release()
+
+
+def _chain(first, rest):
+    yield first
+    yield from rest
