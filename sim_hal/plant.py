@@ -101,7 +101,7 @@ class ButterflyPlant:
         self._t += dt_s
         if not all(math.isfinite(v) for v in x):
             raise BallOff(f"plant state became non-finite at t = {self._t:.3f} s")
-        a, b = self.fm.accel(x[0], x[1], x[2], x[3], u)
+        a, b = self.fm.last_stage_acc      # RK4's last stage: the acceleration at the step's end
         self.normal_force_n = normal_force(self.fm, x[0], x[1], x[2], x[3], a, b)
         self._record()
         if self.normal_force_n <= 0.0:

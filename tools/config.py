@@ -28,6 +28,8 @@ def section(name: str):
 section("plant")(ButterflyParams)
 section("orbit")(OrbitSpec)
 section("design")(DesignConfig)
+from firmware_py.laws import LawConfig  # noqa: E402
+section("control")(LawConfig)
 
 
 class Config:

@@ -21,13 +21,13 @@ from __future__ import annotations
 
 import math
 import os
+import re
 import threading
 import time
 from dataclasses import dataclass
 from typing import Callable, Literal
 
 import cv2
-import numpy as np
 
 from hal.interfaces import BallSample, BallSensor, Clock, HalError, MonotonicClock
 from vision.geometry import CameraCalibration
@@ -76,7 +76,7 @@ def open_capture(source: str) -> tuple[cv2.VideoCapture, str]:
     if s.isdigit():
         cap, kind = cv2.VideoCapture(int(s)), "device"
     elif "!" in s:
-        if "GStreamer:                   YES" not in cv2.getBuildInformation():
+        if not re.search(r"GStreamer:\s*YES", cv2.getBuildInformation()):
             raise HalError("GStreamer pipeline given but this OpenCV has no GStreamer support")
         cap, kind = cv2.VideoCapture(s, cv2.CAP_GSTREAMER), "gstreamer"
     else:

@@ -40,9 +40,8 @@ def _glue_negative_values(argv, options):
     argv = list(sys.argv[1:] if argv is None else argv)
     out, i = [], 0
     while i < len(argv):
-        if argv[i] in options and i + 1 < len(argv) and argv[i + 1].startswith("-") \
-                and argv[i + 1][1:2].isdigit() or (argv[i] in options and i + 1 < len(argv)
-                                                    and argv[i + 1].startswith("-.")):
+        nxt = argv[i + 1] if i + 1 < len(argv) else ""
+        if argv[i] in options and nxt[:1] == "-" and (nxt[1:2].isdigit() or nxt[1:2] == "."):
             out.append(f"{argv[i]}={argv[i + 1]}")
             i += 2
         else:

@@ -36,6 +36,13 @@ class FastButterfly:
         phi = np.arange(n + 1) * self._h
         d = model.path.derivs(phi, 3)
         self._t = [d[j].tolist() for j in range(4)]
+        # the same cubic Hermite pieces in power form (Horner): per interval k and per
+        # quantity j in (r, r', r''), coefficients c0..c3 of f in [0, 1)
+        h = self._h
+        y0, y1 = d[:3, :-1], d[:3, 1:]
+        m0, m1 = d[1:4, :-1] * h, d[1:4, 1:] * h
+        c = np.stack([y0, m0, 3 * (y1 - y0) - 2 * m0 - m1, 2 * (y0 - y1) + m0 + m1], axis=-1)
+        self._c = np.transpose(c, (1, 0, 2)).reshape(n, 12).tolist()
         self.m, self.Jf, self.Jb, self.Rb = model.m, model.Jf, model.Jb, model.Rb
         self.mb, self.mg = model.mb, model.m * model.grav
         self.bv = tuple(float(v) for v in viscous_nms)
@@ -44,24 +51,16 @@ class FastButterfly:
         self.friction = any(self.bv) or any(self.cc)
 
     def path(self, ph: float):
-        """(r, r', r'') at ph (float), Hermite interpolation of the exact table."""
+        """(r, r', r'') at ph (float), cubic Hermite interpolation of the exact table."""
         s = (ph % PI) * self._scale
         k = int(s)
         if k >= self._n:
             k = self._n - 1
         f = s - k
-        f2 = f * f
-        f3 = f2 * f
-        h00 = 2 * f3 - 3 * f2 + 1
-        h10 = (f3 - 2 * f2 + f) * self._h
-        h01 = -2 * f3 + 3 * f2
-        h11 = (f3 - f2) * self._h
-        t0, t1, t2, t3 = self._t
-        k1 = k + 1
-        r = h00 * t0[k] + h10 * t1[k] + h01 * t0[k1] + h11 * t1[k1]
-        r1 = h00 * t1[k] + h10 * t2[k] + h01 * t1[k1] + h11 * t2[k1]
-        r2 = h00 * t2[k] + h10 * t3[k] + h01 * t2[k1] + h11 * t3[k1]
-        return r, r1, r2
+        a0, a1, a2, a3, b0, b1, b2, b3, c0, c1, c2, c3 = self._c[k]
+        return (a0 + f * (a1 + f * (a2 + f * a3)),
+                b0 + f * (b1 + f * (b2 + f * b3)),
+                c0 + f * (c1 + f * (c2 + f * c3)))
 
     def accel(self, th: float, ph: float, dth: float, dph: float, u: float):
         """(ddvartheta, ddvarphi) at the state, torque u (N*m)."""
@@ -99,6 +98,7 @@ class FastButterfly:
                      dth + h2 * a2, dph + h2 * b2, u)
         a4, b4 = acc(th + dt * (dth + h2 * a2), ph + dt * (dph + h2 * b2),
                      dth + dt * a3, dph + dt * b3, u)
+        self.last_stage_acc = (a4, b4)
         s = dt / 6.0
         return [th + s * (dth + 2 * (dth + h2 * a1) + 2 * (dth + h2 * a2) + (dth + dt * a3)),
                 ph + s * (dph + 2 * (dph + h2 * b1) + 2 * (dph + h2 * b2) + (dph + dt * b3)),

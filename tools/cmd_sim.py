@@ -1,0 +1,127 @@
+"""`bfly sim`: one simulated robot under one law (paper Figs. 3, 4)."""
+from __future__ import annotations
+
+import json
+import math
+import sys
+
+from gains.strict import ConfigError
+from tools.common import Progress, floats
+
+
+def add_arguments(p, with_law=True):
+    p.add_argument("--law", choices=["sync", "lqr", "orbital", "tvlqr"], help="control law (default sync)")
+    p.add_argument("--h0", type=float, default=15.0, help="initial lateness, s (positive = late)")
+    p.add_argument("--table", metavar="FILE", help="gain table (default: the shipped one)")
+    p.add_argument("--xi0", default="0,0,0", help="initial transverse error xi1,xi2,xi3")
+    p.add_argument("--duration", type=float, default=120.0, help="simulated time, s")
+    p.add_argument("--rate", type=float, default=500.0, help="control rate, Hz")
+    p.add_argument("--k", type=float, help="sync gain k (s/rad), both sides")
+    p.add_argument("--k-early", type=float, dest="k_early", help="sync gain when early (s < 0)")
+    p.add_argument("--eps", type=float, help="boundary layer of sign(s), s (0 = exact sign)")
+    p.add_argument("--h-max", type=float, dest="h_max", help="lateness saturation of law (17), s")
+    p.add_argument("--delay", type=float, default=0.0, help="camera delay of the ball channel, s")
+    p.add_argument("--camera-rate", type=float, default=0.0, dest="camera_rate",
+                   help="ball channel rate, Hz (0 = control rate)")
+    p.add_argument("--noise", action="store_true", help="sensor noise and encoder quantization")
+    p.add_argument("--friction", action="store_true", help="viscous + Coulomb friction on both joints")
+    p.add_argument("--param-error", type=float, default=0.0, dest="param_error",
+                   help="relative frame-inertia error of the plant (0.1 = +10 %%)")
+    p.add_argument("--estimator", choices=["compensated", "uncompensated"], default="compensated")
+    p.add_argument("--torque-limit", type=float, dest="torque_limit", help="N*m (default 0.1)")
+    p.add_argument("--sync-off-at", type=float, dest="sync_off_at", help="switch the sync term off at t, s")
+    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--json", metavar="FILE", help="write the metrics JSON here ('-' = stdout)")
+    p.add_argument("--plot", metavar="FILE.png", help="write Figs. 3-4 style plots")
+    p.add_argument("--quiet", action="store_true")
+
+
+def law_config(args, cfg):
+    """LawConfig from the config file's [control] and the options."""
+    import dataclasses
+    lc = cfg.control
+    ch = {}
+    if getattr(args, "law", None):
+        ch["law"] = args.law
+    if args.k is not None:
+        ch["k_late_s_per_rad"] = args.k
+        ch["k_early_s_per_rad"] = args.k
+    if args.k_early is not None:
+        ch["k_early_s_per_rad"] = args.k_early
+    if args.eps is not None:
+        ch["eps_s"] = args.eps
+    if args.h_max is not None:
+        ch["h_max_s"] = args.h_max
+    if args.torque_limit is not None:
+        ch["torque_limit_nm"] = args.torque_limit
+    try:
+        return dataclasses.replace(lc, **ch)
+    except (ValueError, TypeError) as exc:
+        raise ConfigError(str(exc)) from None
+
+
+def load_table(args, cfg):
+    from gains.table import GainTable
+    table = GainTable.load(args.table) if args.table else GainTable.default()
+    table.check_plant(cfg.plant)
+    return table
+
+
+def sim_config(args):
+    from tools.simulate import SimConfig
+    try:
+        return SimConfig(h0_s=args.h0, xi0=floats(args.xi0, 3, "--xi0"), duration_s=args.duration,
+                         rate_hz=args.rate, delay_s=args.delay, camera_rate_hz=args.camera_rate,
+                         noise=args.noise, seed=args.seed,
+                         sync_off_at_s=args.sync_off_at if args.sync_off_at is not None else math.inf)
+    except ValueError as exc:
+        raise ConfigError(str(exc)) from None
+
+
+def plant_config(args):
+    from sim_hal.plant import PlantConfig
+    try:
+        return PlantConfig(friction=args.friction, inertia_error=args.param_error, seed=args.seed)
+    except ValueError as exc:
+        raise ConfigError(str(exc)) from None
+
+
+def run(args) -> int:
+    from firmware_py.estimate import EstimatorConfig
+    from tools.config import load_config
+    from tools.simulate import run_sim, tracking_error
+    cfg = load_config(args.config)
+    lc = law_config(args, cfg)
+    table = load_table(args, cfg)
+    sc = sim_config(args)
+    prog = Progress(quiet=args.quiet)
+    prog(f"simulating law {lc.law} from h0 = {sc.h0_s:g} s for {sc.duration_s:g} s at {sc.rate_hz:g} Hz")
+    res = run_sim(table, lc, sc, plant_config(args), EstimatorConfig(mode=args.estimator), cfg.plant,
+                  progress=prog)
+    m = res.metrics
+    if args.plot:
+        from tools.plots import plot_sim
+        plot_sim(res.series, tracking_error(table, res.series), m, args.plot)
+        prog(f"plot written to {args.plot}")
+    text = json.dumps(m, indent=1)
+    if args.json == "-":
+        print(text)
+    else:
+        if args.json:
+            with open(args.json, "w") as fh:
+                fh.write(text)
+        print(format_metrics(m))
+    return 0
+
+
+def format_metrics(m: dict) -> str:
+    tc = m["t_converge_s"]
+    return "\n".join([
+        f"law {m['law']}  h0 = {m['h0']:g} s  duration {m['duration_s']:.1f} s  ({m['periods']} periods)",
+        f"final |h|        {m['final_abs_h']:.4g} s" if m["final_abs_h"] is not None else "final |h|        -",
+        f"converged        {'at %.2f s' % tc if tc is not None else 'no'}",
+        f"max |xi|         {', '.join(f'{v:.4g}' for v in m['max_abs_xi'])}",
+        f"max |u|          {m['max_abs_u']:.4f} N*m   saturated {100 * m['saturated_fraction']:.2f} % of ticks",
+        f"diverged         {m['diverged']}" + (f" ({m['divergence_reason']})" if m["divergence_reason"] else ""),
+        f"speed            {m['speed_x_realtime']:.1f}x real time" if m.get("speed_x_realtime") else "",
+    ])

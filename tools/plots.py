@@ -1,0 +1,80 @@
+"""Figures (matplotlib, Agg backend): plotting lives apart from the numerics."""
+from __future__ import annotations
+
+import math
+
+import matplotlib
+
+matplotlib.use("Agg")
+import matplotlib.pyplot as plt  # noqa: E402
+import numpy as np  # noqa: E402
+
+
+def plot_sim(series: dict, err: np.ndarray, metrics: dict, path) -> None:
+    """Paper Figs. 3 and 4: h, xi, dtheta/dt against t; x - x*(t)."""
+    t = series["t"]
+    fig, ax = plt.subplots(4, 1, figsize=(9, 11), sharex=True)
+    ax[0].plot(t, series["h"], color="C3")
+    ax[0].set_ylabel("lateness h [s]")
+    ax[0].axhline(0, color="k", lw=0.5)
+    ax[0].set_title(f"law {metrics['law']}, h0 = {metrics['h0']:g} s"
+                    + (f", converged at {metrics['t_converge_s']:.1f} s" if metrics.get("t_converge_s") is not None else ""))
+    for i, c in enumerate(("C0", "C1", "C2")):
+        ax[1].plot(t, series[f"xi{i + 1}"], color=c, lw=0.8, label=f"xi{i + 1}")
+    ax[1].set_ylabel("xi [rad, rad/s]")
+    ax[1].legend(loc="upper right", fontsize=8)
+    ax[2].plot(t, series["dtheta"], color="C4", lw=0.8)
+    ax[2].set_ylabel("dtheta/dt [rad/s]")
+    names = ("vartheta", "varphi", "dvartheta", "dvarphi")
+    for i in range(4):
+        ax[3].plot(t, err[:, i], lw=0.8, label=f"{names[i]} - *")
+    ax[3].set_ylabel("x - x*(t)")
+    ax[3].set_xlabel("t [s]")
+    ax[3].legend(loc="upper right", fontsize=8)
+    for a in ax:
+        a.grid(alpha=0.3)
+    fig.tight_layout()
+    fig.savefig(path, dpi=90)
+    plt.close(fig)
+
+
+def plot_orbit(table, path) -> None:
+    """Paper Fig. 2: vartheta*, varphi* and their velocities against t over one period."""
+    t = table.column("t_star")
+    fig, ax = plt.subplots(2, 1, figsize=(8, 6), sharex=True)
+    ax[0].plot(t, table.column("x_star_0"), label="vartheta*")
+    ax[0].plot(t, table.column("x_star_1"), label="varphi*")
+    ax[0].set_ylabel("rad")
+    ax[0].legend()
+    ax[1].plot(t, table.column("x_star_2"), label="dvartheta*")
+    ax[1].plot(t, table.column("x_star_3"), label="dvarphi*")
+    ax[1].set_ylabel("rad/s")
+    ax[1].set_xlabel("t [s]")
+    ax[1].legend()
+    ax[0].set_title(f"reference orbit, T = {table.period_s:.3f} s")
+    for a in ax:
+        a.grid(alpha=0.3)
+    fig.tight_layout()
+    fig.savefig(path, dpi=90)
+    plt.close(fig)
+
+
+def plot_compare(rows: list[dict], path) -> None:
+    """Survival and convergence time of each law against initial lateness."""
+    laws = sorted({r["law"] for r in rows})
+    fig, ax = plt.subplots(2, 1, figsize=(8, 7), sharex=True)
+    for i, law in enumerate(laws):
+        rs = sorted([r for r in rows if r["law"] == law and r["xi0_scale"] == 0], key=lambda r: r["h0"])
+        h0 = [r["h0"] for r in rs]
+        ok = [0 if r["diverged"] else (2 if r["t_converge_s"] is not None else 1) for r in rs]
+        ax[0].plot(h0, np.array(ok) + 0.06 * i, "o-", label=law)
+        ax[1].plot(h0, [r["t_converge_s"] if r["t_converge_s"] is not None else math.nan for r in rs], "o-", label=law)
+    ax[0].set_yticks([0, 1, 2], ["diverged", "held, not synced", "converged"])
+    ax[0].legend()
+    ax[1].set_ylabel("time to |h| < 0.01 s [s]")
+    ax[1].set_xlabel("initial lateness h0 [s]")
+    for a in ax:
+        a.grid(alpha=0.3)
+    fig.tight_layout()
+    fig.savefig(path, dpi=90)
+    plt.close(fig)
