@@ -27,8 +27,8 @@ class ControllerConfig:
     ready_*: torque is enabled only with |xi| inside these and `ready_ball_samples`
     ball samples used by the estimator."""
 
-    tube_xi1_rad: float = 0.8
-    tube_xi3_rad_s: float = 2.0
+    tube_xi1_rad: float = 1.0
+    tube_xi3_rad_s: float = 3.0
     ready_xi1_rad: float = 0.3
     ready_xi3_rad_s: float = 0.6
     ready_ball_samples: int = 5

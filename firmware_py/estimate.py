@@ -157,6 +157,15 @@ class StateEstimator:
         d = (t - tc) if comp else 0.0
         x[1] += a * e + b * e * d
         x[3] += b * e
+        if comp:
+            # the history after the exposure must carry the same correction, or the next
+            # late sample would be compared against stale, uncorrected estimates
+            h = self._hist
+            for i in range(len(h) - 1, -1, -1):
+                ti, thi, phi_ = h[i]
+                if ti < tc:
+                    break
+                h[i] = (ti, thi, phi_ + a * e + b * e * (ti - tc))
         self.innovation = e
         self.ball_used += 1
         self._last_ball_t = tc

@@ -2,6 +2,13 @@
 
 - `SyncLaw`   (21): u*(theta) + K xi - k sat(s/eps) / b(theta), s = n^T xi + h, with
   separate gains for s > 0 (late, `k_late`) and s < 0 (early, `k_early`); eps = 0 is sign().
+  With `ki_per_rad` = k0 > 0 the boundary layer carries a conditional integrator
+  (after Seshagiri & Khalil): sat((s + k0 sigma)/eps) with d sigma/d theta =
+  -k0 sigma + eps sat(.) - n^T xi, so sigma stays bounded (by (eps + sup|n^T xi|)/k0), the
+  sync term keeps its bound k/|b|, and inside the layer sigma integrates s - n^T xi = h:
+  a persistent disturbance (friction) no longer leaves a lateness bias (eps * drift / k
+  from the boundary layer, and -n^T xi_bias from the transverse offset it causes). sigma is the law's only state; it advances with theta, never
+  with time, and is reset when the sync term is switched off.
 - `LqrLaw`    (17): u*(theta) + K_xi xi + K_h sat(h, -h_max, h_max) (h_max = inf: unsaturated).
 - `OrbitalLaw`(11): u*(theta) + K xi.
 - `TvLqrLaw`  baseline: u*(t) + K(t) (x - x*(t)) at the reference time t (angle errors
@@ -64,6 +71,9 @@ class LawConfig:
     eps_s: float = 0.15
     h_max_s: float = math.inf
     torque_limit_nm: float = 0.1
+    ki_per_rad: float = 0.3
+    friction_ff_nm: float = 0.0   # Coulomb feed-forward on the frame joint, by sign of dvartheta
+    friction_ff_v0_rad_s: float = 0.05
 
     def __post_init__(self):
         if self.law not in LAWS:
@@ -74,6 +84,9 @@ class LawConfig:
         if not (self.h_max_s > 0):
             raise ValueError(f"h_max_s must be > 0 (inf for none), got {self.h_max_s!r}")
         require_positive("torque_limit_nm", self.torque_limit_nm)
+        require_positive("friction_ff_nm", self.friction_ff_nm, allow_zero=True)
+        require_positive("ki_per_rad", self.ki_per_rad, allow_zero=True)
+        require_positive("friction_ff_v0_rad_s", self.friction_ff_v0_rad_s)
 
 
 class OrbitalLaw:
@@ -83,10 +96,17 @@ class OrbitalLaw:
 
     def __init__(self, table, cfg: LawConfig):
         self.table, self.lim = table, cfg.torque_limit_nm
+        self.ff, self.ff_v0 = cfg.friction_ff_nm, cfg.friction_ff_v0_rad_s
+
+    def _friction(self, x) -> float:
+        """Coulomb feed-forward c tanh(dvartheta / v0) (0 when not configured or x unknown)."""
+        if not self.ff or x is None:
+            return 0.0
+        return self.ff * math.tanh(x[2] / self.ff_v0)
 
     def __call__(self, phase, t_ref: float, x=None) -> LawOutput:
         r, xi = phase.row, phase.xi
-        uff = r[_UFF]
+        uff = r[_UFF] + self._friction(x)
         ust = r[_K0] * xi[0] + r[_K1] * xi[1] + r[_K2] * xi[2]
         req = uff + ust
         u, c = _clip(req, self.lim)
@@ -101,19 +121,36 @@ class SyncLaw(OrbitalLaw):
     def __init__(self, table, cfg: LawConfig):
         super().__init__(table, cfg)
         self.k_late, self.k_early, self.eps = cfg.k_late_s_per_rad, cfg.k_early_s_per_rad, cfg.eps_s
+        self.k0 = cfg.ki_per_rad if cfg.eps_s > 0 else 0.0
         self.sync_enabled = True
+        self.sigma = 0.0
+        self._theta_prev = None
 
     def __call__(self, phase, t_ref: float, x=None) -> LawOutput:
         r, xi = phase.row, phase.xi
         h = t_ref - phase.tau
-        uff = r[_UFF]
+        uff = r[_UFF] + self._friction(x)
         ust = r[_K0] * xi[0] + r[_K1] * xi[1] + r[_K2] * xi[2]
         s = r[_N0] * xi[0] + r[_N1] * xi[1] + r[_N2] * xi[2] + h
         usy = 0.0
         if self.sync_enabled and math.isfinite(s):
-            sat = (1.0 if s > 0 else -1.0 if s < 0 else 0.0) if self.eps == 0 else max(-1.0, min(1.0, s / self.eps))
-            k = self.k_late if s > 0 else self.k_early
+            eps = self.eps
+            if eps == 0:
+                sat = 1.0 if s > 0 else -1.0 if s < 0 else 0.0
+                sc = s
+            else:
+                sc = s + self.k0 * self.sigma
+                sat = max(-1.0, min(1.0, sc / eps))
+                if self.k0:
+                    prev, self._theta_prev = self._theta_prev, phase.theta
+                    if prev is not None:
+                        dth = (phase.theta - prev + math.pi) % TWO_PI - math.pi
+                        # inside the layer eps*sat - k0*sigma = s, so this integrates s - n^T xi = h
+                        self.sigma += dth * (eps * sat - self.k0 * self.sigma - (s - h))
+            k = self.k_late if sc > 0 else self.k_early
             usy = -k * sat / r[_B]
+        else:
+            self.sigma, self._theta_prev = 0.0, None
         req = uff + ust + usy
         u, c = _clip(req, self.lim)
         return LawOutput(u, req, c, uff, ust, usy, s, h)
@@ -132,7 +169,7 @@ class LqrLaw(OrbitalLaw):
         r, xi = phase.row, phase.xi
         h = t_ref - phase.tau
         hs = max(-self.h_max, min(self.h_max, h))
-        uff = r[_UFF]
+        uff = r[_UFF] + self._friction(x)
         ust = r[_KX0] * xi[0] + r[_KX1] * xi[1] + r[_KX2] * xi[2]
         usy = r[_KH] * hs
         req = uff + ust + usy
@@ -158,7 +195,7 @@ class TvLqrLaw(OrbitalLaw):
         e2 = x[2] - r[self._ix[2]]
         e3 = x[3] - r[self._ix[3]]
         k = self._ik
-        uff = r[self._iu]
+        uff = r[self._iu] + self._friction(x)
         ust = r[k[0]] * e0 + r[k[1]] * e1 + r[k[2]] * e2 + r[k[3]] * e3
         req = uff + ust
         u, c = _clip(req, self.lim)

@@ -21,8 +21,11 @@ TWO_PI = 2.0 * math.pi
 class PeriodCounter:
     """nu from successive phase samples (wrapped or not).
 
-    `update(varphi)` takes varphi (rad, any branch) and returns (theta, nu).
-    `nu0` sets the count at the first sample (a late joiner chooses it; see fleet docs).
+    `update(varphi)` takes varphi (rad, continuous) and returns (theta, nu). The first
+    sample sets nu = nu0 + floor(varphi / 2 pi), so that tau is the same continuous
+    function of varphi from the very first sample (a start just below the wrap point,
+    varphi = -0.003, is one period *before* a start at +0.003, not one after);
+    `nu0` shifts the count (a late joiner chooses it; see `firmware_py.reference`).
     """
 
     def __init__(self, nu0: int = 0):
@@ -37,7 +40,9 @@ class PeriodCounter:
     def update(self, varphi: float) -> tuple[float, int]:
         theta = varphi % TWO_PI
         prev = self._theta
-        if prev is not None:
+        if prev is None:
+            self.nu += int(math.floor(varphi / TWO_PI))
+        else:
             d = theta - prev
             if d < -math.pi:
                 self.nu += 1

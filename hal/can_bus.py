@@ -5,7 +5,8 @@
 - `send(msg)` transmits (and records); a failing bus raises `CanLinkError`.
 - `drain()` returns every frame that has arrived, without blocking.
 - optional recording of all traffic (rx and tx) with python-can's `can.Logger`
-  (`.blf`, `.asc`, `.log`, `.csv`, `.trc`), flushed on `close()`.
+  (`.blf`, `.asc`, `.log`, `.csv`, `.trc`), flushed on `close()`; frames are recorded
+  without their channel name, and a failing recorder never breaks the traffic.
 
 Most interfaces (virtual, socketcan) answer `recv(timeout=0)` with a whole frame at
 once; python-can's `slcan` reads its serial line one byte per call with a zero timeout,
@@ -134,14 +135,21 @@ class CanLink:
     bus: an open `can.BusABC`. owns_bus: shut it down on `close()`.
     rx_thread: read in a background thread (needed for slcan, see module doc).
     record_path: record every received and sent frame with `can.Logger`.
+    send_timeout_s: the `timeout` passed to `bus.send` (None: the interface's blocking
+      default; used for slcan, whose pyserial write timeout fires spuriously when the
+      thread is descheduled, even after every byte was written).
     """
 
     RX_QUEUE_MAX = 100_000
     RX_THREAD_POLL_S = 0.05
+    #: default longest wait for a full transmit queue (then it is a link failure)
+    SEND_TIMEOUT_S = 0.01
 
     def __init__(self, bus, *, owns_bus: bool = False, rx_thread: bool = False,
-                 record_path: str = "", description: str = "") -> None:
+                 record_path: str = "", description: str = "",
+                 send_timeout_s: float | None = SEND_TIMEOUT_S) -> None:
         self._bus = bus
+        self._send_timeout_s = send_timeout_s
         self._owns_bus = owns_bus
         self.description = description or str(getattr(bus, "channel_info", "can"))
         self._failed: str | None = None
@@ -164,7 +172,8 @@ class CanLink:
         try:
             return cls(bus, owns_bus=True, rx_thread=cfg.uses_rx_thread,
                        record_path=cfg.record_path,
-                       description=f"{cfg.interface}:{cfg.channel}")
+                       description=f"{cfg.interface}:{cfg.channel}",
+                       send_timeout_s=None if cfg.interface == "slcan" else cls.SEND_TIMEOUT_S)
         except Exception:
             _shutdown_bus(bus)
             raise
@@ -180,11 +189,12 @@ class CanLink:
         return self._failed
 
     def send(self, msg) -> None:
-        """Transmit `msg` (CanLinkError if the link is closed or the bus fails)."""
+        """Transmit `msg` (CanLinkError if the link is closed, the bus fails or its
+        transmit queue stays full for send_timeout_s)."""
         if self._closed:
             raise CanLinkError(f"CAN link {self.description} is closed")
         try:
-            self._bus.send(msg)
+            self._bus.send(msg, timeout=self._send_timeout_s)
         except Exception as exc:  # can.CanError, serial errors, OSError
             self._stats["tx_errors"] += 1
             self._failed = self._failed or f"send failed on {self.description}: {exc}"
@@ -192,7 +202,7 @@ class CanLink:
         self._stats["tx"] += 1
         if self._logger is not None:
             msg.timestamp = time.time()
-            self._logger.on_message_received(msg)
+            self._record(msg)
 
     def drain(self, max_frames: int = 10_000) -> list:
         """All frames received since the last call (at most max_frames); never blocks.
@@ -205,8 +215,19 @@ class CanLink:
         self._stats["rx"] += len(out)
         if self._logger is not None:
             for msg in out:
-                self._logger.on_message_received(msg)
+                self._record(msg)
         return out
+
+    def _record(self, msg) -> None:
+        """Log one frame; a failing recorder is counted, never breaks the traffic."""
+        if isinstance(msg.channel, str):
+            # python-can's BLF writer turns trailing digits of a channel name into a
+            # 16-bit channel number (and fails on 'bfly-123456'): record it unnamed
+            msg.channel = None
+        try:
+            self._logger.on_message_received(msg)
+        except Exception:  # noqa: BLE001
+            self._stats["record_errors"] += 1
 
     def _drain_queue(self, max_frames: int) -> list:
         out = []
@@ -252,8 +273,10 @@ class CanLink:
 
     @property
     def stats(self) -> dict:
-        """Counters: tx, rx (drained), rx_received, tx_errors, rx_errors, rx_overflow."""
-        out = {k: 0 for k in ("tx", "rx", "tx_errors", "rx_errors", "rx_overflow")}
+        """Counters: tx, rx (drained), rx_received, tx_errors, rx_errors, rx_overflow,
+        record_errors."""
+        out = {k: 0 for k in ("tx", "rx", "tx_errors", "rx_errors", "rx_overflow",
+                              "record_errors")}
         out.update(self._stats)
         out["rx_received"] = self.rx_received
         return out

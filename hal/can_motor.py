@@ -20,17 +20,17 @@ leaving it afterwards. Malformed frames are counted (`stats`) and ignored.
 from __future__ import annotations
 
 import collections
+import dataclasses
 import math
 import time
 from dataclasses import dataclass
 
 from gains.strict import require_finite, require_positive
 from hal.can_bus import CanBusConfig, CanLink, CanLinkError
-from hal.can_codec import (MAX_NODE_ID, AxisState, CanDecodeError, CanEncodeError,
-                           CanSimpleCodec, ControlMode, InputMode, default_codec,
-                           error_names)
-from hal.interfaces import (Clock, DriveFault, DriveStatus, EncoderSample, HalError,
-                            MonotonicClock, MotorDriver)
+from hal.can_codec import (MAX_NODE_ID, AxisState, CanDecodeError, CanSimpleCodec,
+                           ControlMode, InputMode, default_codec, error_names)
+from hal.interfaces import (Clock, DriveFault, DriveStatus, EncoderSample, MonotonicClock,
+                            MotorDriver)
 
 TWO_PI = 2.0 * math.pi
 #: float slack when comparing an age with a limit that is a whole number of periods
@@ -178,7 +178,11 @@ class CanMotorDriver(MotorDriver):
         for msg in self._link.drain():
             self._handle(msg, now)
         self._maybe_probe(now)
-        return self._sample
+        s, hb = self._sample, self._hb
+        if s is not None and hb is not None and (s.status, s.error_code) != (self._status(), hb.error):
+            # a heartbeat newer than the sample: report the drive's state as of now
+            s = self._sample = dataclasses.replace(s, status=self._status(), error_code=hb.error)
+        return s
 
     def _write_hook(self, torque_nm: float) -> None:
         cfg = self.config
@@ -391,5 +395,4 @@ def _state_name(state: int) -> str:
         return str(state)
 
 
-__all__ = ["CanMotorConfig", "CanMotorDriver", "CanDecodeError", "CanEncodeError",
-           "HalError"]
+__all__ = ["CanMotorConfig", "CanMotorDriver"]

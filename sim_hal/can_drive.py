@@ -21,6 +21,9 @@ Two ways to run:
   The bus must deliver synchronously (python-can `virtual`); see tests for slcan.
 - real time: `run_realtime(stop_event)` (blocking; or `start_realtime()` for a thread)
   on the monotonic clock, for hardware-in-the-loop across processes.
+
+`SimulatedCanMotor` is the `sim` motor backend: the real `CanMotorDriver` wired to a
+SimulatedDrive on a private virtual channel (lock-step on a SimClock, else real time).
 """
 from __future__ import annotations
 
@@ -29,11 +32,14 @@ import itertools
 import math
 import random
 import threading
+import uuid
 from dataclasses import dataclass
 
 from gains.strict import require_finite, require_positive
+from hal.can_bus import CanBusConfig
 from hal.can_codec import (MAX_NODE_ID, AxisError, AxisState, CanDecodeError,
                            CanSimpleCodec, ControlMode, InputMode, default_codec)
+from hal.can_motor import CanMotorConfig, CanMotorDriver
 from hal.interfaces import Clock, MonotonicClock, SimClock
 from sim_hal.plant_protocol import FramePlant
 
@@ -110,7 +116,9 @@ class SimDriveConfig:
 class SimulatedDrive:
     """A simulated ODrive axis on a python-can bus (see module doc).
 
-    config: SimDriveConfig. plant: the mechanism (FramePlant, e.g. RigidFramePlant).
+    config: SimDriveConfig (read live: a test may swap it between advances, e.g. with
+      `dataclasses.replace`, to switch faults on or off; the seed is used once).
+    plant: the mechanism (FramePlant, e.g. RigidFramePlant).
     bus: a python-can bus (`can.BusABC`) or a `hal.can_bus.CanBusConfig` to open (then
       owned and shut down by `close`). codec: default the shipped DBC.
     """
@@ -121,7 +129,7 @@ class SimulatedDrive:
         self.plant = plant
         self.codec = codec or default_codec()
         self._owns_bus = False
-        if _is_bus_config(bus):
+        if isinstance(bus, CanBusConfig):
             from hal.can_bus import open_python_can_bus
             bus, self._owns_bus = open_python_can_bus(bus), True
         self._bus = bus
@@ -444,6 +452,54 @@ class SimulatedDrive:
         return {"Bus_Voltage": 24.0, "Bus_Current": 0.0}
 
 
-def _is_bus_config(bus) -> bool:
-    from hal.can_bus import CanBusConfig
-    return isinstance(bus, CanBusConfig)
+class SimulatedCanMotor(CanMotorDriver):
+    """The real CAN driver and codec wired to a SimulatedDrive on a private virtual bus.
+
+    The `sim` motor backend: the loop talks to `CanMotorDriver` exactly as on hardware.
+    plant: the FramePlant the drive turns. clock: a SimClock runs the drive in lock-step
+    (it follows the clock); any other Clock runs it in real time in a thread.
+    drive_config / motor_config: defaults SimDriveConfig() / CanMotorConfig(node_id of
+    the drive). channel: the virtual channel name (default: a fresh private one).
+    `drive` is the SimulatedDrive while open (for tests and fault injection).
+    """
+
+    def __init__(self, plant: FramePlant, clock: Clock,
+                 drive_config: SimDriveConfig | None = None,
+                 motor_config: CanMotorConfig | None = None, channel: str = "") -> None:
+        self.drive_config = drive_config or SimDriveConfig()
+        motor_config = motor_config or CanMotorConfig(node_id=self.drive_config.node_id)
+        if motor_config.node_id != self.drive_config.node_id:
+            raise ValueError(f"motor node_id {motor_config.node_id} != simulated drive "
+                             f"node_id {self.drive_config.node_id}")
+        channel = channel or f"bfly-sim-{uuid.uuid4().hex}"
+        super().__init__(motor_config, CanBusConfig(interface="virtual", channel=channel), clock)
+        self.plant = plant
+        self.drive: SimulatedDrive | None = None
+        self._drive_bus = None
+
+    def _open_hook(self) -> None:
+        import can
+        self._drive_bus = can.Bus(interface="virtual", channel=self._bus_arg.channel)
+        self.drive = SimulatedDrive(self.drive_config, self.plant, self._drive_bus, self.codec)
+        try:
+            if isinstance(self.clock, SimClock):
+                self.drive.attach(self.clock)
+            else:
+                self.drive.start_realtime()
+            super()._open_hook()
+        except Exception:
+            self._stop_drive()
+            raise
+
+    def _close_hook(self) -> None:
+        try:
+            super()._close_hook()
+        finally:
+            self._stop_drive()
+
+    def _stop_drive(self) -> None:
+        if self.drive is not None:
+            self.drive.close()
+        if self._drive_bus is not None:
+            self._drive_bus.shutdown()
+        self.drive, self._drive_bus = None, None

@@ -32,7 +32,9 @@ class PlantConfig:
     """Unmodelled effects of the simulated robot (all off by default).
 
     friction: use the friction values below; viscous_*_nms: viscous coefficients (N*m*s/rad);
-    coulomb_*_nm: Coulomb torques (N*m), smoothed by tanh(v / 0.05 rad/s);
+    coulomb_*_nm: Coulomb torques (N*m), smoothed by tanh(v / 0.05 rad/s). The frame's
+    2.2 mN*m is the value identified on a lab rig; the ball's rolling resistance is of the
+    order mu_r m g r_ball with mu_r ~ 1e-3 (5e-7 N*m);
     inertia_error: relative error of the frame inertia (0.1 = +10 %); mass_error: of the
     ball mass; torque_noise_nm: std of white torque noise per step; max_substep_s; seed.
     """
@@ -40,8 +42,8 @@ class PlantConfig:
     friction: bool = False
     viscous_frame_nms: float = 2.0e-4
     coulomb_frame_nm: float = 2.2e-3
-    viscous_ball_nms: float = 2.0e-6
-    coulomb_ball_nm: float = 2.0e-5
+    viscous_ball_nms: float = 1.0e-7
+    coulomb_ball_nm: float = 5.0e-7
     inertia_error: float = 0.0
     mass_error: float = 0.0
     torque_noise_nm: float = 0.0

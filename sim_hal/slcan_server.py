@@ -298,13 +298,14 @@ class SlcanServer:
                 return
             if msg is None:
                 continue
-            self.stats["frames_from_bus"] += 1
             line = format_frame(msg)
             if line is None or not (self._open and self._client is not None):
                 self.stats["frames_discarded"] += 1
-                continue
-            self._reply(line)
-            self.stats["frames_to_client"] += 1
+            else:
+                self._reply(line)
+                self.stats["frames_to_client"] += 1
+            # counted last: every frame in frames_from_bus has been forwarded or discarded
+            self.stats["frames_from_bus"] += 1
 
 
 # -- a simulated drive served over slcan (hardware-in-the-loop) --------------------------

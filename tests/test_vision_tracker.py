@@ -82,21 +82,31 @@ def test_second_bright_objects_rejected_not_averaged():
 
 
 def test_tracker_alone_keeps_the_ball_when_a_twin_enters_the_roi():
-    """No prior (no vartheta): the gate around the prediction keeps the track."""
+    """No prior (no vartheta): the gate around the prediction keeps the track, also when
+    the ball is hidden for a few frames while its twin is in view."""
     scene = SceneConfig(distractors=(Distractor(0.0, 0.205, t_on_s=0.3),))
     r = FrameRenderer(SimCameraConfig(scene=scene))
     m = OrbitLikeMotion(r.path)
     tr = BallTracker(TrackerConfig.for_camera(r.camera))
-    near = 0
+    R = r.ball_radius_px()
     twin = r.model.plane_to_pixel([[0.0, 0.205]])[0]
+    near, hidden = 0, []
     for k in range(360):
         t = k / 60
-        det = tr.track(r.render(t, m, k), t)
+        img = r.render(t, m, k)
         tp = r.ball_pixel(*m(t))
+        is_near = t >= 0.3 and math.hypot(*(tp - twin)) < 2.8 * R
+        near += is_near
+        if is_near and len(hidden) < 4:
+            hidden.append(k)                       # cover the ball: only the twin is left
+            cv2.circle(img, (int(tp[0]), int(tp[1])), int(1.3 * R), 35, -1)
+        det = tr.track(img, t)
+        if hidden and hidden[-1] == k:
+            assert det is None, "took the twin for the ball"
+            continue
         assert det is not None
         assert math.hypot(det.u_px - tp[0], det.v_px - tp[1]) < 1.0
-        near += t >= 0.3 and math.hypot(*(tp - twin)) < 2.8 * r.ball_radius_px()
-    assert near > 10                              # the twin really was next to the ball
+    assert near > 10 and len(hidden) == 4
 
 
 def test_partial_occlusion():

@@ -14,6 +14,7 @@ from gains.strict import ConfigError
 COMMANDS = {
     "gains": ("tools.cmd_gains", "design a gain table (orbit, LQR, sync terms)"),
     "sim": ("tools.cmd_sim", "simulate one robot under one law (Figs. 3, 4)"),
+    "compare": ("tools.cmd_compare", "compare the four laws over initial lateness and error"),
     "demo": ("tools.cmd_demo", "the main job: simulated robot end to end"),
     "bench": ("tools.cmd_bench", "measure speed and accuracy on this machine"),
 }

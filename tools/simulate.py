@@ -45,6 +45,7 @@ class SimConfig:
     seed: int = 0
     record_every: int = 5
     sync_off_at_s: float = math.inf
+    stop_after_converged_s: float = math.inf   # end early once |h| < 0.01 s held this long
 
     def __post_init__(self):
         require_finite("h0_s", self.h0_s)
@@ -132,6 +133,8 @@ def run_sim(table: GainTable, law_cfg: LawConfig, sc: SimConfig,
     max_xi = [0.0, 0.0, 0.0]
     abs_h = []
     law = ctl.law
+    conv_since = None
+    hold = sc.stop_after_converged_s
     for k in range(n):
         t = k * dt
         enc = sens.encoder(t)
@@ -160,6 +163,13 @@ def run_sim(table: GainTable, law_cfg: LawConfig, sc: SimConfig,
                                ("x3", x[3]), ("t_ref", t + h0 + tau0), ("u_sync", lo.u_sync)):
                     rec[key].append(v)
             max_abs_u = max(max_abs_u, abs(u))
+            if hold < math.inf:
+                if abs(lo.h) < 0.01:
+                    conv_since = t if conv_since is None else conv_since
+                    if t - conv_since >= hold:
+                        break
+                else:
+                    conv_since = None
             for i in range(3):
                 a = abs(ph.xi[i])
                 if a > max_xi[i]:
@@ -173,6 +183,7 @@ def run_sim(table: GainTable, law_cfg: LawConfig, sc: SimConfig,
             progress(f"t = {t:6.1f} s / {sc.duration_s:g} s   h = {rec['h'][-1] if rec['h'] else float('nan'):+.3f} s")
     wall = time.perf_counter() - t_wall
     series = {k: np.asarray(v) for k, v in rec.items()}
+    series["h_true"] = true_lateness(table, series)
     metrics = _metrics(series, law_cfg, sc, diverged, reason, clipped, active, k + 1, max_abs_u,
                        max_xi, ctl, wall, dt)
     return SimResult(metrics, series)
@@ -210,6 +221,17 @@ def _metrics(s, law_cfg, sc, diverged, reason, clipped, active, ticks, max_abs_u
         "estimator_rejected": ctl.estimator.rejected,
         "wall_s": wall, "speed_x_realtime": (ticks * dt) / wall if wall > 0 else None,
     }
+
+
+def true_lateness(table: GainTable, series: dict) -> np.ndarray:
+    """t_ref - tau of the *true* plant state (not the estimate), (k,)."""
+    ts = table.column("t_star")
+    th = np.append(table.theta, TWO_PI)
+    tsx = np.append(ts, table.period_s)
+    x1 = series["x1"]
+    nu = np.floor(x1 / TWO_PI)
+    tau = np.interp(x1 - nu * TWO_PI, th, tsx) + nu * table.period_s
+    return series["t_ref"] - tau
 
 
 def tracking_error(table: GainTable, series: dict) -> np.ndarray:

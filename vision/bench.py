@@ -138,6 +138,7 @@ def bench_vision(quick: bool = True) -> dict:
         "varphi_rms_deg": acc["varphi_rms_deg"],
         "varphi_max_err_deg": acc["varphi_max_err_deg"],
         "ball_found_fraction": acc["found"] / max(acc["frames"], 1),
+        "processor_latency_ms": acc["process_mean_ms"],
         "render_ms_640x480": acc["render_mean_ms"],
         "accuracy_run_s": 10.0 if quick else 60.0,
     }

@@ -53,10 +53,13 @@ class TrackerConfig:
     min_inlier_fraction: inliers / n_rays needed (the plate alone hides ~30 % of the
       outline). max_residual_px: RMS of inlier distances allowed.
     roi_margin_px: ROI half size = 1.9 R + margin + |v| dt / 2.
-    gate_frac: max distance (in R) of a detection from the prediction, plus 1.5 R per
-      missed frame. max_coast_frames: misses after which the prediction is dropped.
+    gate_frac: max distance (in R) of a detection from the prediction, plus half the
+      predicted displacement, plus 0.3 R per missed frame.
+    max_coast_frames: frame intervals without a detection after which the prediction is
+      dropped (full-frame search without a gate; use a prior against look-alikes).
     acquire_downsample: 1 or 2; full-frame segmentation runs at 1/ds resolution.
     max_candidates: candidates fitted per window.
+    ransac_triples, seed: the fixed (seeded) 3-point samples of the circle RANSAC.
     """
 
     ball_radius_px: float = 18.0
@@ -259,21 +262,21 @@ class BallTracker:
         return Detection(f.u, f.v, f.r, float(q_in * q_res * q_rad), mode, f.n_in,
                          f.n_edges, f.rms)
 
-    def _gate_px(self, t: float, wide: bool = False) -> float:
+    def _gate_px(self, t: float) -> float:
         """Max distance of a detection from the prediction, px: gate_frac R, plus half
-        the predicted displacement, plus 1.5 R per frame interval missed; the full-frame
-        search (wide) allows twice that plus 2 R."""
+        the predicted displacement, plus 0.3 R per frame interval missed. The same gate
+        holds in the full-frame search while there is a prediction (that search is for a
+        failed ROI threshold, e.g. a lighting step, not for a jump)."""
         R = self.config.ball_radius_px
         step = math.hypot(*self._vel) * max(0.0, t - self._last[2])
-        g = self.config.gate_frac * R + 0.5 * step + 1.5 * R * (self._frames_since(t) - 1.0)
-        return 2.0 * g + 2.0 * R if wide else g
+        return self.config.gate_frac * R + 0.5 * step + 0.3 * R * (self._frames_since(t) - 1.0)
 
     # -- search --------------------------------------------------------------------------
     def _search_roi(self, gray, pred, t, accept) -> _Fit | None:
         c = self.config
         R = c.ball_radius_px
         speed = math.hypot(*self._vel) * max(0.0, t - self._last[2])
-        grow = 1.5 * R * (self._frames_since(t) - 1.0)
+        grow = 0.3 * R * (self._frames_since(t) - 1.0)
         half = int(math.ceil(1.9 * R + c.roi_margin_px + 0.5 * speed + grow))
         H, W = gray.shape
         x0, y0 = max(0, int(pred[0]) - half), max(0, int(pred[1]) - half)
@@ -288,14 +291,14 @@ class BallTracker:
         # last resort: rays from the prediction itself (the ball merged with a neighbour
         # or split by an occluder, so no blob has the ball's size)
         cands.append(tuple(pred))
-        return self._fit_candidates(gray, cands, pred, t, accept, wide=False)
+        return self._fit_candidates(gray, cands, pred, t, accept)
 
     def _search_full(self, gray, pred, t, accept) -> _Fit | None:
         ds = self.config.acquire_downsample
         small = cv2.pyrDown(gray) if ds == 2 else gray
         thr = two_stage_threshold(small)
         cands = self._candidates(small, thr, ds, (0, 0), pred)
-        return self._fit_candidates(gray, cands, pred, t, accept, wide=True)
+        return self._fit_candidates(gray, cands, pred, t, accept)
 
     def _candidates(self, img, thr, ds, offset, pred):
         """Blob centroids (full-res px) whose size fits the ball, nearest `pred` first."""
@@ -314,7 +317,8 @@ class BallTracker:
         idx = np.flatnonzero(ok)
         if idx.size == 0:
             return []
-        pts = cents[1:][idx] * ds + np.asarray(offset, float) + (0.5 * (ds - 1))
+        # pyrDown's output pixel i is centred on input pixel 2 i
+        pts = cents[1:][idx] * ds + np.asarray(offset, float)
         if pred is not None:
             d = np.hypot(pts[:, 0] - pred[0], pts[:, 1] - pred[1])
             order = np.argsort(d)
@@ -323,10 +327,10 @@ class BallTracker:
             order = np.argsort(np.abs(area[idx] / disc - 0.8))
         return [tuple(pts[i]) for i in order[: c.max_candidates]]
 
-    def _fit_candidates(self, gray, cands, pred, t, accept, wide) -> _Fit | None:
+    def _fit_candidates(self, gray, cands, pred, t, accept) -> _Fit | None:
         c = self.config
         R = c.ball_radius_px
-        gate = self._gate_px(t, wide) if pred is not None else math.inf
+        gate = self._gate_px(t) if pred is not None else math.inf
         for (u0, v0) in cands:
             if pred is not None and math.hypot(u0 - pred[0], v0 - pred[1]) > gate + R:
                 continue                                  # centroid too far to be it

@@ -1,0 +1,105 @@
+"""The laws as pure functions of (phase, t_ref) and the table."""
+import math
+
+import numpy as np
+import pytest
+
+from firmware_py.laws import LawConfig, LqrLaw, OrbitalLaw, SyncLaw, make_law, sync_torque_bound
+from firmware_py.phase import PhaseTracker
+from gains.table import IDX
+
+
+def _phase(table, theta=1.0, xi=(0.0, 0.0, 0.0)):
+    row = table.lookup(theta)
+    x = [row[IDX["x_star_0"]] + xi[0], theta, row[IDX["x_star_2"]] + xi[1], row[IDX["x_star_3"]] + xi[2]]
+    return PhaseTracker(table).update(x), x
+
+
+def test_orbital_is_feedforward_on_the_orbit(default_table):
+    ph, x = _phase(default_table)
+    out = OrbitalLaw(default_table, LawConfig(law="orbital"))(ph, 123.0, x)
+    assert out.torque_nm == pytest.approx(default_table.lookup(1.0)[IDX["u_star"]])
+    assert out.h == pytest.approx(123.0 - ph.tau)
+
+
+def test_sync_term_sign_and_bound(default_table):
+    cfg = LawConfig(k_late_s_per_rad=0.4, k_early_s_per_rad=0.2, eps_s=0.0, ki_per_rad=0.0)
+    law = SyncLaw(default_table, cfg)
+    ph, x = _phase(default_table)
+    b = default_table.lookup(1.0)[IDX["b"]]
+    late = law(ph, ph.tau + 5.0, x)
+    early = law(ph, ph.tau - 5.0, x)
+    assert late.u_sync == pytest.approx(-0.4 / b) and early.u_sync == pytest.approx(0.2 / b)
+    # a wild reference cannot push the sync term beyond k * sup 1/|b|
+    for t_ref in (1e12, -1e12):
+        out = law(ph, t_ref, x)
+        assert abs(out.u_sync) <= sync_torque_bound(default_table, 0.4) + 1e-15
+
+
+def test_boundary_layer_is_linear_inside(default_table):
+    law = SyncLaw(default_table, LawConfig(k_late_s_per_rad=0.4, k_early_s_per_rad=0.4, eps_s=0.2, ki_per_rad=0.0))
+    ph, x = _phase(default_table)
+    b = default_table.lookup(1.0)[IDX["b"]]
+    out = law(ph, ph.tau + 0.05, x)
+    assert out.s == pytest.approx(0.05)
+    assert out.u_sync == pytest.approx(-0.4 * (0.05 / 0.2) / b)
+
+
+def test_conditional_integrator_bounded_and_keeps_bound(default_table):
+    cfg = LawConfig(k_late_s_per_rad=0.4, k_early_s_per_rad=0.2, eps_s=0.15, ki_per_rad=0.3)
+    law = SyncLaw(default_table, cfg)
+    tr = PhaseTracker(default_table)
+    bound = sync_torque_bound(default_table, 0.4)
+    for k in range(20000):                      # ten periods, persistently late
+        theta = (k * 0.003) % (2 * math.pi)
+        row = default_table.lookup(theta)
+        x = [row[IDX["x_star_0"]], k * 0.003, row[IDX["x_star_2"]], row[IDX["x_star_3"]]]
+        ph = tr.update(x)
+        out = law(ph, ph.tau + 0.05, x)
+        assert abs(out.u_sync) <= bound + 1e-15
+    assert abs(law.sigma) <= 0.15 / 0.3 + 1e-9
+    law.sync_enabled = False
+    out = law(ph, ph.tau + 0.05, x)
+    assert out.u_sync == 0.0 and law.sigma == 0.0
+
+
+def test_lqr_saturation(default_table):
+    ph, x = _phase(default_table)
+    kh = default_table.lookup(1.0)[IDX["K_h"]]
+    sat = LqrLaw(default_table, LawConfig(law="lqr", h_max_s=1.0))
+    free = LqrLaw(default_table, LawConfig(law="lqr"))
+    assert sat(ph, ph.tau + 10, x).u_sync == pytest.approx(kh * 1.0)
+    assert free(ph, ph.tau + 10, x).u_sync == pytest.approx(kh * 10.0)
+
+
+def test_every_output_clipped_and_recorded(default_table):
+    ph, x = _phase(default_table, xi=(2.0, 0.0, 0.0))
+    for name in ("sync", "lqr", "orbital", "tvlqr"):
+        law = make_law(default_table, LawConfig(law=name, torque_limit_nm=0.05))
+        out = law(ph, ph.tau, x)
+        assert abs(out.torque_nm) <= 0.05
+        assert out.clipped == (abs(out.request_nm) > 0.05)
+
+
+def test_tvlqr_on_schedule_is_feedforward(default_table):
+    t = default_table
+    r = t.lookup_time(1.234)
+    x = [r[IDX[f"tv_x_{i}"]] for i in range(4)]
+    ph = PhaseTracker(t).update(x)
+    out = make_law(t, LawConfig(law="tvlqr"))(ph, 1.234, x)
+    assert out.u_stab == pytest.approx(0.0, abs=1e-9)
+    assert out.torque_nm == pytest.approx(r[IDX["tv_u"]])
+
+
+@pytest.mark.parametrize("bad", [dict(law="pid"), dict(k_late_s_per_rad=-0.1), dict(eps_s=float("nan")),
+                                 dict(h_max_s=0.0), dict(torque_limit_nm=0.0)])
+def test_bad_law_config(bad):
+    with pytest.raises(ValueError):
+        LawConfig(**bad)
+
+
+def test_torque_budget_of_defaults(default_table):
+    """The default sync gain fits the limit: max |u*| + sync bound < torque limit."""
+    cfg = LawConfig()
+    ff = np.max(np.abs(default_table.column("u_star")))
+    assert ff + sync_torque_bound(default_table, cfg.k_late_s_per_rad) < cfg.torque_limit_nm

@@ -1,0 +1,126 @@
+"""`bfly compare`: the four laws over a grid of initial lateness and transverse error.
+
+Writes a CSV and a Markdown table (survived / converged / time / peak torque per law and
+start), the basins found by bisection (smallest |h0| at which unsaturated (17) diverges,
+the same with h_max, the largest time shift TV-LQR survives), and a plot.
+"""
+from __future__ import annotations
+
+import csv
+import json
+import math
+import os
+from multiprocessing import get_context
+from pathlib import Path
+
+from tools.common import Progress, floats
+
+LAWS = ("sync", "lqr", "orbital", "tvlqr")
+
+
+def add_arguments(p):
+    p.add_argument("--h0", default="-30,-20,-10,-5,-2,-1,-0.5,-0.2,0.2,0.5,1,2,5,10,20,30",
+                   help="initial lateness values, s")
+    p.add_argument("--xi0", default="0.02,0,0.05", help="the nonzero initial transverse error tried")
+    p.add_argument("--laws", default=",".join(LAWS))
+    p.add_argument("--h-max", type=float, default=1.0, dest="h_max", help="h_max of the saturated (17) row")
+    p.add_argument("--duration", type=float, default=200.0, help="longest run, s")
+    p.add_argument("--out", default="out/compare", help="output directory")
+    p.add_argument("--jobs", type=int, default=os.cpu_count() or 1)
+    p.add_argument("--quick", action="store_true", help="a coarse grid (CI)")
+    p.add_argument("--json", metavar="FILE")
+
+
+def _run_one(job):
+    from firmware_py.laws import LawConfig
+    from gains.table import GainTable
+    from tools.simulate import SimConfig, run_sim
+    law, h0, xi0, scale, h_max, duration = job
+    table = GainTable.default()
+    lc = LawConfig(law=law, h_max_s=h_max)
+    dur = 25.0 if law == "orbital" else duration
+    sc = SimConfig(h0_s=h0, xi0=tuple(scale * v for v in xi0), duration_s=dur,
+                   stop_after_converged_s=5.0 if law != "orbital" else math.inf)
+    m = run_sim(table, lc, sc).metrics
+    return {"law": law + ("" if math.isinf(h_max) else f"(h_max={h_max:g})"), "h0": h0, "xi0_scale": scale,
+            "diverged": m["diverged"], "t_converge_s": m["t_converge_s"],
+            "final_abs_h": m["final_abs_h"], "max_abs_u": m["max_abs_u"],
+            "saturated_fraction": m["saturated_fraction"], "max_abs_xi": m["max_abs_xi"],
+            "reason": m["divergence_reason"]}
+
+
+def _bisect(pool, law, h_max, lo, hi, sign, duration, steps):
+    """Boundary of survival between |h0| = lo (survives) and hi (diverges)."""
+    for _ in range(steps):
+        mid = 0.5 * (lo + hi)
+        r = pool.map(_run_one, [(law, sign * mid, (0, 0, 0), 0.0, h_max, duration)])[0]
+        if r["diverged"]:
+            hi = mid
+        else:
+            lo = mid
+    return lo, hi
+
+
+def run(args) -> int:
+    prog = Progress()
+    h0s = floats(args.h0, None, "--h0")
+    xi0 = floats(args.xi0, 3, "--xi0")
+    laws = [l for l in args.laws.split(",") if l]
+    from tools.cli import UserError
+    bad = [l for l in laws if l not in LAWS]
+    if bad:
+        raise UserError(f"unknown law(s) {bad}; choose from {list(LAWS)}")
+    if args.quick:
+        h0s = (-10.0, -1.0, 0.5, 2.0, 15.0)
+    scales = (0.0, 1.0) if not args.quick else (0.0,)
+    jobs = [(law, h0, xi0, s, math.inf, args.duration) for law in laws for h0 in h0s for s in scales]
+    if "lqr" in laws:
+        jobs += [("lqr", h0, xi0, s, args.h_max, args.duration) for h0 in h0s for s in scales]
+    out = Path(args.out)
+    out.mkdir(parents=True, exist_ok=True)
+    prog(f"{len(jobs)} simulations on {args.jobs} processes")
+    rows = []
+    with get_context("spawn").Pool(args.jobs) as pool:
+        for i, r in enumerate(pool.imap(_run_one, jobs), 1):
+            rows.append(r)
+            if i % 8 == 0 or i == len(jobs):
+                prog(f"{i}/{len(jobs)} done")
+        basins = {}
+        steps = 4 if args.quick else 7
+        if "lqr" in laws:
+            prog("bisection: smallest |h0| at which unsaturated (17) diverges")
+            for sign, name in ((1, "late"), (-1, "early")):
+                basins[f"lqr_diverges_above_h0_{name}_s"] = _bisect(pool, "lqr", math.inf, 0.5, 20.0, sign, 80.0, steps)
+        if "tvlqr" in laws:
+            prog("bisection: largest time shift TV-LQR survives")
+            for sign, name in ((1, "late"), (-1, "early")):
+                basins[f"tvlqr_survives_shift_{name}_s"] = _bisect(pool, "tvlqr", math.inf, 0.01, 2.0, sign, 30.0, steps)
+    with open(out / "compare.csv", "w", newline="") as fh:
+        w = csv.DictWriter(fh, fieldnames=list(rows[0]))
+        w.writeheader()
+        w.writerows(rows)
+    md = _markdown(rows, basins)
+    (out / "compare.md").write_text(md)
+    from tools.plots import plot_compare
+    plot_compare(rows, out / "compare.png")
+    result = {"rows": rows, "basins": {k: list(v) for k, v in basins.items()}}
+    (out / "compare.json").write_text(json.dumps(result, indent=1))
+    if args.json:
+        Path(args.json).write_text(json.dumps(result, indent=1))
+    print(md)
+    prog(f"wrote {out}/compare.csv, compare.md, compare.json, compare.png")
+    return 0
+
+
+def _markdown(rows, basins) -> str:
+    lines = ["| law | h0 [s] | xi0 | outcome | t_converge [s] | max abs u [N*m] | saturated |",
+             "|---|---|---|---|---|---|---|"]
+    for r in sorted(rows, key=lambda r: (r["law"], r["xi0_scale"], r["h0"])):
+        outcome = "diverged" if r["diverged"] else ("converged" if r["t_converge_s"] is not None else "held, not synced")
+        tc = f"{r['t_converge_s']:.1f}" if r["t_converge_s"] is not None else "-"
+        lines.append(f"| {r['law']} | {r['h0']:g} | {'yes' if r['xi0_scale'] else 'no'} | {outcome} | {tc} | "
+                     f"{r['max_abs_u']:.3f} | {100 * r['saturated_fraction']:.1f} % |")
+    lines.append("")
+    for k, (lo, hi) in basins.items():
+        lines.append(f"- {k}: between {lo:.3f} and {hi:.3f} s")
+    return "\n".join(lines) + "\n"

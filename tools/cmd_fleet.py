@@ -1,0 +1,192 @@
+"""`bfly fleet`: a fleet of simulated robots synchronizing (paper Figs. 5, 6, 7).
+
+With --lockstep: one process, simulated clock, emulated network (`tools.fleet_sim`), faster
+than real time. Without: one real-time OS process per robot, self-times over Zenoh on
+loopback (`tools.fleet_proc`); keep such runs small (a process per robot, ~2 % of a core
+each at 200 Hz).
+"""
+from __future__ import annotations
+
+import json
+import math
+
+from gains.strict import ConfigError
+from tools.common import Progress
+
+
+def _times(text: str | None, name: str) -> tuple[float, ...]:
+    """'0,10,inf' -> (0.0, 10.0, inf); '-' or 'inf' = never."""
+    if text is None or text == "":
+        return ()
+    out = []
+    for tok in text.split(","):
+        tok = tok.strip()
+        try:
+            v = math.inf if tok in ("-", "inf", "never") else float(tok)
+        except ValueError:
+            raise ConfigError(f"{name}: expected comma-separated times in s, got {text!r}") from None
+        if math.isnan(v) or v < 0:
+            raise ConfigError(f"{name}: times must be >= 0, got {tok!r}")
+        out.append(v)
+    return tuple(out)
+
+
+def add_arguments(p):
+    p.add_argument("--robots", type=int, default=6, help="number of robots (ids 0..N-1)")
+    p.add_argument("--scheme", choices=["clock", "ring", "average"], default="average",
+                   help="reference time: shared clock, ring neighbour or fleet average")
+    p.add_argument("--launch", help="launch times T1,T2,... (s; one value for all; default 0)")
+    p.add_argument("--stop", help="clean stop times per robot (s; inf = never)")
+    p.add_argument("--kill", help="crash times per robot (s; processes: SIGKILL)")
+    p.add_argument("--duration", type=float, default=60.0, help="run length, s")
+    p.add_argument("--lockstep", action="store_true",
+                   help="one process on a simulated clock (default: real-time processes)")
+    p.add_argument("--rate", type=float, help="control rate, Hz (default 500 lock-step, "
+                                              "200 processes)")
+    p.add_argument("--spread", type=float, default=4.0, help="initial self-time spread, s")
+    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--sync-off-at", type=float, dest="sync_off_at",
+                   help="switch the sync term off on every robot at t, s")
+    p.add_argument("--k", type=float, help="sync gain k (s/rad), both sides")
+    p.add_argument("--k-early", type=float, dest="k_early", help="sync gain when early")
+    p.add_argument("--eps", type=float, help="boundary layer of sign(s), s (0 = exact sign)")
+    p.add_argument("--torque-limit", type=float, dest="torque_limit", help="N*m")
+    p.add_argument("--table", metavar="FILE", help="gain table (default: the shipped one)")
+    p.add_argument("--publish-rate", type=float, default=60.0, dest="publish_rate",
+                   help="self-time publication rate, Hz")
+    p.add_argument("--delay", type=float, default=0.002, help="lock-step link delay, s")
+    p.add_argument("--jitter", type=float, default=0.001, help="lock-step link jitter, s")
+    p.add_argument("--loss", type=float, default=0.0, help="lock-step link loss, 0..1")
+    p.add_argument("--inertia-errors", dest="inertia_errors",
+                   help="per-robot relative frame-inertia errors e0,e1,... (0.05 = +5 %%)")
+    p.add_argument("--model-spread", type=float, default=0.02, dest="model_spread",
+                   help="without --inertia-errors: seeded uniform errors in +-this")
+    p.add_argument("--friction", action="store_true", help="friction on every robot")
+    p.add_argument("--camera-rate", type=float, dest="camera_rate",
+                   help="ball channel rate, Hz (default: control rate lock-step, 100 Hz processes)")
+    p.add_argument("--camera-delay", type=float, default=0.0, dest="camera_delay",
+                   help="lock-step ball channel delay, s")
+    p.add_argument("--noise", action="store_true", help="lock-step sensor noise")
+    p.add_argument("--join-wait", type=float, default=1.0, dest="join_wait",
+                   help="how long a new robot looks for a fleet before keeping its own count, s")
+    p.add_argument("--hostile-at", type=float, dest="hostile_at",
+                   help="inject malformed/forged/flood traffic from t (lock-step: 5 s; "
+                        "processes: two bursts 1 s apart)")
+    p.add_argument("--workdir", help="processes: directory for the robots' CSV/JSON")
+    p.add_argument("--json", metavar="FILE", help="write the metrics JSON here ('-' = stdout)")
+    p.add_argument("--plot", metavar="FILE.png", help="write the Fig. 5/6/7 style plot")
+    p.add_argument("--quiet", action="store_true")
+    p.set_defaults(law=None, h_max=None)
+
+
+def fleet_sim_config(args):
+    from tools.common import floats
+    from tools.fleet_sim import FleetSimConfig
+    rate = args.rate if args.rate is not None else (500.0 if args.lockstep else 200.0)
+    cam = args.camera_rate if args.camera_rate is not None else (0.0 if args.lockstep else 100.0)
+    ierr = floats(args.inertia_errors, None, "--inertia-errors") if args.inertia_errors else ()
+    try:
+        return FleetSimConfig(
+            robots=args.robots, scheme=args.scheme, launch_s=_times(args.launch, "--launch"),
+            stop_s=_times(args.stop, "--stop"), kill_s=_times(args.kill, "--kill"),
+            duration_s=args.duration, rate_hz=rate, spread_s=args.spread, seed=args.seed,
+            sync_off_at_s=args.sync_off_at if args.sync_off_at is not None else math.inf,
+            publish_rate_hz=args.publish_rate, link_delay_s=args.delay,
+            link_jitter_s=args.jitter, link_loss=args.loss, join_wait_s=args.join_wait,
+            inertia_errors=ierr, model_spread=args.model_spread, friction=args.friction,
+            camera_rate_hz=cam, camera_delay_s=args.camera_delay, noise=args.noise)
+    except ValueError as exc:
+        raise ConfigError(str(exc)) from None
+
+
+def run(args) -> int:
+    from tools.cmd_sim import law_config, load_table
+    from tools.config import load_config
+    cfg = load_config(args.config)
+    lc = law_config(args, cfg)
+    if lc.law != "sync":
+        raise ConfigError("bfly fleet runs the sync law (21)")
+    table = load_table(args, cfg)
+    fc = fleet_sim_config(args)
+    prog = Progress(quiet=args.quiet)
+    mode = "lock-step" if args.lockstep else "real-time processes"
+    prog(f"fleet: {fc.robots} robots, scheme {fc.scheme}, {fc.duration_s:g} s at "
+         f"{fc.rate_hz:g} Hz ({mode})")
+    if args.lockstep:
+        from tools.fleet_sim import HostilePeer, run_fleet_lockstep
+        hostile = None
+        if args.hostile_at is not None:
+            hostile = HostilePeer(t_start_s=args.hostile_at, t_end_s=args.hostile_at + 5.0)
+        res = run_fleet_lockstep(fc, table, lc, params=cfg.plant, disturbance=hostile,
+                                 progress=prog)
+    else:
+        from tools.fleet_proc import run_fleet_procs
+        if args.table or args.config:
+            raise ConfigError("the process fleet runs the shipped gain table and default "
+                              "plant; use --lockstep with --table/--config")
+        res = run_fleet_procs(fc, lc, workdir=args.workdir, hostile_at_s=args.hostile_at,
+                              camera_rate_hz=fc.camera_rate_hz, progress=prog)
+    m = res.metrics
+    if args.plot:
+        from tools.plots_fleet import plot_fleet
+        plot_fleet(res, args.plot)
+        prog(f"plot written to {args.plot}")
+    text = json.dumps(_clean(m), indent=1, default=_json_default)
+    if args.json == "-":
+        print(text)
+    else:
+        if args.json:
+            with open(args.json, "w") as fh:
+                fh.write(text)
+        print(format_metrics(m))
+    return 0
+
+
+def _clean(o):
+    """The metrics with non-finite floats as None (strict JSON)."""
+    if isinstance(o, dict):
+        return {str(k): _clean(v) for k, v in o.items()}
+    if isinstance(o, (list, tuple)):
+        return [_clean(v) for v in o]
+    if isinstance(o, float) and not math.isfinite(o):
+        return None
+    return o
+
+
+def _json_default(o):
+    if isinstance(o, float) and not math.isfinite(o):
+        return None
+    if hasattr(o, "item"):
+        return o.item()
+    return str(o)
+
+
+def _s(v, fmt="%.3f"):
+    return "-" if v is None else fmt % v
+
+
+def format_metrics(m: dict) -> str:
+    lines = [f"scheme {m['scheme']}  robots {m['robots']}  duration {m['duration_s']:.1f} s "
+             f"({m.get('mode')}, {m.get('rate_hz'):g} Hz)"]
+    for g in m["t_sync_after_launch_s"]:
+        lines.append(f"launch at {g['t_launch_s']:7.2f} s  robots {g['robots']}  "
+                     f"synchronized after {_s(g['t_sync_s'], '%.2f')} s")
+    lines.append(f"spread after settling  {_s(m['spread_after_last_launch_s'], '%.4f')} s "
+                 f"(threshold {m['sync_threshold_s']:g} s)")
+    lines.append(f"final spread           {_s(m['final_spread_s'], '%.4f')} s")
+    rj = m["rejected_messages"]
+    lines.append(f"rejected messages      {rj['total']} {rj['by_reason'] or ''}")
+    div = {k: v for k, v in m.get("diverged", {}).items() if v}
+    lines.append(f"diverged               {div or 'none'}")
+    if m.get("clock"):
+        c = m["clock"]
+        lines.append(f"clock: time to schedule {c['t_sync_to_schedule_s']}  final h "
+                     f"{ {k: round(v, 4) for k, v in c['final_h_s'].items() if v is not None} }")
+        if c.get("spread_at_end_s") is not None:
+            lines.append(f"clock: spread at sync-off {_s(c['spread_at_sync_off_s'], '%.4f')} s "
+                         f"-> at end {_s(c['spread_at_end_s'], '%.4f')} s")
+    if m.get("kill_dropout_s"):
+        lines.append(f"SIGKILL dropout        {m['kill_dropout_s']} s")
+    if m.get("speed_x_realtime"):
+        lines.append(f"speed                  {m['speed_x_realtime']:.1f}x real time")
+    return "\n".join(lines)

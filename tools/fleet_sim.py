@@ -1,0 +1,907 @@
+"""The lock-step fleet behind `bfly fleet --lockstep` (paper section V-B/V-C, Figs. 5-7).
+
+N simulated robots in one process on one simulated clock (`hal.interfaces.SimClock`), each
+the robot's own `Controller` (estimator, phase, law (21)) against its own `ButterflyPlant`
+with the sensor models of `tools.simulate` (encoder every tick, ball channel at the camera
+rate and delay), plus a `FleetExchange` on the `EmulatedNetwork` (per-link delay, jitter,
+loss; emulated liveliness). Everything is stepped on one tick grid, so the fleet runs
+faster than real time and is reproducible from its seed.
+
+The fleet side of one robot is `FleetAgent`; the real-time process fleet
+(`tools.fleet_proc`) uses the very same class over Zenoh.
+
+Reference time (`FleetAgent.t_ref_of`, given to the controller as its `t_ref_of`)
+---------------------------------------------------------------------------------
+- ``clock``: tau* = t - schedule_origin_s (the shared schedule, absolute).
+- ``ring`` / ``average``: tau* from `reference` with the exchange's `peer_taus(now)` and the
+  robot's own tau; None while it has no active peer (orbital stabilization only, status
+  ORBITAL_ONLY, "alone").
+
+The period count of a joiner (ring / average)
+---------------------------------------------
+A robot reaching its orbit publishes status STARTING (its tau does not count for anybody)
+until its period count nu is *settled*:
+
+- if within `join_wait_s` it sees active (settled) peers, it joins them: it picks
+  ``nu = reference.choose_period_count(s, T, tau*_peers)`` (s = t*(theta) its place in the
+  period; tau*_peers = the scheme's reference over the peers alone), so its lateness is at
+  most T/2: it catches up its phase, never the fleet's count;
+- otherwise (it is the first, or starts together with the others) it keeps its own count.
+
+A robot never picks relative to another unsettled robot (those publish STARTING and are not
+active), so two robots can never jump past each other. The jump is applied in the tick it is
+decided (the controller's h and the published tau already use the new count); receivers see
+one deliberate jump of tau (the exchange's rebase) - but the robot was not counting for them
+yet. With ``clock`` the schedule is absolute and there is no choice: the count comes from
+the robot's start on the schedule.
+
+Initial conditions (`plan_robots`, seeded)
+------------------------------------------
+Every robot starts exactly on its orbit at the phase theta0 matching its initial self-time
+tau0 = t*(theta0) + nu0 T. Lateness spread `spread_s`: the initial offsets are `spread_s`
+evenly spaced over [-spread/2, +spread/2], in a seeded order, given to
+
+- ``clock``: every robot (h0 = offset: positive = late on the shared schedule);
+- ``ring`` / ``average``: the robots launched first (tau0 = offset), which keep their
+  counts; each later robot starts with its own count (tau0 uniform in [0, T), seeded) and
+  joins by the rule above.
+
+Model differences: robot i's frame inertia is off by `inertia_errors[i]` (default seeded
+uniform in +-`model_spread`), so free-running robots drift apart.
+
+Metrics (`fleet_metrics`, the JSON of `bfly fleet`)
+---------------------------------------------------
+The robots that *count* at a time are those live, on their orbit and with a contributing
+status (ground truth, not any robot's view). Lateness relative to the active average:
+rel_i = tau_i - mean(tau over counting robots); spread(t) = max_i |rel_i| (defined with >= 2
+counting robots). Launch groups = the distinct launch times. For a group launched at L:
+`t_on_orbit` = first time all of its robots count; its sync time is the first record time
+after that from which spread < `sync_threshold_s` (0.02 s) holds until the next launch or
+stop or the sync-off (or the end); t_sync = that time - L (None if it never does).
+*Settling* after the last launch is at L_last + t_sync(L_last); `spread_after_last_launch_s`
+= the max of spread(t) from then to the end or the sync-off (stops included: the rest must
+stay synchronized).
+`settling_time_s` = t_sync of the first group (from the initial spread).
+"""
+from __future__ import annotations
+
+import math
+import random
+import time
+from dataclasses import dataclass, field, replace
+from typing import Callable
+
+import numpy as np
+
+from firmware_py.controller import Controller
+from firmware_py.estimate import EstimatorConfig
+from firmware_py.fleet import (FleetConfig, PeerStatus, SelfTimeMessage, encode)
+from firmware_py.fleet_emulated import EmulatedNetwork, EmulatedNetworkConfig, LinkSpec
+from firmware_py.laws import LawConfig, sync_torque_bound
+from firmware_py.reference import (SCHEMES, Reference, choose_period_count, message_status,
+                                   ring_reference)
+from gains.models.butterfly import ButterflyParams
+from gains.strict import require_finite, require_positive
+from gains.table import IDX, GainTable
+from hal.interfaces import SimClock
+from sim_hal.plant import BallOff, ButterflyPlant, PlantConfig
+
+TWO_PI = 2.0 * math.pi
+_IX3 = IDX["x_star_3"]
+_ITS = IDX["t_star"]
+NO_STOP = math.inf
+
+# status codes in the recorded series (PeerStatus values; 0 = not live)
+STATUS_NONE = 0
+
+
+# --------------------------------------------------------------------------- config
+@dataclass(frozen=True)
+class FleetSimConfig:
+    """One fleet run (lock-step or real-time processes). Units in names.
+
+    robots: N (ids 0..N-1, the ring order). scheme: clock | ring | average.
+    launch_s: per-robot launch times, s (() = all at 0). stop_s: per-robot clean stop times
+    (inf = never; may be shorter than N). kill_s: per-robot crash times (lock-step: the
+    robot vanishes, its liveliness lapses after the lease; processes: SIGKILL).
+    duration_s: run length, s. rate_hz: control rate. spread_s: initial lateness spread, s
+    (see the module docstring). seed. sync_off_at_s: the sync term is switched off on every
+    robot at this time (inf = never). publish_rate_hz: self-time publication rate.
+    link_delay_s / link_jitter_s / link_loss: the emulated network. join_wait_s: see the
+    joiner rule. inertia_errors: per-robot relative frame-inertia errors (() = seeded
+    uniform in +-model_spread). friction: viscous + Coulomb friction on every robot.
+    camera_rate_hz (0 = control rate) / camera_delay_s / noise: the sensor models.
+    record_dt_s: recording interval. sync_threshold_s: "synchronized" threshold on spread.
+    """
+
+    robots: int = 6
+    scheme: str = "average"
+    launch_s: tuple[float, ...] = ()
+    stop_s: tuple[float, ...] = ()
+    kill_s: tuple[float, ...] = ()
+    duration_s: float = 60.0
+    rate_hz: float = 500.0
+    spread_s: float = 4.0
+    seed: int = 0
+    sync_off_at_s: float = math.inf
+    publish_rate_hz: float = 60.0
+    link_delay_s: float = 0.002
+    link_jitter_s: float = 0.001
+    link_loss: float = 0.0
+    join_wait_s: float = 1.0
+    inertia_errors: tuple[float, ...] = ()
+    model_spread: float = 0.02
+    friction: bool = False
+    camera_rate_hz: float = 0.0
+    camera_delay_s: float = 0.0
+    noise: bool = False
+    record_dt_s: float = 0.05
+    sync_threshold_s: float = 0.02
+
+    def __post_init__(self):
+        if isinstance(self.robots, bool) or not isinstance(self.robots, int) \
+                or not 1 <= self.robots <= 64:
+            raise ValueError(f"robots must be an integer 1..64, got {self.robots!r}")
+        if self.scheme not in SCHEMES:
+            raise ValueError(f"unknown scheme {self.scheme!r}; choose one of {list(SCHEMES)}")
+        for name in ("launch_s", "stop_s", "kill_s", "inertia_errors"):
+            v = getattr(self, name)
+            if len(v) > self.robots:
+                raise ValueError(f"{name}: {len(v)} values for {self.robots} robots")
+        if self.launch_s and len(self.launch_s) not in (1, self.robots):
+            raise ValueError(f"launch_s: give 1 or {self.robots} times, got {len(self.launch_s)}")
+        for t in self.launch_s:
+            require_finite("launch_s", t)
+            if t < 0:
+                raise ValueError(f"launch times must be >= 0, got {t!r}")
+        for name in ("stop_s", "kill_s"):
+            for t in getattr(self, name):
+                if math.isnan(t) or t < 0:
+                    raise ValueError(f"{name} must be >= 0 (inf = never), got {t!r}")
+        require_positive("duration_s", self.duration_s)
+        require_positive("rate_hz", self.rate_hz)
+        require_positive("spread_s", self.spread_s, allow_zero=True)
+        require_positive("publish_rate_hz", self.publish_rate_hz)
+        require_positive("link_delay_s", self.link_delay_s, allow_zero=True)
+        require_positive("link_jitter_s", self.link_jitter_s, allow_zero=True)
+        if not 0.0 <= self.link_loss < 1.0:
+            raise ValueError(f"link_loss must be in [0, 1), got {self.link_loss!r}")
+        require_positive("join_wait_s", self.join_wait_s)
+        require_finite("inertia_errors", *self.inertia_errors)
+        require_positive("model_spread", self.model_spread, allow_zero=True)
+        require_positive("camera_rate_hz", self.camera_rate_hz, allow_zero=True)
+        require_positive("camera_delay_s", self.camera_delay_s, allow_zero=True)
+        require_positive("record_dt_s", self.record_dt_s)
+        require_positive("sync_threshold_s", self.sync_threshold_s)
+        if math.isnan(self.sync_off_at_s):
+            raise ValueError("sync_off_at_s must be a time or inf")
+
+    def launch_of(self, i: int) -> float:
+        if not self.launch_s:
+            return 0.0
+        return float(self.launch_s[0] if len(self.launch_s) == 1 else self.launch_s[i])
+
+    def stop_of(self, i: int) -> float:
+        return float(self.stop_s[i]) if i < len(self.stop_s) else NO_STOP
+
+    def kill_of(self, i: int) -> float:
+        return float(self.kill_s[i]) if i < len(self.kill_s) else NO_STOP
+
+
+@dataclass(frozen=True)
+class RobotPlan:
+    """One robot's schedule and start. tau0_s: its self-time when it reaches the orbit
+    (ring/average; clock: None, computed at launch from h0_s). h0_s: clock only, lateness at
+    launch on the shared schedule. joiner: ring/average robot expected to pick its count."""
+
+    robot_id: int
+    launch_s: float
+    stop_s: float
+    kill_s: float
+    inertia_error: float
+    tau0_s: float | None
+    h0_s: float | None
+    joiner: bool
+
+
+#: The fleet layer's plausible tau rate, s/s. A robot correcting a lateness slows its tau to
+#: ~0.39 s/s over 1 s windows with the shipped gains (k_early = 0.2 s/rad; measured in the
+#: lock-step fleet), below `FleetConfig`'s default tau_rate_min = 0.5, which would reject
+#: its messages as "implausible_rate"; 0.25 keeps a margin.
+TAU_RATE_MIN = 0.25
+
+
+def fleet_config(fleet: str, robot_id: int, publish_rate_hz: float,
+                 listen_endpoint: str = "tcp/127.0.0.1:7447",
+                 connect_endpoints: tuple[str, ...] = ()) -> FleetConfig:
+    """The FleetConfig every fleet robot here uses (TAU_RATE_MIN; other fields default)."""
+    return FleetConfig(fleet=fleet, robot_id=robot_id, publish_rate_hz=publish_rate_hz,
+                       listen_endpoint=listen_endpoint, connect_endpoints=connect_endpoints,
+                       tau_rate_min=TAU_RATE_MIN)
+
+
+def plan_robots(cfg: FleetSimConfig, period_s: float) -> list[RobotPlan]:
+    """The seeded per-robot plan (see the module docstring, "Initial conditions")."""
+    rng = random.Random(cfg.seed)
+    n = cfg.robots
+    launches = [cfg.launch_of(i) for i in range(n)]
+    first = min(launches)
+    if cfg.scheme == "clock":
+        starters = list(range(n))
+    else:
+        starters = [i for i in range(n) if launches[i] == first]
+    m = len(starters)
+    offsets = [0.0] if m == 1 else [cfg.spread_s * (j / (m - 1) - 0.5) for j in range(m)]
+    rng.shuffle(offsets)
+    off = dict(zip(starters, offsets))
+    if cfg.inertia_errors:
+        ierr = list(cfg.inertia_errors) + [0.0] * (n - len(cfg.inertia_errors))
+    else:
+        ierr = [rng.uniform(-cfg.model_spread, cfg.model_spread) for _ in range(n)]
+    out = []
+    for i in range(n):
+        if cfg.scheme == "clock":
+            tau0, h0, joiner = None, off[i], False
+        elif i in off:
+            tau0, h0, joiner = off[i], None, False
+        else:
+            tau0, h0, joiner = rng.uniform(0.0, period_s), None, True
+        out.append(RobotPlan(i, launches[i], cfg.stop_of(i), cfg.kill_of(i), ierr[i], tau0,
+                             h0, joiner))
+    return out
+
+
+def initial_state(table: GainTable, tau0_s: float) -> tuple[float, int, list[float]]:
+    """(theta0, nu0, x0) of a robot exactly on its orbit with self-time tau0_s.
+
+    nu0 = floor(tau0 / T), s = tau0 - nu0 T in [0, T), theta0 = t*^{-1}(s) (the table's
+    t_star inverted by interpolation), x0 = x*(theta0) = [vartheta*, theta0, dvartheta*,
+    dvarphi*].
+    """
+    require_finite("tau0_s", tau0_s)
+    T = table.period_s
+    nu0 = math.floor(tau0_s / T)
+    s = tau0_s - nu0 * T
+    ts = np.append(table.column("t_star"), T)
+    th = np.append(table.theta, TWO_PI)
+    theta0 = float(np.interp(s, ts, th)) % TWO_PI
+    row = table.lookup(theta0)
+    x0 = [float(row[IDX["x_star_0"]]), theta0, float(row[IDX["x_star_2"]]),
+          float(row[IDX["x_star_3"]])]
+    return theta0, int(nu0), x0
+
+
+# --------------------------------------------------------------------------- the agent
+class FleetAgent:
+    """The fleet side of one robot's controller: its reference time, count, status, tau.
+
+    scheme: clock | ring | average. robot_id: its id. exchange: its fleet node (a
+    `FleetExchange` or a `ZenohFleet`: `peer_taus(now)`, `publish(now, tau, status,
+    dtau_dt)`). controller: the robot's `Controller`; this agent installs itself as the
+    controller's `t_ref_of`. schedule_origin_s: clock scheme, tau* = t - origin.
+    join_wait_s: see the module docstring.
+
+    Per tick the loop calls `controller.ready/step` (which calls `t_ref_of(t)` on ACTIVE
+    ticks) and then `publish(t)`. Never blocks, never reads a clock (t is the tick time).
+    Attributes: status (PeerStatus it publishes), result (last ReferenceResult or None),
+    settled, join (dict describing how its count was settled, or None), sync_enabled.
+    """
+
+    def __init__(self, scheme: str, robot_id: int, exchange, controller: Controller,
+                 schedule_origin_s: float = 0.0, join_wait_s: float = 1.0) -> None:
+        self.reference = Reference(scheme)
+        self.scheme = scheme
+        self.robot_id = int(robot_id)
+        self.exchange = exchange
+        self.ctl = controller
+        self.T = controller.table.period_s
+        self.origin = float(schedule_origin_s)
+        self.join_wait_s = float(join_wait_s)
+        self.settled = scheme == "clock"
+        self.join: dict | None = None
+        self.status = PeerStatus.STARTING
+        self.result = None
+        self.sync_enabled = True
+        self._t_on_orbit: float | None = None
+        self._jump = 0
+        controller.t_ref_of = self.t_ref_of
+
+    # ------------------------------------------------------------------ controls
+    def set_sync(self, enabled: bool) -> None:
+        """Switch the sync term on/off (orbital stabilization stays on)."""
+        self.sync_enabled = bool(enabled)
+        law = self.ctl.law
+        if hasattr(law, "sync_enabled"):
+            law.sync_enabled = self.sync_enabled
+
+    @property
+    def on_orbit(self) -> bool:
+        return self._t_on_orbit is not None
+
+    def own_tau(self) -> float | None:
+        """The self-time for the tracker's latest phase and current count, s (or None)."""
+        tr = self.ctl.tracker
+        th = tr.counter.theta
+        if th is None:
+            return None
+        return float(tr.table.lookup(th)[_ITS]) + tr.counter.nu * self.T
+
+    # ------------------------------------------------------------------ per tick
+    def t_ref_of(self, t: float) -> float | None:
+        """tau* for the controller at tick time t (None: orbital only). See the class doc."""
+        self._jump = 0
+        if self._t_on_orbit is None:
+            self._t_on_orbit = t
+        if self.scheme == "clock":
+            res = self.reference.evaluate(self.robot_id, 0.0, t - self.origin, {})
+        else:
+            peers = self.exchange.peer_taus(t)
+            if not self.settled:
+                self._settle(t, peers)
+                if not self.settled:
+                    self.result = None
+                    self.status = PeerStatus.STARTING
+                    return None
+            res = self.reference.evaluate(self.robot_id, self.own_tau(), t, peers)
+        self.result = res
+        if not self.sync_enabled:
+            self.status = PeerStatus.SYNC_OFF
+            if not hasattr(self.ctl.law, "sync_enabled"):
+                return None
+        else:
+            self.status = message_status(res)
+        if res.tau_star is None:
+            return None
+        return res.tau_star - self._jump * self.T
+
+    def _settle(self, t: float, peers: dict[int, float]) -> None:
+        """The joiner rule: join settled peers within join_wait_s, else keep own count."""
+        if peers:
+            if self.scheme == "ring":
+                ref = ring_reference(self.robot_id, 0.0, None, peers).tau_star
+            else:
+                ref = math.fsum(peers.values()) / len(peers)
+            counter = self.ctl.tracker.counter
+            s = self.own_tau() - counter.nu * self.T
+            nu = choose_period_count(s, self.T, ref)
+            self._jump = nu - counter.nu
+            self.join = {"t_s": t, "nu_shift": self._jump, "reference_s": ref,
+                         "h_after_s": ref - (s + nu * self.T), "peers": sorted(peers)}
+            counter.nu = nu
+            self.settled = True
+        elif t - self._t_on_orbit >= self.join_wait_s:
+            self.join = {"t_s": t, "nu_shift": 0, "reference_s": None, "h_after_s": None,
+                         "peers": []}
+            self.settled = True
+
+    def current(self) -> tuple[float | None, float | None, float | None]:
+        """(tau_s, h_s, dtau_dt) after this tick's step: tau with this tick's count, h the
+        lateness used (None without a reference), dtau/dt = 1 + xi3 / dvarphi*(theta)."""
+        last = self.ctl.last
+        if last is None or not self.on_orbit:
+            return self.own_tau(), None, None
+        ph, lo = last
+        tau = ph.tau + self._jump * self.T
+        h = None if self.result is None or self.result.tau_star is None else lo.h
+        rate = 1.0 + ph.xi[2] / ph.row[_IX3]
+        if not (math.isfinite(rate) and 0.0 <= rate <= 100.0):
+            rate = None
+        return tau, h, rate
+
+    def publish(self, t: float) -> bool:
+        """Publish this tick's tau and status (the exchange rate-limits to its rate)."""
+        tau, _, rate = self.current()
+        if tau is None:
+            return False
+        status = self.status if self.on_orbit else PeerStatus.STARTING
+        return self.exchange.publish(t, tau, status, rate)
+
+
+# --------------------------------------------------------------------------- hostile peer
+class HostilePeer:
+    """Bad traffic injected into the emulated network during [t_start_s, t_end_s).
+
+    Per tick to every live robot: `garbage_per_tick` malformed messages (bad magic, too
+    short, bad version, NaN tau), `forged_per_tick` well-formed messages under
+    `forged_id` (another robot's id, a foreign boot id, tau = 1e6 s), and a flood of
+    `flood_per_tick` messages claiming id `flood_id` (tau plausible but a flood rate).
+    Deliveries are direct injections (no liveliness token: an outsider).
+    """
+
+    def __init__(self, fleet: str = "lab", t_start_s: float = 5.0, t_end_s: float = 10.0,
+                 forged_id: int = 1, flood_id: int = 200, garbage_per_tick: int = 1,
+                 forged_per_tick: int = 1, flood_per_tick: int = 20) -> None:
+        self.fleet, self.t0, self.t1 = fleet, t_start_s, t_end_s
+        self.forged_id, self.flood_id = forged_id, flood_id
+        self.ng, self.nf, self.nfl = garbage_per_tick, forged_per_tick, flood_per_tick
+        self._seq = 0
+        self.injected = 0
+
+    def _payloads(self, t: float) -> list[bytes]:
+        out = []
+        good = encode(SelfTimeMessage(self.fleet, self.flood_id, 0, 7, t, t, PeerStatus.ACTIVE))
+        bad_ver = bytearray(good)
+        bad_ver[3] = 9
+        nan_tau = bytearray(good)
+        nan_tau[24:32] = np.float64(np.nan).tobytes()
+        kinds = [b"XYZ" + bytes(45), b"\x00short", bytes(bad_ver), bytes(nan_tau)]
+        for j in range(self.ng):
+            out.append(kinds[(self._seq + j) % len(kinds)])
+        for _ in range(self.nf):
+            self._seq += 1
+            out.append(encode(SelfTimeMessage(self.fleet, self.forged_id, self._seq, 0xBAD,
+                                              t, 1e6, PeerStatus.ACTIVE)))
+        for _ in range(self.nfl):
+            self._seq += 1
+            out.append(encode(SelfTimeMessage(self.fleet, self.flood_id, self._seq, 0xF100D,
+                                              t, t, PeerStatus.ACTIVE)))
+        return out
+
+    def __call__(self, t: float, net: EmulatedNetwork) -> None:
+        if not self.t0 <= t < self.t1:
+            return
+        payloads = self._payloads(t)
+        for dst in net.robot_ids:
+            for p in payloads:
+                net.inject(dst, p, t + 0.0005)
+                self.injected += 1
+
+
+# --------------------------------------------------------------------------- one robot
+class _SimRobot:
+    """One lock-step robot: plant + sensors + controller + agent on the emulated network."""
+
+    def __init__(self, plan: RobotPlan, cfg: FleetSimConfig, table: GainTable,
+                 law_cfg: LawConfig, est_cfg: EstimatorConfig, params: ButterflyParams,
+                 net: EmulatedNetwork, fleet: str, t: float) -> None:
+        from tools.simulate import SimConfig, _Sensors
+        self.plan = plan
+        self.id = plan.robot_id
+        tau0 = plan.tau0_s if plan.tau0_s is not None else t - plan.h0_s
+        self.theta0, nu0, x0 = initial_state(table, tau0)
+        self.plant = ButterflyPlant(params, x0, PlantConfig(
+            friction=cfg.friction, inertia_error=plan.inertia_error,
+            seed=cfg.seed * 1000 + self.id), t0=t)
+        sc = SimConfig(h0_s=0.0, duration_s=cfg.duration_s, rate_hz=cfg.rate_hz,
+                       delay_s=cfg.camera_delay_s, camera_rate_hz=cfg.camera_rate_hz,
+                       noise=cfg.noise, seed=cfg.seed * 1000 + self.id)
+        self.sens = _Sensors(self.plant, sc)
+        self.sens.next_exposure = t
+        self.ctl = Controller(table, law_cfg, est_cfg, params, nu0=nu0)
+        self.ex = net.add(fleet_config(fleet, self.id, cfg.publish_rate_hz), t)
+        self.agent = FleetAgent(cfg.scheme, self.id, self.ex, self.ctl,
+                                schedule_origin_s=0.0, join_wait_s=cfg.join_wait_s)
+        self.active = False
+        self.u = 0.0
+        self.diverged: str | None = None
+        self.max_abs_u_sync = 0.0
+        self.max_abs_u = 0.0
+
+    def tick(self, t: float, dt: float) -> bool:
+        """One control tick and the plant step; False if the robot diverged."""
+        enc = self.sens.encoder(t)
+        ball = self.sens.ball_sample(t)
+        if not self.active:
+            ok, _ = self.ctl.ready(t, enc, ball)
+            self.u = 0.0
+            self.active = ok
+        else:
+            out = self.ctl.step(t, enc, ball)
+            self.u = out.torque_nm
+            if out.stop_reason:
+                self.diverged = out.stop_reason
+                return False
+            lo = self.ctl.last[1]
+            a = abs(lo.u_sync)
+            if a > self.max_abs_u_sync:
+                self.max_abs_u_sync = a
+            if abs(self.u) > self.max_abs_u:
+                self.max_abs_u = abs(self.u)
+        self.agent.publish(t)
+        try:
+            self.plant.step(self.u, dt)
+        except BallOff as exc:
+            self.diverged = str(exc)
+            return False
+        return True
+
+    @property
+    def counts(self) -> bool:
+        """On its orbit with a contributing status (counts in the fleet's average)."""
+        return self.active and self.agent.on_orbit and self.agent.status.contributing
+
+
+# --------------------------------------------------------------------------- results
+@dataclass
+class FleetResult:
+    """metrics: the JSON dict. series: t (K,), tau / h / u_sync (N, K) float (NaN = not
+    live or no reference), counts (N, K) bool, status (N, K) int (PeerStatus, 0 = not live),
+    n_active_peers (N, K) int (-1 = not live). events: launches/stops/kills/sync_off."""
+
+    metrics: dict
+    series: dict = field(repr=False)
+    events: dict = field(default_factory=dict)
+
+
+class _Recorder:
+    def __init__(self, n: int, n_rec: int):
+        self.t = np.full(n_rec, np.nan)
+        self.tau = np.full((n, n_rec), np.nan)
+        self.h = np.full((n, n_rec), np.nan)
+        self.u_sync = np.full((n, n_rec), np.nan)
+        self.counts = np.zeros((n, n_rec), dtype=bool)
+        self.status = np.zeros((n, n_rec), dtype=np.int16)
+        self.n_active = np.full((n, n_rec), -1, dtype=np.int16)
+        self.k = 0
+
+    def row(self, t: float, robots: dict[int, _SimRobot]) -> None:
+        k = self.k
+        if k >= self.t.size:
+            return
+        self.t[k] = t
+        for i, r in robots.items():
+            tau, h, _ = r.agent.current()
+            self.status[i, k] = int(r.agent.status) if r.agent.on_orbit else int(PeerStatus.STARTING)
+            self.n_active[i, k] = len(r.ex.active_peers(t))
+            if r.active and r.agent.on_orbit and tau is not None:
+                self.tau[i, k] = tau
+                self.h[i, k] = np.nan if h is None else h
+                self.u_sync[i, k] = r.ctl.last[1].u_sync if r.ctl.last else np.nan
+                self.counts[i, k] = r.counts
+        self.k += 1
+
+    def series(self) -> dict:
+        k = self.k
+        return {"t": self.t[:k], "tau": self.tau[:, :k], "h": self.h[:, :k],
+                "u_sync": self.u_sync[:, :k], "counts": self.counts[:, :k],
+                "status": self.status[:, :k], "n_active_peers": self.n_active[:, :k]}
+
+
+# --------------------------------------------------------------------------- the run
+def run_fleet_lockstep(cfg: FleetSimConfig, table: GainTable | None = None,
+                       law_cfg: LawConfig = LawConfig(),
+                       est_cfg: EstimatorConfig = EstimatorConfig(),
+                       params: ButterflyParams | None = None,
+                       disturbance: Callable[[float, EmulatedNetwork], None] | None = None,
+                       progress: Callable[[str], None] | None = None,
+                       fleet: str = "lab") -> FleetResult:
+    """Simulate the fleet in lock-step; returns metrics, series and events.
+
+    disturbance(t, net): called every tick before the robots (e.g. a `HostilePeer`).
+    Never raises on a diverging robot: it is removed (as a crash) and reported.
+    """
+    table = table or GainTable.default()
+    params = params or ButterflyParams()
+    table.check_plant(params)
+    plans = plan_robots(cfg, table.period_s)
+    dt = 1.0 / cfg.rate_hz
+    n_ticks = int(round(cfg.duration_s * cfg.rate_hz))
+    rec_every = max(1, int(round(cfg.record_dt_s * cfg.rate_hz)))
+    rec = _Recorder(cfg.robots, n_ticks // rec_every + 2)
+    clock = SimClock(0.0)
+    net = EmulatedNetwork(EmulatedNetworkConfig(
+        seed=cfg.seed, default_link=LinkSpec(cfg.link_delay_s, cfg.link_jitter_s,
+                                             cfg.link_loss)))
+    net.attach(clock)
+    robots: dict[int, _SimRobot] = {}
+    gone: dict[int, _SimRobot] = {}
+    pending = sorted(plans, key=lambda p: (p.launch_s, p.robot_id))
+    events = {"launches": {}, "stops": {}, "kills": {}, "sync_off_s": None}
+    diverged: dict[int, str | None] = {p.robot_id: None for p in plans}
+    sync_off_done = False
+    t_wall = time.perf_counter()
+    try:
+        for k in range(n_ticks):
+            t = k * dt
+            while pending and pending[0].launch_s <= t + 1e-12:
+                p = pending.pop(0)
+                if min(p.stop_s, p.kill_s) <= t:
+                    continue
+                robots[p.robot_id] = _SimRobot(p, cfg, table, law_cfg, est_cfg, params, net,
+                                               fleet, t)
+                events["launches"][p.robot_id] = t
+                if sync_off_done:
+                    robots[p.robot_id].agent.set_sync(False)
+            for i in [i for i, r in robots.items() if min(r.plan.stop_s, r.plan.kill_s) <= t]:
+                r = robots.pop(i)
+                crashed = r.plan.kill_s <= r.plan.stop_s
+                net.remove(i, t, crashed=crashed)
+                events["kills" if crashed else "stops"][i] = t
+                gone[i] = r
+            if not sync_off_done and t >= cfg.sync_off_at_s:
+                sync_off_done = True
+                events["sync_off_s"] = t
+                for r in robots.values():
+                    r.agent.set_sync(False)
+            if disturbance is not None:
+                disturbance(t, net)
+            for i in list(robots):
+                r = robots[i]
+                if not r.tick(t, dt):
+                    diverged[i] = r.diverged
+                    net.remove(i, t, crashed=True)
+                    gone[i] = robots.pop(i)
+            if k % rec_every == 0:
+                rec.row(t, robots)
+            if progress and k and k % int(10 * cfg.rate_hz) == 0:
+                progress(f"t = {t:6.1f} s / {cfg.duration_s:g} s, {len(robots)} robots live")
+            clock.sleep_until((k + 1) * dt)
+    finally:
+        net.detach()
+    wall = time.perf_counter() - t_wall
+    everyone = {**gone, **robots}
+    series = rec.series()
+    counters = {i: r.ex.counters() for i, r in everyone.items()}
+    extra = {
+        "diverged": {str(i): diverged[i] for i in sorted(diverged)},
+        "joins": {str(i): r.agent.join for i, r in sorted(everyone.items())},
+        "max_abs_u_sync_nm": {str(i): r.max_abs_u_sync for i, r in sorted(everyone.items())},
+        "max_abs_u_nm": {str(i): r.max_abs_u for i, r in sorted(everyone.items())},
+        "sync_torque_bound_nm": sync_torque_bound(
+            table, max(law_cfg.k_late_s_per_rad, law_cfg.k_early_s_per_rad)),
+        "network": dict(net.counters),
+        "mode": "lockstep", "rate_hz": cfg.rate_hz, "wall_s": wall,
+        "speed_x_realtime": (n_ticks * dt) / wall if wall > 0 else None,
+    }
+    metrics = fleet_metrics(cfg, series, events, counters, extra)
+    return FleetResult(metrics, series, events)
+
+
+# --------------------------------------------------------------------------- metrics
+def relative_lateness(series: dict) -> tuple[np.ndarray, np.ndarray]:
+    """(rel (N, K): tau_i - mean tau over the counting robots, NaN where i does not count;
+    spread (K,): max_i |rel_i|, NaN with fewer than 2 counting robots)."""
+    tau, counts = series["tau"], series["counts"]
+    m = counts & np.isfinite(tau)
+    n = m.sum(axis=0)
+    mean = np.where(n > 0, np.where(m, tau, 0.0).sum(axis=0) / np.maximum(n, 1), np.nan)
+    rel = np.where(m, tau - mean, np.nan)
+    with np.errstate(invalid="ignore"):
+        spread = np.where(n >= 2, np.nanmax(np.where(m, np.abs(rel), -np.inf), axis=0), np.nan)
+    return rel, spread
+
+
+def _first_stays_below(t, spread, t_from, t_until, thr) -> float | None:
+    """First record time >= t_from from which spread < thr until t_until (NaN = fine)."""
+    idx = np.nonzero((t >= t_from - 1e-9) & (t < t_until - 1e-9))[0]
+    if idx.size == 0:
+        return None
+    sp = spread[idx]
+    bad = np.nonzero(sp >= thr)[0]
+    if bad.size == 0:
+        return float(t[idx[0]])
+    if bad[-1] + 1 < idx.size:
+        return float(t[idx[bad[-1] + 1]])
+    return None
+
+
+def _oscillation(t, rel, ids, t_from, t_until, thr) -> dict:
+    """Sign changes (with +-thr hysteresis) and overshoot of rel_i in [t_from, t_until)."""
+    sel = (t >= t_from) & (t < t_until)
+    crossings, overshoot = 0, 0.0
+    for i in ids:
+        r = rel[i, sel]
+        r = r[np.isfinite(r)]
+        if r.size == 0:
+            continue
+        sign, first, n = 0, 0, 0
+        for v in r:
+            s = 1 if v > thr else -1 if v < -thr else 0
+            if s and sign and s != sign:
+                n += 1
+            if s:
+                sign = s
+                first = first or s
+        crossings = max(crossings, n)
+        if first:
+            opp = -first * r
+            overshoot = max(overshoot, float(opp.max()) if opp.max() > 0 else 0.0)
+    return {"zero_crossings_max": crossings, "overshoot_s": overshoot}
+
+
+def active_timeline(series: dict) -> list:
+    """[(t, [ids counting])] at every change of the counting set."""
+    t, counts = series["t"], series["counts"]
+    out, prev = [], None
+    for k in range(t.size):
+        ids = [int(i) for i in np.nonzero(counts[:, k])[0]]
+        if ids != prev:
+            out.append([round(float(t[k]), 4), ids])
+            prev = ids
+    return out
+
+
+def aggregate_rejections(counters: dict[int, dict]) -> dict:
+    """{"total", "by_reason", "by_robot"} from each robot's exchange counters."""
+    by_reason: dict[str, int] = {}
+    by_robot = {}
+    for i, c in sorted(counters.items()):
+        rej = {k.split(".", 1)[1]: v for k, v in c.items() if k.startswith("rejected.")}
+        by_robot[str(i)] = rej
+        for k, v in rej.items():
+            by_reason[k] = by_reason.get(k, 0) + v
+    return {"total": sum(by_reason.values()), "by_reason": dict(sorted(by_reason.items())),
+            "by_robot": by_robot,
+            "accepted": {str(i): c.get("accepted", 0) for i, c in sorted(counters.items())},
+            "flags": {str(i): {k: v for k, v in c.items() if k.startswith("flags.")}
+                      for i, c in sorted(counters.items())}}
+
+
+def _clock_metrics(cfg, series, events) -> dict:
+    """clock scheme: per robot h = tau* - tau, time to the schedule, drift after sync off."""
+    t, h, tau = series["t"], series["h"], series["tau"]
+    thr = cfg.sync_threshold_s
+    off = events.get("sync_off_s")
+    t_until = off if off is not None else math.inf
+    out = {"t_sync_to_schedule_s": {}, "final_h_s": {}, "h_at_sync_off_s": {}}
+    for i in range(tau.shape[0]):
+        L = events["launches"].get(i)
+        if L is None:
+            continue
+        hi = np.abs(h[i])
+        ok = np.where(np.isfinite(hi), hi, np.inf)
+        ts = _first_stays_below(t, ok, L, t_until, thr)
+        out["t_sync_to_schedule_s"][str(i)] = None if ts is None else ts - L
+        fin = np.nonzero(np.isfinite(h[i]))[0]
+        out["final_h_s"][str(i)] = float(h[i, fin[-1]]) if fin.size else None
+        if off is not None:
+            k = np.searchsorted(t, off)
+            out["h_at_sync_off_s"][str(i)] = float(h[i, k]) if k < t.size and np.isfinite(h[i, k]) else None
+    if off is not None:
+        rel, spread = relative_lateness(series)
+        after = t >= off
+        fin = np.isfinite(spread) & after
+        out["spread_at_sync_off_s"] = float(spread[after][0]) if after.any() and np.isfinite(spread[after][0]) else None
+        out["spread_at_end_s"] = float(spread[fin][-1]) if fin.any() else None
+        if fin.any():
+            dur = float(t[fin][-1] - off)
+            out["drift_rate_after_sync_off"] = (out["spread_at_end_s"] - (out["spread_at_sync_off_s"] or 0.0)) * 2 / dur if dur > 0 else None
+    return out
+
+
+def fleet_metrics(cfg: FleetSimConfig, series: dict, events: dict,
+                  counters: dict[int, dict], extra: dict | None = None) -> dict:
+    """The run's metrics (see the module docstring for every definition)."""
+    t = series["t"]
+    thr = cfg.sync_threshold_s
+    rel, spread = relative_lateness(series)
+    t_end = float(t[-1]) if t.size else 0.0
+    launches = events["launches"]
+    ends = sorted(set(events.get("stops", {}).values()) | set(events.get("kills", {}).values()))
+    groups = sorted(set(round(v, 9) for v in launches.values()))
+    off = events.get("sync_off_s")
+    boundaries = sorted(set(groups) | set(ends) | ({off} if off is not None else set()))
+    syncs = []
+    for g in groups:
+        ids = [i for i, v in launches.items() if round(v, 9) == g]
+        nxt = min([b for b in boundaries if b > g + 1e-9], default=math.inf)
+        counts = series["counts"]
+        live_ids = [i for i in ids if counts[i].any()]
+        on = None
+        if live_ids:
+            both = np.all(counts[live_ids], axis=0) & (t < nxt)
+            k = np.nonzero(both & (t >= g))[0]
+            on = float(t[k[0]]) if k.size else None
+        ts = _first_stays_below(t, spread, on, nxt, thr) if on is not None else None
+        entry = {"t_launch_s": g, "robots": sorted(ids),
+                 "t_on_orbit_s": None if on is None else on - g,
+                 "t_sync_s": None if ts is None else ts - g,
+                 "window_s": (nxt if math.isfinite(nxt) else t_end) - g}
+        if on is not None:
+            entry.update(_oscillation(t, rel, range(rel.shape[0]), on,
+                                      ts if ts is not None else nxt, thr))
+        syncs.append(entry)
+    last = syncs[-1] if syncs else None
+    spread_after = None
+    t_settle = None
+    if last is not None and last["t_sync_s"] is not None:
+        t_settle = last["t_launch_s"] + last["t_sync_s"]
+        sel = (t >= t_settle) & np.isfinite(spread) & (t < (off if off is not None else math.inf))
+        spread_after = float(spread[sel].max()) if sel.any() else None
+    after_stops = []
+    for te in ends:
+        nxt = min([b for b in boundaries if b > te + 1e-9], default=math.inf)
+        sel = (t >= te) & (t < nxt) & np.isfinite(spread)
+        ts = _first_stays_below(t, spread, te, nxt, thr)
+        after_stops.append({"t_s": te, "max_spread_s": float(spread[sel].max()) if sel.any() else None,
+                            "t_sync_s": None if ts is None else ts - te})
+    m = {
+        "scheme": cfg.scheme, "robots": cfg.robots, "duration_s": t_end,
+        "sync_threshold_s": thr,
+        "settling_definition": ("a launch group is synchronized from the first record time "
+                                "after all its robots count from which max_i |tau_i - mean "
+                                "tau| < sync_threshold_s holds until the next launch/stop; "
+                                "settling after the last launch is at that time"),
+        "settling_time_s": syncs[0]["t_sync_s"] if syncs else None,
+        "t_sync_after_launch_s": syncs,
+        "t_settled_after_last_launch_s": t_settle,
+        "spread_after_last_launch_s": spread_after,
+        "spread_after_stops": after_stops,
+        "final_spread_s": float(spread[np.isfinite(spread)][-1]) if np.isfinite(spread).any() else None,
+        "active_timeline": active_timeline(series),
+        "rejected_messages": aggregate_rejections(counters),
+        "events": {"launches": {str(k): v for k, v in sorted(launches.items())},
+                   "stops": {str(k): v for k, v in sorted(events.get("stops", {}).items())},
+                   "kills": {str(k): v for k, v in sorted(events.get("kills", {}).items())},
+                   "sync_off_s": events.get("sync_off_s")},
+        "spread_s": cfg.spread_s, "seed": cfg.seed,
+    }
+    if cfg.scheme == "clock":
+        m["clock"] = _clock_metrics(cfg, series, events)
+    if extra:
+        m.update(extra)
+    return m
+
+
+# --------------------------------------------------------------------------- bench, study
+def bench_lockstep(robots: int = 6, sim_seconds: float = 20.0, rate_hz: float = 500.0,
+                   scheme: str = "average") -> dict:
+    """Lock-step fleet speed: `robots` robots launched together, `sim_seconds` simulated.
+
+    Returns {"robots", "rate_hz", "sim_seconds", "wall_s", "speed_x_realtime",
+    "robot_ticks_per_s", "final_spread_s", "diverged"} (for `bfly bench`).
+    """
+    cfg = FleetSimConfig(robots=robots, scheme=scheme, duration_s=sim_seconds,
+                         rate_hz=rate_hz, spread_s=1.0)
+    r = run_fleet_lockstep(cfg)
+    m = r.metrics
+    return {"robots": robots, "rate_hz": rate_hz, "sim_seconds": sim_seconds,
+            "wall_s": m["wall_s"], "speed_x_realtime": m["speed_x_realtime"],
+            "robot_ticks_per_s": robots * sim_seconds * rate_hz / m["wall_s"],
+            "final_spread_s": m["final_spread_s"],
+            "diverged": any(v is not None for v in m["diverged"].values())}
+
+
+STAGGERED = {"launch_s": (0.0, 0.0, 0.0, 0.0, 30.0, 55.0),
+             "stop_s": (math.inf, 90.0, math.inf, 100.0), "duration_s": 115.0}
+
+
+def study_schemes(robots: int = 6, rate_hz: float = 500.0, seed: int = 0,
+                  spread_s: float = 4.0, plot_dir: str | None = None,
+                  progress: Callable[[str], None] | None = None, **overrides) -> dict:
+    """The paper's six-robot experiment for ring and average (for `bfly report`).
+
+    Staggered launches (4 robots at 0 with `spread_s` of initial lateness, then joiners at
+    30 s and 55 s), robots 1 and 3 switched off at 90 s and 100 s, 115 s in all. Returns
+    {"ring": metrics, "average": metrics, "comparison": {...}} with the settling times of
+    each scheme, their ratio (ring / average) and the oscillation measures; writes
+    fleet_<scheme>.png into plot_dir if given. Takes ~2 x 115 s / (speed) of wall time
+    (about 40 s per scheme at 500 Hz on this machine).
+    """
+    base = dict(STAGGERED)
+    base.update(overrides)
+    out = {}
+    for scheme in ("ring", "average"):
+        launch = tuple(base["launch_s"][:robots]) + (0.0,) * max(0, robots - len(base["launch_s"]))
+        cfg = FleetSimConfig(robots=robots, scheme=scheme, rate_hz=rate_hz, seed=seed,
+                             spread_s=spread_s, launch_s=launch,
+                             stop_s=tuple(base["stop_s"][:robots]),
+                             duration_s=base["duration_s"])
+        if progress:
+            progress(f"study: {scheme}, {robots} robots, {cfg.duration_s:g} s at {rate_hz:g} Hz")
+        res = run_fleet_lockstep(cfg)
+        out[scheme] = res.metrics
+        if plot_dir:
+            import os
+            from tools.plots_fleet import plot_fleet
+            plot_fleet(res, os.path.join(plot_dir, f"fleet_{scheme}.png"))
+    out["comparison"] = compare_schemes(out["ring"], out["average"])
+    return out
+
+
+def compare_schemes(ring: dict, average: dict) -> dict:
+    """Settling times per launch group of both schemes and their ratios (ring / average)."""
+    rows = []
+    for a, b in zip(ring["t_sync_after_launch_s"], average["t_sync_after_launch_s"]):
+        ra, rb = a["t_sync_s"], b["t_sync_s"]
+        rows.append({"t_launch_s": a["t_launch_s"], "ring_s": ra, "average_s": rb,
+                     "ratio": ra / rb if ra is not None and rb else None,
+                     "ring_zero_crossings": a.get("zero_crossings_max"),
+                     "average_zero_crossings": b.get("zero_crossings_max"),
+                     "ring_overshoot_s": a.get("overshoot_s"),
+                     "average_overshoot_s": b.get("overshoot_s")})
+    return {"settling_time_s": {"ring": ring["settling_time_s"],
+                                "average": average["settling_time_s"]},
+            "per_launch": rows,
+            "spread_after_last_launch_s": {"ring": ring["spread_after_last_launch_s"],
+                                           "average": average["spread_after_last_launch_s"]}}
