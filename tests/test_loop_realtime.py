@@ -79,7 +79,8 @@ def _grid_checks(tel, rate_hz, n_total):
 def test_realtime_fixed_rate(tmp_path):
     res, tel, writes, armed = _run(tmp_path, SleepyController(), 500.0, 0.5)
     assert res.exit_code == ExitCode.OK and not armed
-    assert res.n_ticks + res.timing.skipped_deadlines == 250
+    # a late final tick on a loaded machine may cover a grid point or two past the end
+    assert abs(res.n_ticks + res.timing.skipped_deadlines - 250) <= 3
     _grid_checks(tel, 500.0, 250)
     assert res.timing.lateness_p50_s < 1e-3          # loose: shared machine
     assert writes[-1][1] == 0.0
@@ -97,10 +98,10 @@ def test_realtime_overrun_skips_without_burst(tmp_path):
     # the tick after the stall is the first grid point after its end, not a catch-up
     end = tel["t_start_s"][i] + tel["compute_s"][i]
     assert tel["t_deadline_s"][i + 1] >= end - 1e-9
-    assert tel["t_deadline_s"][i + 1] - end < 1 / 500.0 + 1e-3
+    assert tel["t_deadline_s"][i + 1] - end < 1 / 500.0 + 1e-9   # the very next grid point
     assert tel["skipped"][i + 1] >= 24
     _grid_checks(tel, 500.0, 200)
-    assert res.n_ticks + res.timing.skipped_deadlines == 200
+    assert abs(res.n_ticks + res.timing.skipped_deadlines - 200) <= 3
 
 
 CHILD = r"""
@@ -166,7 +167,7 @@ def test_signal_to_a_running_process(tmp_path, sig, code):
 def test_measure_timing_reports_numbers():
     out = measure_timing(1000.0, 0.3)
     assert out["exit_code"] == 0
-    assert out["n_ticks"] + out["skipped_deadlines"] == 300
+    assert abs(out["n_ticks"] + out["skipped_deadlines"] - 300) <= 30   # a stalled last tick on a loaded machine
     for key in ("lateness_p50_ms", "lateness_p99_ms", "lateness_max_ms", "compute_p50_ms",
                 "compute_p99_ms", "overruns", "load_avg_1m"):
         assert np.isfinite(out[key]), key

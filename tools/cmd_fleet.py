@@ -58,7 +58,7 @@ def add_arguments(p):
     p.add_argument("--jitter", type=float, default=0.001, help="lock-step link jitter, s")
     p.add_argument("--loss", type=float, default=0.0, help="lock-step link loss, 0..1")
     p.add_argument("--inertia-errors", dest="inertia_errors",
-                   help="per-robot relative frame-inertia errors e0,e1,... (0.05 = +5 %%)")
+                   help="per-robot relative frame-inertia errors e0,e1,... (0.05 = +5 %%; write --inertia-errors=-0.03,0.05 when the first is negative)")
     p.add_argument("--model-spread", type=float, default=0.02, dest="model_spread",
                    help="without --inertia-errors: seeded uniform errors in +-this")
     p.add_argument("--friction", action="store_true", help="friction on every robot")
@@ -182,9 +182,10 @@ def format_metrics(m: dict) -> str:
         c = m["clock"]
         lines.append(f"clock: time to schedule {c['t_sync_to_schedule_s']}  final h "
                      f"{ {k: round(v, 4) for k, v in c['final_h_s'].items() if v is not None} }")
-        if c.get("spread_at_end_s") is not None:
-            lines.append(f"clock: spread at sync-off {_s(c['spread_at_sync_off_s'], '%.4f')} s "
-                         f"-> at end {_s(c['spread_at_end_s'], '%.4f')} s")
+        if c.get("range_at_end_s") is not None:
+            lines.append(f"clock: max - min tau at sync-off {_s(c['range_at_sync_off_s'], '%.4f')} s "
+                         f"-> at end {_s(c['range_at_end_s'], '%.4f')} s "
+                         f"({_s(c['drift_rate_after_sync_off'], '%.4f')} s/s)")
     if m.get("kill_dropout_s"):
         lines.append(f"SIGKILL dropout        {m['kill_dropout_s']} s")
     if m.get("speed_x_realtime"):

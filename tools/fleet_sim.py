@@ -728,7 +728,8 @@ def aggregate_rejections(counters: dict[int, dict]) -> dict:
 
 
 def _clock_metrics(cfg, series, events) -> dict:
-    """clock scheme: per robot h = tau* - tau, time to the schedule, drift after sync off."""
+    """clock scheme: per robot h = tau* - tau, time to the schedule; after sync off the
+    range max_i tau_i - min_i tau_i at sync off and at the end and its mean growth rate."""
     t, h, tau = series["t"], series["h"], series["tau"]
     thr = cfg.sync_threshold_s
     off = events.get("sync_off_s")
@@ -748,14 +749,16 @@ def _clock_metrics(cfg, series, events) -> dict:
             k = np.searchsorted(t, off)
             out["h_at_sync_off_s"][str(i)] = float(h[i, k]) if k < t.size and np.isfinite(h[i, k]) else None
     if off is not None:
-        rel, spread = relative_lateness(series)
-        after = t >= off
-        fin = np.isfinite(spread) & after
-        out["spread_at_sync_off_s"] = float(spread[after][0]) if after.any() and np.isfinite(spread[after][0]) else None
-        out["spread_at_end_s"] = float(spread[fin][-1]) if fin.any() else None
-        if fin.any():
-            dur = float(t[fin][-1] - off)
-            out["drift_rate_after_sync_off"] = (out["spread_at_end_s"] - (out["spread_at_sync_off_s"] or 0.0)) * 2 / dur if dur > 0 else None
+        m = series["counts"] & np.isfinite(tau)
+        with np.errstate(invalid="ignore"):
+            rng = np.nanmax(np.where(m, tau, np.nan), axis=0) - np.nanmin(np.where(m, tau, np.nan), axis=0)
+        after = np.nonzero((t >= off) & (m.sum(axis=0) >= 2))[0]
+        if after.size:
+            r0, r1 = float(rng[after[0]]), float(rng[after[-1]])
+            dur = float(t[after[-1]] - t[after[0]])
+            out["range_at_sync_off_s"] = r0
+            out["range_at_end_s"] = r1
+            out["drift_rate_after_sync_off"] = (r1 - r0) / dur if dur > 0 else None
     return out
 
 

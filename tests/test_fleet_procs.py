@@ -1,0 +1,91 @@
+"""The real-time process fleet (`tools.fleet_proc`, `bfly fleet` without --lockstep): one OS
+process per robot (the production ControlLoop on the monotonic clock, DirectDrive +
+DirectBallSensor on a ButterflyPlant), self-times over real Zenoh sessions on
+tcp/127.0.0.1 with multicast scouting off. Kept small: 3 robots, 200 Hz, ~10 s.
+
+`run_fleet_procs` reaps every child (SIGTERM, then SIGKILL) in a finally block; the test
+checks that none is left."""
+from __future__ import annotations
+
+import math
+import os
+import subprocess
+import sys
+
+import numpy as np
+import pytest
+
+pytest.importorskip("zenoh", reason="eclipse-zenoh is not installed")
+
+from firmware_py.fleet import PeerStatus  # noqa: E402
+from tools.fleet_proc import REPO, read_robot_csv, run_fleet_procs  # noqa: E402
+from tools.fleet_sim import FleetSimConfig, relative_lateness  # noqa: E402
+
+
+def test_robot_process_refuses_bad_arguments(tmp_path):
+    p = subprocess.run([sys.executable, "-m", "tools.fleet_proc", "robot", "--fleet", "x",
+                        "--id", "0", "--scheme", "average", "--listen", "tcp/10.0.0.1:7447",
+                        "--origin", "0", "--tau0", "0", "--csv", str(tmp_path / "a.csv"),
+                        "--summary", str(tmp_path / "a.json")],
+                       cwd=REPO, capture_output=True, text=True, timeout=30)
+    assert p.returncode == 2 and "loopback only" in p.stderr
+
+
+def test_three_processes_sync_survive_hostile_traffic_and_drop_a_killed_robot(tmp_path):
+    """Robots 0-2 (average, 0.4 s of initial spread) start together; a raw Zenoh session
+    sends garbage, forged (robot 1's id) and flood traffic at 3 s and 4 s; robot 2 gets
+    SIGKILL at 6.5 s, robot 1 SIGTERM at 8.5 s; robot 0 ends alone (orbital only)."""
+    cfg = FleetSimConfig(robots=3, scheme="average", duration_s=10.0, rate_hz=200.0,
+                         spread_s=0.4, stop_s=(math.inf, 8.5), kill_s=(math.inf, math.inf, 6.5))
+    r = run_fleet_procs(cfg, workdir=str(tmp_path), hostile_at_s=3.0)
+    m = r.metrics
+    print(f"\n[fleet] processes: SIGKILL dropout {m['kill_dropout_s']} s, SIGTERM dropout "
+          f"{m['stop_dropout_s']} s, exit codes {m['exit_codes']}, final spread before the "
+          f"kill {m.get('_spread_before_kill')}, rejected {m['rejected_messages']['by_reason']}"
+          f", loop overruns {[(k, (v or {}).get('overruns')) for k, v in m['loop_timing'].items()]}")
+    # every child is gone (reaped by run_fleet_procs)
+    for pid in (s for s in _pids(tmp_path)):
+        assert not os.path.exists(f"/proc/{pid}") or _zombie_or_gone(pid)
+    assert m["exit_codes"] == {"0": 143, "1": 143, "2": -9}
+    assert all(v is None for v in m["diverged"].values())
+    # the killed robot leaves both survivors' active lists within 2 s (Zenoh liveliness)
+    drop = m["kill_dropout_s"]["2"]
+    assert set(drop) == {"0", "1"} and all(v is not None and v < 2.0 for v in drop.values())
+    assert m["stop_dropout_s"]["1"]["0"] is not None and m["stop_dropout_s"]["1"]["0"] < 2.0
+    # synchronized among the three before the kill, and 0/1 after it
+    _, spread = relative_lateness(r.series)
+    t = r.series["t"]
+    before = np.nanmedian(spread[(t > 5.5) & (t < 6.5)])
+    after = np.nanmedian(spread[(t > 7.5) & (t < 8.5)])
+    print(f"[fleet] processes: median spread 5.5-6.5 s {before:.4f} s, 7.5-8.5 s {after:.4f} s "
+          f"(initial 0.4 s)")
+    assert before < 0.05 and after < 0.05
+    # robot 0 ends alone: orbital only, no lateness
+    d0 = read_robot_csv(tmp_path / "robot_0.csv")
+    assert d0["status"][-1] == PeerStatus.ORBITAL_ONLY and d0["active"][-1] == ()
+    # hostile traffic: dropped and counted by reason, at both survivors
+    for i in ("0", "1"):
+        rej = m["rejected_messages"]["by_robot"][i]
+        for reason in ("bad_magic", "too_short", "bad_version", "key_mismatch", "bad_key"):
+            assert rej.get(reason, 0) >= 1, (i, reason, rej)
+        assert rej.get("flood", 0) > 1000
+        assert rej.get("internal_error", 0) == 0
+    assert m["rejected_messages"]["by_robot"]["1"].get("own_id_conflict", 0) > 0
+    assert m["rejected_messages"]["flags"]["0"].get("flags.duplicate_id", 0) >= 1
+    # no effect beyond the bound of the sync term
+    bound = m["sync_torque_bound_nm"]
+    assert all(v is None or v <= bound * (1 + 1e-9) for v in m["max_abs_u_sync_nm"].values())
+
+
+def _pids(wd):
+    import json
+    for f in wd.glob("robot_*.json"):
+        yield json.loads(f.read_text())["pid"]
+
+
+def _zombie_or_gone(pid):
+    try:
+        with open(f"/proc/{pid}/stat") as fh:
+            return fh.read().split()[2] == "Z"
+    except FileNotFoundError:
+        return True
