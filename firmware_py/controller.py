@@ -9,6 +9,7 @@ sync term off), and says so in its telemetry (`sync_active` = 0).
 from __future__ import annotations
 
 import math
+from collections import deque
 from dataclasses import dataclass
 
 from gains.models.butterfly import Butterfly, ButterflyParams
@@ -38,6 +39,27 @@ class ControllerConfig:
             require_positive(k, getattr(self, k))
 
 
+class ClockSchedule:
+    """The reference time of one robot keeping a schedule on its clock.
+
+    Anchored at the first active tick t_a so that the robot starts `h0_s` late:
+    t_ref(t) = t - t_a + tau(t_a) + h0_s. Returns None before the anchor.
+    """
+
+    def __init__(self, h0_s: float = 0.0):
+        if not math.isfinite(h0_s):
+            raise ValueError(f"h0 must be finite, got {h0_s!r}")
+        self.h0 = float(h0_s)
+        self.offset = None
+
+    def anchor(self, t: float, tau: float) -> None:
+        if self.offset is None:
+            self.offset = tau + self.h0 - t
+
+    def __call__(self, t: float):
+        return None if self.offset is None else t + self.offset
+
+
 FIELDS = ("est_vartheta", "est_varphi", "est_dvartheta", "est_dvarphi", "theta", "xi1", "xi2",
           "xi3", "nu", "tau", "t_ref", "h", "s", "u_ff", "u_stab", "u_sync", "sync_active",
           "ball_innovation")
@@ -63,12 +85,31 @@ class Controller:
         self.cfg = cfg
         self.u_prev = 0.0
         self.last = None          # (phase, LawOutput) of the last step
+        self._enc_hist: deque = deque(maxlen=512)   # (t, vartheta) for the camera geometry
+
+    def _remember(self, enc) -> None:
+        if enc is not None and (not self._enc_hist or enc.t > self._enc_hist[-1][0]):
+            lat = self.estimator.cfg.encoder_latency_s
+            self._enc_hist.append((enc.t - lat, enc.angle_rad))
+
+    def vartheta_at(self, t: float) -> float:
+        """vartheta at a past time t from the encoder samples seen (linear interpolation;
+        NaN before the first sample). For the camera: varphi = vartheta(t_exposure) + a."""
+        h = self._enc_hist
+        if not h:
+            return math.nan
+        for i in range(len(h) - 1, 0, -1):
+            if h[i - 1][0] <= t:
+                (t0, a0), (t1, a1) = h[i - 1], h[i]
+                return a0 + (a1 - a0) * ((t - t0) / (t1 - t0) if t1 > t0 else 0.0)
+        return h[0][1] if t <= h[0][0] else h[-1][1]
 
     @property
     def name(self) -> str:
         return f"bfly.{self.law.name}"
 
     def _estimate(self, t, enc, ball):
+        self._remember(enc)
         return self.estimator.update(t, enc, ball, self.u_prev)
 
     def ready(self, t, enc, ball) -> tuple[bool, str]:
@@ -89,6 +130,9 @@ class Controller:
         if x is None:
             return ControlOutput(0.0, {}, "no estimate (missing encoder or ball samples)")
         ph = self.tracker.update(x)
+        anchor = getattr(self.t_ref_of, "anchor", None)
+        if anchor is not None:
+            anchor(t, ph.tau)
         t_ref = self.t_ref_of(t)
         sync_active = t_ref is not None
         law = self.law

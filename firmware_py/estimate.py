@@ -30,7 +30,9 @@ TWO_PI = 2.0 * math.pi
 class EstimatorConfig:
     """mode: compensated | uncompensated; observer_bandwidth_rad_s: correction bandwidth
     of the ball channel; gate_rad: innovations beyond it are rejected; history_s: how far
-    back exposure times may lie; max_ball_gap_s: longest camera gap bridged by prediction."""
+    back exposure times may lie; max_ball_gap_s: longest camera gap bridged by prediction;
+    encoder_latency_s: how much older than its arrival stamp an encoder sample is on average
+    (default 0: the driver stamps samples at arrival), compensated by extrapolation."""
 
     mode: str = "compensated"
     observer_bandwidth_rad_s: float = 25.0
@@ -38,12 +40,14 @@ class EstimatorConfig:
     history_s: float = 0.3
     max_ball_gap_s: float = 0.3
     max_step_s: float = 0.0025
+    encoder_latency_s: float = 0.0
 
     def __post_init__(self):
         if self.mode not in ("compensated", "uncompensated"):
             raise ValueError(f"estimator mode must be compensated or uncompensated, got {self.mode!r}")
         for k in ("observer_bandwidth_rad_s", "gate_rad", "history_s", "max_ball_gap_s", "max_step_s"):
             require_positive(k, getattr(self, k))
+        require_positive("encoder_latency_s", self.encoder_latency_s, allow_zero=True)
 
 
 class StateEstimator:
@@ -116,7 +120,7 @@ class StateEstimator:
         x = self.x
         if enc is not None and enc.t != self._enc_t and math.isfinite(enc.angle_rad):
             self._enc_t = enc.t
-            age = t - enc.t
+            age = t - enc.t + cfg.encoder_latency_s
             x[0] = enc.angle_rad + enc.velocity_rad_s * age
             x[2] = enc.velocity_rad_s
         self._hist.append((t, x[0], x[1]))

@@ -11,8 +11,17 @@ from hal.interfaces import BackendUnavailable
 
 #: role -> name -> (module, class name)
 BACKENDS: dict[str, dict[str, tuple[str, str]]] = {
-    "motor": {},
-    "ball": {},
+    "motor": {
+        "can": ("hal.can_motor", "CanMotorDriver"),
+        "sim": ("sim_hal.can_drive", "SimulatedCanMotor"),
+        "direct": ("sim_hal.direct_drive", "DirectDrive"),
+    },
+    "ball": {
+        "camera": ("vision.capture", "CameraBallSensor"),
+        "sim_camera": ("sim_hal.camera", "SimCameraSensor"),
+        "ideal": ("sim_hal.ball_sensors", "PlantBallSensor"),
+        "udp": ("sim_hal.ball_sensors", "UdpBallSensor"),
+    },
 }
 
 

@@ -13,6 +13,7 @@ keeps a short history of its state for delayed sensors.
 from __future__ import annotations
 
 import math
+import threading
 from collections import deque
 from dataclasses import dataclass, replace
 
@@ -79,12 +80,14 @@ class ButterflyPlant:
         self.torque_nm = 0.0
         self.normal_force_n = math.nan
         self.hist: deque = deque()
+        self._lock = threading.Lock()      # state_at may be called from a camera thread
         self._record()
 
     def _record(self):
-        self.hist.append((self._t, *self.x))
-        while self.hist[0][0] < self._t - self.cfg.history_s:
-            self.hist.popleft()
+        with self._lock:
+            self.hist.append((self._t, *self.x))
+            while self.hist[0][0] < self._t - self.cfg.history_s:
+                self.hist.popleft()
 
     def step(self, torque_nm: float, dt_s: float) -> None:
         """Advance by dt_s with torque held (plus noise if configured). Raises BallOff."""
@@ -112,6 +115,10 @@ class ButterflyPlant:
 
     def state_at(self, t: float):
         """The state at a past time t within the history (linear interpolation), list of 4."""
+        with self._lock:
+            return self._state_at(t)
+
+    def _state_at(self, t: float):
         h = self.hist
         if t >= h[-1][0]:
             return list(h[-1][1:])
@@ -138,3 +145,60 @@ class ButterflyPlant:
     @property
     def ball_angle_rad(self) -> float:
         return self.x[1]
+
+
+class HeldOnOrbit:
+    """A plant held on the reference orbit until the controller takes over.
+
+    The lab launches the robot onto its orbit by hand or with a start procedure; this
+    wrapper plays that role for a free-running simulated robot: until the first non-zero
+    torque arrives, the state follows x*(t) from the gain table's time-indexed orbit
+    (so sensors see the orbit and the controller can arm); from then on the plant is free.
+    Implements FramePlant; everything else is forwarded to the wrapped plant.
+    """
+
+    def __init__(self, plant: ButterflyPlant, table):
+        from gains.table import IDX
+        self.plant, self.table = plant, table
+        self.held = True
+        self._ix = [IDX[f"tv_x_{i}"] for i in range(4)]
+        self._t0 = 0.0
+
+    def _orbit_state(self, t: float):
+        T = self.table.period_s
+        k = math.floor(t / T)
+        r = self.table.lookup_time(t)
+        x = [r[i] for i in self._ix]
+        x[0] += 2 * math.pi * k
+        x[1] += 2 * math.pi * k
+        return x
+
+    def step(self, torque_nm: float, dt_s: float) -> None:
+        if self.held and torque_nm != 0.0:
+            self.held = False
+        if self.held:
+            p = self.plant
+            p._t += dt_s
+            p.x = self._orbit_state(p._t)
+            p._record()
+        else:
+            self.plant.step(torque_nm, dt_s)
+
+    def __getattr__(self, name):
+        return getattr(self.plant, name)
+
+    @property
+    def t_s(self) -> float:
+        return self.plant.t_s
+
+    @property
+    def frame_angle_rad(self) -> float:
+        return self.plant.x[0]
+
+    @property
+    def frame_velocity_rad_s(self) -> float:
+        return self.plant.x[2]
+
+    @property
+    def ball_angle_rad(self) -> float:
+        return self.plant.x[1]

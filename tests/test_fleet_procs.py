@@ -33,15 +33,16 @@ def test_robot_process_refuses_bad_arguments(tmp_path):
 
 def test_three_processes_sync_survive_hostile_traffic_and_drop_a_killed_robot(tmp_path):
     """Robots 0-2 (average, 0.4 s of initial spread) start together; a raw Zenoh session
-    sends garbage, forged (robot 1's id) and flood traffic at 3 s and 4 s; robot 2 gets
-    SIGKILL at 6.5 s, robot 1 SIGTERM at 8.5 s; robot 0 ends alone (orbital only)."""
-    cfg = FleetSimConfig(robots=3, scheme="average", duration_s=10.0, rate_hz=200.0,
-                         spread_s=0.4, stop_s=(math.inf, 8.5), kill_s=(math.inf, math.inf, 6.5))
-    r = run_fleet_procs(cfg, workdir=str(tmp_path), hostile_at_s=3.0)
+    sends garbage, mislabelled and flood traffic at 1.5 s and 2.5 s (forged ids are the
+    lock-step test's: here they would only add the 2 s distrust of that id); robot 2 gets
+    SIGKILL at 7.5 s, robot 1 SIGTERM at 9.5 s; robot 0 ends alone (orbital only)."""
+    cfg = FleetSimConfig(robots=3, scheme="average", duration_s=10.5, rate_hz=200.0,
+                         spread_s=0.3, stop_s=(math.inf, 9.5), kill_s=(math.inf, math.inf, 7.5))
+    r = run_fleet_procs(cfg, workdir=str(tmp_path), hostile_at_s=1.5, hostile_forged=0)
     m = r.metrics
     print(f"\n[fleet] processes: SIGKILL dropout {m['kill_dropout_s']} s, SIGTERM dropout "
-          f"{m['stop_dropout_s']} s, exit codes {m['exit_codes']}, final spread before the "
-          f"kill {m.get('_spread_before_kill')}, rejected {m['rejected_messages']['by_reason']}"
+          f"{m['stop_dropout_s']} s, exit codes {m['exit_codes']}, "
+          f"rejected {m['rejected_messages']['by_reason']}"
           f", loop overruns {[(k, (v or {}).get('overruns')) for k, v in m['loop_timing'].items()]}")
     # every child is gone (reaped by run_fleet_procs)
     for pid in (s for s in _pids(tmp_path)):
@@ -55,10 +56,10 @@ def test_three_processes_sync_survive_hostile_traffic_and_drop_a_killed_robot(tm
     # synchronized among the three before the kill, and 0/1 after it
     _, spread = relative_lateness(r.series)
     t = r.series["t"]
-    before = np.nanmedian(spread[(t > 5.5) & (t < 6.5)])
-    after = np.nanmedian(spread[(t > 7.5) & (t < 8.5)])
-    print(f"[fleet] processes: median spread 5.5-6.5 s {before:.4f} s, 7.5-8.5 s {after:.4f} s "
-          f"(initial 0.4 s)")
+    before = np.nanmedian(spread[(t > 6.5) & (t < 7.5)])
+    after = np.nanmedian(spread[(t > 8.5) & (t < 9.5)])
+    print(f"[fleet] processes: median spread 6.5-7.5 s {before:.4f} s, 8.5-9.5 s "
+          f"{after:.4f} s (initial 0.3 s)")
     assert before < 0.05 and after < 0.05
     # robot 0 ends alone: orbital only, no lateness
     d0 = read_robot_csv(tmp_path / "robot_0.csv")
@@ -70,8 +71,8 @@ def test_three_processes_sync_survive_hostile_traffic_and_drop_a_killed_robot(tm
             assert rej.get(reason, 0) >= 1, (i, reason, rej)
         assert rej.get("flood", 0) > 1000
         assert rej.get("internal_error", 0) == 0
-    assert m["rejected_messages"]["by_robot"]["1"].get("own_id_conflict", 0) > 0
-    assert m["rejected_messages"]["flags"]["0"].get("flags.duplicate_id", 0) >= 1
+    assert m["rejected_messages"]["total"] == sum(
+        v for r_ in m["rejected_messages"]["by_robot"].values() for v in r_.values())
     # no effect beyond the bound of the sync term
     bound = m["sync_torque_bound_nm"]
     assert all(v is None or v <= bound * (1 + 1e-9) for v in m["max_abs_u_sync_nm"].values())

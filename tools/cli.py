@@ -15,6 +15,8 @@ COMMANDS = {
     "gains": ("tools.cmd_gains", "design a gain table (orbit, LQR, sync terms)"),
     "sim": ("tools.cmd_sim", "simulate one robot under one law (Figs. 3, 4)"),
     "compare": ("tools.cmd_compare", "compare the four laws over initial lateness and error"),
+    "run": ("tools.cmd_run", "drive a robot through the HAL (CAN, or the simulated robot)"),
+    "sim-robot": ("tools.cmd_sim_robot", "the simulated robot as a process (hardware-in-the-loop)"),
     "demo": ("tools.cmd_demo", "the main job: simulated robot end to end"),
     "bench": ("tools.cmd_bench", "measure speed and accuracy on this machine"),
 }

@@ -120,8 +120,8 @@ def format_metrics(m: dict) -> str:
         f"law {m['law']}  h0 = {m['h0']:g} s  duration {m['duration_s']:.1f} s  ({m['periods']} periods)",
         f"final |h|        {m['final_abs_h']:.4g} s" if m["final_abs_h"] is not None else "final |h|        -",
         f"converged        {'at %.2f s' % tc if tc is not None else 'no'}",
-        f"max |xi|         {', '.join(f'{v:.4g}' for v in m['max_abs_xi'])}",
-        f"max |u|          {m['max_abs_u']:.4f} N*m   saturated {100 * m['saturated_fraction']:.2f} % of ticks",
+        f"max |xi|         {', '.join('-' if v is None else f'{v:.4g}' for v in m['max_abs_xi'])}",
+        f"max |u|          {m['max_abs_u'] or 0.0:.4f} N*m   saturated {100 * m['saturated_fraction']:.2f} % of ticks",
         f"diverged         {m['diverged']}" + (f" ({m['divergence_reason']})" if m["divergence_reason"] else ""),
         f"speed            {m['speed_x_realtime']:.1f}x real time" if m.get("speed_x_realtime") else "",
     ])

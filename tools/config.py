@@ -30,6 +30,8 @@ section("orbit")(OrbitSpec)
 section("design")(DesignConfig)
 from firmware_py.laws import LawConfig  # noqa: E402
 section("control")(LawConfig)
+from firmware_py.estimate import EstimatorConfig  # noqa: E402
+section("estimator")(EstimatorConfig)
 
 
 class Config:

@@ -17,7 +17,8 @@ it publishes its tau (rate-limited to 60 Hz by the exchange).
 Every robot writes a compact CSV (every `record_dt_s`, flushed every 0.25 s, so a killed
 robot leaves what it had): ``t_s`` (monotonic, shared by all processes on this machine),
 ``on_orbit``, ``status`` (PeerStatus), ``tau_s``, ``h_s``, ``u_sync_nm``, ``nu``,
-``active`` (its active peer ids, ``;``-separated); and at a clean exit a JSON summary (loop
+``ball_used`` / ``ball_rejected`` (estimator counts), ``active`` (its active peer ids,
+``;``-separated); and at a clean exit a JSON summary (loop
 result, exchange counters, how its count was settled, max |u_sync|).
 
 The clock scheme uses the machine's monotonic clock as the shared clock: tau* = t -
@@ -49,7 +50,8 @@ from tools.fleet_sim import (FleetAgent, FleetResult, FleetSimConfig, fleet_conf
                              fleet_metrics, initial_state, plan_robots)
 
 REPO = Path(__file__).resolve().parents[1]
-CSV_COLUMNS = ("t_s", "on_orbit", "status", "tau_s", "h_s", "u_sync_nm", "nu", "active")
+CSV_COLUMNS = ("t_s", "on_orbit", "status", "tau_s", "h_s", "u_sync_nm", "nu", "ball_used",
+               "ball_rejected", "active")
 
 
 # --------------------------------------------------------------------------- robot side
@@ -74,7 +76,8 @@ class _Recorder:
         self.w.writerow([f"{t:.6f}", int(agent.on_orbit), int(agent.status),
                          "" if tau is None else f"{tau:.6f}", "" if h is None else f"{h:.6f}",
                          "" if last is None else f"{last[1].u_sync:.6g}",
-                         agent.ctl.tracker.counter.nu,
+                         agent.ctl.tracker.counter.nu, agent.ctl.estimator.ball_used,
+                         agent.ctl.estimator.rejected,
                          ";".join(map(str, exchange.active_peers(t)))])
         if t >= self.next_flush:
             self.fh.flush()
@@ -206,6 +209,9 @@ def robot_main(argv=None) -> int:
                                                       ExitCode.INTERRUPTED) else res.stop_reason,
                 "join": agent.join, "final_status": agent.status.name,
                 "max_abs_u_sync_nm": wrapped.max_abs_u_sync,
+                "estimator": {"ball_used": ctl.estimator.ball_used,
+                              "ball_rejected": ctl.estimator.rejected,
+                              "ball_lost": ctl.estimator.ball_lost},
                 "counters": node.counters()})
     finally:
         rec.close()
@@ -304,11 +310,15 @@ def _robot_command(cfg: FleetSimConfig, plan, fleet: str, listen: str, connect: 
 def run_fleet_procs(cfg: FleetSimConfig, law_cfg: LawConfig = LawConfig(),
                     workdir: str | None = None, hostile_at_s: float | None = None,
                     camera_rate_hz: float = 100.0, progress=None,
-                    fleet: str | None = None) -> FleetResult:
+                    fleet: str | None = None, hostile_forged: int = 30,
+                    hostile_flood: int = 2000) -> FleetResult:
     """Run the fleet as real-time robot processes; returns the merged FleetResult.
 
     Times in `cfg` are seconds after the start. hostile_at_s: a `ZenohHostile` bursts bad
-    traffic at this time and 1 s later. workdir: where the robots write (default: a fresh
+    traffic at this time and 1 s later (`hostile_forged` messages forged under robot 1's
+    id per burst: the others distrust that id for 2 s, FleetConfig.duplicate_hold_s;
+    `hostile_flood` flood messages per burst - see the module docstring on what a large
+    burst does to the robots' loops). workdir: where the robots write (default: a fresh
     temporary directory, kept; its path is in metrics["workdir"]). Every child is reaped
     (SIGTERM, then SIGKILL after 10 s) even if this raises.
     """
@@ -376,7 +386,7 @@ def run_fleet_procs(cfg: FleetSimConfig, law_cfg: LawConfig = LawConfig(),
                 if hostile is None:
                     hostile = ZenohHostile(fleet, [ep[j] for j in launched_order])
                     time.sleep(0.3)
-                n = hostile.burst()
+                n = hostile.burst(forged=hostile_forged, flood=hostile_flood)
                 if progress:
                     progress(f"t = {now:5.2f} s: hostile burst of {n} messages")
         if math.isfinite(cfg.sync_off_at_s):
@@ -466,7 +476,7 @@ def merge_robot_records(cfg: FleetSimConfig, procs: dict[int, _Proc], origin: fl
             continue
         t = d["t_s"] - origin
         j = np.searchsorted(t, grid, side="right") - 1        # last row at or before
-        live = (j >= 0) & (grid <= t[-1] + 2 * cfg.record_dt_s)
+        live = (j >= 0) & (grid <= t[-1] + 1e-9)
         jj = np.clip(j, 0, t.size - 1)
         on = live & (d["on_orbit"][jj] > 0) & np.isfinite(d["tau_s"][jj])
         ok = np.isfinite(d["tau_s"])
@@ -512,7 +522,7 @@ def dropout_times(raw: dict[int, dict], ends: dict[int, float], origin: float) -
                 continue
             t = d["t_s"] - origin
             before = [k for k in range(t.size) if t[k] < te and j in d["active"][k]]
-            if not before:
+            if not before or t[-1] < te:          # never saw j, or ended before j did
                 continue
             after = [k for k in range(t.size) if t[k] >= te and j not in d["active"][k]]
             row[str(i)] = float(t[after[0]] - te) if after else None

@@ -245,3 +245,36 @@ def tracking_error(table: GainTable, series: dict) -> np.ndarray:
         e1 = (x1 - r[ix[1]] + math.pi) % TWO_PI - math.pi
         out[j] = (e0, e1, x2 - r[ix[2]], x3 - r[ix[3]])
     return out
+
+
+def metrics_from_telemetry(tel: dict, law: str, h0: float, rate_hz: float) -> dict:
+    """The `bfly sim` metrics computed from a run's telemetry (ACTIVE ticks)."""
+    from firmware_py.lifecycle import LifecycleState
+    act = tel["state"] == LifecycleState.ACTIVE
+    t = tel["t_start_s"][act]
+    t = t - t[0] if t.size else t
+    h = tel["h"][act]
+    xi = np.stack([tel["xi1"][act], tel["xi2"][act], tel["xi3"][act]]) if t.size else np.zeros((3, 0))
+    u = tel["torque_cmd_nm"][act]
+    t_conv = None
+    if t.size:
+        bad = np.nonzero(~(np.abs(h) < 0.01))[0]
+        if bad.size == 0:
+            t_conv = float(t[0])
+        elif bad[-1] + 1 < t.size:
+            t_conv = float(t[bad[-1] + 1])
+    rms = None
+    if t_conv is not None:
+        m = t >= t_conv
+        rms = np.sqrt(np.mean(xi[:, m] ** 2, axis=1)).tolist()
+    return {
+        "law": law, "h0": h0, "duration_s": float(t[-1]) if t.size else 0.0,
+        "final_abs_h": float(abs(h[-1])) if h.size else None,
+        "t_converge_s": t_conv,
+        "max_abs_xi": np.max(np.abs(xi), axis=1).tolist() if t.size else [None] * 3,
+        "rms_xi_after_converge": rms,
+        "max_abs_u": float(np.max(np.abs(u))) if u.size else 0.0,
+        "saturated_fraction": float(np.mean(tel["clipped"][act])) if t.size else 0.0,
+        "periods": int(tel["nu"][act][-1] - tel["nu"][act][0]) if t.size else 0,
+        "rate_hz": rate_hz,
+    }

@@ -1,0 +1,155 @@
+"""Ball sensors of the simulated robot that are not cameras.
+
+- `PlantBallSensor`: an ideal ball channel (the plant's varphi at each exposure, late by a
+  latency, optional Gaussian noise, dropouts) on the loop's clock - the reference against
+  which the rendered-image pipeline is compared.
+- `UdpBallSender` / `UdpBallSensor`: for hardware-in-the-loop across processes, the
+  simulated robot sends its ball samples over a loopback UDP socket to the controller
+  process (both stamp with the host's monotonic clock, which the processes share). The
+  datagram layout is `BALL_FORMAT` (magic, version, seq, exposure time, varphi, quality);
+  malformed or non-finite datagrams are dropped and counted.
+"""
+from __future__ import annotations
+
+import math
+import socket
+import struct
+from collections import deque
+
+import numpy as np
+
+from hal.interfaces import BallSample, BallSensor, Clock
+
+BALL_MAGIC = b"BFB1"
+BALL_FORMAT = "<4sIddd"          # magic, seq (u32), t_exposure_s, varphi_rad, quality
+BALL_SIZE = struct.calcsize(BALL_FORMAT)
+
+
+def _loopback(host: str) -> str:
+    if host not in ("127.0.0.1", "localhost"):
+        raise ValueError(f"ball UDP endpoints are loopback only (127.0.0.1), got {host!r}")
+    return "127.0.0.1"
+
+
+def parse_endpoint(text: str) -> tuple[str, int]:
+    """'127.0.0.1:PORT' -> (host, port), loopback only."""
+    host, _, port = text.rpartition(":")
+    try:
+        p = int(port)
+    except ValueError:
+        raise ValueError(f"endpoint {text!r} is not HOST:PORT") from None
+    if not 0 <= p < 65536:
+        raise ValueError(f"port out of range in {text!r}")
+    return _loopback(host), p
+
+
+class PlantBallSensor(BallSensor):
+    """The plant's ball angle, sampled at exposures k/fps, available latency_s later."""
+
+    def __init__(self, plant, clock: Clock, fps_hz: float = 60.0, latency_s: float = 0.015,
+                 noise_rad: float = 0.0, dropout_intervals_s=(), seed: int = 0):
+        if fps_hz <= 0 or latency_s < 0:
+            raise ValueError("fps_hz must be > 0 and latency_s >= 0")
+        self.plant, self.clock = plant, clock
+        self.dt, self.latency, self.noise = 1.0 / fps_hz, latency_s, noise_rad
+        self.dropouts = tuple(dropout_intervals_s)
+        self._rng = np.random.default_rng(seed)
+        self._next = None
+        self._pending: deque = deque()
+        self._latest = None
+
+    def latest(self) -> BallSample | None:
+        now = self.clock.now()
+        if self._next is None:
+            self._next = math.ceil(now / self.dt) * self.dt
+        while self._next <= now + 1e-12:
+            self._pending.append(self._next)
+            self._next += self.dt
+        while self._pending and self._pending[0] + self.latency <= now + 1e-12:
+            te = self._pending.popleft()
+            if any(a <= te < b for a, b in self.dropouts):
+                continue
+            ph = self.plant.state_at(te)[1]
+            if self.noise:
+                ph += float(self._rng.normal(0.0, self.noise))
+            self._latest = BallSample(te, math.nan, math.nan, 1.0, ph)
+        return self._latest
+
+
+class UdpBallSender:
+    """Sends ball samples (exposure time, varphi) to a loopback UDP endpoint."""
+
+    def __init__(self, endpoint: str):
+        self.addr = parse_endpoint(endpoint)
+        self.sock = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+        self.seq = 0
+
+    def send(self, t_exposure: float, varphi: float, quality: float = 1.0) -> None:
+        self.seq = (self.seq + 1) & 0xFFFFFFFF
+        try:
+            self.sock.sendto(struct.pack(BALL_FORMAT, BALL_MAGIC, self.seq, t_exposure, varphi, quality),
+                             self.addr)
+        except OSError:
+            pass          # nobody listening (yet): a camera frame lost
+
+    def close(self) -> None:
+        self.sock.close()
+
+
+def decode_ball(data: bytes) -> BallSample:
+    """One datagram -> BallSample; ValueError for anything malformed."""
+    if len(data) != BALL_SIZE:
+        raise ValueError(f"ball datagram of {len(data)} bytes, expected {BALL_SIZE}")
+    magic, _seq, t, ph, q = struct.unpack(BALL_FORMAT, data)
+    if magic != BALL_MAGIC:
+        raise ValueError("ball datagram with a wrong magic")
+    if not (math.isfinite(t) and math.isfinite(ph) and math.isfinite(q)) or not 0 <= q <= 1:
+        raise ValueError("ball datagram with non-finite or out-of-range values")
+    return BallSample(t, math.nan, math.nan, q, ph)
+
+
+class UdpBallSensor(BallSensor):
+    """Receives ball samples on a loopback UDP port (non-blocking, newest wins)."""
+
+    def __init__(self, endpoint: str):
+        self.addr = parse_endpoint(endpoint)
+        self.sock = None
+        self._latest = None
+        self.rejected = 0
+        self.received = 0
+
+    def open(self) -> None:
+        if self.sock is None:
+            s = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+            s.bind(self.addr)
+            s.setblocking(False)
+            self.sock = s
+
+    @property
+    def port(self) -> int:
+        return self.sock.getsockname()[1]
+
+    def latest(self) -> BallSample | None:
+        if self.sock is None:
+            return None
+        while True:
+            try:
+                data = self.sock.recv(256)
+            except (BlockingIOError, InterruptedError):
+                break
+            except OSError:
+                break
+            try:
+                b = decode_ball(data)
+            except ValueError:
+                self.rejected += 1
+                continue
+            self.received += 1
+            if self._latest is None or b.t > self._latest.t:
+                self._latest = b
+        return self._latest
+
+    def close(self) -> None:
+        if self.sock is not None:
+            self.sock.close()
+            self.sock = None

@@ -1,0 +1,222 @@
+"""`bfly run`: drive a robot through the HAL - the lab robot over CAN, or the simulated one.
+
+--backend sim: everything in one process on a simulated clock in lock-step: the real CAN
+driver and codec talk over a python-can `virtual` bus to the simulated drive, which turns
+the simulated plant; the ball comes through rendered camera images and the real tracker
+(--camera render, default) or an ideal delayed ball channel (--camera ideal).
+--backend can: the wall clock; the drive on --can-interface / --can-channel (socketcan
+can0/vcan0, slcan serial ports or socket://127.0.0.1:PORT, virtual); the ball from a
+camera (--ball camera) or, for hardware-in-the-loop with `bfly sim-robot`, from the
+simulated robot over loopback UDP (--ball udp --ball-listen 127.0.0.1:PORT).
+The exit code says why the run ended (0: duration reached; see firmware_py.lifecycle).
+"""
+from __future__ import annotations
+
+import json
+import math
+import sys
+from pathlib import Path
+
+from gains.strict import ConfigError
+from tools.common import Progress, floats
+
+
+def add_arguments(p):
+    from tools.cmd_sim import add_arguments as sim_args
+    p.add_argument("--backend", choices=["sim", "can"], required=True)
+    sim_args(p)
+    p.set_defaults(h0=0.0, duration=60.0, delay=0.015, camera_rate=60.0)
+    p.add_argument("--telemetry", metavar="FILE", default="out/run/telemetry.csv")
+    p.add_argument("--camera", choices=["render", "ideal"], default="render",
+                   help="sim: the ball through rendered images and the tracker, or ideal")
+    p.add_argument("--dropout", action="append", default=[], metavar="T0,T1",
+                   help="sim: camera delivers no frame for exposures in [T0, T1) (repeatable)")
+    p.add_argument("--can-interface", default="virtual", dest="can_interface",
+                   choices=["socketcan", "slcan", "virtual"])
+    p.add_argument("--can-channel", default="bfly", dest="can_channel")
+    p.add_argument("--can-bitrate", type=int, default=1_000_000, dest="can_bitrate")
+    p.add_argument("--can-record", metavar="FILE.blf|.asc", dest="can_record", default="")
+    p.add_argument("--node-id", type=int, default=0, dest="node_id")
+    p.add_argument("--encoder-stale-periods", type=float, default=3.0, dest="stale_periods",
+                   help="encoder samples older than this many control periods stop the robot")
+    p.add_argument("--can-drop", type=float, default=0.0, dest="can_drop", help="sim: frame drop probability")
+    p.add_argument("--can-delay", type=float, default=0.0, dest="can_delay", help="sim: extra frame delay, s")
+    p.add_argument("--can-silence-at", type=float, default=None, dest="can_silence_at",
+                   help="sim: the drive stops answering at this time, s")
+    p.add_argument("--ball", choices=["camera", "udp"], default="udp", help="can: ball source")
+    p.add_argument("--ball-listen", default="127.0.0.1:47001", dest="ball_listen")
+    p.add_argument("--camera-source", default="0", dest="camera_source")
+    p.add_argument("--calib", metavar="FILE", help="camera calibration (JSON)")
+
+
+def _law_and_table(args, cfg):
+    from tools.cmd_sim import law_config, load_table
+    return law_config(args, cfg), load_table(args, cfg)
+
+
+def _controller(args, cfg, table, lc):
+    from firmware_py.controller import ClockSchedule, Controller
+    from firmware_py.estimate import EstimatorConfig
+    import dataclasses
+    est = dataclasses.replace(cfg.estimator, mode=args.estimator)
+    return Controller(table, lc, est, cfg.plant, t_ref_of=ClockSchedule(args.h0))
+
+
+def _loop_config(args, lc):
+    from firmware_py.loop import LoopConfig
+    try:
+        return LoopConfig(rate_hz=args.rate, duration_s=args.duration, torque_limit_nm=lc.torque_limit_nm,
+                          encoder_stale_periods=args.stale_periods)
+    except ValueError as exc:
+        raise ConfigError(str(exc)) from None
+
+
+def build_sim(args, cfg, table, ctl, clock):
+    """The simulated robot behind the HAL: (driver, ball sensor, plant)."""
+    from gains.table import IDX
+    from hal.can_motor import CanMotorConfig
+    from sim_hal.can_drive import SimDriveConfig, SimulatedCanMotor
+    from sim_hal.plant import ButterflyPlant
+    from tools.cmd_sim import plant_config
+    xi0 = floats(args.xi0, 3, "--xi0")
+    row = table.lookup(0.0)
+    x0 = [row[IDX["x_star_0"]] + xi0[0], 0.0, row[IDX["x_star_2"]] + xi0[1], row[IDX["x_star_3"]] + xi0[2]]
+    plant = ButterflyPlant(cfg.plant, x0, plant_config(args))
+    try:
+        dcfg = SimDriveConfig(can_drop=args.can_drop, can_delay_s=args.can_delay,
+                              can_silence_at_s=args.can_silence_at, seed=args.seed)
+        mcfg = CanMotorConfig(encoder_stale_s=args.stale_periods / args.rate, torque_limit_nm=ctl.law.lim)
+    except ValueError as exc:
+        raise ConfigError(str(exc)) from None
+    driver = SimulatedCanMotor(plant, clock, dcfg, mcfg)
+    dropouts = tuple(tuple(floats(d, 2, "--dropout")) for d in args.dropout)
+    if args.camera == "ideal":
+        from sim_hal.ball_sensors import PlantBallSensor
+        ball = PlantBallSensor(plant, clock, args.camera_rate, args.delay,
+                               0.0035 if args.noise else 0.0, dropouts, args.seed)
+    else:
+        from sim_hal.camera import SimCameraConfig, SimCameraSensor
+        from vision.geometry import default_sim_calibration
+        try:
+            ccfg = SimCameraConfig(fps_hz=args.camera_rate, latency_s=args.delay,
+                                   dropout_intervals_s=dropouts, seed=args.seed,
+                                   exposure_s=min(0.004, 2 * args.delay, 1.0 / args.camera_rate))
+        except ValueError as exc:
+            raise ConfigError(f"camera: {exc}") from None
+        ball = SimCameraSensor(ccfg, default_sim_calibration(), clock,
+                               lambda t: tuple(plant.state_at(t)[:2]), vartheta_at=ctl.vartheta_at)
+    return driver, ball, plant
+
+
+def build_can(args, ctl, clock):
+    from hal.can_bus import CanBusConfig
+    from hal.can_motor import CanMotorConfig, CanMotorDriver
+    try:
+        bus = CanBusConfig(interface=args.can_interface, channel=args.can_channel,
+                           bitrate=args.can_bitrate, record_path=args.can_record)
+        mcfg = CanMotorConfig(node_id=args.node_id, encoder_stale_s=args.stale_periods / args.rate,
+                              torque_limit_nm=ctl.law.lim)
+    except ValueError as exc:
+        raise ConfigError(str(exc)) from None
+    driver = CanMotorDriver(mcfg, bus, clock)
+    if args.ball == "udp":
+        from sim_hal.ball_sensors import UdpBallSensor
+        try:
+            ball = UdpBallSensor(args.ball_listen)
+        except ValueError as exc:
+            raise ConfigError(str(exc)) from None
+    else:
+        from vision.capture import CameraBallSensor, CaptureConfig
+        from vision.geometry import CameraCalibration, default_sim_calibration
+        calib = CameraCalibration.load(args.calib) if args.calib else default_sim_calibration()
+        ball = CameraBallSensor(CaptureConfig(source=args.camera_source), calib, clock,
+                                vartheta_at=ctl.vartheta_at)
+    return driver, ball
+
+
+class TruthLog:
+    """Ground truth of the simulated robot (sim backend only; never seen by the controller):
+    the plant's true transverse error, sampled as the simulated clock advances."""
+
+    def __init__(self, plant, table, every_s: float = 0.01):
+        from firmware_py.phase import PhaseTracker
+        self.plant, self.tracker, self.every = plant, PhaseTracker(table), every_s
+        self.t, self.xi = [], []
+        self._next = 0.0
+
+    def __call__(self, t0: float, t1: float) -> None:
+        if t1 >= self._next:
+            self._next = t1 + self.every
+            ph = self.tracker.update(self.plant.x)
+            self.t.append(t1)
+            self.xi.append(ph.xi)
+
+    def metrics(self, t_converged: float) -> dict:
+        """max |xi| and the RMS of the true xi after the (clock) time t_converged."""
+        import numpy as np
+        t = np.asarray(self.t)
+        xi = np.asarray(self.xi)
+        m = t >= t_converged
+        out = {"max_abs_xi_true": np.max(np.abs(xi), axis=0).tolist()}
+        if m.any():
+            out["rms_xi_true_after_converge"] = np.sqrt(np.mean(xi[m] ** 2, axis=0)).tolist()
+        return out
+
+
+def run(args) -> int:
+    from firmware_py.loop import ControlLoop, open_loop_telemetry
+    from firmware_py.telemetry import read_telemetry
+    from hal.interfaces import MonotonicClock, SimClock
+    from tools.config import load_config
+    from tools.simulate import metrics_from_telemetry
+    cfg = load_config(args.config)
+    lc, table = _law_and_table(args, cfg)
+    prog = Progress(quiet=args.quiet)
+    ctl = _controller(args, cfg, table, lc)
+    lcfg = _loop_config(args, lc)
+    truth = None
+    if args.backend == "sim":
+        clock = SimClock()
+        driver, ball, plant = build_sim(args, cfg, table, ctl, clock)
+        truth = TruthLog(plant, table)
+        clock.add_listener(truth)
+    else:
+        clock = MonotonicClock()
+        driver, ball = build_can(args, ctl, clock)
+    Path(args.telemetry).parent.mkdir(parents=True, exist_ok=True)
+    tel = open_loop_telemetry(args.telemetry, ctl, lcfg,
+                              metadata={"backend": args.backend, "law": lc.law, "h0_s": args.h0})
+    prog(f"run: backend {args.backend}, law {lc.law}, h0 = {args.h0:g} s, {args.rate:g} Hz, "
+         f"{args.duration:g} s; telemetry {args.telemetry}")
+    try:
+        with driver:
+            ball.open()
+            try:
+                result = ControlLoop(driver, ball, clock, ctl, lcfg, tel).run()
+            finally:
+                ball.close()
+    except Exception as exc:                  # opening the device failed: nothing ran
+        raise ConfigError(f"cannot start the {args.backend} backend: {type(exc).__name__}: {exc}") from None
+    tel_data = read_telemetry(args.telemetry)
+    m = metrics_from_telemetry(tel_data, lc.law, args.h0, args.rate)
+    if truth is not None and m["t_converge_s"] is not None:
+        from firmware_py.lifecycle import LifecycleState
+        t_first = float(tel_data["t_start_s"][tel_data["state"] == LifecycleState.ACTIVE][0])
+        m.update(truth.metrics(t_first + m["t_converge_s"]))
+    m.update(exit_code=int(result.exit_code), stop_reason=result.stop_reason,
+             diverged=result.exit_code != 0, backend=args.backend,
+             timing_ms=result.timing.as_ms().__dict__ if hasattr(result.timing.as_ms(), "__dict__") else result.timing.as_ms(),
+             telemetry=args.telemetry)
+    text = json.dumps(m, indent=1, default=str)
+    if args.json == "-":
+        print(text)
+    elif args.json:
+        Path(args.json).write_text(text)
+    if not args.quiet:
+        from tools.cmd_sim import format_metrics
+        m2 = dict(m, speed_x_realtime=None, divergence_reason=m["stop_reason"] if m["diverged"] else None)
+        print(format_metrics(m2))
+        print(f"stopped: {result.stop_reason} (exit code {int(result.exit_code)})")
+    if result.exit_code != 0:
+        print(f"bfly run: stopped: {result.stop_reason}", file=sys.stderr)
+    return int(result.exit_code)

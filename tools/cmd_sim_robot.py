@@ -1,0 +1,110 @@
+"""`bfly sim-robot`: the simulated robot as its own process, for hardware-in-the-loop.
+
+The simulated drive (same DBC and codec as the real driver) turns the simulated plant in
+real time and answers on a CAN bus: slcan over TCP on 127.0.0.1 (--listen), SocketCAN
+(--can-channel vcan0; see scripts/vcan_up.sh) or virtual. Its camera sends ball samples
+(exposure time on the host's monotonic clock, varphi) to the controller over loopback
+UDP (--ball-send). Prints `SIM_ROBOT_READY port=<tcp port>` once serving; stops on
+SIGINT/SIGTERM or after --duration.
+"""
+from __future__ import annotations
+
+import math
+import signal
+import sys
+import threading
+import time
+
+from gains.strict import ConfigError
+from tools.common import floats
+
+
+def add_arguments(p):
+    p.add_argument("--can-interface", default="slcan", dest="can_interface",
+                   choices=["slcan", "socketcan", "virtual"])
+    p.add_argument("--listen", default="127.0.0.1:0", help="slcan: TCP HOST:PORT to serve on (loopback)")
+    p.add_argument("--can-channel", default="vcan0", dest="can_channel", help="socketcan/virtual channel")
+    p.add_argument("--ball-send", default="127.0.0.1:47001", dest="ball_send",
+                   help="loopback UDP HOST:PORT of the controller's ball sensor")
+    p.add_argument("--camera-rate", type=float, default=60.0, dest="camera_rate")
+    p.add_argument("--delay", type=float, default=0.015, help="camera latency, s")
+    p.add_argument("--noise", action="store_true", help="camera noise (0.2 deg)")
+    p.add_argument("--encoder-rate", type=float, default=1000.0, dest="encoder_rate")
+    p.add_argument("--xi0", default="0,0,0")
+    p.add_argument("--friction", action="store_true")
+    p.add_argument("--param-error", type=float, default=0.0, dest="param_error")
+    p.add_argument("--can-drop", type=float, default=0.0, dest="can_drop")
+    p.add_argument("--can-delay", type=float, default=0.0, dest="can_delay")
+    p.add_argument("--can-silence-at", type=float, default=None, dest="can_silence_at")
+    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--duration", type=float, default=0.0, help="seconds to serve (0: until a signal)")
+
+
+def _ball_loop(plant, sender, rate, latency, noise, stop, rng):
+    """Every 1/rate: the ball angle at (now - latency), stamped on the monotonic clock."""
+    dt = 1.0 / rate
+    t_next = time.monotonic()
+    while not stop.is_set():
+        t_next += dt
+        wait = t_next - time.monotonic()
+        if wait > 0:
+            stop.wait(wait)
+        mono = time.monotonic()
+        t_plant = plant.t_s
+        ph = plant.state_at(t_plant - latency)[1]
+        if noise:
+            ph += float(rng.normal(0.0, 0.0035))
+        sender.send(mono - latency, ph)
+
+
+def run(args) -> int:
+    import numpy as np
+    from gains.table import GainTable, IDX
+    from sim_hal.ball_sensors import UdpBallSender, parse_endpoint
+    from sim_hal.can_drive import SimDriveConfig, SimulatedDrive
+    from sim_hal.plant import ButterflyPlant, HeldOnOrbit, PlantConfig
+    from tools.config import load_config
+    cfg = load_config(args.config)
+    try:
+        dcfg = SimDriveConfig(encoder_rate_hz=args.encoder_rate, can_drop=args.can_drop,
+                              can_delay_s=args.can_delay, can_silence_at_s=args.can_silence_at,
+                              seed=args.seed)
+        pcfg = PlantConfig(friction=args.friction, inertia_error=args.param_error, seed=args.seed)
+        sender = UdpBallSender(args.ball_send)
+        host, port = parse_endpoint(args.listen) if args.can_interface == "slcan" else ("", 0)
+    except ValueError as exc:
+        raise ConfigError(str(exc)) from None
+    table = GainTable.default()
+    xi0 = floats(args.xi0, 3, "--xi0")
+    row = table.lookup(0.0)
+    x0 = [row[IDX["x_star_0"]] + xi0[0], 0.0, row[IDX["x_star_2"]] + xi0[1], row[IDX["x_star_3"]] + xi0[2]]
+    plant = HeldOnOrbit(ButterflyPlant(cfg.plant, x0, pcfg), table)
+    stop = threading.Event()
+    for sig in (signal.SIGINT, signal.SIGTERM):
+        signal.signal(sig, lambda *_: stop.set())
+    ball = threading.Thread(target=_ball_loop, daemon=True,
+                            args=(plant, sender, args.camera_rate, args.delay, args.noise, stop,
+                                  np.random.default_rng(args.seed)))
+    if args.duration > 0:
+        threading.Timer(args.duration, stop.set).start()
+    try:
+        if args.can_interface == "slcan":
+            from sim_hal.slcan_server import serve_simulated_drive
+
+            def ready(p):
+                print(f"SIM_ROBOT_READY port={p}", flush=True)
+                ball.start()
+            serve_simulated_drive(dcfg, plant, port, ready, stop)
+        else:
+            from hal.can_bus import CanBusConfig
+            with SimulatedDrive(dcfg, plant, CanBusConfig(interface=args.can_interface,
+                                                          channel=args.can_channel)) as drive:
+                drive.start_realtime()
+                print(f"SIM_ROBOT_READY channel={args.can_channel}", flush=True)
+                ball.start()
+                while not stop.wait(0.2):
+                    pass
+    finally:
+        stop.set()
+        sender.close()
+    return 0
