@@ -324,7 +324,16 @@ class CanMotorDriver(MotorDriver):
 
     def _encoder_fault(self, now: float) -> str | None:
         s = self._sample
-        age = now - (s.t if s else self._t_open)
+        if s is None:
+            # start-up: the link may take a moment to bring the first frame; wait as long
+            # as for the first heartbeat before calling the encoder silent
+            age = now - self._t_open
+            limit = max(self.config.encoder_stale_s, self.config.heartbeat_timeout_s)
+            if age >= limit - _AGE_EPS_S:
+                return (f"no Get_Encoder_Estimates from drive node {self.config.node_id} since "
+                        f"the bus was opened {age * 1e3:.1f} ms ago")
+            return None
+        age = now - s.t
         limit = self.config.encoder_stale_s
         if age >= limit - _AGE_EPS_S:
             return (f"encoder stale: no Get_Encoder_Estimates from drive node "

@@ -101,7 +101,14 @@ class Clock(abc.ABC):
 
 
 class MonotonicClock(Clock):
-    """The wall's monotonic clock (`time.monotonic`), immune to wall-clock steps."""
+    """The wall's monotonic clock (`time.monotonic`), immune to wall-clock steps.
+
+    `sleep_until` sleeps (releasing the GIL, so receive threads of the CAN link run) and
+    spins only the last `spin_s` (default 50 us) for precision.
+    """
+
+    def __init__(self, spin_s: float = 5e-5) -> None:
+        self.spin_s = spin_s
 
     def now(self) -> float:
         return time.monotonic()
@@ -111,9 +118,8 @@ class MonotonicClock(Clock):
             dt = t - time.monotonic()
             if dt <= 0:
                 return
-            # sleep most of the way, spin the last 200 us for precision
-            if dt > 4e-4:
-                time.sleep(dt - 2e-4)
+            if dt > self.spin_s:
+                time.sleep(dt - self.spin_s)
 
 
 class SimClock(Clock):

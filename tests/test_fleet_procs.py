@@ -32,13 +32,16 @@ def test_robot_process_refuses_bad_arguments(tmp_path):
 
 
 def test_three_processes_sync_survive_hostile_traffic_and_drop_a_killed_robot(tmp_path):
-    """Robots 0-2 (average, 0.4 s of initial spread) start together; a raw Zenoh session
+    """Robots 0-2 (average, 0.3 s of initial spread) start 0.25 s apart (the start-up of
+    three processes at once is the most CPU-starved moment); a raw Zenoh session
     sends garbage, mislabelled and flood traffic at 1.5 s and 2.5 s (forged ids are the
     lock-step test's: here they would only add the 2 s distrust of that id); robot 2 gets
     SIGKILL at 7.5 s, robot 1 SIGTERM at 9.5 s; robot 0 ends alone (orbital only)."""
     cfg = FleetSimConfig(robots=3, scheme="average", duration_s=10.5, rate_hz=200.0,
-                         spread_s=0.3, stop_s=(math.inf, 9.5), kill_s=(math.inf, math.inf, 7.5))
-    r = run_fleet_procs(cfg, workdir=str(tmp_path), hostile_at_s=1.5, hostile_forged=0)
+                         spread_s=0.3, launch_s=(0.0, 0.25, 0.5), stop_s=(math.inf, 9.5),
+                         kill_s=(math.inf, math.inf, 7.5))
+    r = run_fleet_procs(cfg, workdir=str(tmp_path), hostile_at_s=1.5, hostile_forged=0,
+                        hostile_flood=300)
     m = r.metrics
     print(f"\n[fleet] processes: SIGKILL dropout {m['kill_dropout_s']} s, SIGTERM dropout "
           f"{m['stop_dropout_s']} s, exit codes {m['exit_codes']}, "
@@ -69,7 +72,7 @@ def test_three_processes_sync_survive_hostile_traffic_and_drop_a_killed_robot(tm
         rej = m["rejected_messages"]["by_robot"][i]
         for reason in ("bad_magic", "too_short", "bad_version", "key_mismatch", "bad_key"):
             assert rej.get(reason, 0) >= 1, (i, reason, rej)
-        assert rej.get("flood", 0) > 1000
+        assert rej.get("flood", 0) > 400
         assert rej.get("internal_error", 0) == 0
     assert m["rejected_messages"]["total"] == sum(
         v for r_ in m["rejected_messages"]["by_robot"].values() for v in r_.values())

@@ -183,6 +183,7 @@ def run(args) -> int:
     else:
         clock = MonotonicClock()
         driver, ball = build_can(args, ctl, clock)
+        sys.setswitchinterval(2e-4)     # hand the GIL to the CAN receive thread promptly
     Path(args.telemetry).parent.mkdir(parents=True, exist_ok=True)
     tel = open_loop_telemetry(args.telemetry, ctl, lcfg,
                               metadata={"backend": args.backend, "law": lc.law, "h0_s": args.h0})

@@ -41,9 +41,15 @@ def add_arguments(p):
 
 
 def _ball_loop(plant, sender, rate, latency, noise, stop, rng):
-    """Every 1/rate: the ball angle at (now - latency), stamped on the monotonic clock."""
+    """Every 1/rate: the ball angle `latency` ago, stamped on the host's monotonic clock.
+
+    The plant runs on drive-local time (it may lag the wall when the drive thread is
+    descheduled); its origin on the monotonic clock is the smallest (now - plant time) seen,
+    so a sample's exposure time is that of the plant state it shows, lag or not.
+    """
     dt = 1.0 / rate
     t_next = time.monotonic()
+    origin = math.inf
     while not stop.is_set():
         t_next += dt
         wait = t_next - time.monotonic()
@@ -51,10 +57,12 @@ def _ball_loop(plant, sender, rate, latency, noise, stop, rng):
             stop.wait(wait)
         mono = time.monotonic()
         t_plant = plant.t_s
-        ph = plant.state_at(t_plant - latency)[1]
+        origin = min(origin, mono - t_plant)
+        t_exp = t_plant - latency
+        ph = plant.state_at(t_exp)[1]
         if noise:
             ph += float(rng.normal(0.0, 0.0035))
-        sender.send(mono - latency, ph)
+        sender.send(origin + t_exp, ph)
 
 
 def run(args) -> int:
@@ -79,6 +87,7 @@ def run(args) -> int:
     row = table.lookup(0.0)
     x0 = [row[IDX["x_star_0"]] + xi0[0], 0.0, row[IDX["x_star_2"]] + xi0[1], row[IDX["x_star_3"]] + xi0[2]]
     plant = HeldOnOrbit(ButterflyPlant(cfg.plant, x0, pcfg), table)
+    sys.setswitchinterval(2e-4)         # the drive, link and camera threads share the GIL
     stop = threading.Event()
     for sig in (signal.SIGINT, signal.SIGTERM):
         signal.signal(sig, lambda *_: stop.set())

@@ -31,6 +31,7 @@ from __future__ import annotations
 
 import argparse
 import csv
+import gc
 import json
 import math
 import os
@@ -144,6 +145,8 @@ def _robot_args(argv):
     p.add_argument("--join-wait", type=float, default=1.0)
     p.add_argument("--record-dt", type=float, default=0.02)
     p.add_argument("--law-json", default="{}", help="LawConfig fields as JSON")
+    p.add_argument("--no-gc-freeze", action="store_true",
+                   help="do not gc.freeze() the start-up objects before the loop")
     p.add_argument("--csv", required=True)
     p.add_argument("--summary", required=True)
     return p.parse_args(argv)
@@ -192,13 +195,23 @@ def robot_main(argv=None) -> int:
             wrapped = _LoopController(ctl, agent, node, rec, a.sync_off_at)
             loop_cfg = LoopConfig(rate_hz=a.rate, duration_s=a.duration,
                                   torque_limit_nm=law_cfg.torque_limit_nm)
-            with DirectDrive(plant, clock, max_substep_s=2e-3, record_max=16) as drive:
+            if not a.no_gc_freeze:
+                # everything allocated so far (modules, numpy, zenoh, the table) is never
+                # garbage: keep the collector from scanning it in the loop (a full pass
+                # over it takes tens of ms)
+                gc.collect()
+                gc.freeze()
+            drive = DirectDrive(plant, clock, max_substep_s=2e-3, record_max=16)
+            drive.open()
+            try:
                 ball = DirectBallSensor(drive, rate_hz=a.camera_rate)
                 ball.open()
                 try:
                     res = ControlLoop(drive, ball, clock, wrapped, loop_cfg).run()
                 finally:
                     ball.close()
+            finally:
+                summary["drive_close_error"] = _close_quietly(drive)
             tau, _, _ = agent.current()
             if tau is not None:
                 node.publish(clock.now(), tau, PeerStatus.STOPPING, force=True)
@@ -219,6 +232,17 @@ def robot_main(argv=None) -> int:
         json.dump(summary, fh, indent=1, default=str)
     code = int(res.exit_code)
     return 0 if code == int(ExitCode.OK) else code
+
+
+def _close_quietly(drive) -> str | None:
+    """Close the simulated drive; return (not raise) an error. DirectDrive's disarm/close
+    integrate the plant up to now, which raises BallOff again once the ball has left the
+    rim (the loop already stopped on it); the drive ends closed and disarmed anyway."""
+    try:
+        drive.close()
+    except Exception as exc:
+        return f"{type(exc).__name__}: {exc}"
+    return None
 
 
 # --------------------------------------------------------------------------- hostile peer

@@ -42,9 +42,13 @@ tau0 = t*(theta0) + nu0 T. Lateness spread `spread_s`: the initial offsets are `
 evenly spaced over [-spread/2, +spread/2], in a seeded order, given to
 
 - ``clock``: every robot (h0 = offset: positive = late on the shared schedule);
-- ``ring`` / ``average``: the robots launched first (tau0 = offset), which keep their
-  counts; each later robot starts with its own count (tau0 uniform in [0, T), seeded) and
-  joins by the rule above.
+- ``ring`` / ``average``: the robots launched first (within `starter_window_s` of the first
+  launch; tau0 = offset + (launch - first launch), so the offsets are those of the
+  self-times at a common time), which keep their counts (a starter that finds another one
+  already settled joins it by the rule above: nu_shift = 0 while the spread is below T/2,
+  else it moves by whole periods to within T/2); each
+  later robot starts with its own count (tau0 uniform in [0, T), seeded) and joins by the
+  rule above.
 
 Model differences: robot i's frame inertia is off by `inertia_errors[i]` (default seeded
 uniform in +-`model_spread`), so free-running robots drift apart.
@@ -112,6 +116,8 @@ class FleetSimConfig:
     uniform in +-model_spread). friction: viscous + Coulomb friction on every robot.
     camera_rate_hz (0 = control rate) / camera_delay_s / noise: the sensor models.
     record_dt_s: recording interval. sync_threshold_s: "synchronized" threshold on spread.
+    starter_window_s: robots launched within this time of the first launch are starters
+    (they get the spread offsets; the others are joiners).
     """
 
     robots: int = 6
@@ -137,6 +143,7 @@ class FleetSimConfig:
     noise: bool = False
     record_dt_s: float = 0.05
     sync_threshold_s: float = 0.02
+    starter_window_s: float = 0.5
 
     def __post_init__(self):
         if isinstance(self.robots, bool) or not isinstance(self.robots, int) \
@@ -173,6 +180,7 @@ class FleetSimConfig:
         require_positive("camera_delay_s", self.camera_delay_s, allow_zero=True)
         require_positive("record_dt_s", self.record_dt_s)
         require_positive("sync_threshold_s", self.sync_threshold_s)
+        require_positive("starter_window_s", self.starter_window_s, allow_zero=True)
         if math.isnan(self.sync_off_at_s):
             raise ValueError("sync_off_at_s must be a time or inf")
 
@@ -229,7 +237,7 @@ def plan_robots(cfg: FleetSimConfig, period_s: float) -> list[RobotPlan]:
     if cfg.scheme == "clock":
         starters = list(range(n))
     else:
-        starters = [i for i in range(n) if launches[i] == first]
+        starters = [i for i in range(n) if launches[i] <= first + cfg.starter_window_s]
     m = len(starters)
     offsets = [0.0] if m == 1 else [cfg.spread_s * (j / (m - 1) - 0.5) for j in range(m)]
     rng.shuffle(offsets)
@@ -242,8 +250,8 @@ def plan_robots(cfg: FleetSimConfig, period_s: float) -> list[RobotPlan]:
     for i in range(n):
         if cfg.scheme == "clock":
             tau0, h0, joiner = None, off[i], False
-        elif i in off:
-            tau0, h0, joiner = off[i], None, False
+        elif i in off:        # offsets of the self-times at a common time
+            tau0, h0, joiner = off[i] + (launches[i] - first), None, False
         else:
             tau0, h0, joiner = rng.uniform(0.0, period_s), None, True
         out.append(RobotPlan(i, launches[i], cfg.stop_of(i), cfg.kill_of(i), ierr[i], tau0,

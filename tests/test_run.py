@@ -1,0 +1,63 @@
+"""`bfly run --backend sim`: the real loop, CAN driver and codec, the simulated drive on a
+virtual bus, rendered camera images and the real tracker, all in lock-step."""
+import json
+
+import numpy as np
+import pytest
+
+from firmware_py.lifecycle import ExitCode, LifecycleState
+from firmware_py.telemetry import read_telemetry
+from tools.cli import main
+
+
+def _run(tmp_path, *args):
+    out = tmp_path / "m.json"
+    tel = tmp_path / "tel.csv"
+    rc = main(["run", "--backend", "sim", "--quiet", "--json", str(out), "--telemetry", str(tel)] + list(args))
+    return rc, json.loads(out.read_text()), read_telemetry(tel)
+
+
+def test_through_images_converges_from_15s(tmp_path):
+    rc, m, tel = _run(tmp_path, "--h0", "15", "--duration", "50")
+    assert rc == 0 and m["exit_code"] == 0
+    assert m["final_abs_h"] < 0.01 and m["t_converge_s"] is not None
+    assert m["max_abs_u"] <= 0.1
+    for k in ("law", "h0", "duration_s", "t_converge_s", "max_abs_xi", "rms_xi_after_converge",
+              "saturated_fraction", "periods"):
+        assert k in m
+    # the ball reached the controller only as camera samples: x, y in the plane, from pixels
+    act = tel["state"] == LifecycleState.ACTIVE
+    assert np.all(np.isfinite(tel["ball_x_m"][act]))
+
+
+def test_uncompensated_delay_fails_where_compensated_holds(tmp_path):
+    rc, m, _ = _run(tmp_path, "--h0", "15", "--duration", "20", "--estimator", "uncompensated")
+    assert rc != 0 or m["final_abs_h"] > 1.0
+
+
+def test_drive_silence_stops_within_three_periods(tmp_path):
+    rc, m, tel = _run(tmp_path, "--h0", "2", "--duration", "10", "--can-silence-at", "3.0")
+    assert rc == ExitCode.DRIVE_FAULT
+    assert "encoder stale" in m["stop_reason"] or "heartbeat" in m["stop_reason"]
+    # the drive's local time starts when the bus opens, the loop's at its first tick: find
+    # the last encoder sample and the tick that stopped
+    t_last_sample = np.nanmax(tel["enc_t_s"])
+    t_stop = tel["t_start_s"][-1]
+    assert t_stop - t_last_sample <= 3 / 500 + 1e-6
+    assert tel["torque_cmd_nm"][-1] == 0.0 and tel["state"][-1] == LifecycleState.STOPPED
+
+
+def test_short_camera_dropout_bridged_long_one_stops(tmp_path):
+    rc, m, _ = _run(tmp_path, "--h0", "1", "--duration", "6", "--dropout", "3,3.1")
+    assert rc == 0, m["stop_reason"]
+    rc, m, tel = _run(tmp_path, "--h0", "1", "--duration", "8", "--dropout", "3,4")
+    assert rc != 0 and "ball lost" in m["stop_reason"]
+    assert tel["torque_cmd_nm"][-1] == 0.0
+    t_stop = tel["t_start_s"][-1]
+    last_ball = np.nanmax(tel["ball_t_s"])
+    assert t_stop - last_ball < 0.5
+
+
+def test_can_frame_loss_tolerated(tmp_path):
+    rc, m, _ = _run(tmp_path, "--h0", "1", "--duration", "15", "--can-drop", "0.05", "--seed", "3")
+    assert rc == 0 and m["final_abs_h"] < 0.05
