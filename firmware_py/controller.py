@@ -86,6 +86,7 @@ class Controller:
         self.u_prev = 0.0
         self.last = None          # (phase, LawOutput) of the last step
         self._enc_hist: deque = deque(maxlen=512)   # (t, vartheta) for the camera geometry
+        self.record_fields = True     # False: skip the telemetry dict (fast simulations)
 
     def _remember(self, enc) -> None:
         if enc is not None and (not self._enc_hist or enc.t > self._enc_hist[-1][0]):
@@ -148,6 +149,8 @@ class Controller:
             stop = f"ball lost (no valid camera sample for > {self.estimator.cfg.max_ball_gap_s:g} s)"
         elif abs(xi[0]) > self.cfg.tube_xi1_rad or abs(xi[2]) > self.cfg.tube_xi3_rad_s:
             stop = f"left the tube around the orbit (xi1 = {xi[0]:.3f} rad, xi3 = {xi[2]:.3f} rad/s)"
+        if not self.record_fields:
+            return ControlOutput(out.torque_nm, {}, stop)
         fields = {
             "est_vartheta": x[0], "est_varphi": x[1], "est_dvartheta": x[2], "est_dvarphi": x[3],
             "theta": ph.theta, "xi1": xi[0], "xi2": xi[1], "xi3": xi[2], "nu": float(ph.nu),

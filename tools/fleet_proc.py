@@ -16,7 +16,8 @@ it publishes its tau (rate-limited to 60 Hz by the exchange).
 
 Every robot writes a compact CSV (every `record_dt_s`, flushed every 0.25 s, so a killed
 robot leaves what it had): ``t_s`` (monotonic, shared by all processes on this machine),
-``on_orbit``, ``status`` (PeerStatus), ``tau_s``, ``h_s``, ``u_sync_nm``, ``nu``,
+``on_orbit``, ``status`` (PeerStatus), ``tau_s``, ``h_s``, ``s_s`` (the sliding variable),
+``xi1_rad`` / ``xi2_rad_s`` / ``xi3_rad_s``, ``u_sync_nm``, ``nu``,
 ``ball_used`` / ``ball_rejected`` (estimator counts), ``active`` (its active peer ids,
 ``;``-separated); and at a clean exit a JSON summary (loop
 result, exchange counters, how its count was settled, max |u_sync|).
@@ -51,8 +52,8 @@ from tools.fleet_sim import (FleetAgent, FleetResult, FleetSimConfig, fleet_conf
                              fleet_metrics, initial_state, plan_robots)
 
 REPO = Path(__file__).resolve().parents[1]
-CSV_COLUMNS = ("t_s", "on_orbit", "status", "tau_s", "h_s", "u_sync_nm", "nu", "ball_used",
-               "ball_rejected", "active")
+CSV_COLUMNS = ("t_s", "on_orbit", "status", "tau_s", "h_s", "s_s", "xi1_rad", "xi2_rad_s",
+               "xi3_rad_s", "u_sync_nm", "nu", "ball_used", "ball_rejected", "active")
 
 
 # --------------------------------------------------------------------------- robot side
@@ -74,8 +75,10 @@ class _Recorder:
         self.next_t = t + self.dt
         tau, h, _ = agent.current()
         last = agent.ctl.last
+        xi = ("", "", "") if last is None else tuple(f"{v:.6g}" for v in last[0].xi)
         self.w.writerow([f"{t:.6f}", int(agent.on_orbit), int(agent.status),
                          "" if tau is None else f"{tau:.6f}", "" if h is None else f"{h:.6f}",
+                         "" if last is None or h is None else f"{last[1].s:.6g}", *xi,
                          "" if last is None else f"{last[1].u_sync:.6g}",
                          agent.ctl.tracker.counter.nu, agent.ctl.estimator.ball_used,
                          agent.ctl.estimator.rejected,

@@ -78,3 +78,14 @@ def plot_compare(rows: list[dict], path) -> None:
     fig.tight_layout()
     fig.savefig(path, dpi=90)
     plt.close(fig)
+
+
+def series_from_telemetry(tel: dict) -> dict:
+    """A run's ACTIVE telemetry as the series `plot_sim` takes (estimated state)."""
+    from firmware_py.lifecycle import LifecycleState
+    act = tel["state"] == LifecycleState.ACTIVE
+    t = tel["t_start_s"][act]
+    return {"t": t - t[0] if t.size else t, "h": tel["h"][act], "xi1": tel["xi1"][act],
+            "xi2": tel["xi2"][act], "xi3": tel["xi3"][act], "dtheta": tel["est_dvarphi"][act],
+            "x0": tel["est_vartheta"][act], "x1": tel["est_varphi"][act],
+            "x2": tel["est_dvartheta"][act], "x3": tel["est_dvarphi"][act], "t_ref": tel["t_ref"][act]}

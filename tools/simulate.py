@@ -120,6 +120,7 @@ def run_sim(table: GainTable, law_cfg: LawConfig, sc: SimConfig,
     h0 = sc.h0_s
     sync_off = sc.sync_off_at_s
     ctl = Controller(table, law_cfg, est_cfg, params, t_ref_of=lambda t: t + h0 + tau0, cfg=ctl_cfg)
+    ctl.record_fields = False
     sens = _Sensors(plant, sc)
     n = int(round(sc.duration_s * sc.rate_hz))
     rec = {k: [] for k in ("t", "h", "s", "xi1", "xi2", "xi3", "dtheta", "u", "theta_unwrapped",

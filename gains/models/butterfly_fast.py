@@ -49,6 +49,8 @@ class FastButterfly:
         self.cc = tuple(float(v) for v in coulomb_nm)
         self.v0 = float(coulomb_v0_rad_s)
         self.friction = any(self.bv) or any(self.cc)
+        self._J0 = self.Jf + self.Jb
+        self._Jb_Rb = self.Jb / self.Rb
 
     def path(self, ph: float):
         """(r, r', r'') at ph (float), cubic Hermite interpolation of the exact table."""
@@ -64,16 +66,25 @@ class FastButterfly:
 
     def accel(self, th: float, ph: float, dth: float, dph: float, u: float):
         """(ddvartheta, ddvarphi) at the state, torque u (N*m)."""
-        r, r1, r2 = self.path(ph)
-        m, Jb, Rb, mb, mg = self.m, self.Jb, self.Rb, self.mb, self.mg
+        # the centre path, inlined (this is the simulator's innermost call)
+        sk = (ph % PI) * self._scale
+        k = int(sk)
+        if k >= self._n:
+            k = self._n - 1
+        f = sk - k
+        a0, a1, a2, a3, b0, b1, b2, b3, c0, c1, c2, c3 = self._c[k]
+        r = a0 + f * (a1 + f * (a2 + f * a3))
+        r1 = b0 + f * (b1 + f * (b2 + f * b3))
+        r2 = c0 + f * (c1 + f * (c2 + f * c3))
+        m, Jb_Rb, mb, mg = self.m, self._Jb_Rb, self.mb, self.mg
         s1 = math.sqrt(r * r + r1 * r1)
         s2 = (r * r1 + r1 * r2) / s1
-        rr = r * r
-        M11 = self.Jf + Jb + m * rr
-        M12 = -m * rr - Jb * s1 / Rb
+        mrr = m * r * r
+        M11 = self._J0 + mrr
+        M12 = -mrr - Jb_Rb * s1
         M22 = mb * s1 * s1
         a11 = 2.0 * m * r * r1
-        a12 = -a11 - Jb * s2 / Rb
+        a12 = -a11 - Jb_Rb * s2
         a22 = 2.0 * mb * s1 * s2
         d = ph - th
         sn, cs = math.sin(d), math.cos(d)
