@@ -25,6 +25,8 @@ from firmware_py.phase import PhaseTracker
 @dataclass(frozen=True)
 class ControllerConfig:
     """tube_*: leaving |xi1| > tube_xi1_rad or |xi3| > tube_xi3_rad_s stops the robot;
+    min_dphi_rad_s: the ball slower than this (or rolling back) breaks the phase's
+    monotonicity (4), on which theta, xi and tau rest: the robot stops ("ball stalled");
     ready_*: torque is enabled only with |xi| inside these and `ready_ball_samples`
     ball samples used by the estimator."""
 
@@ -33,9 +35,10 @@ class ControllerConfig:
     ready_xi1_rad: float = 0.3
     ready_xi3_rad_s: float = 0.6
     ready_ball_samples: int = 5
+    min_dphi_rad_s: float = 0.1
 
     def __post_init__(self):
-        for k in ("tube_xi1_rad", "tube_xi3_rad_s", "ready_xi1_rad", "ready_xi3_rad_s"):
+        for k in ("tube_xi1_rad", "tube_xi3_rad_s", "ready_xi1_rad", "ready_xi3_rad_s", "min_dphi_rad_s"):
             require_positive(k, getattr(self, k))
 
 
@@ -147,6 +150,9 @@ class Controller:
         stop = None
         if self.estimator.ball_lost:
             stop = f"ball lost (no valid camera sample for > {self.estimator.cfg.max_ball_gap_s:g} s)"
+        elif x[3] < self.cfg.min_dphi_rad_s:
+            stop = (f"ball stalled: dvarphi = {x[3]:.3f} rad/s < {self.cfg.min_dphi_rad_s:g} rad/s "
+                    f"(the phase no longer advances)")
         elif abs(xi[0]) > self.cfg.tube_xi1_rad or abs(xi[2]) > self.cfg.tube_xi3_rad_s:
             stop = f"left the tube around the orbit (xi1 = {xi[0]:.3f} rad, xi3 = {xi[2]:.3f} rad/s)"
         if not self.record_fields:

@@ -6,7 +6,6 @@ budget; the robots still converge as at 500 Hz (see the report for the 500 Hz nu
 Printed lines ([fleet] ...) carry the measured settling times."""
 from __future__ import annotations
 
-import argparse
 import json
 import math
 
@@ -30,10 +29,7 @@ def table():
 
 
 def _cli(argv):
-    p = argparse.ArgumentParser()
-    p.add_argument("--config")
-    cmd_fleet.add_arguments(p)
-    return cmd_fleet.run(p.parse_args(argv))
+    return cmd_fleet.main(argv)
 
 
 def _bounded_sync_term(m):
@@ -67,6 +63,7 @@ def test_plan_spreads_the_starters_and_marks_the_joiners(table):
         FleetSimConfig(robots=3, launch_s=(0.0, 1.0))
     with pytest.raises(ValueError):
         FleetSimConfig(scheme="star")
+    assert cmd_fleet.main(["--lockstep", "--launch", "0,x"]) == 2     # clear error, no run
 
 
 def test_a_lone_robot_runs_orbital_only(table):
@@ -121,9 +118,10 @@ def test_ring_of_six_keeps_a_bounded_wave_and_resynchronizes_when_three_remain(t
     """Paper Fig. 6 (ring). Measured: with the shipped law and gains a directed ring of 6
     (or 4, 5) robots settles into a travelling wave of ~0.3 s (string instability of the
     chained followers: a single robot's lateness overshoots by ~30 %), it does not reach
-    0.02 s; with 3 robots it synchronizes. Robots 1, 3, 5 are switched off one by one."""
+    0.02 s; with 3 robots it synchronizes. Robots 1, 3, 5 are switched off one by one.
+    (The wave does not depend on the initial spread: 0.05 s grows into it as well.)"""
     cfg = FleetSimConfig(robots=6, scheme="ring", rate_hz=RATE_HZ, duration_s=50.0,
-                         spread_s=2.0, stop_s=(math.inf, 20.0, math.inf, 26.0, math.inf, 32.0))
+                         spread_s=1.0, stop_s=(math.inf, 20.0, math.inf, 26.0, math.inf, 32.0))
     r = run_fleet_lockstep(cfg, table)
     m = r.metrics
     _, spread = relative_lateness(r.series)

@@ -101,21 +101,60 @@ def bench_gains(ctx: BenchContext) -> list[Figure]:
     return figs
 
 
-def _synthesis(ctx, cfg) -> list[Figure]:
+def synthesis_times(reps: int) -> dict:
+    """Wall and process-CPU time (s, all threads) of `reps` full syntheses of the default
+    table (design() + GainTable.from_design with the default config), and the stage
+    timings of the last one."""
     from gains.design import design
     from gains.table import GainTable
-    reps = ctx.pick(1, 3)
-    ctx.say(f"gains: full synthesis of the default table x{reps}")
-    times = []
+    cfg = _default_config()
+    wall, cpu = [], []
     for _ in range(reps):
-        t0 = time.perf_counter()
+        t0, c0 = time.perf_counter(), time.process_time()
         d = design(cfg.plant, cfg.orbit, cfg.design)
         GainTable.from_design(d)
-        times.append(time.perf_counter() - t0)
-    ctx.details["synthesis_runs_s"] = times
-    ctx.details["synthesis_stages_s"] = d.timings_s
-    return [Figure("synthesis_s", min(times), "s", ("<=", 2.0),
-                   note=f"design() + GainTable.from_design, default config, best of {reps}")]
+        wall.append(time.perf_counter() - t0)
+        cpu.append(time.process_time() - c0)
+    return {"wall_s": wall, "cpu_s": cpu, "stages_s": d.timings_s}
+
+
+#: environment of the single-threaded-BLAS comparison run
+BLAS1_ENV = {"OPENBLAS_NUM_THREADS": "1", "OMP_NUM_THREADS": "1", "MKL_NUM_THREADS": "1"}
+
+
+def _synthesis_blas1(reps: int, timeout_s: float = 300.0) -> dict:
+    """synthesis_times(reps) in a child Python with single-threaded BLAS (BLAS1_ENV)."""
+    import json
+    code = ("import json, sys; from tools.bench_sections import synthesis_times; "
+            f"print(json.dumps(synthesis_times({int(reps)})))")
+    env = dict(os.environ, **BLAS1_ENV)
+    p = subprocess.run([sys.executable, "-c", code], cwd=REPO, env=env, capture_output=True,
+                       text=True, timeout=timeout_s)
+    if p.returncode != 0:
+        raise RuntimeError(f"child exited {p.returncode}: {p.stderr.strip().splitlines()[-1:]}")
+    return json.loads(p.stdout.strip().splitlines()[-1])
+
+
+def _synthesis(ctx, cfg) -> list[Figure]:
+    reps = ctx.pick(1, 3)
+    threads = os.environ.get("OPENBLAS_NUM_THREADS", "default")
+    ctx.say(f"gains: full synthesis of the default table x{reps} (this process, BLAS threads: {threads})")
+    r = synthesis_times(reps)
+    ctx.details["synthesis"] = r
+    i = int(np.argmin(r["wall_s"]))
+    figs = [Figure("synthesis_s", r["wall_s"][i], "s", ("<=", 2.0),
+                   note=f"design() + GainTable.from_design, default config, best of {reps}; "
+                        f"OPENBLAS_NUM_THREADS={threads}"),
+            Figure("synthesis_cpu_s", r["cpu_s"][i], "s", baseline="synthesis_s",
+                   note="process CPU of that run, all threads (ratio > 1: BLAS threads busy)")]
+    ctx.say(f"gains: the same x{reps} in a child process with single-threaded BLAS")
+    try:
+        b = _synthesis_blas1(reps)
+    except Exception as exc:
+        return figs + [_unavailable("synthesis_blas1_s", "s", f"{type(exc).__name__}: {exc}", ("<=", 2.0))]
+    ctx.details["synthesis_blas1"] = b
+    return figs + [Figure("synthesis_blas1_s", min(b["wall_s"]), "s", ("<=", 2.0), "synthesis_s",
+                          note=f"child process with OPENBLAS_NUM_THREADS=1, best of {reps}")]
 
 
 def _riccati_flows(cfg):
@@ -382,9 +421,9 @@ def lockstep_run(camera: str, duration_s: float) -> dict:
         clock = TimedSimClock(timer)
         driver, ball, plant = cmd_run.build_sim(args, cfg, table, ctl, clock)
         tel = open_loop_telemetry(path, ctl, lcfg, metadata={"backend": "sim", "bench": True})
-        hist_t, hist_phi = [], []
+        hist = []                      # (t, varphi, dvarphi) of the plant after each advance
         with driver:
-            clock.add_listener(lambda t0, t1: (hist_t.append(t1), hist_phi.append(plant.x[1])))
+            clock.add_listener(lambda t0, t1: hist.append((t1, plant.x[1], plant.x[3])))
             ball.open()
             try:
                 t0 = time.perf_counter()
@@ -393,7 +432,7 @@ def lockstep_run(camera: str, duration_s: float) -> dict:
             finally:
                 ball.close()
         data = read_telemetry(path)
-    err = _varphi_error(data, np.asarray(hist_t), np.asarray(hist_phi))
+    err = _varphi_error(data, np.asarray(hist, dtype=float).reshape(-1, 3))
     sim_s = res.n_ticks / lcfg.rate_hz
     return {"camera": camera, "wall_s": wall, "sim_s": sim_s, "speed_x_realtime": sim_s / wall,
             "tick_wall_s": timer.wall, "tick_cpu_s": timer.cpu, "world_wall_s": timer.world_wall,
@@ -401,16 +440,29 @@ def lockstep_run(camera: str, duration_s: float) -> dict:
             "active_ticks": res.active_ticks, "varphi_err_rad": err}
 
 
-def _varphi_error(data: dict, hist_t: np.ndarray, hist_phi: np.ndarray) -> np.ndarray:
-    """Error of each distinct ball sample the loop used (ACTIVE ticks), rad."""
+def _hermite(t: np.ndarray, tk: np.ndarray, y: np.ndarray, dy: np.ndarray) -> np.ndarray:
+    """Cubic Hermite interpolation of samples (tk, y, dy) at times t inside [tk0, tkN]."""
+    i = np.clip(np.searchsorted(tk, t) - 1, 0, tk.size - 2)
+    h = tk[i + 1] - tk[i]
+    s = (t - tk[i]) / h
+    h00, h10 = 2 * s ** 3 - 3 * s ** 2 + 1, s ** 3 - 2 * s ** 2 + s
+    h01, h11 = -2 * s ** 3 + 3 * s ** 2, s ** 3 - s ** 2
+    return h00 * y[i] + h10 * h * dy[i] + h01 * y[i + 1] + h11 * h * dy[i + 1]
+
+
+def _varphi_error(data: dict, hist: np.ndarray) -> np.ndarray:
+    """Error of each distinct ball sample the loop used (ACTIVE ticks) against the plant's
+    varphi at exposure (Hermite interpolation of the per-tick plant states), rad."""
     from firmware_py.lifecycle import LifecycleState
     m = (data["state"] == LifecycleState.ACTIVE) & np.isfinite(data["ball_t_s"]) \
         & np.isfinite(data["ball_varphi_rad"])
     t, phi = data["ball_t_s"][m], data["ball_varphi_rad"][m]
-    if t.size == 0 or hist_t.size < 2:
+    if t.size == 0 or hist.shape[0] < 2:
         return np.array([])
     t, idx = np.unique(t, return_index=True)
-    e = phi[idx] - np.interp(t, hist_t, hist_phi)
+    keep = (t >= hist[0, 0]) & (t <= hist[-1, 0])
+    t, phi = t[keep], phi[idx][keep]
+    e = phi - _hermite(t, hist[:, 0], hist[:, 1], hist[:, 2])
     return (e + math.pi) % (2 * math.pi) - math.pi
 
 
@@ -544,7 +596,9 @@ def _transport_figures(kind: str, r: dict, baseline: str | None) -> list[Figure]
             Figure(f"loop_tick_{kind}_rt_cpu_p99_us", _pct(c, 99), "us", note=note),
             Figure(f"loop_compute_{kind}_rt_p99_us", tm.compute_p99_s * 1e6, "us",
                    note="tick start -> torque written (LoopResult.timing); " + note),
-            Figure(f"loop_lateness_{kind}_rt_p99_ms", tm.lateness_p99_s * 1e3, "ms", note=note)]
+            Figure(f"loop_lateness_{kind}_rt_p99_ms", tm.lateness_p99_s * 1e3, "ms", note=note),
+            Figure(f"overruns_{kind}_rt", float(tm.overruns), "",
+                   note=f"{tm.skipped_deadlines} deadlines skipped; " + note)]
     if st["rtt_mean_s"] is None:
         figs.append(_unavailable(f"can_rtt_{kind}_mean_ms", "ms", "no RTT probe answered; " + ok))
     else:
@@ -553,7 +607,8 @@ def _transport_figures(kind: str, r: dict, baseline: str | None) -> list[Figure]
                  Figure(f"can_rtt_{kind}_max_ms", st["rtt_max_s"] * 1e3, "ms", note=rtt_note)]
     if kind == "slcan":
         figs.append(Figure("process_cpu_slcan_per_tick_us", 1e6 * r["process_cpu_s"] / max(res.n_ticks, 1), "us",
-                           note="whole process (loop + slcan reader thread) CPU / ticks; drive in a child process"))
+                           note=("whole-process CPU (loop + slcan reader thread, incl. open/arm) / ticks; "
+                                 "the drive runs in a child process")))
     return figs
 
 

@@ -40,14 +40,14 @@ def add_arguments(p):
 
 
 def _versions() -> dict:
+    from importlib import metadata
     out = {"python": platform.python_version()}
-    for mod, attr in (("numpy", "__version__"), ("scipy", "__version__"), ("cv2", "__version__"),
-                      ("can", "__version__"), ("zenoh", "__version__")):
+    for dist in ("numpy", "scipy", "opencv-python-headless", "python-can", "pyserial",
+                 "cantools", "eclipse-zenoh"):
         try:
-            m = __import__(mod)
-            out[mod] = str(getattr(m, attr, "?"))
-        except Exception as exc:           # a missing optional package is context, not an error
-            out[mod] = f"unavailable ({type(exc).__name__})"
+            out[dist] = metadata.version(dist)
+        except metadata.PackageNotFoundError:   # context, not an error
+            out[dist] = "not installed"
     return out
 
 

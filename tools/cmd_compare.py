@@ -29,6 +29,48 @@ def add_arguments(p):
     p.add_argument("--jobs", type=int, default=os.cpu_count() or 1)
     p.add_argument("--quick", action="store_true", help="a coarse grid (CI)")
     p.add_argument("--json", metavar="FILE")
+    p.add_argument("--k-sweep", dest="k_sweep", metavar="K1,K2,...",
+                   help="instead: the sync gain study - lateness removed per period and peak "
+                        "torque against k, late (h0 = +10 s) and early (h0 = -10 s)")
+
+
+def _k_one(job):
+    import numpy as np
+    from firmware_py.laws import LawConfig
+    from gains.table import GainTable
+    from tools.simulate import SimConfig, run_sim
+    k, h0 = job
+    table = GainTable.default()
+    r = run_sim(table, LawConfig(k_late_s_per_rad=k, k_early_s_per_rad=k),
+                SimConfig(h0_s=h0, duration_s=240.0, stop_after_converged_s=2.0))
+    s, m = r.series, r.metrics
+    big = np.abs(s["s"]) > 1.0
+    per_rad = float(np.polyfit(s["theta_unwrapped"][big], s["h"][big], 1)[0]) if big.sum() > 10 else float("nan")
+    return {"k": k, "h0": h0, "side": "late" if h0 > 0 else "early", "diverged": m["diverged"],
+            "t_converge_s": m["t_converge_s"], "removed_per_period_s": abs(per_rad) * 2 * math.pi,
+            "linear_theory_per_period_s": k * 2 * math.pi, "max_abs_u": m["max_abs_u"],
+            "max_abs_xi": m["max_abs_xi"], "reason": m["divergence_reason"]}
+
+
+def _k_sweep(args, prog) -> int:
+    ks = floats(args.k_sweep, None, "--k-sweep")
+    jobs = [(k, h0) for k in ks for h0 in (10.0, -10.0)]
+    with get_context("spawn").Pool(args.jobs) as pool:
+        rows = list(pool.imap(_k_one, jobs))
+    lines = ["| k [s/rad] | side | outcome | removed per period [s] | linear theory 2 pi k [s] | t_converge [s] | max abs u [N*m] |",
+             "|---|---|---|---|---|---|---|"]
+    for r in rows:
+        out = "diverged" if r["diverged"] else ("converged" if r["t_converge_s"] is not None else "not yet")
+        tc = f"{r['t_converge_s']:.1f}" if r["t_converge_s"] is not None else "-"
+        lines.append(f"| {r['k']:g} | {r['side']} | {out} | {r['removed_per_period_s']:.2f} | "
+                     f"{r['linear_theory_per_period_s']:.2f} | {tc} | {r['max_abs_u']:.3f} |")
+    md = "\n".join(lines) + "\n"
+    out = Path(args.out)
+    out.mkdir(parents=True, exist_ok=True)
+    (out / "k_sweep.md").write_text(md)
+    (out / "k_sweep.json").write_text(json.dumps(rows, indent=1))
+    print(md)
+    return 0
 
 
 def _run_one(job):
@@ -63,6 +105,8 @@ def _bisect(pool, law, h_max, lo, hi, sign, duration, steps):
 
 def run(args) -> int:
     prog = Progress()
+    if args.k_sweep:
+        return _k_sweep(args, prog)
     h0s = floats(args.h0, None, "--h0")
     xi0 = floats(args.xi0, 3, "--xi0")
     laws = [l for l in args.laws.split(",") if l]

@@ -191,3 +191,18 @@ def format_metrics(m: dict) -> str:
     if m.get("speed_x_realtime"):
         lines.append(f"speed                  {m['speed_x_realtime']:.1f}x real time")
     return "\n".join(lines)
+
+
+def main(argv=None) -> int:
+    """`bfly fleet` on its own (the same options, plus --config): returns the exit code."""
+    import argparse
+    import sys
+    p = argparse.ArgumentParser(prog="bfly fleet", description=__doc__.splitlines()[0])
+    p.add_argument("--config", metavar="FILE", help="TOML config file (strict schema)")
+    add_arguments(p)
+    args = p.parse_args(sys.argv[1:] if argv is None else argv)
+    try:
+        return int(run(args) or 0)
+    except ConfigError as exc:
+        print(f"bfly fleet: error: {exc}", file=sys.stderr)
+        return 2

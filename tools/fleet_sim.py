@@ -758,8 +758,7 @@ def _clock_metrics(cfg, series, events) -> dict:
             out["h_at_sync_off_s"][str(i)] = float(h[i, k]) if k < t.size and np.isfinite(h[i, k]) else None
     if off is not None:
         m = series["counts"] & np.isfinite(tau)
-        with np.errstate(invalid="ignore"):
-            rng = np.nanmax(np.where(m, tau, np.nan), axis=0) - np.nanmin(np.where(m, tau, np.nan), axis=0)
+        rng = np.where(m, tau, -np.inf).max(axis=0) - np.where(m, tau, np.inf).min(axis=0)
         after = np.nonzero((t >= off) & (m.sum(axis=0) >= 2))[0]
         if after.size:
             r0, r1 = float(rng[after[0]]), float(rng[after[-1]])
