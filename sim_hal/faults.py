@@ -101,7 +101,8 @@ def corrupted(codec: CanSimpleCodec, msg, kind: str):
     """A corrupted copy of frame `msg` (a `can.Message`).
 
     kind: "nan" (every float signal NaN), "inf" (+inf), "huge" (1e30: finite float32,
-    physically absurd), "short" (payload cut to 3 bytes), "long_dlc" (a 9th byte is not
+    physically absurd), "huge_last" (only the last float signal - the velocity of an
+    encoder frame - is 1e30, the others keep their values), "short" (payload cut to 3 bytes), "long_dlc" (a 9th byte is not
     possible on classic CAN: the payload is shifted by one byte instead, garbage values),
     "bad_state" (Heartbeat.Axis_State = 200, not a state of the protocol),
     "other_node" (the frame is re-addressed to node 37).
@@ -110,12 +111,17 @@ def corrupted(codec: CanSimpleCodec, msg, kind: str):
     name = message_name(codec, msg)
     data = bytes(msg.data)
     arb = msg.arbitration_id
-    if kind in ("nan", "inf", "huge"):
-        v = {"nan": math.nan, "inf": math.inf, "huge": 1e30}[kind]
-        floats = [s.name for s in _dbc_message(codec, name).signals if s.is_float]
+    if kind in ("nan", "inf", "huge", "huge_last"):
+        v = {"nan": math.nan, "inf": math.inf, "huge": 1e30, "huge_last": 1e30}[kind]
+        floats = [s for s in _dbc_message(codec, name).signals if s.is_float]
         if not floats:
             raise ValueError(f"{name} has no float signal to corrupt")
-        data = float_payload(codec, name, {f: v for f in floats})
+        keep = {}
+        if kind == "huge_last":          # only the last float signal (e.g. the velocity)
+            old = _dbc_message(codec, name).decode(data, decode_choices=False)
+            keep = {s.name: old[s.name] for s in floats[:-1]}
+            floats = floats[-1:]
+        data = float_payload(codec, name, dict(keep, **{s.name: v for s in floats}))
     elif kind == "short":
         data = data[:3]
     elif kind == "long_dlc":

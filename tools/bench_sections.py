@@ -288,8 +288,9 @@ def _law_tick(ctx) -> list[Figure]:
         lookup(x[1])
         lk.append(pc() - t0)
     note = f"PhaseTracker.update + SyncLaw, {n} states near the orbit"
-    return [Figure("lookup_median_us", _pct(lk, 50) / 1e3, "us", ("<=", 5.0), note="baseline"),
-            Figure("law_tick_median_us", _pct(d, 50) / 1e3, "us", ("<=", 20.0), "lookup_median_us", note),
+    return [Figure("lookup_baseline_median_us", _pct(lk, 50) / 1e3, "us",
+                   note="GainTable.lookup on the same phases (the gains section has its target)"),
+            Figure("law_tick_median_us", _pct(d, 50) / 1e3, "us", ("<=", 20.0), "lookup_baseline_median_us", note),
             Figure("law_tick_p99_us", _pct(d, 99) / 1e3, "us", ("<=", 60.0), note=note)]
 
 

@@ -17,6 +17,10 @@ COMMANDS = {
     "compare": ("tools.cmd_compare", "compare the four laws over initial lateness and error"),
     "run": ("tools.cmd_run", "drive a robot through the HAL (CAN, or the simulated robot)"),
     "sim-robot": ("tools.cmd_sim_robot", "the simulated robot as a process (hardware-in-the-loop)"),
+    "fleet": ("tools.cmd_fleet", "a fleet of robots keeping one schedule (Figs. 5-7)"),
+    "report": ("tools.cmd_report", "reproduce the paper's experiments: figures and a report"),
+    "calibrate": ("tools.cmd_calibrate", "camera calibration from checkerboard images"),
+    "track": ("tools.cmd_track", "run the ball tracker on a recorded video"),
     "demo": ("tools.cmd_demo", "the main job: simulated robot end to end"),
     "bench": ("tools.cmd_bench", "measure speed and accuracy on this machine"),
 }

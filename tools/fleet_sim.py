@@ -868,14 +868,17 @@ STAGGERED = {"launch_s": (0.0, 0.0, 0.0, 0.0, 30.0, 55.0),
 
 def study_schemes(robots: int = 6, rate_hz: float = 500.0, seed: int = 0,
                   spread_s: float = 4.0, plot_dir: str | None = None,
-                  progress: Callable[[str], None] | None = None, **overrides) -> dict:
+                  progress: Callable[[str], None] | None = None,
+                  law_cfg: LawConfig = LawConfig(), **overrides) -> dict:
     """The paper's six-robot experiment for ring and average (for `bfly report`).
 
     Staggered launches (4 robots at 0 with `spread_s` of initial lateness, then joiners at
     30 s and 55 s), robots 1 and 3 switched off at 90 s and 100 s, 115 s in all. Returns
     {"ring": metrics, "average": metrics, "comparison": {...}} with the settling times of
     each scheme, their ratio (ring / average) and the oscillation measures; writes
-    fleet_<scheme>.png into plot_dir if given. Takes ~2 x 115 s / (speed) of wall time
+    fleet_<scheme>.png into plot_dir if given. law_cfg: the law (compare the shipped
+    boundary-layer integrator, ki_per_rad = 0.3, with LawConfig(ki_per_rad=0): with it the
+    ring of 6 keeps a ~0.3 s travelling wave and never synchronizes). Takes ~2 x 115 s / (speed) of wall time
     (about 40 s per scheme at 500 Hz on this machine).
     """
     base = dict(STAGGERED)
@@ -889,7 +892,7 @@ def study_schemes(robots: int = 6, rate_hz: float = 500.0, seed: int = 0,
                              duration_s=base["duration_s"])
         if progress:
             progress(f"study: {scheme}, {robots} robots, {cfg.duration_s:g} s at {rate_hz:g} Hz")
-        res = run_fleet_lockstep(cfg)
+        res = run_fleet_lockstep(cfg, law_cfg=law_cfg)
         out[scheme] = res.metrics
         if plot_dir:
             import os

@@ -1,0 +1,218 @@
+"""`bfly report [--out DIR] [--quick]`: the paper's experiments, reproduced in simulation.
+
+Writes PNG figures and a report (Markdown and a self-contained HTML page with the images
+embedded) with the numbers measured in this run:
+Fig. 2 (the reference orbit), Figs. 3-4 (one robot from 15 s late), Fig. 5 (two robots on a
+shared clock, sync on then off), Figs. 6-7 (six robots, ring and average, launched and
+stopped one by one), the law comparison, and robustness (camera delay, sensor noise,
+friction, parameter error, CAN frame loss).
+"""
+from __future__ import annotations
+
+import base64
+import html
+import json
+import math
+import time
+from multiprocessing import get_context
+from pathlib import Path
+
+from tools.common import Progress
+
+
+def add_arguments(p):
+    p.add_argument("--out", default="out/report", help="output directory")
+    p.add_argument("--quick", action="store_true", help="shorter runs (CI): <= 2 minutes")
+    p.add_argument("--jobs", type=int, default=2)
+
+
+def _robust_one(job):
+    from firmware_py.estimate import EstimatorConfig
+    from firmware_py.laws import LawConfig
+    from gains.table import GainTable
+    from sim_hal.plant import PlantConfig
+    from tools.simulate import SimConfig, run_sim
+    import numpy as np
+    name, sk, pk, dur = job
+    r = run_sim(GainTable.default(), LawConfig(), SimConfig(h0_s=15.0, duration_s=dur, **sk), PlantConfig(**pk))
+    s, m = r.series, r.metrics
+    tail = s["t"] > s["t"][-1] - 20.0 if s["t"].size else None
+    rms_h = float(np.sqrt(np.mean(s["h_true"][tail] ** 2))) if tail is not None and tail.any() else None
+    return {"case": name, "diverged": m["diverged"], "t_converge_s": m["t_converge_s"],
+            "rms_true_h_last_20s": rms_h, "max_abs_xi": m["max_abs_xi"], "max_abs_u": m["max_abs_u"],
+            "reason": m["divergence_reason"]}
+
+
+def _compare_rows(pool, quick):
+    from tools.cmd_compare import _run_one
+    h0s = (-10.0, -2.0, 1.0, 5.0, 15.0) if quick else (-30.0, -10.0, -5.0, -2.0, -0.5, 0.2, 1.0, 2.0, 5.0, 15.0, 30.0)
+    jobs = [(law, h0, (0.0, 0.0, 0.0), 0.0, math.inf, 200.0) for law in ("sync", "lqr", "orbital", "tvlqr")
+            for h0 in h0s]
+    jobs += [("lqr", h0, (0.0, 0.0, 0.0), 0.0, 1.0, 200.0) for h0 in h0s]
+    return list(pool.imap(_run_one, jobs))
+
+
+def _fleet(args_list, out: Path, name: str) -> dict:
+    from tools.cli import main as bfly
+    j, png = out / f"{name}.json", out / f"{name}.png"
+    rc = bfly(["fleet", "--lockstep", "--quiet", "--json", str(j), "--plot", str(png)] + args_list)
+    m = json.loads(j.read_text()) if j.exists() else {}
+    m["_exit_code"] = rc
+    return m
+
+
+def run(args) -> int:
+    import numpy as np
+    from firmware_py.laws import LawConfig
+    from gains.table import GainTable
+    from tools.plots import plot_orbit, plot_sim
+    from tools.simulate import SimConfig, run_sim, tracking_error
+    t_start = time.perf_counter()
+    prog = Progress()
+    out = Path(args.out)
+    out.mkdir(parents=True, exist_ok=True)
+    table = GainTable.default()
+    s = table.meta["summary"]
+    R = {"quick": args.quick, "design": {k: s[k] for k in ("period_s", "dvarphi0", "max_abs_u_ff",
+                                                          "floquet_abs_max", "floquet_abs_max_extended",
+                                                          "min_abs_b", "sup_inv_b")}}
+    prog("Fig. 2: the reference orbit")
+    plot_orbit(table, out / "fig2_orbit.png")
+    prog("Figs. 3-4: one robot, 15 s late")
+    r = run_sim(table, LawConfig(), SimConfig(h0_s=15.0, duration_s=50.0 if args.quick else 80.0))
+    plot_sim(r.series, tracking_error(table, r.series), r.metrics, out / "fig3_fig4.png")
+    R["one_robot"] = {k: r.metrics[k] for k in ("final_abs_h", "t_converge_s", "max_abs_xi",
+                                                "rms_xi_after_converge", "max_abs_u", "periods")}
+    d = 40.0 if args.quick else 120.0
+    prog("Fig. 5: two robots on a shared clock, sync on then off")
+    R["fig5"] = _fleet(["--robots", "2", "--scheme", "clock", "--duration", str(d), "--sync-off-at",
+                        str(0.6 * d), "--inertia-errors=-0.05,0.05", "--spread", "6"], out, "fig5_clock")
+    launch = "0,5,10,15,20,25" if args.quick else "0,10,20,30,40,50"
+    stop = "inf,inf,inf,inf,inf,inf" if args.quick else "inf,inf,inf,150,170,190"
+    dur6 = 60.0 if args.quick else 220.0
+    for scheme, fig in (("ring", "fig6_ring"), ("average", "fig7_average")):
+        prog(f"Figs. 6-7: six robots, {scheme}")
+        R[fig] = _fleet(["--robots", "6", "--scheme", scheme, "--launch", launch, "--stop", stop,
+                         "--duration", str(dur6), "--rate", "250" if args.quick else "500"], out, fig)
+    with get_context("spawn").Pool(args.jobs) as pool:
+        prog("law comparison")
+        R["compare"] = _compare_rows(pool, args.quick)
+        prog("robustness")
+        dur = 100.0 if args.quick else 150.0
+        cases = [("ideal", {}, {}), ("delay 15 ms, 60 Hz camera", dict(delay_s=0.015, camera_rate_hz=60.0), {}),
+                 ("sensor noise", dict(noise=True), {}), ("friction", {}, dict(friction=True)),
+                 ("+10 % frame inertia", {}, dict(inertia_error=0.1)),
+                 ("all of the above", dict(delay_s=0.015, camera_rate_hz=60.0, noise=True),
+                  dict(friction=True, inertia_error=0.1))]
+        if args.quick:
+            cases = [cases[0], cases[-1]]
+        R["robustness"] = list(pool.imap(_robust_one, [(n, sk, pk, dur) for n, sk, pk in cases]))
+    prog("robustness: CAN frame loss through the real driver (bfly run --backend sim)")
+    R["can_loss"] = []
+    from tools.cli import main as bfly
+    for p in ((0.05,) if args.quick else (0.01, 0.05, 0.2)):
+        j = out / f"can_loss_{p:g}.json"
+        rc = bfly(["run", "--backend", "sim", "--camera", "ideal", "--h0", "2", "--duration",
+                   "20" if args.quick else "40", "--can-drop", str(p), "--quiet", "--json", str(j),
+                   "--telemetry", str(out / f"can_loss_{p:g}.csv")])
+        m = json.loads(j.read_text())
+        R["can_loss"].append({"drop": p, "exit_code": rc, "final_abs_h": m["final_abs_h"],
+                              "t_converge_s": m["t_converge_s"], "stop_reason": m["stop_reason"]})
+    R["wall_s"] = time.perf_counter() - t_start
+    (out / "report.json").write_text(json.dumps(R, indent=1, default=str))
+    md = _markdown(R)
+    (out / "report.md").write_text(md)
+    (out / "report.html").write_text(_html(md, out))
+    prog(f"report written: {out / 'report.md'}, {out / 'report.html'} ({R['wall_s']:.0f} s)")
+    return 0
+
+
+def _fmt(v, f="{:.3g}"):
+    if v is None:
+        return "-"
+    if isinstance(v, (list, tuple)):
+        return ", ".join(_fmt(x, f) for x in v)
+    if isinstance(v, float):
+        return f.format(v)
+    return str(v)
+
+
+def _fleet_md(m: dict) -> list[str]:
+    out = [f"- spread after the last launch (settled): {_fmt(m.get('spread_after_last_launch_s'))} s",
+           f"- settling time: {_fmt(m.get('settling_time_s'))} s"]
+    per = m.get("t_sync_after_launch_s") or []
+    if per and isinstance(per[0], dict):
+        out.append("- re-synchronized after each launch: " + ", ".join(
+            f"t = {p['t_launch_s']:g} s -> {_fmt(p.get('t_sync_s'), '{:.1f}')} s" for p in per))
+    rej = m.get("rejected_messages")
+    if isinstance(rej, dict):
+        out.append(f"- rejected messages: {rej.get('total')} {rej.get('by_reason') or ''}")
+    out.append(f"- exit code: {m.get('_exit_code')}")
+    return out
+
+
+def _markdown(R: dict) -> str:
+    L = ["# bfly report: the paper's experiments in simulation", "",
+         f"{'Quick run (CI). ' if R['quick'] else ''}Measured in this run ({R['wall_s']:.0f} s).", "",
+         "## Fig. 2: the reference orbit", "", "![orbit](fig2_orbit.png)", ""]
+    L += [f"- {k}: {_fmt(v)}" for k, v in R["design"].items()]
+    L += ["", "## Figs. 3-4: one robot, 15 s late", "", "![one robot](fig3_fig4.png)", ""]
+    L += [f"- {k}: {_fmt(v)}" for k, v in R["one_robot"].items()]
+    L += ["", "## Fig. 5: two robots on a shared clock, sync on then off", "", "![fig5](fig5_clock.png)", ""]
+    L += _fleet_md(R["fig5"])
+    for fig, title in (("fig6_ring", "Fig. 6: six robots, ring neighbours"), ("fig7_average", "Fig. 7: six robots, fleet average")):
+        L += ["", f"## {title}", "", f"![{fig}]({fig}.png)", ""] + _fleet_md(R[fig])
+    L += ["", "## Law comparison (initial lateness h0, on the orbit)", "",
+          "| law | h0 [s] | outcome | t_converge [s] | max abs u [N*m] |", "|---|---|---|---|---|"]
+    for r in sorted(R["compare"], key=lambda r: (r["law"], r["h0"])):
+        o = "diverged" if r["diverged"] else ("converged" if r["t_converge_s"] is not None else "held, not synced")
+        L.append(f"| {r['law']} | {r['h0']:g} | {o} | {_fmt(r['t_converge_s'], '{:.1f}')} | {r['max_abs_u']:.3f} |")
+    L += ["", "## Robustness (sync, h0 = 15 s)", "",
+          "| case | outcome | t_converge [s] | RMS true h, last 20 s [s] | max abs xi | max abs u |", "|---|---|---|---|---|---|"]
+    for r in R["robustness"]:
+        L.append(f"| {r['case']} | {'diverged' if r['diverged'] else 'ok'} | {_fmt(r['t_converge_s'], '{:.1f}')} | "
+                 f"{_fmt(r['rms_true_h_last_20s'])} | {_fmt(r['max_abs_xi'])} | {r['max_abs_u']:.3f} |")
+    L += ["", "CAN frame loss (the real driver and codec, lock-step, h0 = 2 s):", "",
+          "| drop | exit code | final abs h [s] | t_converge [s] |", "|---|---|---|---|"]
+    for r in R["can_loss"]:
+        L.append(f"| {r['drop']:g} | {r['exit_code']} | {_fmt(r['final_abs_h'])} | {_fmt(r['t_converge_s'], '{:.1f}')} |")
+    return "\n".join(L) + "\n"
+
+
+def _html(md: str, out: Path) -> str:
+    """A self-contained page: the Markdown rendered minimally, images inlined as base64."""
+    body = []
+    in_table = False
+    for line in md.splitlines():
+        if line.startswith("|"):
+            cells = [c.strip() for c in line.strip("|").split("|")]
+            if set("".join(cells)) <= set("-"):
+                continue
+            if not in_table:
+                body.append("<table>")
+                in_table = True
+            body.append("<tr>" + "".join(f"<td>{html.escape(c)}</td>" for c in cells) + "</tr>")
+            continue
+        if in_table:
+            body.append("</table>")
+            in_table = False
+        if line.startswith("!["):
+            src = line[line.index("(") + 1:line.index(")")]
+            p = out / src
+            if p.exists():
+                data = base64.b64encode(p.read_bytes()).decode()
+                body.append(f'<img alt="{html.escape(src)}" src="data:image/png;base64,{data}" style="max-width:100%">')
+        elif line.startswith("# "):
+            body.append(f"<h1>{html.escape(line[2:])}</h1>")
+        elif line.startswith("## "):
+            body.append(f"<h2>{html.escape(line[3:])}</h2>")
+        elif line.startswith("- "):
+            body.append(f"<li>{html.escape(line[2:])}</li>")
+        elif line.strip():
+            body.append(f"<p>{html.escape(line)}</p>")
+    if in_table:
+        body.append("</table>")
+    return ("<!doctype html><html><head><meta charset='utf-8'><title>bfly report</title>"
+            "<style>body{font-family:sans-serif;max-width:1000px;margin:auto}td{border:1px solid #ccc;"
+            "padding:2px 6px}table{border-collapse:collapse}</style></head><body>"
+            + "\n".join(body) + "</body></html>")
