@@ -35,7 +35,7 @@ class ControllerConfig:
     ready_xi1_rad: float = 0.3
     ready_xi3_rad_s: float = 0.6
     ready_ball_samples: int = 5
-    min_dphi_rad_s: float = 0.1
+    min_dphi_rad_s: float = 0.02
 
     def __post_init__(self):
         for k in ("tube_xi1_rad", "tube_xi3_rad_s", "ready_xi1_rad", "ready_xi3_rad_s", "min_dphi_rad_s"):

@@ -279,7 +279,7 @@ class FleetConfig:
     flood_factor: float = 10.0
     flood_burst: int = 20
     max_peers: int = 16
-    tau_rate_min: float = 0.5
+    tau_rate_min: float = 0.25
     tau_rate_max: float = 2.0
     tau_tolerance_s: float = 0.02
     rate_baseline_s: float = 0.25

@@ -4,8 +4,9 @@
   separate gains for s > 0 (late, `k_late`) and s < 0 (early, `k_early`); eps = 0 is sign().
   With `ki_per_rad` = k0 > 0 the boundary layer carries a conditional integrator
   (after Seshagiri & Khalil): sat((s + k0 sigma)/eps) with d sigma/d theta =
-  -k0 sigma + eps sat(.) - n^T xi, so sigma stays bounded (by (eps + sup|n^T xi|)/k0), the
-  sync term keeps its bound k/|b|, and inside the layer sigma integrates s - n^T xi = h:
+  -k0 sigma + eps sat(.) (- n^T xi inside the layer), so outside the layer sigma relaxes to
+  +-eps/k0 (no wind-up during the catch-up), the sync term keeps its bound k/|b|, and inside
+  the layer sigma integrates s - n^T xi = h:
   a persistent disturbance (friction) no longer leaves a lateness bias (eps * drift / k
   from the boundary layer, and -n^T xi_bias from the transverse offset it causes). sigma is the law's only state; it advances with theta, never
   with time, and is reset when the sync term is switched off.
@@ -145,8 +146,11 @@ class SyncLaw(OrbitalLaw):
                     prev, self._theta_prev = self._theta_prev, phase.theta
                     if prev is not None:
                         dth = (phase.theta - prev + math.pi) % TWO_PI - math.pi
-                        # inside the layer eps*sat - k0*sigma = s, so this integrates s - n^T xi = h
-                        self.sigma += dth * (eps * sat - self.k0 * self.sigma - (s - h))
+                        # inside the layer eps*sat - k0*sigma = s, and subtracting n^T xi
+                        # integrates s - n^T xi = h; outside it sigma relaxes to +-eps/k0
+                        # (no wind-up while the robot is still catching up)
+                        inside = -eps < sc < eps
+                        self.sigma += dth * (eps * sat - self.k0 * self.sigma - ((s - h) if inside else 0.0))
             k = self.k_late if sc > 0 else self.k_early
             usy = -k * sat / r[_B]
         else:

@@ -81,6 +81,7 @@ class DirectDrive(MotorDriver):
         self._status = DriveStatus.IDLE
         self._error_code = 0
         self._fault: str | None = None
+        self._plant_error: Exception | None = None
         self._held: EncoderSample | None = None
         self._hold = False
         self._observers: list[PlantObserver] = []
@@ -100,13 +101,21 @@ class DirectDrive(MotorDriver):
     def sync(self, t_s: float) -> None:
         """Integrate the plant with the held torque up to clock time t_s (no-op if past)."""
         plant = self.plant
+        if self._plant_error is not None:
+            return                        # the plant failed: nothing more to integrate
         while self._t < t_s:
             t_next = min(t_s, self._t + self.max_substep_s)
             for obs in self._observers:
                 te = obs.next_event_s
                 if self._t < te < t_next:
                     t_next = te
-            plant.step(self._torque, t_next - self._t)
+            try:
+                plant.step(self._torque, t_next - self._t)
+            except Exception as exc:      # e.g. BallOff: the drive faults, disarm stays safe
+                self._plant_error = exc
+                self._fault = f"plant failed: {exc}"
+                self._status = DriveStatus.ERROR
+                raise
             self._t = t_next
             for obs in list(self._observers):
                 obs.observe(t_next, plant)

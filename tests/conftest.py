@@ -1,7 +1,12 @@
 """Shared fixtures: the default design is computed once per test session."""
 from __future__ import annotations
 
-import pytest
+import os
+
+for _var in ("OPENBLAS_NUM_THREADS", "OMP_NUM_THREADS", "MKL_NUM_THREADS"):   # see tools/__init__.py
+    os.environ.setdefault(_var, "1")
+
+import pytest  # noqa: E402
 
 
 @pytest.fixture(scope="session")

@@ -86,6 +86,7 @@ def test_quick_subset_writes_finite_figures(quick_run):
     assert quick_run["rc"] == 0
     res = quick_run["json"]
     assert list(res["sections"]) == ["gains", "control"]
+    json.dumps(res, allow_nan=False)                 # strict JSON throughout
     assert res["quick"] is True
     for sec, keys in (("gains", GAINS_KEYS), ("control", CONTROL_KEYS)):
         body = res["sections"][sec]

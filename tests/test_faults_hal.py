@@ -90,12 +90,12 @@ def run_stack(tel_path, *, h0_s: float = 1.0, duration_s: float = 4.0, seed: int
               unplug_at_s: float | None = None, hide_ball_at_s: float | None = None,
               scene: dict | None = None, camera_cfg: dict | None = None,
               listeners=(), controller_wrapper=None, read_back: bool = True,
-              flush_every_rows: int = 50) -> StackRun:
+              flush_every_rows: int = 50, estimator: dict | None = None) -> StackRun:
     """Run the sim stack once with faults; see the module doc. Times are on the loop
     clock (s, from 0). drive: SimDriveConfig overrides (can_drop, can_silence_at_s,
     error_at_s, ...). windows: BusWindow list. corruptions: Corruption list.
     ball_faults: FaultyBallSensor keyword arguments. stalls_s: StallClock stalls.
-    law_fault: (fail_at_call, "raise" | "nan"). scene / camera_cfg: SceneConfig /
+    law_fault: (fail_at_call, "raise" | "nan"). estimator: EstimatorConfig overrides. scene / camera_cfg: SceneConfig /
     SimCameraConfig overrides for camera="render". listeners: callables(run_objects)
     returning SimClock listeners to add (for soak checks). controller_wrapper(ctl): a
     Controller-protocol wrapper around the real controller (for online checks).
@@ -104,7 +104,8 @@ def run_stack(tel_path, *, h0_s: float = 1.0, duration_s: float = 4.0, seed: int
     params = ButterflyParams()
     lc = LawConfig()
     clock = StallClock(0.0, stalls_s)
-    ctl = Controller(table, lc, EstimatorConfig(), params, t_ref_of=ClockSchedule(h0_s))
+    ctl = Controller(table, lc, EstimatorConfig(**(estimator or {})), params,
+                     t_ref_of=ClockSchedule(h0_s))
     if law_fault is not None:
         ctl.law = FaultyLaw(ctl.law, *law_fault)
     row = table.lookup(0.0)
@@ -180,8 +181,8 @@ def assert_safe_end(run: StackRun) -> None:
 
 
 def final_abs_h(run: StackRun) -> float:
-    act = run.tel["state"] == ACTIVE
-    return float(abs(run.tel["h"][act][-1]))
+    h = run.tel["h"][run.tel["state"] == ACTIVE]
+    return float(abs(h[-1])) if h.size else math.nan
 
 
 # --------------------------------------------------------------------------- measurements

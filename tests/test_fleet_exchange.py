@@ -199,22 +199,23 @@ def test_a_single_forged_outlier_is_dropped_and_the_stream_goes_on():
 
 
 def test_a_steady_drift_hidden_under_the_per_message_tolerance_is_caught():
-    # 0.3 s/s: each 16.7 ms step is within tau_tolerance_s, the 1 s history is not
+    # 0.15 s/s (below tau_rate_min = 0.25): each 16.7 ms step is within tau_tolerance_s,
+    # the 1 s history is not
     clock = SimClock()
     rx, tx, _ = pair()
     seen_active = []
     def tick(t):
-        tx.publish(t, 0.3 * t, PeerStatus.ACTIVE)
+        tx.publish(t, 0.15 * t, PeerStatus.ACTIVE)
         seen_active.append(bool(rx.active_peers(t)))
     run(clock, 2.0, tick)
     assert not any(seen_active)
     assert rx.rejected().get("implausible_rate", 0) >= 3
 
 
-@pytest.mark.parametrize("rate, counts", [(0.2, False), (0.4, False), (0.6, True),
+@pytest.mark.parametrize("rate, counts", [(0.1, False), (0.15, False), (0.4, True), (0.6, True),
                                          (1.0, True), (1.9, True), (2.2, False),
                                          (3.0, False)])
-def test_tau_must_advance_at_half_to_double_speed(rate, counts):
+def test_tau_must_advance_at_a_quarter_to_double_speed(rate, counts):
     clock = SimClock()
     rx, tx, _ = pair()
     active = []

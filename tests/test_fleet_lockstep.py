@@ -77,11 +77,12 @@ def test_a_lone_robot_runs_orbital_only(table):
 
 
 def test_average_six_robots_staggered_launches_stops_and_a_crash(table):
-    """Paper Fig. 7: 4 robots with 3 s of initial spread, joiners at 14 s and 26 s, robot 1
-    switched off at 36 s, robot 3 crashes at 40 s."""
-    cfg = FleetSimConfig(robots=6, scheme="average", rate_hz=RATE_HZ, duration_s=44.0,
-                         spread_s=3.0, launch_s=(0, 0, 0, 0, 14, 26),
-                         stop_s=(math.inf, 36.0), kill_s=(math.inf,) * 3 + (40.0,))
+    """Paper Fig. 7: 4 robots with 4 s of initial spread, joiners at 16 s and 30 s (their
+    lateness after picking the count: -0.3 s and -1.7 s), robot 1 switched off at 42 s,
+    robot 3 crashes at 47 s."""
+    cfg = FleetSimConfig(robots=6, scheme="average", rate_hz=RATE_HZ, duration_s=52.0,
+                         spread_s=4.0, launch_s=(0, 0, 0, 0, 16, 30),
+                         stop_s=(math.inf, 42.0), kill_s=(math.inf,) * 3 + (47.0,))
     r = run_fleet_lockstep(cfg, table)
     m = r.metrics
     syncs = m["t_sync_after_launch_s"]
@@ -97,8 +98,8 @@ def test_average_six_robots_staggered_launches_stops_and_a_crash(table):
     assert m["spread_after_last_launch_s"] < THR
     _, spread = relative_lateness(r.series)
     t = r.series["t"]
-    assert np.nanmax(spread[t > 40.5]) < THR / 2
-    # joiners picked their period count (own count ~0, fleet ~14 s / 26 s): within T/2
+    assert np.nanmax(spread[t > 47.5]) < THR / 2
+    # joiners picked their period count (own count ~0, fleet ~16 s / 30 s): within T/2
     T = table.period_s
     for i in ("4", "5"):
         j = m["joins"][i]
@@ -107,7 +108,7 @@ def test_average_six_robots_staggered_launches_stops_and_a_crash(table):
     # the active list: ground truth and each survivor's own view
     assert [ids for _, ids in m["active_timeline"]][-3:] == [
         [0, 1, 2, 3, 4, 5], [0, 2, 3, 4, 5], [0, 2, 4, 5]]
-    k_crash = np.searchsorted(t, 40.0 + 0.6)          # peer timeout 0.5 s after the crash
+    k_crash = np.searchsorted(t, 47.0 + 0.6)          # peer timeout 0.5 s after the crash
     for i in (0, 2, 4, 5):
         assert r.series["n_active_peers"][i, k_crash] == 3
     assert m["rejected_messages"]["total"] == 0, m["rejected_messages"]["by_reason"]

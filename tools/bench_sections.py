@@ -147,6 +147,10 @@ def _synthesis(ctx, cfg) -> list[Figure]:
                         f"OPENBLAS_NUM_THREADS={threads}"),
             Figure("synthesis_cpu_s", r["cpu_s"][i], "s", baseline="synthesis_s",
                    note="process CPU of that run, all threads (ratio > 1: BLAS threads busy)")]
+    if reps > 1:
+        j = int(np.argmax(r["wall_s"]))
+        figs.append(Figure("synthesis_worst_s", r["wall_s"][j], "s", baseline="synthesis_s",
+                           note=f"worst of {reps}; its process CPU {r['cpu_s'][j]:.2f} s"))
     ctx.say(f"gains: the same x{reps} in a child process with single-threaded BLAS")
     try:
         b = _synthesis_blas1(reps)
@@ -488,7 +492,12 @@ def _lockstep_tick(ctx) -> list[Figure]:
             "to the lock-step simulated drive (world advance excluded); " + _run_note(r))
     return [Figure("loop_tick_virtual_median_us", _pct(w, 50), "us", baseline="controller_step_median_us", note=note),
             Figure("loop_tick_virtual_p99_us", _pct(w, 99), "us", note=note),
-            Figure("loop_tick_virtual_cpu_median_us", _pct(c, 50), "us", note="thread CPU; " + note)]
+            Figure("loop_tick_virtual_cpu_median_us", _pct(c, 50), "us", note="thread CPU; " + note),
+            Figure("loop_tick_virtual_cpu_p99_us", _pct(c, 99), "us", note="thread CPU; " + note)]
+
+
+#: encoder age accepted by the real-time transport runs, s
+STALE_S = 0.5
 
 
 class _DampingController:
@@ -507,7 +516,7 @@ class _DampingController:
 def _realtime_loop(driver, clock, timer, duration_s: float, rate_hz: float = 500.0) -> dict:
     """ControlLoop in real time with the trivial controller and no ball sensor."""
     from firmware_py.loop import ControlLoop, LoopConfig
-    lcfg = LoopConfig(rate_hz=rate_hz, duration_s=duration_s, encoder_stale_periods=50.0)
+    lcfg = LoopConfig(rate_hz=rate_hz, duration_s=duration_s, encoder_stale_periods=STALE_S * rate_hz)
     p0, w0 = time.process_time(), time.perf_counter()
     with driver:
         res = ControlLoop(driver, None, clock, _DampingController(), lcfg).run()
@@ -519,7 +528,9 @@ def _realtime_loop(driver, clock, timer, duration_s: float, rate_hz: float = 500
 
 def _can_motor_config():
     from hal.can_motor import CanMotorConfig
-    return CanMotorConfig(encoder_stale_s=0.1, heartbeat_timeout_s=0.5, rtt_probe_period_s=0.02)
+    # lenient supervision: these runs measure CPU and timing on a shared machine, where a
+    # 100 ms stall of the drive's thread/process is not a fault of the code measured
+    return CanMotorConfig(encoder_stale_s=STALE_S, heartbeat_timeout_s=2 * STALE_S, rtt_probe_period_s=0.02)
 
 
 def realtime_virtual(duration_s: float) -> dict:
@@ -589,7 +600,7 @@ def _transport_figures(kind: str, r: dict, baseline: str | None) -> list[Figure]
     c = np.asarray(r["tick_cpu_s"]) * 1e6
     tm = res.timing
     ok = f"{res.n_ticks} ticks, exit {int(res.exit_code)} ({res.stop_reason})"
-    note = f"real time 500 Hz, trivial controller, {ok}"
+    note = f"real time 500 Hz, trivial controller, encoder stale limit {STALE_S:g} s, {ok}"
     rtt_note = f"{st['rtt_count']} Get_Error RTR probes; {ok}"
     figs = [Figure(f"loop_tick_{kind}_rt_cpu_median_us", _pct(c, 50), "us",
                    baseline=None if baseline is None else f"loop_tick_{baseline}_rt_cpu_median_us",

@@ -169,7 +169,7 @@ def run_sections(names: list[str], quick: bool, say=None) -> dict:
             err = traceback.format_exc()
             say(f"{name} FAILED:\n{err}")
         results["sections"][name] = {"wall_s": time.perf_counter() - t0, "figures": figure_records(figs),
-                                     "details": ctx.details, "error": err}
+                                     "details": _clean(ctx.details), "error": err}
         say(f"{name} done in {time.perf_counter() - t0:.1f} s")
     results["wall_s"] = time.perf_counter() - t_all
     results["machine"]["load_avg_end"] = _load()
@@ -187,9 +187,23 @@ def run(args) -> int:
     print(format_table(results))
     if args.json:
         with open(args.json, "w") as fh:
-            json.dump(results, fh, indent=1, default=_json_default)
+            json.dump(results, fh, indent=1, default=_json_default, allow_nan=False)
         say(f"wrote {args.json}")
     return 1 if any(s["error"] for s in results["sections"].values()) else 0
+
+
+def _clean(o):
+    """A JSON-able copy: numpy scalars/arrays to Python, non-finite floats to None."""
+    import numpy as np
+    if isinstance(o, dict):
+        return {str(k): _clean(v) for k, v in o.items()}
+    if isinstance(o, (list, tuple, np.ndarray)):
+        return [_clean(v) for v in (o.tolist() if isinstance(o, np.ndarray) else o)]
+    if isinstance(o, np.generic):
+        o = o.item()
+    if isinstance(o, float) and not math.isfinite(o):
+        return None
+    return o if isinstance(o, (str, int, float, bool, type(None))) else str(o)
 
 
 def _json_default(o):

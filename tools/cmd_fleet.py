@@ -50,6 +50,8 @@ def add_arguments(p):
     p.add_argument("--k", type=float, help="sync gain k (s/rad), both sides")
     p.add_argument("--k-early", type=float, dest="k_early", help="sync gain when early")
     p.add_argument("--eps", type=float, help="boundary layer of sign(s), s (0 = exact sign)")
+    p.add_argument("--ki", type=float, help="boundary-layer integrator k0 (1/rad; default: the "
+                                            "config's, 0 for the ring)")
     p.add_argument("--torque-limit", type=float, dest="torque_limit", help="N*m")
     p.add_argument("--table", metavar="FILE", help="gain table (default: the shipped one)")
     p.add_argument("--publish-rate", type=float, default=60.0, dest="publish_rate",
@@ -106,6 +108,14 @@ def run(args) -> int:
     lc = law_config(args, cfg)
     if lc.law != "sync":
         raise ConfigError("bfly fleet runs the sync law (21)")
+    import dataclasses
+    ki = args.ki if args.ki is not None else (0.0 if args.scheme == "ring" else lc.ki_per_rad)
+    try:
+        # a directed ring of robots whose lateness overshoots (the boundary-layer integrator
+        # does, by ~40 %) amplifies errors from robot to robot: the ring runs without it
+        lc = dataclasses.replace(lc, ki_per_rad=ki)
+    except ValueError as exc:
+        raise ConfigError(str(exc)) from None
     table = load_table(args, cfg)
     fc = fleet_sim_config(args)
     prog = Progress(quiet=args.quiet)

@@ -201,7 +201,7 @@ def robot_main(argv=None) -> int:
             if not a.no_gc_freeze:
                 # everything allocated so far (modules, numpy, zenoh, the table) is never
                 # garbage: keep the collector from scanning it in the loop (a full pass
-                # over it takes tens of ms)
+                # over it takes ~5-20 ms on this machine)
                 gc.collect()
                 gc.freeze()
             drive = DirectDrive(plant, clock, max_substep_s=2e-3, record_max=16)
