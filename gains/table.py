@@ -4,8 +4,8 @@ File format (``.bfg``, format version 1): a NumPy ``.npz`` archive (no pickles) 
   - one float64 array per column, each of shape (N,) on the uniform grid theta_k = 2 pi k/N;
   - ``meta``: UTF-8 JSON (uint8 array) with format, version, model parameters (and the
     centre path's hash), orbit period, Q, R, q_h, solver, Floquet multipliers, grid, the
-    design summary, and ``sha256``: the SHA-256 of the columns (name, shape, little-endian
-    bytes, in COLUMNS order).
+    design summary, and ``sha256``: the SHA-256 of the metadata (canonical JSON without the
+    digest) and of the columns (name, shape, little-endian bytes, in COLUMNS order).
 Loading checks all of it and refuses a truncated, bit-flipped, wrong-version, non-finite
 or inconsistent file with `GainTableError` naming the problem.
 
@@ -49,8 +49,13 @@ class GainTableError(ValueError):
     """A gain table file is unusable; the message says why."""
 
 
-def _digest(cols: dict[str, np.ndarray]) -> str:
+def _digest(cols: dict[str, np.ndarray], meta: dict | None = None) -> str:
+    """SHA-256 of the columns (name, shape, little-endian bytes, COLUMNS order) and of the
+    metadata (canonical JSON, without the digest itself): an edited period or parameter
+    set is as detectable as an edited gain."""
     h = hashlib.sha256()
+    if meta is not None:
+        h.update(json.dumps({k: v for k, v in meta.items() if k != "sha256"}, sort_keys=True).encode())
     for name in COLUMNS:
         a = np.ascontiguousarray(cols[name], dtype="<f8")
         h.update(name.encode())
@@ -148,7 +153,8 @@ class GainTable:
         path = Path(path)
         cols = self.columns()
         meta = dict(self.meta)
-        meta["sha256"] = _digest(cols)
+        meta.pop("sha256", None)
+        meta["sha256"] = _digest(cols, meta)
         buf = io.BytesIO()
         np.savez(buf, meta=np.frombuffer(json.dumps(meta, sort_keys=True).encode(), dtype=np.uint8),
                  **cols)
@@ -207,9 +213,9 @@ class GainTable:
             if not np.all(np.isfinite(a)):
                 bad = int(np.argmax(~np.isfinite(a)))
                 raise GainTableError(f"{name}: column {c} has a non-finite entry at node {bad}")
-        if _digest(arrays) != meta.get("sha256"):
-            raise GainTableError(f"{name}: checksum mismatch - the arrays were modified or corrupted "
-                                 f"after the design was written")
+        if _digest(arrays, meta) != meta.get("sha256"):
+            raise GainTableError(f"{name}: checksum mismatch - the arrays or the metadata were "
+                                 f"modified or corrupted after the design was written")
         try:
             T = float(meta["period_s"])
         except (KeyError, TypeError, ValueError):

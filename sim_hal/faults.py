@@ -267,7 +267,9 @@ class CanFaultSchedule:
     motor: the FaultyCanMotor / SimulatedCanMotor (its `drive` while open). base: the
     faults outside every window (default: the drive's config at the first advance).
     Windows may overlap: the largest drop and delay of the windows active at t apply.
-    Cost: O(1) per clock advance (windows are taken in start order).
+    Resolution: one clock advance - a window [t0, t1) applies to the frames the drive
+    sends or receives during the advances that end in it (at 500 Hz lock-step, a 6 ms
+    window loses the 6 encoder frames of three ticks). Cost: O(1) per clock advance.
     """
 
     def __init__(self, motor: SimulatedCanMotor, windows: Sequence[BusWindow] = (),

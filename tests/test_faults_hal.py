@@ -194,13 +194,16 @@ def measure_silent_bus(tmp_path, t_silence: float = 2.0) -> dict:
             "detect_after_last_frame_s": run.t_stop - last}
 
 
-def measure_drive_error(tmp_path, t_err: float = 2.0) -> dict:
+def measure_drive_error(tmp_path, t_err: float = 2.001) -> dict:
+    """The drive latches DRV_FAULT at t_err, just after a heartbeat (heartbeats at 20 Hz
+    on multiples of 50 ms): the worst case, it is reported by the next one."""
     run = run_stack(tmp_path / "drverr.csv", drive={"error_at_s": t_err}, duration_s=4.0)
     return {"run": run, "detect_after_fault_s": run.t_stop - t_err}
 
 
 def measure_loss_burst(tmp_path, burst_s: float, t0: float = 2.0) -> dict:
-    """All frames (both directions) lost during [t0, t0 + burst_s)."""
+    """All frames (both directions) lost during [t0, t0 + burst_s) (one-tick resolution:
+    the frames of the clock advances ending in the window; N ms = N encoder frames)."""
     run = run_stack(tmp_path / f"burst{burst_s * 1e3:g}.csv", duration_s=t0 + 1.0,
                     windows=[BusWindow(t0, t0 + burst_s, can_drop=1.0)])
     out = {"run": run, "burst_s": burst_s}
@@ -279,21 +282,19 @@ def test_loss_bursts_up_to_4ms_ridden_through_6ms_stops(tmp_path, burst_ms, surv
         assert run.extra["drive_after"] == (1, 0.0)
 
 
-@pytest.mark.parametrize("kind", ["nan", "inf", "short", "long_dlc", "other_node"])
+@pytest.mark.parametrize("kind", ["nan", "inf", "short", "other_node"])
 def test_corrupted_encoder_frames_are_refused_and_counted(tmp_path, kind):
-    events = [Corruption(1.5 + 0.25 * i, "Get_Encoder_Estimates", kind) for i in range(8)]
+    """Both encoder frames of a tick corrupted (so the corrupted one is the newest the
+    driver sees), 8 times: refused, counted, the robot runs on."""
+    events = [Corruption(1.5 + 0.25 * i, "Get_Encoder_Estimates", kind, count=2) for i in range(8)]
     run = run_stack(tmp_path / f"corrupt_{kind}.csv", corruptions=events, duration_s=4.0)
     assert run.result.exit_code == ExitCode.OK, run.result.stop_reason
-    assert len(run.extra["corruptor"].log) == 8
+    assert len(run.extra["corruptor"].log) == 16
     st = run.driver_stats
     if kind == "other_node":
-        assert st["frames_other_node"] == 8
-    elif kind == "long_dlc":
-        # a shifted payload is a *valid-looking* frame: finite garbage that decodes; it
-        # is refused only if it is not finite - the stack survives it either way
-        assert st["decode_errors"] <= 8
+        assert st["frames_other_node"] == 16
     else:
-        assert st["decode_errors"] == 8
+        assert st["decode_errors"] == 16
     tel = run.tel
     act = tel["state"] == ACTIVE
     assert np.all(np.isfinite(tel["enc_angle_rad"][act]))
@@ -310,12 +311,14 @@ def test_corrupted_heartbeat_state_stops_the_robot(tmp_path):
     assert run.tel["torque_cmd_nm"][-1] == 0.0
 
 
-def test_absurd_encoder_velocity_fails_safe(tmp_path):
-    """Today: one tick's encoder frames with a finite but absurd velocity (1e30 rev/s) are
-    accepted; the law's request is clipped to the limit for one tick, then the estimate
-    blows up and the controller stops (zero torque). Safe, but see the xfail below."""
-    run = run_stack(tmp_path / "huge.csv", duration_s=3.0,
-                    corruptions=[Corruption(2.0, "Get_Encoder_Estimates", "huge_last", count=2)])
+@pytest.mark.parametrize("kind", ["huge_last", "long_dlc"])
+def test_finite_garbage_in_encoder_frames_fails_safe(tmp_path, kind):
+    """Today: one tick's encoder frames with finite garbage - an absurd velocity (1e30
+    rev/s), or a payload shifted by a byte - are accepted as a measurement; the robot
+    stops within 3 ticks (tube / ball stall) at zero torque, never an unsafe command.
+    Safe, but one bad frame should not end the run: see the xfail below."""
+    run = run_stack(tmp_path / f"{kind}.csv", duration_s=3.0,
+                    corruptions=[Corruption(2.0, "Get_Encoder_Estimates", kind, count=2)])
     tel = run.tel
     assert run.result.exit_code in (ExitCode.CONTROLLER_STOP, ExitCode.CONTROLLER_ERROR)
     assert tel["torque_cmd_nm"][-1] == 0.0 and run.t_stop - 2.0 <= 3 * PERIOD_S + 1e-9

@@ -47,7 +47,7 @@ def _rewrite(path, meta_change=None, cols_change=None, fix_checksum=False):
     if cols_change:
         cols_change(arrays)
         if fix_checksum:
-            meta["sha256"] = _digest(arrays)
+            meta["sha256"] = _digest(arrays, meta)
     if meta_change:
         meta_change(meta)
     with open(path, "wb") as fh:
@@ -147,10 +147,10 @@ OPTION_CASES = [
     (("--camera", "render", "--dropout", "3,2"), "t0 < t1"),
     (("--xi0", "nan,0,0"), "--xi0: values must be finite"),
     (("--duration", -5), "duration_s must be > 0"),
-    pytest.param(("--h0", "nan"), "h0", marks=pytest.mark.xfail(strict=True, reason=_BUG)),
-    pytest.param(("--seed", -1), "seed", marks=pytest.mark.xfail(strict=True, reason=_BUG)),
-    pytest.param(("--camera-rate", 0), "fps", marks=pytest.mark.xfail(strict=True, reason=_BUG)),
-    pytest.param(("--delay", "nan"), "latency", marks=pytest.mark.xfail(strict=True, reason=_BUG)),
+    (("--h0", "nan"), "h0"),
+    (("--seed", -1), "seed"),
+    (("--camera-rate", 0), "fps"),
+    (("--delay", "nan"), "latency"),
 ]
 
 

@@ -2,8 +2,8 @@
 127.0.0.1, `bfly run --backend can --can-interface slcan` on the wall clock.
 
 Python's slcan client reads one byte per call; on this 2-core machine encoder frames
-arrive with gaps of up to tens of milliseconds under load, so these runs set the encoder
-staleness limit to 25 control periods (50 ms); the 3-period limit itself is tested in
+arrive with gaps of up to ~70 ms under load (measured), so these runs set the encoder
+staleness limit to 100 control periods (0.2 s); the 3-period limit itself is tested in
 lock-step (tests/test_run.py, tests/test_can_driver.py).
 """
 import json
@@ -44,7 +44,7 @@ def _controller(tcp, udp, tmp_path, h0, duration):
     return subprocess.Popen(BFLY + ["run", "--backend", "can", "--can-interface", "slcan",
                                     "--can-channel", f"socket://127.0.0.1:{tcp}", "--ball", "udp",
                                     "--ball-listen", f"127.0.0.1:{udp}", "--h0", str(h0),
-                                    "--duration", str(duration), "--encoder-stale-periods", "25",
+                                    "--duration", str(duration), "--encoder-stale-periods", "100",
                                     "--quiet", "--json", str(tmp_path / "m.json"),
                                     "--telemetry", str(tmp_path / "tel.csv")],
                             cwd=ROOT, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
@@ -91,7 +91,7 @@ def test_sigkill_of_the_robot_stops_the_controller(tmp_path):
         # the controller noticed within a few periods of the last frame it got
         t_last = np.nanmax(tel["enc_t_s"])
         t_stop = tel["t_start_s"][-1]
-        assert t_stop - t_last < 25 / 500 + 0.01
+        assert t_stop - t_last < 100 / 500 + 0.01
         assert abs(t_last - t_kill) < 0.5          # ... and that frame came just before the kill
         assert m["stop_reason"]
     finally:

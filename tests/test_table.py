@@ -47,7 +47,7 @@ def _rewrite(path, mutate_meta=None, mutate_cols=None, keep_checksum=True):
         mutate_cols(arrays)
         if not keep_checksum:
             from gains.table import _digest
-            meta["sha256"] = _digest(arrays)
+            meta["sha256"] = _digest(arrays, meta)
     if mutate_meta:
         mutate_meta(meta)
     with open(path, "wb") as fh:      # a file handle: np.savez would append .npz to a name

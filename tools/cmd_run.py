@@ -163,12 +163,25 @@ class TruthLog:
         return out
 
 
+def _check_options(args) -> None:
+    """Refuse bad numbers before anything is built (clear message, exit code 2)."""
+    if not math.isfinite(args.h0):
+        raise ConfigError(f"--h0: the initial lateness h0 must be finite, got {args.h0!r}")
+    if args.seed < 0:
+        raise ConfigError(f"--seed: the seed must be >= 0, got {args.seed}")
+    if not (math.isfinite(args.camera_rate) and args.camera_rate > 0):
+        raise ConfigError(f"--camera-rate: the camera fps must be finite and > 0, got {args.camera_rate!r}")
+    if not (math.isfinite(args.delay) and args.delay >= 0):
+        raise ConfigError(f"--delay: the camera latency must be finite and >= 0 s, got {args.delay!r}")
+
+
 def run(args) -> int:
     from firmware_py.loop import ControlLoop, open_loop_telemetry
     from firmware_py.telemetry import read_telemetry
     from hal.interfaces import MonotonicClock, SimClock
     from tools.config import load_config
     from tools.simulate import metrics_from_telemetry
+    _check_options(args)
     cfg = load_config(args.config)
     lc, table = _law_and_table(args, cfg)
     prog = Progress(quiet=args.quiet)

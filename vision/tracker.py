@@ -60,6 +60,10 @@ class TrackerConfig:
     acquire_downsample: 1 or 2; full-frame segmentation runs at 1/ds resolution.
     max_candidates: candidates fitted per window.
     ransac_triples, seed: the fixed (seeded) 3-point samples of the circle RANSAC.
+    edge_window_px: half width W of the pixel run (2 W + 1 pixels of one row or column)
+      whose sum locates each edge point (`_area_edges`); the run must span the edge's
+      blur and end inside the ball's outer ring (W <= ~0.2 R - 1 with the simulated
+      limb rings).
     """
 
     ball_radius_px: float = 18.0
@@ -75,6 +79,7 @@ class TrackerConfig:
     max_candidates: int = 6
     ransac_triples: int = 48
     seed: int = 0
+    edge_window_px: int = 2
 
     def __post_init__(self):
         if not 3.0 <= self.ball_radius_px <= 500.0:
@@ -87,6 +92,8 @@ class TrackerConfig:
             raise ValueError("acquire_downsample must be 1 or 2")
         if not 0 < self.min_inlier_fraction <= 1:
             raise ValueError("min_inlier_fraction must be in (0, 1]")
+        if not 1 <= self.edge_window_px <= 8:
+            raise ValueError("edge_window_px must be in [1, 8]")
 
     @classmethod
     def for_camera(cls, calib, ball_radius_m: float = 0.017, **overrides) -> "TrackerConfig":
@@ -387,12 +394,25 @@ class BallTracker:
             return None
         k = np.flatnonzero(valid)
         rad = self._edge_radii(prof[k], first_b[k], first_d[k])
-        ex = self._cos[k] * rad             # edge points relative to (u0, v0)
+        ex = self._cos[k] * rad             # coarse edge points relative to (u0, v0)
         ey = self._sin[k] * rad
         circ = self._robust_circle(ex, ey)
         if circ is None:
             return None
-        cu, cv_, r, n_in, rms = circ
+        # exact sub-pixel edges from pixel sums, normals from the coarse circle
+        fx, fy, ok = _area_edges(gray, u0 + ex, v0 + ey, u0 + circ[0], v0 + circ[1],
+                                 c.edge_window_px, 0.3 * contrast)
+        if np.count_nonzero(ok) < max(6, c.min_inlier_fraction * c.n_rays):
+            return None
+        k, ex, ey = k[ok], fx[ok] - u0, fy[ok] - v0
+        circ = self._robust_circle(ex, ey)
+        if circ is None:
+            return None
+        circ = self._trim_arc_ends(ex, ey, k, circ)
+        if circ is None:
+            return None
+        cu, cv_, r, inl, rms = circ
+        n_in = int(np.count_nonzero(inl))
         if abs(r / R - 1.0) > c.radius_tolerance or rms > c.max_residual_px:
             return None
         if n_in < max(6, c.min_inlier_fraction * c.n_rays):
@@ -429,7 +449,7 @@ class BallTracker:
     def _robust_circle(self, x, y):
         """RANSAC (radius-constrained 3-point circles) + least squares on inliers.
 
-        Returns (cx, cy, r, n_inliers, rms) or None.
+        Returns (cx, cy, r, inlier mask (n,), rms) or None.
         """
         c = self.config
         R = c.ball_radius_px
@@ -467,11 +487,81 @@ class BallTracker:
             cx0, cy0, r0 = sol
             res = np.abs(np.hypot(x - cx0, y - cy0) - r0)
             inl = res < c.edge_inlier_px
-        n_in = int(np.count_nonzero(inl))
-        if n_in < 3:
+        if np.count_nonzero(inl) < 3:
             return None
         rms = float(np.sqrt(np.mean(res[inl] ** 2)))
-        return cx0, cy0, r0, n_in, rms
+        return cx0, cy0, r0, inl, rms
+
+    def _trim_arc_ends(self, x, y, rays, circ):
+        """Drop the inliers next to a gap in the outline, then refit.
+
+        x, y: edge points (n,) px; rays: their ray indices (n,) in 0..n_rays-1; circ: the
+        `_robust_circle` result. An inlier ray whose neighbour ray is not an inlier (no
+        edge, or an outlier: an occluder such as the front plate) sits at the end of a
+        visible arc, where the occluding edge meets the ball's outline within the edge
+        window: its edge is biased inward (the ray meets the occluder's edge just inside
+        the outline) or by the occluder's level. Kept, such points pull the centre away
+        from the occluder by a few hundredths of a pixel, in the direction of the
+        occluder's normal. Returns circ refitted on the remaining inliers (unchanged when
+        there is no gap, e.g. an unoccluded ball), or None when too few would remain.
+        """
+        cx0, cy0, r0, inl, rms = circ
+        n_rays = self.config.n_rays
+        full = np.zeros(n_rays, bool)
+        full[rays[inl]] = True
+        keep = full & np.roll(full, 1) & np.roll(full, -1)
+        if np.count_nonzero(keep) == np.count_nonzero(full):
+            return circ
+        inl2 = inl & keep[rays]
+        if np.count_nonzero(inl2) < max(6, self.config.min_inlier_fraction * n_rays):
+            return circ
+        sol = _geometric_circle(x[inl2], y[inl2], cx0, cy0, r0)
+        if sol is None:
+            return None
+        cx1, cy1, r1 = sol
+        res = np.abs(np.hypot(x[inl2] - cx1, y[inl2] - cy1) - r1)
+        return cx1, cy1, r1, inl2, float(np.sqrt(np.mean(res ** 2)))
+
+
+def _area_edges(gray, px, py, cu, cv_, half: int, min_step: float):
+    """Sub-pixel edge points from pixel sums along one row or column each.
+
+    gray: (H, W) uint8; px, py: coarse edge points (n,), px; (cu, cv_): a centre estimate
+    (the edge normal at a point is taken along the line from it). For each point, the
+    run of 2 half + 1 pixels of the nearest row (normal closer to x) or column, centred
+    on the coarse point and ordered from inside to outside, has end levels A (inside) and
+    B (outside); the edge crosses the run's centre line at
+        (first pixel's inner border) + sum_i (p_i - B) / (A - B)   [px along the run].
+    For a straight edge imaged with any pixel-area (box) response, plus any blur that fits
+    in the run, this is exact whatever the sub-pixel phase and orientation, unlike a
+    level crossing of interpolated samples (biased by up to ~0.1 px with the phase,
+    coherently along the near-axis-aligned parts of the outline, i.e. ~0.02 px in the
+    centre). A curved edge adds ~1/(24 R) px.
+
+    Returns (x, y, ok): refined points (n,) px and a mask of usable ones (run inside the
+    image, A - B >= min_step, crossing inside the run).
+    """
+    H, W = gray.shape
+    nx, ny = px - cu, py - cv_
+    row = np.abs(nx) >= np.abs(ny)
+    sgn = np.where(row, np.sign(nx), np.sign(ny)).astype(np.int64)
+    sgn[sgn == 0] = 1
+    along = np.rint(np.where(row, px, py)).astype(np.int64)
+    across = np.rint(np.where(row, py, px)).astype(np.int64)
+    steps = np.arange(-half, half + 1)
+    pos = along[:, None] + sgn[:, None] * steps[None, :]          # inside -> outside
+    xs = np.where(row[:, None], pos, across[:, None])
+    ys = np.where(row[:, None], across[:, None], pos)
+    inside = ((xs.min(axis=1) >= 0) & (xs.max(axis=1) < W)
+              & (ys.min(axis=1) >= 0) & (ys.max(axis=1) < H))
+    p = gray[np.clip(ys, 0, H - 1), np.clip(xs, 0, W - 1)].astype(np.float64)
+    a, b = p[:, 0], p[:, -1]
+    step = a - b
+    ok = inside & (step >= min_step)
+    d = (p - b[:, None]).sum(axis=1) / np.where(ok, step, 1.0)  # px from the inner border
+    ok &= (d > 0.5) & (d < 2 * half + 0.5)
+    e = along - sgn * (half + 0.5) + sgn * d
+    return np.where(row, e, across), np.where(row, across, e), ok
 
 
 def _kasa(x, y):

@@ -1,0 +1,98 @@
+"""Fault matrix, the adapter going away over slcan, in real time (the one real-time run of
+the matrix): the loop drives the real CAN driver over python-can's slcan client on
+socket://127.0.0.1:PORT, an SlcanServer bridges it to the simulated drive running in
+real time; at t = 1 s the adapter's socket is closed (the server goes away with it).
+
+On this shared 2-core machine the slcan client's reader thread sees encoder frames with
+gaps of tens of ms, so (as in tests/test_hil.py) the encoder watchdog is 25 periods here;
+what is measured is how fast the closed socket itself is noticed.
+(Cross-process: tests/test_hil.py::test_sigkill_of_the_robot_stops_the_controller and
+tests/test_can_driver.py::test_cross_process_slcan_and_sigkill kill the robot process.)
+"""
+from __future__ import annotations
+
+import threading
+import time
+import uuid
+
+import can
+import numpy as np
+import pytest
+
+from firmware_py.lifecycle import ExitCode, LifecycleState
+from firmware_py.loop import ControlLoop, ControlOutput, LoopConfig, open_loop_telemetry
+from firmware_py.telemetry import read_telemetry
+from hal.can_bus import CanBusConfig
+from hal.can_motor import CanMotorConfig, CanMotorDriver
+from hal.interfaces import MonotonicClock
+from sim_hal.can_drive import SimDriveConfig, SimulatedDrive
+from sim_hal.plant_protocol import RigidFramePlant
+from sim_hal.slcan_server import SlcanServer
+
+RATE_HZ = 500.0
+STALE_PERIODS = 25.0
+
+
+class _CutAt:
+    """Zero torque controller that closes the adapter's socket at t_cut (loop clock)."""
+
+    telemetry_fields = ()
+
+    def __init__(self, server: SlcanServer, t_cut: float) -> None:
+        self.server, self.t_cut, self.t0 = server, t_cut, None
+        self.cut_at: float | None = None
+
+    def ready(self, t, enc, ball):
+        return True, "test"
+
+    def step(self, t, enc, ball):
+        if self.t0 is None:
+            self.t0 = t
+        if self.cut_at is None and t - self.t0 >= self.t_cut:
+            self.cut_at = time.monotonic()
+            threading.Thread(target=self.server.close, daemon=True).start()
+        return ControlOutput(0.002)
+
+
+@pytest.mark.timeout(60)
+def test_slcan_socket_closed_stops_the_loop(tmp_path, record_property):
+    threads = set(threading.enumerate())
+    channel = f"bfly-slcan-cut-{uuid.uuid4().hex}"
+    drive_bus = can.Bus(interface="virtual", channel=channel)
+    server_bus = can.Bus(interface="virtual", channel=channel)
+    server = SlcanServer(server_bus).start()
+    drive = SimulatedDrive(SimDriveConfig(), RigidFramePlant(), drive_bus)
+    clock = MonotonicClock()
+    drv = CanMotorDriver(CanMotorConfig(encoder_stale_s=STALE_PERIODS / RATE_HZ, torque_limit_nm=0.1),
+                         CanBusConfig(interface="slcan", channel=server.url), clock)
+    ctl = _CutAt(server, 1.0)
+    cfg = LoopConfig(rate_hz=RATE_HZ, duration_s=5.0, encoder_stale_periods=STALE_PERIODS)
+    tel_path = tmp_path / "tel.csv"
+    try:
+        drive.start_realtime()
+        with drv:
+            res = ControlLoop(drv, None, clock, ctl, cfg, open_loop_telemetry(tel_path, ctl, cfg)).run()
+    finally:
+        server.close()
+        drive.close()
+        server_bus.shutdown()
+        drive_bus.shutdown()
+    tel = read_telemetry(tel_path)
+    assert ctl.cut_at is not None
+    assert res.exit_code == ExitCode.DRIVE_FAULT, res.stop_reason
+    assert "CAN link failed" in res.stop_reason or "heartbeat" in res.stop_reason \
+        or "encoder stale" in res.stop_reason
+    detect = res.t_stop_s - ctl.cut_at
+    record_property("detect_after_socket_closed_s", detect)
+    print(f"\n[slcan] socket closed -> loop stopped after {detect * 1e3:.1f} ms: {res.stop_reason}")
+    assert 0 <= detect < STALE_PERIODS / RATE_HZ + 0.1
+    assert tel["state"][-1] == LifecycleState.STOPPED and tel["torque_cmd_nm"][-1] == 0.0
+    assert len(tel["tick"]) == res.n_ticks
+    assert np.sum(tel["state"] == LifecycleState.ACTIVE) > 300
+    deadline = time.monotonic() + 3.0
+    while time.monotonic() < deadline:
+        extra = [t for t in threading.enumerate() if t not in threads and t.is_alive()]
+        if not extra:
+            break
+        time.sleep(0.02)
+    assert not extra, f"leaked threads: {extra}"
