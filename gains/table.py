@@ -264,13 +264,7 @@ class GainTable:
 
         O(1): one index computation and one fused row blend.
         """
-        s = (theta % TWO_PI) * self._scale
-        k = int(s)
-        if k >= self.N:
-            k = self.N - 1
-        f = s - k
-        r = self._rows
-        return r[k] + f * (r[k + 1] - r[k])
+        return self._blend((theta % TWO_PI) * self._scale)
 
     def lookup_time(self, t: float) -> np.ndarray:
         """All columns at time t on the time grid (for the TV-LQR baseline), (C,).
@@ -278,7 +272,10 @@ class GainTable:
         Only the tv_* entries are meaningful; angles tv_x_0/1 are continued across
         periods by the caller (x*(t + k T) = x*(t) + 2 pi k on both angles).
         """
-        s = (t % self.period_s) * (self.N / self.period_s)
+        return self._blend((t % self.period_s) * (self.N / self.period_s))
+
+    def _blend(self, s: float) -> np.ndarray:
+        """Row at fractional node index s in [0, N]: linear blend of two neighbours."""
         k = int(s)
         if k >= self.N:
             k = self.N - 1

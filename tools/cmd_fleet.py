@@ -11,7 +11,7 @@ import json
 import math
 
 from gains.strict import ConfigError
-from tools.common import Progress
+from tools.common import Progress, emit_json
 
 
 def _times(text: str | None, name: str) -> tuple[float, ...]:
@@ -141,13 +141,7 @@ def run(args) -> int:
         from tools.plots_fleet import plot_fleet
         plot_fleet(res, args.plot)
         prog(f"plot written to {args.plot}")
-    text = json.dumps(_clean(m), indent=1, default=_json_default)
-    if args.json == "-":
-        print(text)
-    else:
-        if args.json:
-            with open(args.json, "w") as fh:
-                fh.write(text)
+    if not emit_json(_clean(m), args.json, default=_json_default):
         print(format_metrics(m))
     return 0
 

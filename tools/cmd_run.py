@@ -18,7 +18,7 @@ import sys
 from pathlib import Path
 
 from gains.strict import ConfigError
-from tools.common import Progress, floats
+from tools.common import Progress, emit_json, floats
 
 
 def add_arguments(p):
@@ -221,12 +221,8 @@ def run(args) -> int:
              diverged=result.exit_code != 0, backend=args.backend,
              timing_ms=result.timing.as_ms().__dict__ if hasattr(result.timing.as_ms(), "__dict__") else result.timing.as_ms(),
              telemetry=args.telemetry)
-    text = json.dumps(m, indent=1, default=str)
-    if args.json == "-":
-        print(text)
-    elif args.json:
-        Path(args.json).write_text(text)
-    if not args.quiet:
+    to_stdout = emit_json(m, args.json, default=str)
+    if not args.quiet and not to_stdout:
         from tools.cmd_sim import format_metrics
         m2 = dict(m, speed_x_realtime=None, divergence_reason=m["stop_reason"] if m["diverged"] else None)
         print(format_metrics(m2))

@@ -6,7 +6,7 @@ import math
 import sys
 
 from gains.strict import ConfigError
-from tools.common import Progress, floats
+from tools.common import Progress, emit_json, floats
 
 
 def add_arguments(p, with_law=True):
@@ -103,13 +103,7 @@ def run(args) -> int:
         from tools.plots import plot_sim
         plot_sim(res.series, tracking_error(table, res.series), m, args.plot)
         prog(f"plot written to {args.plot}")
-    text = json.dumps(m, indent=1)
-    if args.json == "-":
-        print(text)
-    else:
-        if args.json:
-            with open(args.json, "w") as fh:
-                fh.write(text)
+    if not emit_json(m, args.json):
         print(format_metrics(m))
     return 0
 

@@ -31,3 +31,20 @@ class Progress:
     def __call__(self, msg: str) -> None:
         if not self.quiet:
             print(f"[{time.perf_counter() - self.t0:6.2f} s] {msg}", file=sys.stderr, flush=True)
+
+
+def emit_json(obj, dest: str | None, default=None) -> bool:
+    """Write obj as JSON to file `dest`, or to stdout when dest is '-'.
+
+    Returns True when it went to stdout (so the caller prints no human summary there).
+    """
+    import json
+    if not dest:
+        return False
+    text = json.dumps(obj, indent=1, default=default)
+    if dest == "-":
+        print(text)
+        return True
+    with open(dest, "w") as fh:
+        fh.write(text)
+    return False
