@@ -14,8 +14,11 @@ brightness and a real mono machine-vision camera is the likely sensor):
 - optional distractors (bright discs, e.g. a reflection or a second ball) and occluders
   (dark bars, e.g. a cable in front of the robot), fixed in the plane coordinates.
 
-Everything is projected through a `CameraCalibration` (lens distortion included), drawn
-with anti-aliased sub-pixel cv2 primitives, then: exposure blur (the average of
+Everything is projected through a `CameraCalibration` (lens distortion included) and
+drawn anti-aliased: the ball and the distractor discs with their exact pixel coverage
+(`draw_discs`: the drawn disc's centroid is its centre to ~1e-3 px at any sub-pixel
+position), polygons (plate, hub, bars) with sub-pixel cv2 fills (whose AA outline puts
+their edges ~0.7 px outside the polygon), then: exposure blur (the average of
 `blur_subframes` renders over the exposure window), lighting drift (global gain/offset),
 sensor noise (seeded, from a pre-drawn bank), and latency (a frame exposed at t -- the
 middle of its exposure -- is available at t + latency).
@@ -38,7 +41,7 @@ from hal.interfaces import BallSample, BallSensor, Clock
 from vision.geometry import CameraCalibration, CameraModel, ball_centre_plane, \
     default_sim_calibration
 
-#: sub-pixel bits for cv2 drawing (coordinates scaled by 2**SHIFT)
+#: sub-pixel bits for the cv2 polygon fills (coordinates scaled by 2**SHIFT)
 SHIFT = 4
 _ONE = 1 << SHIFT
 
@@ -181,9 +184,9 @@ def _disc_geometry(dx, dy):
 
 
 def _coverage(radius_px, d_eff, a, b):
-    """Pixel coverage for signed distance radius - d_eff: the CDF of the trapezoid on
-    [-(a+b)/2, (a+b)/2] (a rising ramp of width b, a top of width a - b and height 1/a,
-    a falling ramp of width b)."""
+    """Pixel coverage for signed distance radius - d_eff (arrays broadcast): the CDF of
+    the trapezoid on [-(a+b)/2, (a+b)/2] (a rising ramp of width b, a top of width a - b
+    and height 1/a, a falling ramp of width b)."""
     s = radius_px - d_eff
     t_up = np.clip(s + 0.5 * (a + b), 0.0, b)
     t_mid = np.clip(s + 0.5 * (a - b), 0.0, a - b)
@@ -208,10 +211,11 @@ def draw_discs(img: np.ndarray, u: float, v: float, rings) -> None:
         return
     dx = (np.arange(x0, x1, dtype=float) - u)[None, :].repeat(y1 - y0, 0)
     dy = (np.arange(y0, y1, dtype=float) - v)[:, None].repeat(x1 - x0, 1)
-    geom = _disc_geometry(dx, dy)
+    d_eff, a, b = _disc_geometry(dx, dy)
+    radii = np.array([float(r) for r, _ in rings])[:, None, None]
+    covs = _coverage(radii, d_eff[None], a[None], b[None])       # all rings at once
     win = img[y0:y1, x0:x1].astype(float)
-    for radius, level in rings:
-        cov = _coverage(float(radius), *geom)
+    for cov, (_, level) in zip(covs, rings):
         win += cov * (float(level) - win)
     img[y0:y1, x0:x1] = np.clip(np.rint(win), 0, 255).astype(np.uint8)
 

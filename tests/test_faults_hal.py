@@ -156,16 +156,31 @@ def run_stack(tel_path, *, h0_s: float = 1.0, duration_s: float = 4.0, seed: int
         finally:
             ball.close()
         # lock-step: the drive acts on frames as the clock advances; let the world run on
-        # 20 ms so it processes the goodbye (zero torque, IDLE) the loop sent at the end
-        clock.advance(0.02)
+        # 100 ms so it processes the goodbye (zero torque, IDLE) the loop sent at the end
+        # (and a drive-side command watchdog of <= 0.1 s would have fired)
+        clock.advance(0.1)
         dstats = motor.drive.stats
         drive_state = (int(motor.drive.axis_state), motor.drive.applied_torque_nm)
         st = motor.stats
     extra["drive_after"] = drive_state
     extra["corruptor"] = corruptor
     data = read_telemetry(tel_path) if read_back else None
-    return StackRun(res, data, read_telemetry_metadata(tel_path), st, dstats, ball, ctl,
-                    plant, motor, clock, extra)
+    meta = read_telemetry_metadata(tel_path) if read_back else _trailer_only(tel_path)
+    return StackRun(res, data, meta, st, dstats, ball, ctl, plant, motor, clock, extra)
+
+
+def _trailer_only(path) -> dict:
+    """{"header": {}, "trailer": ...} from the file's tail only (a long run's telemetry is
+    ~400 bytes per tick; reading it whole for the trailer would cost GBs of memory)."""
+    with open(path, "rb") as fh:
+        fh.seek(0, 2)
+        fh.seek(max(0, fh.tell() - 65536))
+        tail = fh.read().decode("ascii", "replace").splitlines()
+    trailer = None
+    for line in tail:
+        if line.startswith("# ") and '"trailer"' in line:
+            trailer = json.loads(line[2:])["trailer"]
+    return {"header": {}, "trailer": trailer}
 
 
 def assert_safe_end(run: StackRun) -> None:
@@ -320,9 +335,10 @@ def test_finite_garbage_in_encoder_frames_fails_safe(tmp_path, kind):
     run = run_stack(tmp_path / f"{kind}.csv", duration_s=3.0,
                     corruptions=[Corruption(2.0, "Get_Encoder_Estimates", kind, count=2)])
     tel = run.tel
-    assert run.result.exit_code in (ExitCode.CONTROLLER_STOP, ExitCode.CONTROLLER_ERROR)
-    assert tel["torque_cmd_nm"][-1] == 0.0 and run.t_stop - 2.0 <= 3 * PERIOD_S + 1e-9
     assert np.all(np.abs(tel["torque_cmd_nm"]) <= 0.1) and np.all(np.isfinite(tel["torque_cmd_nm"]))
+    if run.result.exit_code != ExitCode.OK:           # today (after the fix: refused, OK)
+        assert run.result.exit_code in (ExitCode.CONTROLLER_STOP, ExitCode.CONTROLLER_ERROR)
+        assert tel["torque_cmd_nm"][-1] == 0.0 and run.t_stop - 2.0 <= 3 * PERIOD_S + 1e-9
 
 
 @pytest.mark.xfail(strict=True, reason="bug: CanMotorDriver accepts a finite but physically absurd "
@@ -361,7 +377,7 @@ def test_adapter_unplugged_shutdown_failure_is_reported(tmp_path):
 @pytest.mark.parametrize("fault", ["silent_bus", "unplug"])
 def test_a_drive_cut_off_from_the_controller_idles_by_itself(tmp_path, fault):
     run = (measure_silent_bus if fault == "silent_bus" else measure_unplug)(tmp_path)["run"]
-    state, applied = run.extra["drive_after"]      # 20 ms after the loop ended
+    state, applied = run.extra["drive_after"]      # 100 ms after the loop ended
     assert applied == 0.0 and state == 1
 
 

@@ -83,12 +83,12 @@ def test_heavy_loss_trips_the_watchdog_and_stops_safely(tmp_path):
 
 def test_the_law_itself_converges_at_50_percent_loss(tmp_path):
     """With the encoder watchdog at 20 periods the loss limit moves to the heartbeat
-    watchdog; before it trips the schedule is reached."""
+    watchdog (7 heartbeats in a row: it trips after ~6 s on average at 50 %); this seeded
+    run reaches the schedule as fast as at 1 % loss before it does."""
     run, t_conv = converge_run(tmp_path, drive={"can_drop": 0.5}, stale_periods=20.0,
-                               duration_s=10.0)
-    act = run.tel["state"] == ACTIVE
-    h = np.abs(run.tel["h"][act])
-    assert np.min(h[-500:]) < 0.02 or run.result.exit_code == ExitCode.OK
+                               duration_s=10.0, seed=0)
+    assert run.result.exit_code == ExitCode.OK, run.result.stop_reason
+    assert t_conv is not None and t_conv < 8.0 and final_abs_h(run) < 0.01
 
 
 @pytest.mark.parametrize("delay_ms", [2.0, 10.0])

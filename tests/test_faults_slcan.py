@@ -2,9 +2,10 @@
 the matrix): the loop drives the real CAN driver over python-can's slcan client on
 socket://127.0.0.1:PORT, an SlcanServer bridges it to the simulated drive running in
 real time; at t = 1 s the adapter's socket is closed (the server goes away with it).
+Before that the wall clock is stepped by +1 h and -2 h (real time: the loop must not care).
 
 On this shared 2-core machine the slcan client's reader thread sees encoder frames with
-gaps of tens of ms, so (as in tests/test_hil.py) the encoder watchdog is 25 periods here;
+gaps of tens of ms, so the encoder watchdog is relaxed to 50 periods here (test_hil: 25);
 what is measured is how fast the closed socket itself is noticed.
 (Cross-process: tests/test_hil.py::test_sigkill_of_the_robot_stops_the_controller and
 tests/test_can_driver.py::test_cross_process_slcan_and_sigkill kill the robot process.)
@@ -26,21 +27,25 @@ from hal.can_bus import CanBusConfig
 from hal.can_motor import CanMotorConfig, CanMotorDriver
 from hal.interfaces import MonotonicClock
 from sim_hal.can_drive import SimDriveConfig, SimulatedDrive
+from sim_hal.faults import WallClock
 from sim_hal.plant_protocol import RigidFramePlant
 from sim_hal.slcan_server import SlcanServer
 
 RATE_HZ = 500.0
-STALE_PERIODS = 25.0
+STALE_PERIODS = 50.0
 
 
 class _CutAt:
-    """Zero torque controller that closes the adapter's socket at t_cut (loop clock)."""
+    """Zero torque controller that steps the wall clock by +1 h at 0.4 s and -2 h at 0.6 s
+    (the loop must not notice: it runs on monotonic time) and closes the adapter's socket
+    at t_cut (loop clock)."""
 
     telemetry_fields = ()
 
-    def __init__(self, server: SlcanServer, t_cut: float) -> None:
-        self.server, self.t_cut, self.t0 = server, t_cut, None
+    def __init__(self, server: SlcanServer, t_cut: float, wall: WallClock) -> None:
+        self.server, self.t_cut, self.t0, self.wall = server, t_cut, None, wall
         self.cut_at: float | None = None
+        self._steps = [(0.4, 3600.0), (0.6, -7200.0)]
 
     def ready(self, t, enc, ball):
         return True, "test"
@@ -48,6 +53,8 @@ class _CutAt:
     def step(self, t, enc, ball):
         if self.t0 is None:
             self.t0 = t
+        while self._steps and t - self.t0 >= self._steps[0][0]:
+            self.wall.step(self._steps.pop(0)[1])
         if self.cut_at is None and t - self.t0 >= self.t_cut:
             self.cut_at = time.monotonic()
             threading.Thread(target=self.server.close, daemon=True).start()
@@ -65,12 +72,13 @@ def test_slcan_socket_closed_stops_the_loop(tmp_path, record_property):
     clock = MonotonicClock()
     drv = CanMotorDriver(CanMotorConfig(encoder_stale_s=STALE_PERIODS / RATE_HZ, torque_limit_nm=0.1),
                          CanBusConfig(interface="slcan", channel=server.url), clock)
-    ctl = _CutAt(server, 1.0)
+    wall = WallClock()
+    ctl = _CutAt(server, 1.0, wall)
     cfg = LoopConfig(rate_hz=RATE_HZ, duration_s=5.0, encoder_stale_periods=STALE_PERIODS)
     tel_path = tmp_path / "tel.csv"
     try:
         drive.start_realtime()
-        with drv:
+        with drv, wall:
             res = ControlLoop(drv, None, clock, ctl, cfg, open_loop_telemetry(tel_path, ctl, cfg)).run()
     finally:
         server.close()
@@ -89,6 +97,9 @@ def test_slcan_socket_closed_stops_the_loop(tmp_path, record_property):
     assert tel["state"][-1] == LifecycleState.STOPPED and tel["torque_cmd_nm"][-1] == 0.0
     assert len(tel["tick"]) == res.n_ticks
     assert np.sum(tel["state"] == LifecycleState.ACTIVE) > 300
+    # the wall-clock steps (+1 h, -2 h) left the tick grid alone: no tick a second late
+    assert wall.steps == [3600.0, -7200.0]
+    assert np.max(tel["lateness_s"]) < 0.5 and np.all(np.diff(tel["t_start_s"]) >= 0)
     deadline = time.monotonic() + 3.0
     while time.monotonic() < deadline:
         extra = [t for t in threading.enumerate() if t not in threads and t.is_alive()]

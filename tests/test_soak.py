@@ -2,8 +2,9 @@
 
 Stack: `test_faults_hal.run_stack` (real loop, controller, CAN driver + codec, simulated
 drive and plant; the ball through the ideal delayed channel by default, or rendered images
-+ the tracker with --camera render), 500 Hz on a SimClock. Random faults, seeded, all of a
-kind and size the robot must ride through (each alone is a row of docs/faults.md):
++ the tracker with --camera render, which adds distractor discs), 500 Hz on a SimClock.
+Random faults, seeded, all of a kind and size the robot must ride through (each alone is
+a row of docs/faults.md):
 1 % CAN loss throughout, 5 % loss windows, total CAN blackouts of 1-4 ms, 1 ms extra CAN
 delay windows, corrupted encoder frames (NaN, inf, short, other node), camera
 dropouts (<= 0.15 s), camera latency spikes (<= 0.12 s), false detections, 50 ms process
@@ -102,6 +103,20 @@ def random_faults(duration_s: float, seed: int) -> dict:
             "ball_faults": {"dropouts_s": dropouts, "spikes_s": spikes, "outliers_s": outliers,
                             "in_tick_stalls_s": in_tick},
             "stalls_s": stalls, "wall_steps": walls}
+
+
+def random_distractors(duration_s: float, seed: int) -> tuple:
+    """Rendered camera only: bright discs (reflections) inside the rim for 0.1-0.5 s,
+    about every 10 s, at seeded positions in the robot's plane."""
+    from sim_hal.camera import Distractor
+    rng = random.Random(seed + 7)
+    out, t = [], 3.0
+    while t < duration_s - 1.0:
+        t += rng.expovariate(1 / 10.0)
+        a, r = rng.uniform(0, TWO_PI), rng.uniform(0.0, 0.035)
+        out.append(Distractor(r * math.cos(a), r * math.sin(a) - 0.02, level=250.0,
+                              t_on_s=t, t_off_s=t + rng.uniform(0.1, 0.5)))
+    return tuple(out)
 
 
 # --------------------------------------------------------------------------- online checks
@@ -236,6 +251,8 @@ def soak(duration_s: float, tel_path: Path, seed: int = 1, camera: str = "ideal"
     """Run the soak; returns the report (see `check`)."""
     faults = random_faults(duration_s, seed)
     wall_steps = faults.pop("wall_steps")
+    if camera == "render":
+        faults["scene"] = {"distractors": random_distractors(duration_s, seed)}
     checker = {}
 
     def wrap(ctl):
@@ -287,7 +304,8 @@ def soak(duration_s: float, tel_path: Path, seed: int = 1, camera: str = "ideal"
                    "false_detections": run.ball.outliers_sent,
                    "stalls_before_tick": len(run.clock.stalled),
                    "stalls_in_tick": round(run.ball.stalled_s / 0.05),
-                   "wall_clock_steps": len(wall.steps)},
+                   "wall_clock_steps": len(wall.steps),
+                   "distractors": len(faults.get("scene", {}).get("distractors", ()))},
         "counters": {"driver_decode_errors": run.driver_stats["decode_errors"],
                      "driver_other_node": run.driver_stats["frames_other_node"],
                      "drive_dropped_tx": run.drive_stats["dropped_tx"],
@@ -311,7 +329,9 @@ def assert_invariants(rep: dict) -> None:
     assert s["nu_bad_steps"] == 0 and len(s["nu_varphi_offsets"]) == 1
     assert s["wraps_up"] >= rep["duration_s"] / 5.0            # ~1 period per 4.77 s
     assert tr["miscounts"] == 0 and tr["checked_ticks"] > 0.8 * s["active_rows"]
-    assert s["tau_max_jump_s"] < 0.5                           # a miscount would be T = 4.77 s
+    # a miscount would move tau by T = 4.77 s; a camera correction moves it by at most
+    # ~0.23 s (gain 0.9 x gate 0.35 rad); measured: 9 ms (ideal, 1 h), 36 ms (render)
+    assert s["tau_max_jump_s"] < 0.3 and s["tau_min_step_s"] > -0.3
     # memory: bounded histories, RSS flat after warm-up
     hs = mem["history_sizes_max"]
     assert hs["estimator_history"] <= 0.3 * RATE_HZ + 30 and hs["encoder_history"] <= 512

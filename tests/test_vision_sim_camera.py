@@ -9,7 +9,7 @@ from gains.strict import ConfigError, from_dict
 from hal.interfaces import BallSensor, SimClock
 from sim_hal.camera import FrameRenderer, SceneConfig, SimCameraConfig, SimCameraSensor
 from vision.bench import OrbitLikeMotion
-from vision.geometry import default_sim_calibration
+from vision.geometry import ball_centre_plane, default_sim_calibration
 
 
 @pytest.fixture(scope="module")
@@ -60,16 +60,12 @@ def test_render_shows_the_model(motion):
     assert 110 < img[inside[1], inside[0]] < 130 and img[outside[1], outside[0]] > 170
 
 
-def test_render_is_fast_enough_for_lock_step(motion):
-    r = FrameRenderer(SimCameraConfig())
+def test_render_repeats_frame_for_frame(motion):
+    """Rendering is deterministic for a seed (its speed is measured by `bfly bench vision`)."""
+    a = FrameRenderer(SimCameraConfig(seed=3))
+    b = FrameRenderer(SimCameraConfig(seed=3))
     for k in range(5):
-        r.render(k / 60, motion, k)
-    dts = []
-    for k in range(100):
-        t0 = time.perf_counter()
-        r.render(k / 60, motion, k)
-        dts.append(time.perf_counter() - t0)
-    assert np.median(dts) < 3e-3                            # ~1.4 ms measured, 2 ms target
+        assert np.array_equal(a.render(k / 60, motion, k), b.render(k / 60, motion, k))
 
 
 def test_sensor_latency_and_exposure_timestamps(motion):
@@ -141,3 +137,30 @@ def test_config_is_strict_and_validated():
     with pytest.raises(ValueError, match="plate_half_gap_m"):
         SceneConfig(plate_half_gap_m=0.02)
     assert SceneConfig().rolling_radius_m == pytest.approx(0.010332, abs=1e-6)
+
+
+def test_ball_is_drawn_where_it_is(motion):
+    """The drawn ball's intensity centroid is the projected centre and its area pi r^2,
+    whatever the sub-pixel position (exact pixel coverage). cv2.circle(LINE_AA) with 4
+    shift bits put it up to ~0.07 px off and drew it ~0.6 px too wide."""
+    scene = SceneConfig(background_gradient=0.0, plate_level=35.0, hub_level=35.0,
+                        ball_limb_darkening=0.0, front_plate_occludes_ball=False)
+    r = FrameRenderer(SimCameraConfig(noise_std=0.0, exposure_s=0.0, blur_subframes=1,
+                                      scene=scene))
+    rb = scene.ball_radius_m
+    errs, drad = [], []
+    for k in range(40):
+        th, ph = motion(0.123 * k)
+        img = r.draw_state(th, ph).astype(float) - scene.background_level
+        u, v = r.ball_pixel(th, ph)
+        x, y = ball_centre_plane(r.path, th, ph)
+        q = r.model.plane_to_pixel([[x + rb, y], [x - rb, y], [x, y + rb], [x, y - rb]])
+        rad = 0.25 * (np.hypot(*(q[0] - q[1])) + np.hypot(*(q[2] - q[3])))
+        y0, x0 = int(v) - 25, int(u) - 25
+        w = img[y0:y0 + 51, x0:x0 + 51]
+        ys, xs = np.mgrid[y0:y0 + 51, x0:x0 + 51]
+        m = w.sum()
+        errs.append(math.hypot((w * xs).sum() / m - u, (w * ys).sum() / m - v))
+        drad.append(math.sqrt(m / (scene.ball_level - scene.background_level) / math.pi) - rad)
+    assert max(errs) < 0.003, max(errs)
+    assert max(np.abs(drad)) < 0.01, max(np.abs(drad))

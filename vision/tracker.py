@@ -15,12 +15,17 @@ Method (per frame, grey uint8 image; a BGR frame is converted):
    the frame's histogram (full frame; invariant to gain/offset changes). Connected
    components are candidates if their area and box fit a ball of the expected radius.
 3. Sub-pixel fit of each candidate (nearest the prediction first): `n_rays` rays from
-   the candidate's centroid are sampled (bilinear); on each, the edge is where the
+   the candidate's centroid are sampled (bilinear); on each, a coarse edge is where the
    profile first falls, after being bright, through the midpoint between the ball's level
-   and that ray's outside level (linear interpolation). A circle is fitted to these edge
-   points robustly (3-point RANSAC with the radius known to +-tolerance, then least
-   squares on the inliers, then a second pass of rays from the fitted centre), so edges
-   of occluders (the plate's rim, a cable) are outliers rather than averaged in.
+   and that ray's outside level (linear interpolation; ~0.05 px, biased with the
+   sub-pixel phase). A coarse circle is fitted robustly (3-point RANSAC with the radius
+   known to +-tolerance, then least squares on the inliers). Each edge point is then
+   re-measured from the pixel sum of a short run of its row or column across the edge
+   (`_area_edges`: exact for a pixel-area response, any phase), the circle is fitted
+   again, and the inliers next to a gap in the outline (where an occluder's edge meets
+   it, within the edge window) are dropped before the final least squares. Edges of
+   occluders (the plate's rim, a cable) are outliers rather than averaged in; a second
+   pass of rays starts from the fitted centre when the first moved far.
 4. Validation: radius, inlier count, residual, the gate around the prediction and an
    optional caller `accept(u, v)` prior (e.g. "lies on the centre path"). A rejected
    candidate is never averaged in; the next one is tried.
@@ -60,10 +65,10 @@ class TrackerConfig:
     acquire_downsample: 1 or 2; full-frame segmentation runs at 1/ds resolution.
     max_candidates: candidates fitted per window.
     ransac_triples, seed: the fixed (seeded) 3-point samples of the circle RANSAC.
-    edge_window_px: half width W of the pixel run (2 W + 1 pixels of one row or column)
-      whose sum locates each edge point (`_area_edges`); the run must span the edge's
-      blur and end inside the ball's outer ring (W <= ~0.2 R - 1 with the simulated
-      limb rings).
+    edge_window_px: W, the pixel run of one row or column (W pixels inside the coarse
+      edge, W + 1 outside) whose sum locates each edge point (`_area_edges`); the run
+      must span the edge's blur and start inside the ball's outer ring (W <= ~0.2 R - 1
+      with the simulated limb rings).
     """
 
     ball_radius_px: float = 18.0
@@ -109,8 +114,10 @@ class Detection:
 
     u_px, v_px: centre (OpenCV pixel coordinates); radius_px: fitted image radius.
     quality: 0..1 (inlier share, residual and radius agreement).
-    mode: "roi" or "full" (which search found it). n_inliers / n_edges: edge points used /
-    found; residual_px: RMS distance of the inliers from the circle.
+    mode: "roi" or "full" (which search found it). n_inliers / n_edges: edge points
+    consistent with the circle / found (the inliers next to a gap in the outline are then
+    left out of the final fit); residual_px: RMS distance of the fitted points from the
+    circle.
     """
 
     u_px: float
@@ -390,39 +397,63 @@ class BallTracker:
         first_d = np.argmax(after, axis=1)
         valid = (ok_ray & bright.any(axis=1) & after.any(axis=1)
                  & (first_b <= self._j_start_max))
-        if np.count_nonzero(valid) < max(6, c.min_inlier_fraction * c.n_rays):
+        n_min = max(6, c.min_inlier_fraction * c.n_rays)
+        if np.count_nonzero(valid) < n_min:
             return None
         k = np.flatnonzero(valid)
         rad = self._edge_radii(prof[k], first_b[k], first_d[k])
         ex = self._cos[k] * rad             # coarse edge points relative to (u0, v0)
         ey = self._sin[k] * rad
-        circ = self._robust_circle(ex, ey)
+        circ = self._robust_circle(ex, ey, coarse=True)
         if circ is None:
             return None
-        # exact sub-pixel edges from pixel sums, normals from the coarse circle
-        fx, fy, ok = _area_edges(gray, u0 + ex, v0 + ey, u0 + circ[0], v0 + circ[1],
+        # exact sub-pixel edges from pixel sums; the edge normals point away from the
+        # coarse circle's centre, or from the rays' origin if that centre is implausibly
+        # far from it (a wrong coarse circle; the second pass then starts nearer)
+        init = circ[:3]
+        nu, nv = init[0], init[1]
+        if math.hypot(nu, nv) > 0.25 * R:
+            nu = nv = 0.0
+            init = None                            # and a fresh RANSAC on the new points
+        fx, fy, ok = _area_edges(gray, u0 + ex, v0 + ey, u0 + nu, v0 + nv,
                                  c.edge_window_px, 0.3 * contrast)
-        if np.count_nonzero(ok) < max(6, c.min_inlier_fraction * c.n_rays):
+        sol = None
+        if np.count_nonzero(ok) >= n_min:
+            sol = self._final_circle(fx[ok] - u0, fy[ok] - v0, k[ok], init)
+        if sol is None and not ok.all():
+            # the runs that do not fit (edges smeared wider than a run by motion blur, an
+            # object just outside the ball) keep their coarse points
+            sol = self._final_circle(np.where(ok, fx - u0, ex), np.where(ok, fy - v0, ey), k,
+                                     init)
+        if sol is None:
             return None
-        k, ex, ey = k[ok], fx[ok] - u0, fy[ok] - v0
-        circ = self._robust_circle(ex, ey)
+        cu, cv_, r, n_in, n_edges, rms = sol
+        out_valid = outside[ok_ray]
+        out_hi = float(np.percentile(out_valid, 75)) if out_valid.size else bg
+        return _Fit(u0 + cu, v0 + cv_, r, n_in, n_edges, rms, ball, out_hi, bg)
+
+    def _final_circle(self, x, y, rays, init=None):
+        """Robust circle on the refined edge points (n,) px of rays `rays` (from the
+        coarse circle `init` if given, else RANSAC), arc ends trimmed;
+        (cx, cy, r, n_inliers, n_points, rms) if it passes the radius, residual and inlier
+        checks, else None."""
+        c = self.config
+        circ = self._robust_circle(x, y, init=init)
         if circ is None:
             return None
-        circ = self._trim_arc_ends(ex, ey, k, circ)
+        n_in = int(np.count_nonzero(circ[3]))    # consistent with the circle: acceptance
+        circ = self._trim_arc_ends(x, y, rays, circ)
         if circ is None:
             return None
-        cu, cv_, r, inl, rms = circ
-        n_in = int(np.count_nonzero(inl))
-        if abs(r / R - 1.0) > c.radius_tolerance or rms > c.max_residual_px:
+        cu, cv_, r, _, rms = circ
+        if abs(r / c.ball_radius_px - 1.0) > c.radius_tolerance or rms > c.max_residual_px:
             return None
         if n_in < max(6, c.min_inlier_fraction * c.n_rays):
             return None
-        out_valid = outside[ok_ray]
-        out_hi = float(np.percentile(out_valid, 75)) if out_valid.size else bg
-        return _Fit(u0 + cu, v0 + cv_, r, n_in, int(k.size), rms, ball, out_hi, bg)
+        return cu, cv_, r, n_in, int(x.size), rms
 
     def _edge_radii(self, prof, first_b, j):
-        """Sub-pixel edge radius on each ray (n,), given the first dark sample j.
+        """Coarse sub-pixel edge radius on each ray (n,), given the first dark sample j.
 
         The level is re-taken locally: the midpoint of the profile `_EDGE_SPAN` samples
         inside and outside the coarse crossing, so a dimmer limb or a brighter
@@ -446,12 +477,18 @@ class BallTracker:
         frac = np.clip((p_hi - lvl) / np.maximum(p_hi - p_lo, 1e-6), 0.0, 1.0)
         return self._s[jj - 1] + frac * (self._s[1] - self._s[0])
 
-    def _robust_circle(self, x, y):
+    def _robust_circle(self, x, y, coarse: bool = False, init=None):
         """RANSAC (radius-constrained 3-point circles) + least squares on inliers.
 
-        Returns (cx, cy, r, inlier mask (n,), rms) or None.
+        Returns (cx, cy, r, inlier mask (n,), rms) or None; with `coarse`, the best
+        RANSAC circle itself (no least squares; rms is NaN); with `init` (cx, cy, r), no
+        RANSAC: the least squares start from that circle and its inliers.
         """
         c = self.config
+        if init is not None:
+            cx0, cy0, r0 = init
+            inl = np.abs(np.hypot(x - cx0, y - cy0) - r0) < c.edge_inlier_px
+            return self._refine_circle(x, y, inl, cx0, cy0, r0)
         R = c.ball_radius_px
         n = x.size
         tri = np.minimum((self._triples * n).astype(int), n - 1)
@@ -478,6 +515,14 @@ class BallTracker:
         best = int(np.argmax(score))
         inl = dist[best] < c.edge_inlier_px
         cx0, cy0, r0 = float(ux[best]), float(uy[best]), float(rr[best])
+        if coarse:
+            return cx0, cy0, r0, inl, math.nan
+        return self._refine_circle(x, y, inl, cx0, cy0, r0)
+
+    def _refine_circle(self, x, y, inl, cx0, cy0, r0):
+        """Two rounds of least squares on the inliers + re-selected inliers:
+        (cx, cy, r, inlier mask, rms) or None."""
+        c = self.config
         for _ in range(2):
             if np.count_nonzero(inl) < 3:
                 return None
@@ -503,18 +548,21 @@ class BallTracker:
         the outline) or by the occluder's level. Kept, such points pull the centre away
         from the occluder by a few hundredths of a pixel, in the direction of the
         occluder's normal. Returns circ refitted on the remaining inliers (unchanged when
-        there is no gap, e.g. an unoccluded ball), or None when too few would remain.
+        there is no gap, e.g. an unoccluded ball; or when fewer than half the minimum inlier
+        count would remain), or None if the refit fails. The caller's acceptance counts the
+        inliers before trimming.
         """
         cx0, cy0, r0, inl, rms = circ
         n_rays = self.config.n_rays
-        full = np.zeros(n_rays, bool)
-        full[rays[inl]] = True
-        keep = full & np.roll(full, 1) & np.roll(full, -1)
-        if np.count_nonzero(keep) == np.count_nonzero(full):
+        full = np.zeros(n_rays + 2, bool)              # cyclic: full[0], full[-1] wrap
+        full[1 + rays[inl]] = True
+        full[0], full[-1] = full[n_rays], full[1]
+        keep = full[1:-1] & full[:-2] & full[2:]
+        if np.count_nonzero(keep) == np.count_nonzero(inl):
             return circ
         inl2 = inl & keep[rays]
-        if np.count_nonzero(inl2) < max(6, self.config.min_inlier_fraction * n_rays):
-            return circ
+        if np.count_nonzero(inl2) < max(6, 0.5 * self.config.min_inlier_fraction * n_rays):
+            return circ                    # too little left: keep all (a poor detection)
         sol = _geometric_circle(x[inl2], y[inl2], cx0, cy0, r0)
         if sol is None:
             return None
@@ -527,10 +575,11 @@ def _area_edges(gray, px, py, cu, cv_, half: int, min_step: float):
     """Sub-pixel edge points from pixel sums along one row or column each.
 
     gray: (H, W) uint8; px, py: coarse edge points (n,), px; (cu, cv_): a centre estimate
-    (the edge normal at a point is taken along the line from it). For each point, the
-    run of 2 half + 1 pixels of the nearest row (normal closer to x) or column, centred
-    on the coarse point and ordered from inside to outside, has end levels A (inside) and
-    B (outside); the edge crosses the run's centre line at
+    (the edge normal at a point is taken along the line from it). For each point, a run
+    of the nearest row (normal closer to x) or column, from `half` pixels inside the
+    coarse point to `half` + 1 outside, ordered from inside to outside, has the inside
+    level A (first pixel) and the outside level B (mean of the last two, which must agree:
+    a flat outside); the edge crosses the run's centre line at
         (first pixel's inner border) + sum_i (p_i - B) / (A - B)   [px along the run].
     For a straight edge imaged with any pixel-area (box) response, plus any blur that fits
     in the run, this is exact whatever the sub-pixel phase and orientation, unlike a
@@ -539,7 +588,7 @@ def _area_edges(gray, px, py, cu, cv_, half: int, min_step: float):
     centre). A curved edge adds ~1/(24 R) px.
 
     Returns (x, y, ok): refined points (n,) px and a mask of usable ones (run inside the
-    image, A - B >= min_step, crossing inside the run).
+    image, A - B >= min_step, a flat outside, the crossing inside the run).
     """
     H, W = gray.shape
     nx, ny = px - cu, py - cv_
@@ -548,16 +597,16 @@ def _area_edges(gray, px, py, cu, cv_, half: int, min_step: float):
     sgn[sgn == 0] = 1
     along = np.rint(np.where(row, px, py)).astype(np.int64)
     across = np.rint(np.where(row, py, px)).astype(np.int64)
-    steps = np.arange(-half, half + 1)
+    steps = np.arange(-half, half + 2)
     pos = along[:, None] + sgn[:, None] * steps[None, :]          # inside -> outside
     xs = np.where(row[:, None], pos, across[:, None])
     ys = np.where(row[:, None], across[:, None], pos)
     inside = ((xs.min(axis=1) >= 0) & (xs.max(axis=1) < W)
               & (ys.min(axis=1) >= 0) & (ys.max(axis=1) < H))
     p = gray[np.clip(ys, 0, H - 1), np.clip(xs, 0, W - 1)].astype(np.float64)
-    a, b = p[:, 0], p[:, -1]
+    a, b = p[:, 0], 0.5 * (p[:, -1] + p[:, -2])
     step = a - b
-    ok = inside & (step >= min_step)
+    ok = inside & (step >= min_step) & (np.abs(p[:, -1] - p[:, -2]) <= 0.05 * step)
     d = (p - b[:, None]).sum(axis=1) / np.where(ok, step, 1.0)  # px from the inner border
     ok &= (d > 0.5) & (d < 2 * half + 0.5)
     e = along - sgn * (half + 0.5) + sgn * d
