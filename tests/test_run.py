@@ -11,6 +11,7 @@ from tools.cli import main
 
 
 def _run(tmp_path, *args):
+    tmp_path.mkdir(parents=True, exist_ok=True)
     out = tmp_path / "m.json"
     tel = tmp_path / "tel.csv"
     rc = main(["run", "--backend", "sim", "--quiet", "--json", str(out), "--telemetry", str(tel)] + list(args))
@@ -61,3 +62,13 @@ def test_short_camera_dropout_bridged_long_one_stops(tmp_path):
 def test_can_frame_loss_tolerated(tmp_path):
     rc, m, _ = _run(tmp_path, "--h0", "1", "--duration", "15", "--can-drop", "0.05", "--seed", "3")
     assert rc == 0 and m["final_abs_h"] < 0.05
+
+
+def test_through_images_xi_within_2x_of_ideal_ball_sensor(tmp_path):
+    """The robot's true transverse error after convergence (sim ground truth) with the ball
+    through rendered images and the tracker stays within 2x of an ideal ball sensor's."""
+    rc_r, m_r, _ = _run(tmp_path / "r", "--h0", "15", "--duration", "58", "--camera", "render")
+    rc_i, m_i, _ = _run(tmp_path / "i", "--h0", "15", "--duration", "58", "--camera", "ideal")
+    assert rc_r == 0 and rc_i == 0
+    r, i = m_r["rms_xi_true_after_converge"], m_i["rms_xi_true_after_converge"]
+    assert all(a <= 2 * b for a, b in zip(r, i)), (r, i)
