@@ -111,9 +111,27 @@ def open_python_can_bus(cfg: CanBusConfig):
     elif cfg.interface not in ("virtual", "socketcan"):
         kwargs["bitrate"] = cfg.bitrate
     try:
-        return can.Bus(**kwargs)
+        bus = can.Bus(**kwargs)
     except (can.CanError, OSError, ValueError, ImportError) as exc:
         raise CanLinkError(f"cannot open CAN bus {cfg.interface}:{cfg.channel}: {exc}") from exc
+    _no_delay(bus)
+    return bus
+
+
+def _no_delay(bus) -> None:
+    """slcan over socket://: switch off Nagle's algorithm on pyserial's TCP socket.
+
+    Without TCP_NODELAY every small write (a torque command) waits for the peer's ACK of
+    the previous one - with delayed ACKs up to ~40 ms of extra command latency, which the
+    unstable plant does not survive. pyserial's socket handler does not set it.
+    """
+    import socket
+    sock = getattr(getattr(bus, "serialPortOrig", None), "_socket", None)
+    if isinstance(sock, socket.socket):
+        try:
+            sock.setsockopt(socket.IPPROTO_TCP, socket.TCP_NODELAY, 1)
+        except OSError:
+            pass
 
 
 def _shutdown_bus(bus) -> None:

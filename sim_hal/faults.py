@@ -20,7 +20,7 @@ CAN (lock-step, python-can `virtual`):
 
 Camera: `FaultyBallSensor` wraps any `BallSensor` (the ideal channel or the rendered
 camera + tracker): dropouts, latency spikes (FIFO: later frames wait, as in a capture
-queue), false detections (a sample of something else, `outlier_rad` away), the ball gone
+queue), false detections (a sample of something else, an offset away), the ball gone
 from a time on, and stalls of the whole process while the camera is read (the SimClock
 jumps inside the tick). `hide_ball_at(sensor, clock, t)` makes a rendered camera's ball
 invisible from t on (the frames keep coming, the tracker finds nothing).
@@ -37,7 +37,6 @@ the wall clock except `WallClock`, which patches it.
 """
 from __future__ import annotations
 
-import contextlib
 import dataclasses
 import functools
 import math
@@ -102,8 +101,9 @@ def corrupted(codec: CanSimpleCodec, msg, kind: str):
 
     kind: "nan" (every float signal NaN), "inf" (+inf), "huge" (1e30: finite float32,
     physically absurd), "huge_last" (only the last float signal - the velocity of an
-    encoder frame - is 1e30, the others keep their values), "short" (payload cut to 3 bytes), "long_dlc" (a 9th byte is not
-    possible on classic CAN: the payload is shifted by one byte instead, garbage values),
+    encoder frame - is 1e30, the others keep their values), "short" (payload cut to 3
+    bytes), "long_dlc" (the payload shifted by one byte - what a 9-byte frame would be on
+    classic CAN: finite garbage values),
     "bad_state" (Heartbeat.Axis_State = 200, not a state of the protocol),
     "other_node" (the frame is re-addressed to node 37).
     """

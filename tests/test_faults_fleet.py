@@ -14,7 +14,6 @@ import math
 import warnings
 
 import numpy as np
-import pytest
 
 from firmware_py.fleet import FleetConfig, PeerStatus
 from firmware_py.fleet_emulated import LinkSpec

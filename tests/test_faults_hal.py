@@ -13,10 +13,8 @@ hooks of `sim_hal.faults` in between. Everything runs on one SimClock at 500 Hz.
 """
 from __future__ import annotations
 
-import dataclasses
 import json
 import math
-import sys
 import uuid
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -95,8 +93,8 @@ def run_stack(tel_path, *, h0_s: float = 1.0, duration_s: float = 4.0, seed: int
     clock (s, from 0). drive: SimDriveConfig overrides (can_drop, can_silence_at_s,
     error_at_s, ...). windows: BusWindow list. corruptions: Corruption list.
     ball_faults: FaultyBallSensor keyword arguments. stalls_s: StallClock stalls.
-    law_fault: (fail_at_call, "raise" | "nan"). estimator: EstimatorConfig overrides. scene / camera_cfg: SceneConfig /
-    SimCameraConfig overrides for camera="render". listeners: callables(run_objects)
+    law_fault: (fail_at_call, "raise" | "nan"). estimator: EstimatorConfig overrides.
+    scene / camera_cfg: SceneConfig / SimCameraConfig overrides for camera="render". listeners: callables(run_objects)
     returning SimClock listeners to add (for soak checks). controller_wrapper(ctl): a
     Controller-protocol wrapper around the real controller (for online checks).
     """

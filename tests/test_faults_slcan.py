@@ -5,8 +5,9 @@ real time; at t = 1 s the adapter's socket is closed (the server goes away with 
 Before that the wall clock is stepped by +1 h and -2 h (real time: the loop must not care).
 
 On this shared 2-core machine the slcan client's reader thread sees encoder frames with
-gaps of tens of ms, so the encoder watchdog is relaxed to 50 periods here (test_hil: 25);
-what is measured is how fast the closed socket itself is noticed.
+gaps of tens of ms (hundreds when other jobs load it), so the encoder and heartbeat
+watchdogs are relaxed here (200 ms, 1 s; test_hil: 50 ms): what is measured is how fast
+the closed socket itself is noticed (the link failure, not a watchdog).
 (Cross-process: tests/test_hil.py::test_sigkill_of_the_robot_stops_the_controller and
 tests/test_can_driver.py::test_cross_process_slcan_and_sigkill kill the robot process.)
 """
@@ -32,7 +33,7 @@ from sim_hal.plant_protocol import RigidFramePlant
 from sim_hal.slcan_server import SlcanServer
 
 RATE_HZ = 500.0
-STALE_PERIODS = 50.0
+STALE_PERIODS = 100.0
 
 
 class _CutAt:
@@ -70,7 +71,8 @@ def test_slcan_socket_closed_stops_the_loop(tmp_path, record_property):
     server = SlcanServer(server_bus).start()
     drive = SimulatedDrive(SimDriveConfig(), RigidFramePlant(), drive_bus)
     clock = MonotonicClock()
-    drv = CanMotorDriver(CanMotorConfig(encoder_stale_s=STALE_PERIODS / RATE_HZ, torque_limit_nm=0.1),
+    drv = CanMotorDriver(CanMotorConfig(encoder_stale_s=STALE_PERIODS / RATE_HZ,
+                                        heartbeat_timeout_s=1.0, torque_limit_nm=0.1),
                          CanBusConfig(interface="slcan", channel=server.url), clock)
     wall = WallClock()
     ctl = _CutAt(server, 1.0, wall)
@@ -86,14 +88,13 @@ def test_slcan_socket_closed_stops_the_loop(tmp_path, record_property):
         server_bus.shutdown()
         drive_bus.shutdown()
     tel = read_telemetry(tel_path)
-    assert ctl.cut_at is not None
+    assert ctl.cut_at is not None, f"stopped before the cut: {res.stop_reason}"
     assert res.exit_code == ExitCode.DRIVE_FAULT, res.stop_reason
-    assert "CAN link failed" in res.stop_reason or "heartbeat" in res.stop_reason \
-        or "encoder stale" in res.stop_reason
+    assert "CAN link failed" in res.stop_reason
     detect = res.t_stop_s - ctl.cut_at
     record_property("detect_after_socket_closed_s", detect)
     print(f"\n[slcan] socket closed -> loop stopped after {detect * 1e3:.1f} ms: {res.stop_reason}")
-    assert 0 <= detect < STALE_PERIODS / RATE_HZ + 0.1
+    assert 0 <= detect < 0.1
     assert tel["state"][-1] == LifecycleState.STOPPED and tel["torque_cmd_nm"][-1] == 0.0
     assert len(tel["tick"]) == res.n_ticks
     assert np.sum(tel["state"] == LifecycleState.ACTIVE) > 300

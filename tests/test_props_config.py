@@ -14,7 +14,6 @@ import dataclasses
 import json
 import math
 import time
-import typing
 
 import pytest
 from hypothesis import HealthCheck, event, given, settings
@@ -138,11 +137,14 @@ _pos = st.floats(min_value=0.0, max_value=1e300)
 _floats = st.one_of(_pos, _pos, st.floats(min_value=1e-6, max_value=10.0), _any_float)
 
 
+@pytest.mark.filterwarnings("ignore:overflow:RuntimeWarning", "ignore:invalid value:RuntimeWarning")
 @SETTINGS
 @given(k_late=_floats, k_early=_floats, eps=_floats, ki=_floats, lim=_floats, ff=_floats,
        law=st.sampled_from(["sync", "lqr", "orbital", "tvlqr"]), h_max=_floats)
 def test_any_control_section_that_loads_gives_bounded_commands(tmp_path, k_late, k_early, eps,
                                                                 ki, lim, ff, law, h_max):
+    """Extreme accepted gains overflow inside the law (numpy warnings, filtered here; an
+    integrator gain far above ~700 s/rad makes sigma diverge) - the command stays clipped."""
     doc = {"control": {"law": law, "k_late_s_per_rad": k_late, "k_early_s_per_rad": k_early,
                        "eps_s": eps, "ki_per_rad": ki, "torque_limit_nm": lim,
                        "friction_ff_nm": ff, "h_max_s": h_max}}

@@ -15,7 +15,6 @@ import math
 from importlib import resources
 
 import numpy as np
-import pytest
 from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
