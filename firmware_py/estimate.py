@@ -48,6 +48,12 @@ class EstimatorConfig:
         for k in ("observer_bandwidth_rad_s", "gate_rad", "history_s", "max_ball_gap_s", "max_step_s"):
             require_positive(k, getattr(self, k))
         require_positive("encoder_latency_s", self.encoder_latency_s, allow_zero=True)
+        if not 1e-5 <= self.max_step_s <= 0.01:
+            raise ValueError(f"max_step_s must lie in [1e-5, 0.01] s (a smaller step would stall "
+                             f"the loop), got {self.max_step_s!r}")
+        if self.history_s > 2.0:
+            raise ValueError(f"history_s must be <= 2 s (it is kept in memory at the tick rate), "
+                             f"got {self.history_s!r}")
 
 
 class StateEstimator:

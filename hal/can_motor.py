@@ -63,6 +63,8 @@ class CanMotorConfig:
     encoder_stale_s: float = 0.006
     torque_limit_nm: float = 0.1
     rtt_probe_period_s: float = 0.1
+    max_velocity_rad_s: float = 200.0
+    max_angle_rad: float = 1.0e6
 
     def __post_init__(self) -> None:
         if isinstance(self.node_id, bool) or not 0 <= self.node_id <= MAX_NODE_ID:
@@ -77,6 +79,8 @@ class CanMotorConfig:
         require_positive("encoder_stale_s", self.encoder_stale_s)
         require_positive("torque_limit_nm", self.torque_limit_nm)
         require_positive("rtt_probe_period_s", self.rtt_probe_period_s, allow_zero=True)
+        require_positive("max_velocity_rad_s", self.max_velocity_rad_s)
+        require_positive("max_angle_rad", self.max_angle_rad)
 
 
 @dataclass(frozen=True, slots=True)
@@ -162,10 +166,20 @@ class CanMotorDriver(MotorDriver):
         self._send("Set_Axis_State", {"Axis_Requested_State": AxisState.CLOSED_LOOP_CONTROL})
 
     def _disarm_hook(self) -> None:
-        self._send("Set_Input_Torque", {"Input_Torque": 0.0})
-        self._send("Set_Axis_State", {"Axis_Requested_State": AxisState.IDLE})
+        ok = self._send("Set_Input_Torque", {"Input_Torque": 0.0})
+        ok = self._send("Set_Axis_State", {"Axis_Requested_State": AxisState.IDLE}) and ok
         self._disarm_requested = True
         self._t_arm = None
+        if not ok:
+            raise DriveFault(f"could not command zero torque / idle: {self._link.failed or 'send failed'}")
+
+    def close(self) -> None:
+        """Disarm and release; a disarm that cannot reach the drive (the link is gone) is
+        not raised again here - the loop already reported it in its shutdown errors."""
+        try:
+            super().close()
+        except DriveFault:
+            pass
 
     def _close_hook(self) -> None:
         link, self._link = self._link, None
@@ -193,6 +207,9 @@ class CanMotorDriver(MotorDriver):
         value = motor_nm / cfg.torque_constant_nm_per_a if cfg.torque_constant_nm_per_a else motor_nm
         if self._send("Set_Input_Torque", {"Input_Torque": value}):
             self._stats["torque_writes"] += 1
+        elif value == 0.0:
+            # a zero torque that did not leave is a safety event the caller must hear about
+            raise DriveFault(f"zero torque not sent: {self._link.failed or 'send failed'}")
 
     def _send(self, name: str, signals: dict | None = None) -> bool:
         """Encode and send; False (recorded, `check` reports it) if the link failed."""
@@ -245,7 +262,9 @@ class CanMotorDriver(MotorDriver):
         scale = cfg.sign * TWO_PI / cfg.gear_ratio
         angle = scale * sig["Pos_Estimate"] - cfg.zero_offset_rad
         velocity = scale * sig["Vel_Estimate"]
-        if not (math.isfinite(angle) and math.isfinite(velocity)):
+        if not (math.isfinite(angle) and math.isfinite(velocity)
+                and abs(velocity) <= cfg.max_velocity_rad_s and abs(angle) <= cfg.max_angle_rad):
+            # non-finite, or finite garbage (a shifted payload, 1e30 rev/s): not a measurement
             self._stats["decode_errors"] += 1
             self.last_decode_error = "encoder estimate out of range"
             return

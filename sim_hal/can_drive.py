@@ -69,6 +69,8 @@ class SimDriveConfig:
     can_delay_s: extra delay of every frame (either direction), s.
     can_silence_at_s: from this time the drive stops sending and listening (None: never).
     error_at_s: at this time the drive latches `error_code` and goes IDLE (None: never).
+    watchdog_timeout_s: in closed loop, no Set_Input_Torque for this long latches
+      WATCHDOG_TIMER_EXPIRED and goes IDLE (the ODrive's axis watchdog; 0: off).
     error_code: the error bits injected at error_at_s (default DRV_FAULT).
     seed: seed of the fault random generator.
     """
@@ -88,6 +90,7 @@ class SimDriveConfig:
     can_delay_s: float = 0.0
     can_silence_at_s: float | None = None
     error_at_s: float | None = None
+    watchdog_timeout_s: float = 0.1
     error_code: int = int(AxisError.DRV_FAULT)
     seed: int = 0
 
@@ -106,6 +109,7 @@ class SimDriveConfig:
         require_finite("encoder_offset_turns", self.encoder_offset_turns)
         if not 0.0 <= self.can_drop <= 1.0:
             raise ValueError(f"can_drop must be a probability 0..1, got {self.can_drop!r}")
+        require_positive("watchdog_timeout_s", self.watchdog_timeout_s, allow_zero=True)
         for name in ("can_silence_at_s", "error_at_s"):
             if getattr(self, name) is not None:
                 require_finite(name, getattr(self, name))
@@ -148,6 +152,7 @@ class SimulatedDrive:
         self._t = 0.0
         self._origin = 0.0
         self.axis_state = AxisState.IDLE
+        self._last_cmd_t = None
         self.control_mode = ControlMode.POSITION_CONTROL
         self.input_mode = InputMode.PASSTHROUGH
         self.input_torque = 0.0          # as received: N*m, or A if a torque constant is set
@@ -242,7 +247,20 @@ class SimulatedDrive:
             t, kind, _, payload = heapq.heappop(self._events)
             self._integrate_to(t)
             self._fire(t, kind, payload)
+            self._watchdog(t)
         self._integrate_to(t_end)
+        self._watchdog(t_end)
+
+    def _watchdog(self, t: float) -> None:
+        """The axis watchdog: a controller that stopped commanding leaves the drive idle."""
+        wd = self.config.watchdog_timeout_s
+        if not wd or self.axis_state != AxisState.CLOSED_LOOP_CONTROL:
+            self._last_cmd_t = None
+            return
+        if self._last_cmd_t is None:
+            self._last_cmd_t = t
+        elif t - self._last_cmd_t > wd:
+            self._latch_error(int(AxisError.WATCHDOG_TIMER_EXPIRED))
 
     def _integrate_to(self, t: float) -> None:
         while self._t < t - _EPS_S:
@@ -380,6 +398,7 @@ class SimulatedDrive:
             self._stats["refused"] += 1
 
     def _set_input_torque(self, sig, t: float) -> None:
+        self._last_cmd_t = t
         value = float(sig["Input_Torque"])
         cfg = self.config
         tau = value * cfg.torque_constant_nm_per_a if cfg.torque_constant_nm_per_a else value

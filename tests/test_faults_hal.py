@@ -329,7 +329,7 @@ def test_finite_garbage_in_encoder_frames_fails_safe(tmp_path, kind):
     """Today: one tick's encoder frames with finite garbage - an absurd velocity (1e30
     rev/s), or a payload shifted by a byte - are accepted as a measurement; the robot
     stops within 3 ticks (tube / ball stall) at zero torque, never an unsafe command.
-    Safe, but one bad frame should not end the run: see the xfail below."""
+    Safe: the driver rejects it like a non-finite value (see the next test)."""
     run = run_stack(tmp_path / f"{kind}.csv", duration_s=3.0,
                     corruptions=[Corruption(2.0, "Get_Encoder_Estimates", kind, count=2)])
     tel = run.tel
@@ -339,9 +339,6 @@ def test_finite_garbage_in_encoder_frames_fails_safe(tmp_path, kind):
         assert tel["torque_cmd_nm"][-1] == 0.0 and run.t_stop - 2.0 <= 3 * PERIOD_S + 1e-9
 
 
-@pytest.mark.xfail(strict=True, reason="bug: CanMotorDriver accepts a finite but physically absurd "
-                   "encoder value (1e30 rev/s): one tick at the torque limit, then the robot stops; "
-                   "fix: plausibility limits in CanMotorDriver._on_encoder (docs/faults.md)")
 def test_absurd_encoder_velocity_is_refused_like_a_non_finite_one(tmp_path):
     run = run_stack(tmp_path / "huge.csv", duration_s=3.0,
                     corruptions=[Corruption(2.0, "Get_Encoder_Estimates", "huge_last", count=2)])
@@ -361,17 +358,11 @@ def test_adapter_unplugged_stops_and_says_so(tmp_path, record_property):
     assert len(tel["tick"]) == run.result.n_ticks == run.meta["trailer"]["rows_written"]
 
 
-@pytest.mark.xfail(strict=True, reason="bug: with the CAN link gone, write(0)/disarm fail silently "
-                   "(CanMotorDriver._send swallows CanLinkError) so LoopResult.shutdown_errors is "
-                   "empty although the zero torque never reached the drive; fix in docs/faults.md")
 def test_adapter_unplugged_shutdown_failure_is_reported(tmp_path):
     run = measure_unplug(tmp_path)["run"]
     assert run.result.shutdown_errors, "the failed zero-torque write must be reported"
 
 
-@pytest.mark.xfail(strict=True, reason="missing: the simulated drive has no command watchdog (ODrive: "
-                   "axis.config.enable_watchdog / watchdog_timeout), so a drive cut off from the "
-                   "controller keeps its last torque; fix: SimDriveConfig.watchdog_timeout_s (docs/faults.md)")
 @pytest.mark.parametrize("fault", ["silent_bus", "unplug"])
 def test_a_drive_cut_off_from_the_controller_idles_by_itself(tmp_path, fault):
     run = (measure_silent_bus if fault == "silent_bus" else measure_unplug)(tmp_path)["run"]

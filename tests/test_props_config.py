@@ -171,26 +171,17 @@ _BUG_HIST = ("bug: [estimator] history_s has no upper bound: 1e6 s keeps every t
              "(memory grows without bound); fix: bound it (docs/faults.md)")
 
 
-@pytest.mark.xfail(strict=True, reason=_BUG_STEP)
 def test_estimator_step_that_would_hang_the_loop_is_refused(tmp_path):
     assert _load(tmp_path, {"estimator": {"max_step_s": 1e-9}}) is None
 
 
-@pytest.mark.xfail(strict=True, reason=_BUG_HIST)
 def test_estimator_history_that_grows_without_bound_is_refused(tmp_path):
     assert _load(tmp_path, {"estimator": {"history_s": 1e6}}) is None
 
 
-def test_what_the_unbounded_estimator_step_costs():
-    """The measurement behind _BUG_STEP: one estimator update at max_step_s = 1e-6."""
-    from firmware_py.controller import Controller
+def test_the_estimator_step_is_bounded_where_it_would_cost_a_period():
+    """max_step_s = 1e-6 made one estimator update cost ~12 ms (a 500 Hz period is 2 ms):
+    the config now refuses it."""
     from firmware_py.estimate import EstimatorConfig
-    from hal.interfaces import BallSample, EncoderSample
-    ctl = Controller(TABLE, est_cfg=EstimatorConfig(max_step_s=1e-6))
-    row = TABLE.lookup(0.0)
-    ctl.ready(0.0, EncoderSample(0.0, row[0], row[2]), BallSample(0.0, math.nan, math.nan, 1.0, 0.0))
-    t0 = time.perf_counter()
-    ctl.ready(0.002, EncoderSample(0.002, row[0], row[2]), BallSample(0.0, math.nan, math.nan, 1.0, 0.0))
-    cost = time.perf_counter() - t0
-    print(f"\none estimator update at max_step_s = 1e-6: {cost * 1e3:.1f} ms (period 2 ms)")
-    assert cost > 0.002           # longer than a 500 Hz period: every tick would overrun
+    with pytest.raises(ValueError, match="max_step_s"):
+        EstimatorConfig(max_step_s=1e-6)
