@@ -210,6 +210,46 @@ def read_telemetry(path: str | os.PathLike) -> dict[str, np.ndarray]:
     return {c: arr[:, i].copy() for i, c in enumerate(cols)}
 
 
+def read_columns(path: str | os.PathLike, names) -> dict[str, np.ndarray]:
+    """Stream only the named columns of a telemetry CSV into float64 arrays.
+
+    For long runs: memory is 8 bytes per value kept (read_telemetry holds every column of
+    every row as Python objects first: ~0.8 GB per 10 minutes at 500 Hz). Same tolerance:
+    a truncated last line or a row with the wrong field count is skipped. Raises
+    TelemetryError for a missing file, a missing header or an unknown column.
+    """
+    from array import array
+    p = Path(path)
+    try:
+        fh = p.open("r", encoding="ascii", errors="replace")
+    except OSError as exc:
+        raise TelemetryError(f"cannot read telemetry file {p}: {exc}") from exc
+    with fh:
+        cols = None
+        for line in fh:
+            if line.startswith("#"):
+                continue
+            cols = line.rstrip("\n").split(",")
+            break
+        if cols is None:
+            raise TelemetryError(f"{p}: no header line (not a telemetry file or empty)")
+        missing = [n for n in names if n not in cols]
+        if missing:
+            raise TelemetryError(f"{p}: no column(s) {missing}")
+        idx = [cols.index(n) for n in names]
+        out = [array("d") for _ in names]
+        n = len(cols)
+        for line in fh:
+            if not line.endswith("\n") or line.startswith("#"):
+                continue
+            parts = line[:-1].split(",")
+            if len(parts) != n:
+                continue
+            for a, i in zip(out, idx):
+                a.append(_parse_value(parts[i]))
+    return {name: np.frombuffer(a, dtype=float).copy() for name, a in zip(names, out)}
+
+
 def read_telemetry_metadata(path: str | os.PathLike) -> dict:
     """{"header": metadata dict, "trailer": trailer dict or None} of a telemetry file."""
     comments, _, _ = _split_file(path)

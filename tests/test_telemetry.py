@@ -122,3 +122,22 @@ def test_row_cost_is_a_few_microseconds(tmp_path):
     print(f"telemetry row cost: {per_row * 1e6:.2f} us (30 columns, flush every 50)")
     assert per_row < 40e-6          # loose bound on a shared machine; typically a few us
     assert len(read_telemetry(tmp_path / "speed.csv")["c0"]) == n + 1
+
+
+def test_read_columns_streams_the_named_columns_like_read_telemetry(tmp_path):
+    """The streaming reader for long runs agrees with read_telemetry, tolerates a cut last
+    line and refuses an unknown column."""
+    from firmware_py.telemetry import TelemetryError, TelemetryWriter, read_columns, read_telemetry
+    p = tmp_path / "t.csv"
+    with TelemetryWriter(p, ("a", "b", "c")) as w:
+        for i in range(100):
+            w.write((float(i), i * 0.5, float("nan") if i == 7 else -i))
+    with open(p, "a") as fh:
+        fh.write("1,2")                     # a crash mid-line
+    full = read_telemetry(p)
+    part = read_columns(p, ("c", "a"))
+    assert set(part) == {"c", "a"} and len(part["a"]) == 100
+    for k in part:
+        np.testing.assert_array_equal(part[k], full[k])
+    with pytest.raises(TelemetryError, match="no column"):
+        read_columns(p, ("zz",))

@@ -177,7 +177,7 @@ def _check_options(args) -> None:
 
 def run(args) -> int:
     from firmware_py.loop import ControlLoop, open_loop_telemetry
-    from firmware_py.telemetry import read_telemetry
+    from firmware_py.telemetry import read_columns
     from hal.interfaces import MonotonicClock, SimClock
     from tools.config import load_config
     from tools.simulate import metrics_from_telemetry
@@ -211,7 +211,8 @@ def run(args) -> int:
                 ball.close()
     except Exception as exc:                  # opening the device failed: nothing ran
         raise ConfigError(f"cannot start the {args.backend} backend: {type(exc).__name__}: {exc}") from None
-    tel_data = read_telemetry(args.telemetry)
+    tel_data = read_columns(args.telemetry, ("state", "t_start_s", "h", "xi1", "xi2", "xi3",
+                                             "torque_cmd_nm", "clipped", "nu"))
     m = metrics_from_telemetry(tel_data, lc.law, args.h0, args.rate)
     if truth is not None and m["t_converge_s"] is not None:
         from firmware_py.lifecycle import LifecycleState
