@@ -2,7 +2,7 @@
 
 With --lockstep: one process, simulated clock, emulated network (`tools.fleet_sim`), faster
 than real time. Without: one real-time OS process per robot, self-times over Zenoh on
-loopback (`tools.fleet_proc`); keep such runs small (a process per robot, ~2 % of a core
+loopback (`tools.fleet_proc`); keep such runs small (a process per robot, ~13 % of a core
 each at 200 Hz).
 """
 from __future__ import annotations

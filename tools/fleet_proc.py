@@ -231,6 +231,9 @@ def robot_main(argv=None) -> int:
                 "counters": node.counters()})
     finally:
         rec.close()
+    import time as _time
+    summary["cpu_s"] = _time.process_time()
+    summary["wall_s"] = clock.now() - summary["t_process_start_s"]
     with open(a.summary, "w") as fh:
         json.dump(summary, fh, indent=1, default=str)
     code = int(res.exit_code)
@@ -530,6 +533,9 @@ def merge_robot_records(cfg: FleetSimConfig, procs: dict[int, _Proc], origin: fl
         "loop_timing": {str(i): ((s or {}).get("loop") or {}).get("timing")
                         for i, s in sorted(summaries.items())},
         "sync_torque_bound_nm": sync_torque_bound(table, law_k),
+        # CPU per robot process: its CPU time over its lifetime (includes start-up imports)
+        "cpu_fraction_per_robot": {str(i): (round(s["cpu_s"] / s["wall_s"], 4) if s and s.get("wall_s") else None)
+                                   for i, s in sorted(summaries.items())},
         "kill_dropout_s": dropout_times(raw, events.get("kills", {}), origin),
         "stop_dropout_s": dropout_times(raw, events.get("stops", {}), origin),
     }
