@@ -368,8 +368,8 @@ class TickTimer:
         self.world_wall += self._w - self._enter_w
 
 
-class TimedSimClock(SimClock):
-    """A SimClock whose sleep_until reports to a TickTimer (lock-step tick timing)."""
+class _TimedSleep:
+    """Mixin: a clock whose sleep_until reports to a TickTimer (the time outside ticks)."""
 
     def __init__(self, timer: TickTimer) -> None:
         super().__init__()
@@ -381,17 +381,12 @@ class TimedSimClock(SimClock):
         self.timer.exit()
 
 
-class TimedMonotonicClock(MonotonicClock):
-    """A MonotonicClock whose sleep_until reports to a TickTimer (real-time tick CPU)."""
+class TimedSimClock(_TimedSleep, SimClock):
+    """A SimClock reporting to a TickTimer (lock-step tick timing)."""
 
-    def __init__(self, timer: TickTimer) -> None:
-        super().__init__()
-        self.timer = timer
 
-    def sleep_until(self, t: float) -> None:
-        self.timer.enter()
-        super().sleep_until(t)
-        self.timer.exit()
+class TimedMonotonicClock(_TimedSleep, MonotonicClock):
+    """A MonotonicClock reporting to a TickTimer (real-time tick CPU)."""
 
 
 def _run_args(camera: str, duration_s: float, telemetry: str):
