@@ -46,6 +46,7 @@ from sim_hal.plant_protocol import FramePlant
 TWO_PI = 2.0 * math.pi
 _EPS_S = 1e-12
 _REALTIME_MAX_WAIT_S = 0.01
+REALTIME_WATCHDOG_MIN_S = 0.5
 
 # event kinds, in firing order for equal times
 _RX, _TORQUE, _ERROR, _ENCODER, _HEARTBEAT, _TX = range(6)
@@ -70,7 +71,8 @@ class SimDriveConfig:
     can_silence_at_s: from this time the drive stops sending and listening (None: never).
     error_at_s: at this time the drive latches `error_code` and goes IDLE (None: never).
     watchdog_timeout_s: in closed loop, no Set_Input_Torque for this long latches
-      WATCHDOG_TIMER_EXPIRED and goes IDLE (the ODrive's axis watchdog; 0: off).
+      WATCHDOG_TIMER_EXPIRED and goes IDLE (the ODrive's axis watchdog; 0: off; in real
+      time at least REALTIME_WATCHDOG_MIN_S).
     error_code: the error bits injected at error_at_s (default DRV_FAULT).
     seed: seed of the fault random generator.
     """
@@ -153,6 +155,7 @@ class SimulatedDrive:
         self._origin = 0.0
         self.axis_state = AxisState.IDLE
         self._last_cmd_t = None
+        self._wd = config.watchdog_timeout_s
         self.control_mode = ControlMode.POSITION_CONTROL
         self.input_mode = InputMode.PASSTHROUGH
         self.input_torque = 0.0          # as received: N*m, or A if a torque constant is set
@@ -191,8 +194,14 @@ class SimulatedDrive:
         self.advance_to(t_to - self._origin)
 
     def run_realtime(self, stop_event: threading.Event, clock: Clock | None = None) -> None:
-        """Run on the monotonic (or given) clock until stop_event is set. Blocking."""
+        """Run on the monotonic (or given) clock until stop_event is set. Blocking.
+
+        In real time the drive shares a host with the controller, whose process can stall
+        for ~0.1 s: the axis watchdog waits at least REALTIME_WATCHDOG_MIN_S there.
+        """
         clock = clock or MonotonicClock()
+        if self._wd:
+            self._wd = max(self._wd, REALTIME_WATCHDOG_MIN_S)
         self._start(clock.now())
         while not stop_event.is_set():
             now = clock.now() - self._origin
@@ -253,7 +262,7 @@ class SimulatedDrive:
 
     def _watchdog(self, t: float) -> None:
         """The axis watchdog: a controller that stopped commanding leaves the drive idle."""
-        wd = self.config.watchdog_timeout_s
+        wd = self._wd
         if not wd or self.axis_state != AxisState.CLOSED_LOOP_CONTROL:
             self._last_cmd_t = None
             return

@@ -283,7 +283,11 @@ def test_two_robots_claiming_one_id_are_flagged(nodes, fleet_name):
     b = nodes(FleetConfig(fleet=fleet_name, robot_id=3, listen_endpoint=ep(p[2]),
                           connect_endpoints=(ep(p[0]),)))
     flagged = lambda now: obs.exchange.untrusted_ids(now) == (3,)
-    run_loop(8.0, [(a, 0.0), (b, 10.0)], until=flagged)
+    # wait until the observer flags the id AND both claimants have seen each other (they
+    # find each other through the observer's gossip, which may take longer under load)
+    run_loop(8.0, [(a, 0.0), (b, 10.0)],
+             until=lambda now: flagged(now) and a.exchange.self_id_conflict(now)
+             and b.exchange.self_id_conflict(now))
     now = CLOCK.now()
     assert flagged(now) and obs.active_peers(now) == ()
     assert a.exchange.self_id_conflict(now) and b.exchange.self_id_conflict(now)

@@ -74,7 +74,7 @@ def run(args) -> int:
     from tools.config import load_config
     cfg = load_config(args.config)
     try:
-        dcfg = SimDriveConfig(encoder_rate_hz=args.encoder_rate, can_drop=args.can_drop, watchdog_timeout_s=0.25,
+        dcfg = SimDriveConfig(encoder_rate_hz=args.encoder_rate, can_drop=args.can_drop,
                               can_delay_s=args.can_delay, can_silence_at_s=args.can_silence_at,
                               seed=args.seed)
         pcfg = PlantConfig(friction=args.friction, inertia_error=args.param_error, seed=args.seed)
