@@ -18,6 +18,7 @@ python-can is imported when a bus is opened, not when this module is imported.
 from __future__ import annotations
 
 import collections
+import sys
 import threading
 import time
 import urllib.parse
@@ -179,6 +180,11 @@ class CanLink:
         self._thread: threading.Thread | None = None
         if rx_thread:
             self._queue = collections.deque()
+            # the receive thread must get the interpreter within a control period: Python's
+            # default 5 ms switch interval would let a busy loop thread starve it (a dead
+            # link then shows up ticks late); 0.2 ms costs nothing measurable
+            if sys.getswitchinterval() > 2e-4:
+                sys.setswitchinterval(2e-4)
             self._thread = threading.Thread(target=self._rx_loop, daemon=True,
                                             name=f"CanLink rx {self.description}")
             self._thread.start()
