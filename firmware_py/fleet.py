@@ -626,7 +626,9 @@ class FleetExchange:
             # them; the peer counts again once its rate is verified.
             self._count_locked("rebases")
             rec.reset_stream()
-            self._accept(rec, _pending_msg(pending, msg), pending.receive_time_s)
+            # the pending message was counted as rejected when it arrived: it re-enters the
+            # stream here without being counted again (received = accepted + rejected + echo)
+            self._accept(rec, _pending_msg(pending, msg), pending.receive_time_s, count=False)
             self._accept(rec, msg, now)
             return True
         return self._inconsistent(rec, now, reason)
@@ -671,7 +673,7 @@ class FleetExchange:
             return "implausible_rate"
         return None
 
-    def _accept(self, rec: _Robot, msg: SelfTimeMessage, now: float) -> None:
+    def _accept(self, rec: _Robot, msg: SelfTimeMessage, now: float, count: bool = True) -> None:
         cfg = self.config
         lo, hi = cfg.tau_rate_min, cfg.tau_rate_max
         hist = rec.history
@@ -694,7 +696,8 @@ class FleetExchange:
         rec.pending = None
         rec.seq_high = msg.seq
         rec.accepted = _Accepted(msg, now, rate)
-        self._count_locked("accepted")
+        if count:
+            self._count_locked("accepted")
 
     def _flag(self, rec: _Robot, now: float, cause: str) -> bool:
         """Mark the id untrusted for duplicate_hold_s (two senders, or a stream that keeps
