@@ -43,8 +43,14 @@ place for authentication). Validation, in order, each failure dropped and counte
    our id is a conflict (`self_id_conflict`);
 5. stream consistency, against that robot's stream: sequence numbers must increase
    (repeats/backwards = `replay`, forward jumps > `max_seq_gap` = `seq_jump`); the sender's
-   clock must advance like ours since its previous message (|dt_sender - dt_receive| <=
-   `jitter_tolerance_s`: `sender_clock`); tau must advance at `tau_rate_min..tau_rate_max`
+   clock must advance like ours (`sender_clock`): the stream keeps the *offset floor*, the
+   least (receive time - sender time) seen, i.e. the sender's clock mapped onto ours through
+   its fastest delivery (it follows a slow sender clock up at `clock_drift_max` s/s). A
+   message is refused when it arrives more than `jitter_tolerance_s` before the floor allows
+   (the sender's clock jumped or runs ahead) or more than `peer_timeout_s` after it (stale, or
+   the sender's clock lags). A message that was only delayed - a host stall, a burst after a
+   busy receive thread - is accepted, and its age is counted from when it was sent (sender
+   time + floor), so the delay does not turn into a tau error; tau must advance at `tau_rate_min..tau_rate_max`
    s/s of sender time (+- `tau_tolerance_s`: `implausible_rate`), both since the previous
    message and over the stream's history (up to `rate_window_s`), while the robot is on
    its orbit (a contributing status). A single outlier is dropped and the stream goes on;
@@ -263,7 +269,8 @@ class FleetConfig:
     (consistency checks), max_seq_gap, duplicate_window_s / inconsistency_limit /
     duplicate_hold_s (duplicate-id detection), require_liveliness (a peer counts only while
     its liveliness token is alive), latency_compensation_s (added to each peer's age when
-    extrapolating its tau).
+    extrapolating its tau), clock_drift_max (s/s: how fast a sender's clock may fall behind
+    ours before its messages count as late; crystals are ~1e-4).
     """
 
     fleet: str = "lab"
@@ -291,6 +298,7 @@ class FleetConfig:
     duplicate_hold_s: float = 2.0
     require_liveliness: bool = True
     latency_compensation_s: float = 0.0
+    clock_drift_max: float = 1e-3
 
     def __post_init__(self) -> None:
         if not isinstance(self.fleet, str) or FLEET_NAME_RE.fullmatch(self.fleet) is None:
@@ -307,7 +315,8 @@ class FleetConfig:
                      "flood_factor", "tau_rate_min", "tau_rate_max", "duplicate_window_s",
                      "duplicate_hold_s", "rate_baseline_s", "rate_window_s"):
             require_positive(name, getattr(self, name))
-        for name in ("tau_tolerance_s", "jitter_tolerance_s", "latency_compensation_s"):
+        for name in ("tau_tolerance_s", "jitter_tolerance_s", "latency_compensation_s",
+                     "clock_drift_max"):
             require_positive(name, getattr(self, name), allow_zero=True)
         for name in ("keep_alive_per_lease", "flood_burst", "max_peers", "max_seq_gap",
                      "inconsistency_limit"):
@@ -322,6 +331,8 @@ class FleetConfig:
             raise ValueError("flood_factor must be >= 1")
         if self.rate_window_s < self.rate_baseline_s:
             raise ValueError("rate_window_s must be >= rate_baseline_s")
+        if self.clock_drift_max > 0.1:
+            raise ValueError(f"clock_drift_max {self.clock_drift_max} s/s above 0.1")
         if self.lease_s < 0.1:
             raise ValueError("lease_s below 0.1 s")
 
@@ -343,7 +354,9 @@ class PeerView:
     """A snapshot of what we know about one peer at time `now` (s).
 
     tau_s: last accepted tau; tau_now_s: extrapolated to now (tau + (age + latency comp) *
-    rate_used); age_s: now - receive time of that message. alive: liveliness token seen.
+    rate_used); age_s: now - when that message was sent, on our clock (its sender time +
+    the stream's offset floor; the receive time when it was not delayed beyond the stream's
+    fastest delivery). alive: liveliness token seen.
     trusted: id not flagged. fresh: age <= peer_timeout_s. verified: tau's rate checked over
     >= rate_baseline_s. active: counts in the reference (alive or liveliness not required,
     trusted, fresh, verified, contributing status).
@@ -385,6 +398,7 @@ class _Accepted:
     msg: SelfTimeMessage
     receive_time_s: float
     rate: float
+    sent_local_s: float                  # sender time mapped onto our clock (<= receive time)
 
 
 @dataclass(slots=True)
@@ -414,6 +428,7 @@ class _Robot:
     pending: _Last | None = None         # last message that failed them (a possible jump)
     accepted: _Accepted | None = None
     history: deque = field(default_factory=deque)   # (sender time, tau) of accepted msgs
+    floor: tuple[float, float] | None = None  # (least receive - sender offset, its sender time)
     verified: bool = False               # a plausible rate over >= rate_baseline_s
     seq_high: int = -1
     last_boot_id: int | None = None
@@ -426,6 +441,7 @@ class _Robot:
         self.pending = None
         self.accepted = None
         self.history.clear()
+        self.floor = None
         self.verified = False
         self.seq_high = -1
 
@@ -613,7 +629,8 @@ class FleetExchange:
             return self._reject(reason)
         if reason is not None:                # keep the stream we have
             return self._inconsistent(rec, now, reason)
-        reason = self._pair_check(rec.last, msg, now) or self._rate_check(rec, msg)
+        reason = (self._pair_check(rec.last, msg, now, paired=False)
+                  or self._clock_check(rec, msg, now) or self._rate_check(rec, msg))
         if reason is None:
             self._accept(rec, msg, now)
             return True
@@ -646,18 +663,42 @@ class FleetExchange:
             return "seq_jump"
         return None
 
-    def _pair_check(self, last: _Last, msg: SelfTimeMessage, now: float) -> str | None:
-        """Why `msg` does not follow `last` (sender clock vs ours, tau step), or None."""
+    def _pair_check(self, last: _Last, msg: SelfTimeMessage, now: float,
+                    paired: bool = True) -> str | None:
+        """Why `msg` does not follow `last` (sender clock, tau step), or None.
+
+        The sender's clock must advance; with `paired` (two messages outside any stream)
+        also like ours between them (within jitter_tolerance_s); inside a stream that is
+        `_clock_check`'s job, against the stream's offset floor."""
         cfg = self.config
         dt_send = msg.sender_time_s - last.sender_time_s
         dt_recv = now - last.receive_time_s
-        if dt_send <= 0 or abs(dt_send - dt_recv) > cfg.jitter_tolerance_s:
+        if dt_send <= 0 or (paired and abs(dt_send - dt_recv) > cfg.jitter_tolerance_s):
             return "sender_clock"
         if msg.status.contributing and last.status.contributing:
             dtau = msg.tau_s - last.tau_s
             tol = cfg.tau_tolerance_s
             if not cfg.tau_rate_min * dt_send - tol <= dtau <= cfg.tau_rate_max * dt_send + tol:
                 return "implausible_rate"
+        return None
+
+    def _floor_at(self, rec: _Robot, sender_time_s: float) -> float | None:
+        """The stream's offset floor (s, receive - sender time) at a sender time: the least
+        offset seen, allowed to creep up at clock_drift_max (a slow sender clock)."""
+        if rec.floor is None:
+            return None
+        offset, t = rec.floor
+        return offset + self.config.clock_drift_max * max(0.0, sender_time_s - t)
+
+    def _clock_check(self, rec: _Robot, msg: SelfTimeMessage, now: float) -> str | None:
+        """sender_clock if `msg` arrived earlier than its sender's clock allows (by more
+        than jitter_tolerance_s) or later than peer_timeout_s after it was sent."""
+        floor = self._floor_at(rec, msg.sender_time_s)
+        if floor is None:
+            return None
+        delay = (now - msg.sender_time_s) - floor
+        if not -self.config.jitter_tolerance_s <= delay <= self.config.peer_timeout_s:
+            return "sender_clock"
         return None
 
     def _rate_check(self, rec: _Robot, msg: SelfTimeMessage) -> str | None:
@@ -692,10 +733,15 @@ class FleetExchange:
             rate = min(hi, max(lo, msg.dtau_dt))
         else:
             rate = est if est is not None else 1.0
+        offset = now - msg.sender_time_s
+        floor = self._floor_at(rec, msg.sender_time_s)
+        if floor is None or offset <= floor:
+            rec.floor = (offset, msg.sender_time_s)
+            floor = offset
         rec.last = _Last(msg.boot_id, msg.seq, msg.tau_s, msg.sender_time_s, now, msg.status)
         rec.pending = None
         rec.seq_high = msg.seq
-        rec.accepted = _Accepted(msg, now, rate)
+        rec.accepted = _Accepted(msg, now, rate, min(now, msg.sender_time_s + floor))
         if count:
             self._count_locked("accepted")
 
@@ -729,7 +775,7 @@ class FleetExchange:
         if acc is None:
             return None
         cfg = self.config
-        age = now - acc.receive_time_s
+        age = now - acc.sent_local_s
         alive = rec.alive or not cfg.require_liveliness
         trusted = now >= rec.untrusted_until_s
         fresh = -cfg.jitter_tolerance_s <= age <= cfg.peer_timeout_s

@@ -242,6 +242,73 @@ def test_sender_clock_that_runs_away_from_ours_is_refused():
     assert rx.rejected() == {"sender_clock": 1}
 
 
+class HeldLink(Link):
+    """A link that can hold messages (a stalled receive thread) and release them at once."""
+
+    def __init__(self, rx: FleetExchange, delay_s: float = 0.002) -> None:
+        super().__init__(rx, delay_s)
+        self.held: list[bytes] | None = None
+
+    def __call__(self, payload: bytes, now: float) -> None:
+        if self.held is not None:
+            self.payloads.append(payload)
+            self.held.append(payload)
+        else:
+            super().__call__(payload, now)
+
+    def release(self, now: float) -> None:
+        held, self.held = self.held, None
+        for payload in held:
+            self.rx.on_message(payload, now)
+
+
+def test_a_receive_stall_delivers_a_burst_that_is_accepted_and_aged_from_sending():
+    clock = SimClock()
+    rx = make(0)
+    tx = make(1)
+    link = HeldLink(rx)
+    tx.set_sender(link)
+    rx.on_liveliness(1, True, 0.0)
+    run(clock, 1.0, lambda t: tx.publish(t, 20.0 + t, PeerStatus.ACTIVE, 1.0))
+    link.held = []
+    run(clock, 1.3, lambda t: tx.publish(t, 20.0 + t, PeerStatus.ACTIVE, 1.0))
+    assert len(link.held) >= 17                         # 0.3 s of messages at 60 Hz
+    now = clock.now()
+    link.release(now)                                   # all arrive now, up to 0.3 s late
+    assert rx.rejected() == {} and "rebases" not in rx.counters()
+    assert rx.active_peers(now) == (1,)
+    # aged from when it was sent: the stall is not a tau error (the 2 ms floor remains,
+    # and the floor's allowed drift, clock_drift_max x 0.3 s)
+    err = rx.peer_taus(now)[1] - (20.0 + now)
+    assert -0.002 - 1e-3 * 0.3 - 1e-9 <= err <= -0.002 + 1e-9
+    # without the mapping it would be the stall: ~ -0.3 s
+
+
+def test_a_message_older_than_the_peer_timeout_is_refused_as_late():
+    clock = SimClock()
+    rx, tx, _ = pair(delay_s=0.002)
+    run(clock, 0.3, lambda t: tx.publish(t, t, PeerStatus.ACTIVE))
+    now = clock.now()
+    # sent 0.6 s ago by its clock (tau consistent with that): stale on arrival
+    assert rx.on_message(_forge(tx, tx._seq, now - 0.6, now - 0.6), now) is False
+    assert rx.rejected() == {"sender_clock": 1}
+
+
+@pytest.mark.parametrize("drift, refused", [(2e-4, False), (5e-2, True)])
+def test_a_sender_clock_that_falls_behind_counts_within_the_drift_bound(drift, refused):
+    clock = SimClock()
+    rx, tx, _ = pair()
+    # arrivals stamped by the receiver's clock (the sender's runs (1 - drift) x ours, and
+    # its tau with it)
+    tx.set_sender(lambda payload, _sent: rx.on_message(payload, clock.now() + 0.002))
+    run(clock, 20.0, lambda t: tx.publish((1 - drift) * t, (1 - drift) * t,
+                                          PeerStatus.ACTIVE, 1.0))
+    bad = rx.rejected()
+    assert (bad.get("sender_clock", 0) > 0) is refused, bad
+    if not refused:
+        assert bad == {} and rx.active_peers(clock.now()) == (1,)
+
+
 def test_sequence_jump_is_refused():
     clock = SimClock()
     rx, tx, _ = pair()
