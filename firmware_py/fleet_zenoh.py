@@ -282,13 +282,18 @@ def measure_age(n_messages: int = 300, publish_rate_hz: float = 60.0,
         seen_seq = a.peers(clock.now())[1].seq
         period = 1.0 / loop_rate_hz
         tick = clock.now()
-        t_end = tick + n_messages / publish_rate_hz + 0.25
+        # publish n_messages (a loaded host may take longer than n / rate: give it 3x),
+        # then keep reading for 0.25 s
+        t_cap = tick + 3.0 * n_messages / publish_rate_hz
+        t_end = t_cap + 0.25
         first_bench_seq = None
         while tick < t_end:
             now = clock.now()
-            if now < t_end - 0.25 and b.publish(now, tau0 + (now - t_start),
-                                                PeerStatus.ACTIVE, 1.0):
+            if sent < n_messages and now < t_cap and b.publish(
+                    now, tau0 + (now - t_start), PeerStatus.ACTIVE, 1.0):
                 sent += 1
+                if sent == n_messages:
+                    t_end = min(t_end, now + 0.25)
             v = a.peers(now).get(1)
             if v is not None and v.seq != seen_seq:
                 seen_seq = v.seq

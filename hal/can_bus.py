@@ -10,7 +10,8 @@
 
 Most interfaces (virtual, socketcan) answer `recv(timeout=0)` with a whole frame at
 once; python-can's `slcan` reads its serial line one byte per call with a zero timeout,
-so for it a small reader thread fills a queue instead (`rx_thread="auto"`). For slcan
+so for it a small reader thread fills a queue instead (`rx_thread="auto"`), and the bus is
+`hal.slcan_bulk.BulkSlcanBus`, python-can's slcan bus reading all waiting bytes per call. For slcan
 over TCP the channel is a pyserial URL, `socket://127.0.0.1:PORT` (loopback only).
 
 python-can is imported when a bus is opened, not when this module is imported.
@@ -51,6 +52,8 @@ class CanBusConfig:
     rx_thread: "auto" (a reader thread for slcan only), "on" or "off".
     slcan_sleep_after_open_s: python-can waits this long after opening an slcan serial
       port (USB adapters that reset on open need ~2 s; a TCP socket needs 0).
+    slcan_reader: "bulk" (`hal.slcan_bulk`: all waiting bytes per read) or "python-can"
+      (python-can's own byte-per-call reader, kept for comparison in `bfly bench`).
     """
 
     interface: str = "virtual"
@@ -59,6 +62,7 @@ class CanBusConfig:
     record_path: str = ""
     rx_thread: Literal["auto", "on", "off"] = "auto"
     slcan_sleep_after_open_s: float = 0.0
+    slcan_reader: Literal["bulk", "python-can"] = "bulk"
 
     def __post_init__(self) -> None:
         if not self.interface:
@@ -69,6 +73,8 @@ class CanBusConfig:
             raise ValueError(f"bitrate must be > 0 bit/s, got {self.bitrate!r}")
         if self.rx_thread not in ("auto", "on", "off"):
             raise ValueError(f"rx_thread must be auto/on/off, got {self.rx_thread!r}")
+        if self.slcan_reader not in ("bulk", "python-can"):
+            raise ValueError(f"slcan_reader must be bulk/python-can, got {self.slcan_reader!r}")
         require_positive("slcan_sleep_after_open_s", self.slcan_sleep_after_open_s,
                          allow_zero=True)
         if self.record_path and not self.record_path.lower().endswith(RECORD_SUFFIXES):
@@ -112,7 +118,12 @@ def open_python_can_bus(cfg: CanBusConfig):
     elif cfg.interface not in ("virtual", "socketcan"):
         kwargs["bitrate"] = cfg.bitrate
     try:
-        bus = can.Bus(**kwargs)
+        if cfg.interface == "slcan" and cfg.slcan_reader == "bulk":
+            from hal.slcan_bulk import BulkSlcanBus
+            del kwargs["interface"]
+            bus = BulkSlcanBus(**kwargs)
+        else:
+            bus = can.Bus(**kwargs)
     except (can.CanError, OSError, ValueError, ImportError) as exc:
         raise CanLinkError(f"cannot open CAN bus {cfg.interface}:{cfg.channel}: {exc}") from exc
     _no_delay(bus)

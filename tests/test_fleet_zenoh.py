@@ -304,7 +304,7 @@ def test_measure_age_over_loopback():
           f"{r['transport']['median_s'] * 1e3:.2f} ms p99 {r['transport']['p99_s'] * 1e3:.2f} ms;"
           f" publish-to-use median {r['use']['median_s'] * 1e3:.2f} ms "
           f"p99 {r['use']['p99_s'] * 1e3:.2f} ms")
-    assert r["sent"] >= 55 and r["used"] >= r["sent"] - 3
+    assert r["sent"] == 60 and r["used"] >= r["sent"] - 3
     assert 0 < r["transport"]["median_s"] < 0.02
     assert r["transport"]["median_s"] <= r["use"]["median_s"] < 0.03
     assert r["extrapolation_error"]["median_s"] < 0.02

@@ -1,0 +1,120 @@
+"""hal.slcan_bulk: python-can's slcan bus reading all waiting bytes per call, against a
+plain TCP peer on loopback that writes slcan ASCII the way an adapter does."""
+from __future__ import annotations
+
+import socket
+import threading
+import time
+
+import pytest
+
+from hal.can_bus import CanBusConfig, open_python_can_bus
+
+
+class Peer:
+    """A loopback TCP server that accepts one client and lets the test write bytes."""
+
+    def __init__(self) -> None:
+        self.srv = socket.socket()
+        self.srv.bind(("127.0.0.1", 0))
+        self.srv.listen(1)
+        self.port = self.srv.getsockname()[1]
+        self.conn: socket.socket | None = None
+        self.got = bytearray()
+        threading.Thread(target=self._accept, daemon=True).start()
+
+    def _accept(self) -> None:
+        self.conn, _ = self.srv.accept()
+        self.conn.settimeout(0.2)
+        while True:
+            try:
+                data = self.conn.recv(4096)
+            except socket.timeout:
+                continue
+            except OSError:
+                return
+            if not data:
+                return
+            self.got.extend(data)
+
+    def write(self, data: bytes) -> None:
+        deadline = time.monotonic() + 2.0
+        while self.conn is None and time.monotonic() < deadline:
+            time.sleep(0.005)
+        self.conn.sendall(data)
+
+    def close(self) -> None:
+        for s in (self.conn, self.srv):
+            if s is not None:
+                s.close()
+
+
+@pytest.fixture
+def bus_and_peer():
+    peer = Peer()
+    bus = open_python_can_bus(CanBusConfig(interface="slcan",
+                                           channel=f"socket://127.0.0.1:{peer.port}"))
+    yield bus, peer
+    bus.shutdown()
+    peer.close()
+
+
+def test_bulk_reader_is_the_default_for_slcan(bus_and_peer):
+    from hal.slcan_bulk import BulkSlcanBus
+    bus, _ = bus_and_peer
+    assert isinstance(bus, BulkSlcanBus)
+
+
+def test_a_burst_in_one_segment_gives_every_frame_in_order(bus_and_peer):
+    bus, peer = bus_and_peer
+    frames = b"".join(b"t%03X8%016X\r" % (0x20 + i, i * 0x0101010101010101) for i in range(40))
+    peer.write(frames + b"\r" + b"\a" + b"T1FFFFFFF2ABCD\r")
+    got = []
+    deadline = time.monotonic() + 3.0
+    while len(got) < 41 and time.monotonic() < deadline:
+        m = bus.recv(timeout=0.1)
+        if m is not None:
+            got.append(m)
+    assert [m.arbitration_id for m in got[:40]] == [0x20 + i for i in range(40)]
+    assert all(bytes(m.data) == (i * 0x0101010101010101).to_bytes(8, "big")
+               for i, m in enumerate(got[:40]))
+    # the OK (CR) and error (BEL) replies carry no frame; the extended frame follows them
+    last = got[40]
+    assert last.is_extended_id and last.arbitration_id == 0x1FFFFFFF
+    assert bytes(last.data) == b"\xab\xcd"
+
+
+def test_a_frame_split_across_segments_is_joined(bus_and_peer):
+    bus, peer = bus_and_peer
+    peer.write(b"t1232AB")
+    assert bus.recv(timeout=0.05) is None           # incomplete: nothing yet
+    peer.write(b"CD\r")
+    m = bus.recv(timeout=1.0)
+    assert m is not None and m.arbitration_id == 0x123 and bytes(m.data) == b"\xab\xcd"
+
+
+def test_recv_with_zero_timeout_returns_at_once_when_idle(bus_and_peer):
+    bus, _ = bus_and_peer
+    t0 = time.monotonic()
+    assert bus.recv(timeout=0) is None
+    assert time.monotonic() - t0 < 0.05
+
+
+def test_sending_still_writes_slcan_ascii(bus_and_peer):
+    import can
+    bus, peer = bus_and_peer
+    bus.send(can.Message(arbitration_id=0x0AC, data=b"\x01\x02", is_extended_id=False))
+    deadline = time.monotonic() + 2.0
+    while b"t0AC20102\r" not in peer.got and time.monotonic() < deadline:
+        time.sleep(0.01)
+    assert b"t0AC20102\r" in peer.got
+
+
+def test_a_peer_that_hangs_up_is_an_error(bus_and_peer):
+    import can
+    bus, peer = bus_and_peer
+    peer.write(b"")
+    peer.conn.close()
+    with pytest.raises(can.CanOperationError):
+        for _ in range(50):
+            bus.recv(timeout=0.05)
