@@ -34,6 +34,7 @@ from __future__ import annotations
 
 import array
 import contextlib
+import gc
 import json
 import math
 import signal
@@ -97,6 +98,20 @@ class Controller(Protocol):
              ball: BallSample | None) -> ControlOutput: ...
 
 
+@contextlib.contextmanager
+def _gc_frozen(enabled: bool):
+    """gc.collect() + gc.freeze() for the duration (see LoopConfig.gc_freeze)."""
+    if not enabled:
+        yield
+        return
+    gc.collect()
+    gc.freeze()
+    try:
+        yield
+    finally:
+        gc.unfreeze()
+
+
 # configuration ------------------------------------------------------------------------
 @dataclass(frozen=True)
 class LoopConfig:
@@ -106,6 +121,11 @@ class LoopConfig:
     stopped). torque_limit_nm: symmetric clip, must be <= hardware_torque_max_nm.
     encoder_stale_periods: encoder age limit in tick periods. ball_timeout_s: no valid ball
     sample for this long -> stop. arm_timeout_s: max wait in ARMED. overrun_policy: "skip".
+    gc_freeze: collect once and `gc.freeze()` everything alive before the first tick
+    (unfrozen when the loop ends), so the cyclic garbage collector's full passes scan only
+    what the run allocates, not the libraries' ~10^5-10^6 objects: unfrozen, one such pass
+    took 13-38 ms in a `bfly run` over slcan (measured with gc.callbacks), 7-19 periods at
+    500 Hz with the interpreter held.
     """
 
     rate_hz: float = 500.0
@@ -116,6 +136,7 @@ class LoopConfig:
     ball_timeout_s: float = 0.5
     arm_timeout_s: float = 5.0
     overrun_policy: Literal["skip"] = "skip"
+    gc_freeze: bool = True
 
     def __post_init__(self) -> None:
         def positive(name: str, allow_inf: bool = False) -> None:
@@ -348,7 +369,8 @@ class ControlLoop:
         with self._signal_handlers(install_signal_handlers):
             try:
                 if self._start():
-                    self._ticks()
+                    with _gc_frozen(self.config.gc_freeze):
+                        self._ticks()
             except KeyboardInterrupt:
                 lc.stop(self._now(), "KeyboardInterrupt", ExitCode.INTERRUPTED)
             except Exception as exc:  # a bug in the loop itself

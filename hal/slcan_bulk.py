@@ -6,10 +6,12 @@
 reader thread holds the interpreter often enough to delay the control loop by tens of
 milliseconds. `BulkSlcanBus` keeps everything else of python-can's bus (open/close
 commands, bit rates, the ASCII frame parsing in `_recv_internal`, `send`) and replaces only
-`_read`: one `read(in_waiting)` per wake-up, the complete slcan messages split off
-(terminated by CR, or BEL for an error), extras queued for the following `recv` calls -
-the queue python-can's own `_recv_internal` already reads first. The reader blocks in the
-port's `select` for up to `timeout` when nothing is pending instead of polling each 1 ms.
+`_read`: one read of everything waiting per wake-up (for `socket://` one `recv` on
+pyserial's socket, whose `in_waiting` only says 0 or 1; for a serial port
+`read(in_waiting)`), the complete slcan messages split off (terminated by CR, or BEL for an
+error), extras queued for the following `recv` calls - the queue python-can's own
+`_recv_internal` already reads first. The reader blocks in `select` for up to 10 ms when
+nothing is pending instead of polling each 1 ms.
 
 Contract of `_read(timeout)`: the next complete message as a str (terminator included, as
 python-can returns it), or None after `timeout` s (None = wait forever) without one.
@@ -17,13 +19,18 @@ python-can returns it), or None after `timeout` s (None = wait forever) without 
 from __future__ import annotations
 
 import re
+import select
+import socket
 import time
+
+import serial
 
 from can.exceptions import error_check
 from can.interfaces.slcan import slcanBus
 
 #: one slcan message: anything up to and including CR (OK / end of frame) or BEL (error)
 _MESSAGE = re.compile(rb"[^\r\x07]*[\r\x07]")
+_RECV_SIZE = 1 << 16
 _MAX_BUFFER = 1 << 16                # a line without terminators this long is garbage
 
 
@@ -38,6 +45,7 @@ class BulkSlcanBus(slcanBus):
 
     def __init__(self, *args, idle_wait_s: float = 0.01, **kwargs) -> None:
         super().__init__(*args, **kwargs)
+        self.idle_wait_s = idle_wait_s
         self.serialPortOrig.timeout = idle_wait_s
 
     def _read(self, timeout: float | None) -> str | None:
@@ -46,19 +54,38 @@ class BulkSlcanBus(slcanBus):
             return self._read_port(timeout)
 
     def _read_port(self, timeout: float | None) -> str | None:
-        port = self.serialPortOrig
         deadline = None if timeout is None else time.monotonic() + timeout
+        first = True
         while True:
             got = self._split()
             if got is not None:
                 return got
-            waiting = port.in_waiting
-            if waiting:
-                self._take(port.read(waiting))
-                continue
-            if deadline is not None and time.monotonic() >= deadline:
+            left = self.idle_wait_s if deadline is None else deadline - time.monotonic()
+            if left <= 0 and not first:
                 return None
-            self._take(port.read(1))        # blocks up to idle_wait_s for a first byte
+            first = False
+            self._take(self._chunk(min(max(left, 0.0), self.idle_wait_s)))
+
+    def _chunk(self, wait_s: float) -> bytes:
+        """Whatever has arrived, waiting up to wait_s for a first byte (b"" if none).
+
+        pyserial's `socket://` port reports `in_waiting` as 0/1 (readable or not), so its
+        socket is read directly (one recv of all that is there); a real serial port
+        reports the byte count."""
+        port = self.serialPortOrig
+        sock = getattr(port, "_socket", None)
+        if isinstance(sock, socket.socket):
+            ready, _, _ = select.select([sock], [], [], wait_s)
+            if not ready:
+                return b""
+            data = sock.recv(_RECV_SIZE)
+            if not data:
+                raise serial.SerialException("socket disconnected")
+            return data
+        waiting = port.in_waiting
+        if waiting:
+            return port.read(waiting)
+        return port.read(1) if wait_s > 0 else b""     # blocks up to idle_wait_s
 
     def _take(self, chunk: bytes) -> None:
         self._buffer.extend(chunk)

@@ -454,3 +454,23 @@ def test_duration_reached_while_never_ready_is_not_ok(tmp_path):
     assert "before ready" in res.stop_reason and "waiting for t" in res.stop_reason
     assert res.n_ticks == 25 and res.active_ticks == 0
     assert_safe_end(drive, res, tel, meta)
+
+
+@pytest.mark.parametrize("freeze", [True, False])
+def test_objects_alive_at_the_first_tick_are_frozen_for_the_run_only(tmp_path, freeze):
+    import gc
+
+    class Probe(ScriptedController):
+        def step(self, t, enc, ball):
+            self.frozen = gc.get_freeze_count()
+            return super().step(t, enc, ball)
+
+    assert gc.get_freeze_count() == 0
+    clock, drive, ball, cfg = make_rig(tmp_path, rate_hz=500.0, duration_s=0.02,
+                                       gc_freeze=freeze)
+    ctl = Probe()
+    res, tel, meta = run_loop(tmp_path, clock, drive, ball, ctl, cfg)
+    assert res.exit_code == ExitCode.OK
+    # frozen: the full collections of the run skip everything imported and built before it
+    assert (ctl.frozen > 10_000) is freeze
+    assert gc.get_freeze_count() == 0                  # and released at the end

@@ -8,7 +8,7 @@ import time
 
 import pytest
 
-from hal.can_bus import CanBusConfig, open_python_can_bus
+from hal.can_bus import CanBusConfig, _shutdown_bus, open_python_can_bus
 
 
 class Peer:
@@ -55,7 +55,7 @@ def bus_and_peer():
     bus = open_python_can_bus(CanBusConfig(interface="slcan",
                                            channel=f"socket://127.0.0.1:{peer.port}"))
     yield bus, peer
-    bus.shutdown()
+    _shutdown_bus(bus)               # its goodbye ("C") may fail once the peer hung up
     peer.close()
 
 

@@ -640,10 +640,55 @@ def _realtime_can_ticks(ctx) -> list[Figure]:
     return figs
 
 
+def _steal_ticks() -> int | None:
+    """The kernel's cumulative steal time (USER_HZ ticks, all CPUs), None if unknown."""
+    try:
+        with open("/proc/stat") as f:
+            fields = f.readline().split()
+        return int(fields[8]) if fields[0] == "cpu" and len(fields) > 8 else None
+    except (OSError, ValueError):
+        return None
+
+
+def host_sleep_baseline(rate_hz: float, duration_s: float) -> dict:
+    """What the host allows any Python loop: sleep to absolute deadlines at `rate_hz`
+    with no work at all (no bfly code). Lateness stats (ms) and the steal time the
+    hypervisor took meanwhile (s over all CPUs; None where /proc/stat has none)."""
+    period = 1.0 / rate_hz
+    s0 = _steal_ticks()
+    t0 = time.monotonic()
+    lat = []
+    k = 0
+    while True:
+        k += 1
+        deadline = t0 + k * period
+        now = time.monotonic()
+        if deadline > now:
+            time.sleep(deadline - now)
+        now = time.monotonic()
+        lat.append(now - deadline)
+        if now - t0 >= duration_s:
+            break
+    s1 = _steal_ticks()
+    steal = None if s0 is None or s1 is None else (s1 - s0) / os.sysconf("SC_CLK_TCK")
+    ms = np.asarray(lat) * 1e3
+    return {"n": len(lat), "p50_ms": float(np.percentile(ms, 50)),
+            "p99_ms": float(np.percentile(ms, 99)), "max_ms": float(ms.max()),
+            "over_5ms": int(np.sum(ms > 5.0)), "steal_s": steal}
+
+
 def _loop_lateness(ctx) -> list[Figure]:
     from firmware_py.loop import measure_timing
     d = ctx.pick(2.0, 10.0)
-    figs = []
+    ctx.say(f"control: host baseline, a bare sleep loop at 500 Hz for {d:g} s")
+    b = host_sleep_baseline(500.0, d)
+    ctx.details["host_sleep_baseline_500hz"] = b
+    bnote = (f"no bfly code: time.sleep to absolute deadlines, {b['n']} ticks, "
+             f"{b['over_5ms']} later than 5 ms; hypervisor steal time "
+             f"{'n/a' if b['steal_s'] is None else format(b['steal_s'], '.2f') + ' s'} meanwhile "
+             "- the floor under every real-time figure here")
+    figs = [Figure("host_sleep_lateness_p99_500hz_ms", b["p99_ms"], "ms", note=bnote),
+            Figure("host_sleep_lateness_max_500hz_ms", b["max_ms"], "ms", note=bnote)]
     for rate in (500.0, 1000.0):
         ctx.say(f"control: loop timing at {rate:g} Hz for {d:g} s (measure_timing)")
         m = measure_timing(rate, d)
