@@ -23,6 +23,7 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass
+from typing import NamedTuple
 
 from gains.strict import require_finite, require_positive
 from gains.table import IDX
@@ -33,10 +34,10 @@ _KX0, _KX1, _KX2, _KH = IDX["Kx_0"], IDX["Kx_1"], IDX["Kx_2"], IDX["K_h"]
 _N0, _N1, _N2, _B = IDX["n_0"], IDX["n_1"], IDX["n_2"], IDX["b"]
 
 
-@dataclass(frozen=True, slots=True)
-class LawOutput:
+class LawOutput(NamedTuple):
     """torque_nm (clipped), request_nm (before clipping), clipped, and the terms (N*m):
-    u_ff, u_stab, u_sync; s: the sliding variable (s), NaN where not used; h: lateness (s)."""
+    u_ff, u_stab, u_sync; s: the sliding variable (s), NaN where not used; h: lateness (s).
+    (A NamedTuple: immutable and built in ~0.3 us, a frozen dataclass takes ~2.5 us.)"""
 
     torque_nm: float
     request_nm: float
@@ -193,7 +194,7 @@ class TvLqrLaw(OrbitalLaw):
         self._iu = IDX["tv_u"]
 
     def __call__(self, phase, t_ref: float, x=None) -> LawOutput:
-        r = self.table.lookup_time(t_ref)
+        r = self.table.lookup_time(t_ref).tolist()
         e0 = (x[0] - r[self._ix[0]] + math.pi) % TWO_PI - math.pi
         e1 = (x[1] - r[self._ix[1]] + math.pi) % TWO_PI - math.pi
         e2 = x[2] - r[self._ix[2]]

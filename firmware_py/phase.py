@@ -13,7 +13,7 @@ however often the wrap point is crossed. Runs in the control loop; pure, never b
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass
+from typing import NamedTuple
 
 TWO_PI = 2.0 * math.pi
 
@@ -58,19 +58,19 @@ class PeriodCounter:
         return self._theta
 
 
-@dataclass(frozen=True, slots=True)
-class Phase:
+class Phase(NamedTuple):
     """Where the robot is on its orbit and its schedule at one instant.
 
     theta: rad in [0, 2 pi); xi: (xi1, xi2, xi3) in (rad, rad/s, rad/s); nu: periods;
-    tau: self-time, s; row: the gain-table row at theta (for the laws).
+    tau: self-time, s; row: the gain-table row at theta as a list of floats (for the laws;
+    index it with `gains.table.IDX`).
     """
 
     theta: float
     xi: tuple[float, float, float]
     nu: int
     tau: float
-    row: object
+    row: list
 
 
 class PhaseTracker:
@@ -86,7 +86,7 @@ class PhaseTracker:
     def update(self, x) -> Phase:
         """x = (vartheta, varphi, dvartheta, dvarphi) (varphi continuous)."""
         theta, nu = self.counter.update(x[1])
-        row = self.table.lookup(theta)
+        row = self.table.lookup(theta).tolist()   # floats: the laws' arithmetic stays scalar
         i0, i2, i3, it = self._i
         d1 = x[0] - x[1] - (row[i0] - theta)          # vartheta - vartheta*(theta), same turn
         d1 = (d1 + math.pi) % TWO_PI - math.pi

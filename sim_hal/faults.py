@@ -487,6 +487,8 @@ class FaultyLaw:
         if self.calls >= self._at:
             if self._mode == "raise":
                 raise InjectedFault(f"injected fault in the law at call {self.calls}")
+            if hasattr(out, "_replace"):                     # a LawOutput (NamedTuple)
+                return out._replace(torque_nm=math.nan, request_nm=math.nan)
             if dataclasses.is_dataclass(out):
                 fields = {f.name for f in dataclasses.fields(out)}
                 changes = {k: math.nan for k in ("torque_nm", "request_nm") if k in fields}

@@ -93,7 +93,7 @@ class ButterflyPlant:
         """Advance by dt_s with torque held (plus noise if configured). Raises BallOff."""
         if dt_s <= 0:
             return
-        u = torque_nm
+        u = float(torque_nm)                # a numpy scalar would slow every stage ~2x
         if self.cfg.torque_noise_nm:
             u += float(self._rng.normal(0.0, self.cfg.torque_noise_nm))
         self.torque_nm = u
@@ -104,7 +104,7 @@ class ButterflyPlant:
             x = self.fm.rk4(x, u, h)
         self.x = x
         self._t += dt_s
-        if not all(math.isfinite(v) for v in x):
+        if not math.isfinite(x[0] + x[1] + x[2] + x[3]):     # a NaN or inf in any entry
             raise BallOff(f"plant state became non-finite at t = {self._t:.3f} s")
         a, b = self.fm.last_stage_acc      # RK4's last stage: the acceleration at the step's end
         self.normal_force_n = normal_force(self.fm, x[0], x[1], x[2], x[3], a, b)

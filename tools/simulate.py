@@ -116,7 +116,7 @@ def run_sim(table: GainTable, law_cfg: LawConfig, sc: SimConfig,
     x0 = [row[IDX["x_star_0"]] + sc.xi0[0], sc.theta0_rad,
           row[IDX["x_star_2"]] + sc.xi0[1], row[IDX["x_star_3"]] + sc.xi0[2]]
     plant = ButterflyPlant(params, x0, plant_cfg)
-    tau0 = row[IDX["t_star"]]
+    tau0 = float(row[IDX["t_star"]])
     h0 = sc.h0_s
     sync_off = sc.sync_off_at_s
     ctl = Controller(table, law_cfg, est_cfg, params, t_ref_of=lambda t: t + h0 + tau0, cfg=ctl_cfg)
