@@ -2,15 +2,19 @@
 127.0.0.1, `bfly run --backend can --can-interface slcan` on the wall clock.
 
 NOT part of the suite (run by hand: `.venv/bin/python -m pytest -q scripts/hil_check.py`):
-on this 2-core machine the real-time pair is not reliable yet - the controller process
-stalls for up to ~70 ms (python-can's slcan client reads one byte per call in a thread
-that competes with the loop for the interpreter) and the loop skips hundreds of deadlines
-per minute, so the unstable plant is sometimes lost (measured, see the closing note).
+on this machine the real-time pair is not reliable. Two causes in our code are gone
+(python-can's slcan reader took a select+recv per byte - `hal/slcan_bulk.py` now reads
+all waiting bytes, process CPU per tick 904 -> 477 us; the garbage collector's full passes
+held the interpreter 13-38 ms - the loop now freezes the objects alive before its first
+tick). What remains is the host: a bare Python sleep loop at 500 Hz with nothing else
+running is up to 18-42 ms late (p99 4-18 ms; `bfly bench control`, figure
+host_sleep_lateness_*; even a busy loop sees ~2 gaps > 5 ms per second), the hypervisor
+descheduling the VM's CPUs. Both processes of the pair stall that way, the torque is held
+through each stall, and from h0 = 15 s (the sync law pushing xi to ~2.7 rad/s) the ball is
+usually lost within 5-30 s; held on the orbit (h0 = 0) it survives 30 s.
 
-Python's slcan client reads one byte per call; on this 2-core machine encoder frames
-arrive with gaps of up to ~70 ms under load (measured), so these runs set the encoder
-staleness limit to 100 control periods (0.2 s); the 3-period limit itself is tested in
-lock-step (tests/test_run.py, tests/test_can_driver.py).
+The encoder staleness limit is 100 control periods (0.2 s) for these runs; the 3-period
+limit itself is tested in lock-step (tests/test_run.py, tests/test_can_driver.py).
 """
 import json
 import os
