@@ -10,6 +10,16 @@
   a persistent disturbance (friction) no longer leaves a lateness bias (eps * drift / k
   from the boundary layer, and -n^T xi_bias from the transverse offset it causes). sigma is the law's only state; it advances with theta, never
   with time, and is reset when the sync term is switched off.
+  Time scaling (`rate_exponent` = p > 0): the sync term is multiplied by
+  rho^p, rho = dvarphi / theta_dot*(theta) (clipped to [0, RHO_MAX = 2.5]; needs the
+  state x), so the term stays bounded by k * sup 1/|b| * RHO_MAX^p.
+  On the orbit rho = 1, so the linearization - and Theorem 1 - are unchanged; away from it
+  the lateness moves by dh/dtheta = 1/theta_dot - 1/theta_dot*, which is the linear
+  -xi3/theta_dot*^2 times theta_dot*/theta_dot: pushing harder while fast (late) and
+  braking less while slow (early) keeps dh/dtheta at -k sat(.) beyond the linear range
+  (measured within 10 % at the defaults; p = 1 undoes the time map alone, p = 1.5 also the
+  response's own nonlinearity). As the ball slows towards a stall the braking fades, so
+  the early side no longer stalls the ball at k >= 0.25. p = 0 is the paper's law (21).
 - `LqrLaw`    (17): u*(theta) + K_xi xi + K_h sat(h, -h_max, h_max) (h_max = inf: unsaturated).
 - `OrbitalLaw`(11): u*(theta) + K xi.
 - `TvLqrLaw`  baseline: u*(t) + K(t) (x - x*(t)) at the reference time t (angle errors
@@ -32,6 +42,10 @@ TWO_PI = 2.0 * math.pi
 _UFF, _K0, _K1, _K2 = IDX["u_star"], IDX["K_0"], IDX["K_1"], IDX["K_2"]
 _KX0, _KX1, _KX2, _KH = IDX["Kx_0"], IDX["Kx_1"], IDX["Kx_2"], IDX["K_h"]
 _N0, _N1, _N2, _B = IDX["n_0"], IDX["n_1"], IDX["n_2"], IDX["b"]
+_DTH = IDX["dtheta_dt"]
+#: the time scaling's ratio dvarphi / theta_dot* is clipped to [0, RHO_MAX] (2.31 is the
+#: largest seen from 15 s late at the defaults), so the sync term stays bounded
+RHO_MAX = 2.5
 
 
 class LawOutput(NamedTuple):
@@ -65,17 +79,19 @@ class LawConfig:
     for s > 0 / s < 0 (s/rad); eps_s: boundary layer of sign(s) (s; 0 = exact sign);
     h_max_s: saturation of h in law (17) (inf = none); torque_limit_nm: output clamp;
     sync_enabled: the sync term can be switched off at run time (orbital only).
+    rate_exponent: time scaling of the sync term (see the module doc; 0 = the paper's (21)).
     """
 
     law: str = "sync"
-    k_late_s_per_rad: float = 0.4
-    k_early_s_per_rad: float = 0.2
+    k_late_s_per_rad: float = 0.25
+    k_early_s_per_rad: float = 0.3
     eps_s: float = 0.15
     h_max_s: float = math.inf
     torque_limit_nm: float = 0.1
     ki_per_rad: float = 0.3
     friction_ff_nm: float = 0.0   # Coulomb feed-forward on the frame joint, by sign of dvartheta
     friction_ff_v0_rad_s: float = 0.05
+    rate_exponent: float = 1.5    # time scaling of the sync term, (dvarphi/theta_dot*)^p; 0 = (21)
 
     def __post_init__(self):
         if self.law not in LAWS:
@@ -89,6 +105,9 @@ class LawConfig:
         require_positive("friction_ff_nm", self.friction_ff_nm, allow_zero=True)
         require_positive("ki_per_rad", self.ki_per_rad, allow_zero=True)
         require_positive("friction_ff_v0_rad_s", self.friction_ff_v0_rad_s)
+        require_positive("rate_exponent", self.rate_exponent, allow_zero=True)
+        if self.rate_exponent > 4:
+            raise ValueError(f"rate_exponent must be <= 4, got {self.rate_exponent!r}")
 
 
 class OrbitalLaw:
@@ -125,6 +144,7 @@ class SyncLaw(OrbitalLaw):
         self.k_late, self.k_early, self.eps = cfg.k_late_s_per_rad, cfg.k_early_s_per_rad, cfg.eps_s
         self.k0 = cfg.ki_per_rad if cfg.eps_s > 0 else 0.0
         self.sync_enabled = True
+        self.p = cfg.rate_exponent
         self.sigma = 0.0
         self._theta_prev = None
 
@@ -154,6 +174,10 @@ class SyncLaw(OrbitalLaw):
                         self.sigma += dth * (eps * sat - self.k0 * self.sigma - ((s - h) if inside else 0.0))
             k = self.k_late if sc > 0 else self.k_early
             usy = -k * sat / r[_B]
+            if self.p and x is not None:
+                rho = x[3] / r[_DTH]
+                rho = 0.0 if rho <= 0.0 else RHO_MAX if rho > RHO_MAX else rho
+                usy *= rho ** self.p
         else:
             self.sigma, self._theta_prev = 0.0, None
         req = uff + ust + usy
@@ -215,7 +239,8 @@ def make_law(table, cfg: LawConfig):
     return LAWS[cfg.law](table, cfg)
 
 
-def sync_torque_bound(table, k: float) -> float:
-    """k * sup 1/|b|: the largest torque the sync term can add (N*m)."""
+def sync_torque_bound(table, k: float, rate_exponent: float = 0.0) -> float:
+    """k * sup 1/|b| * RHO_MAX^p: the largest torque the sync term can add (N*m); with
+    p = 0 (the paper's (21)) or on the orbit (rho = 1) it is k * sup 1/|b|."""
     b = table.column("b")
-    return float(k * max(1.0 / abs(v) for v in b))
+    return float(k * max(1.0 / abs(v) for v in b) * RHO_MAX ** rate_exponent)

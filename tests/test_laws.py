@@ -1,4 +1,5 @@
 """The laws as pure functions of (phase, t_ref) and the table."""
+import dataclasses
 import math
 
 import numpy as np
@@ -99,7 +100,28 @@ def test_bad_law_config(bad):
 
 
 def test_torque_budget_of_defaults(default_table):
-    """The default sync gain fits the limit: max |u*| + sync bound < torque limit."""
+    """On the orbit (rho = 1) the default sync gains fit the limit: max |u*| + k sup 1/|b|
+    < torque limit, on both sides (the time scaling's excursions are covered by the clip
+    and measured in tests/test_sim.py: peak |u| 0.083 N*m from 15 s late)."""
     cfg = LawConfig()
     ff = np.max(np.abs(default_table.column("u_star")))
-    assert ff + sync_torque_bound(default_table, cfg.k_late_s_per_rad) < cfg.torque_limit_nm
+    for k in (cfg.k_late_s_per_rad, cfg.k_early_s_per_rad):
+        assert ff + sync_torque_bound(default_table, k) < cfg.torque_limit_nm
+
+
+def test_time_scaling_follows_the_speed_and_stays_bounded(default_table):
+    """The sync term scales with (dvarphi / theta_dot*)^p: 1 on the orbit, more while the
+    ball is fast, less while slow, nothing when it stops; never above the bound."""
+    cfg = LawConfig(eps_s=0.0, ki_per_rad=0.0)
+    law = SyncLaw(default_table, cfg)
+    plain = SyncLaw(default_table, dataclasses.replace(cfg, rate_exponent=0.0))
+    ph, x = _phase(default_table)
+    v_star = default_table.lookup(ph.theta)[IDX["dtheta_dt"]]
+    base = plain(ph, ph.tau + 5.0, x).u_sync
+    for ratio, factor in ((1.0, 1.0), (1.5, 1.5 ** 1.5), (0.5, 0.5 ** 1.5), (0.0, 0.0),
+                          (-0.2, 0.0), (10.0, 2.5 ** 1.5)):
+        xs = [x[0], x[1], x[2], ratio * v_star]
+        assert law(ph, ph.tau + 5.0, xs).u_sync == pytest.approx(base * factor)
+    bound = sync_torque_bound(default_table, cfg.k_late_s_per_rad, cfg.rate_exponent)
+    for t_ref in (1e12, -1e12):
+        assert abs(law(ph, t_ref, [x[0], x[1], x[2], 1e9]).u_sync) <= bound + 1e-15

@@ -23,7 +23,7 @@ def _sim(table, law="sync", h0=15.0, duration=60.0, plant=PlantConfig(), est=Est
     return run_sim(table, LawConfig(law=law, **lk), SimConfig(h0_s=h0, duration_s=duration, **kw), plant, est)
 
 
-@pytest.mark.parametrize("h0,duration", [(15.0, 60.0), (-15.0, 75.0), (-40.0, 160.0)])
+@pytest.mark.parametrize("h0,duration", [(15.0, 60.0), (-15.0, 75.0), (-40.0, 170.0)])
 def test_sync_converges_from_large_lateness(default_table, h0, duration):
     r = _sim(default_table, h0=h0, duration=duration)
     m, s = r.metrics, r.series
@@ -36,10 +36,24 @@ def test_sync_converges_from_large_lateness(default_table, h0, duration):
     slope, icpt = np.polyfit(th, h, 1)
     resid = h - (slope * th + icpt)
     assert np.sqrt(np.mean(resid ** 2)) < 0.02 * abs(h0)
-    assert slope * h0 < 0
-    # at the default gains the rate differs from the linear theory's k (the time dynamics
-    # dh/dtheta = 1/theta_dot - 1/theta_dot* are convex in xi3 and the excursion is large):
-    # measured -0.55 k late and 1.8 k early; see test_sync_rate_matches_theorem_at_small_k
+    # ... and that rate is the one k sets (Theorem 1): dh/dtheta = -k sign(s) within 20 %
+    cfg = LawConfig()
+    k = cfg.k_late_s_per_rad if h0 > 0 else cfg.k_early_s_per_rad
+    assert slope == pytest.approx(-k * math.copysign(1.0, h0), rel=0.20)
+
+
+@pytest.mark.parametrize("h0, expect_ratio", [(10.0, (0.45, 0.8)), (-10.0, (1.4, 2.2))])
+def test_without_time_scaling_the_rate_leaves_the_linear_theory(default_table, h0, expect_ratio):
+    """The paper's law (21) as written (rate_exponent = 0) at k = 0.2: the realized rate
+    per radian is 0.70 k late and 1.8 k early (the time map's 1/theta_dot nonlinearity);
+    this is what the time scaling of the default law corrects."""
+    k = 0.2
+    r = _sim(default_table, h0=h0, duration=40.0, k_late_s_per_rad=k, k_early_s_per_rad=k,
+             ki_per_rad=0.0, rate_exponent=0.0)
+    s = r.series
+    big = np.abs(s["s"]) > 1.0
+    ratio = -np.polyfit(s["theta_unwrapped"][big], s["h"][big], 1)[0] * math.copysign(1, h0) / k
+    assert expect_ratio[0] < ratio < expect_ratio[1]
 
 
 @pytest.mark.parametrize("h0", [3.0, -3.0])
@@ -47,7 +61,8 @@ def test_sync_rate_matches_theorem_at_small_k(default_table, h0):
     """Theorem 1 on the linearization: ds/dtheta = -k sign(s); with k small enough that the
     excursion stays in the linear regime, dh/dtheta is within 20 % of -k sign(s)."""
     k = 0.05
-    r = _sim(default_table, h0=h0, duration=50.0, k_late_s_per_rad=k, k_early_s_per_rad=k, ki_per_rad=0.0)
+    r = _sim(default_table, h0=h0, duration=50.0, k_late_s_per_rad=k, k_early_s_per_rad=k, ki_per_rad=0.0,
+             rate_exponent=0.0)
     s = r.series
     big = np.abs(s["s"]) > 0.5
     slope = np.polyfit(s["theta_unwrapped"][big], s["h"][big], 1)[0]

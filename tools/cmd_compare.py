@@ -10,6 +10,7 @@ import csv
 import json
 import math
 import os
+import sys
 from multiprocessing import get_context
 from pathlib import Path
 
@@ -32,6 +33,8 @@ def add_arguments(p):
     p.add_argument("--k-sweep", dest="k_sweep", metavar="K1,K2,...",
                    help="instead: the sync gain study - lateness removed per period and peak "
                         "torque against k, late (h0 = +10 s) and early (h0 = -10 s)")
+    p.add_argument("--rate-exponent", type=float, default=None, dest="rate_exponent",
+                   help="k sweep: time scaling of the sync term (default: the law's 1.5; 0 = (21))")
 
 
 def _k_one(job):
@@ -39,9 +42,10 @@ def _k_one(job):
     from firmware_py.laws import LawConfig
     from gains.table import GainTable
     from tools.simulate import SimConfig, run_sim
-    k, h0 = job
+    k, h0, p = job
     table = GainTable.default()
-    r = run_sim(table, LawConfig(k_late_s_per_rad=k, k_early_s_per_rad=k),
+    extra = {} if p is None else {"rate_exponent": p}
+    r = run_sim(table, LawConfig(k_late_s_per_rad=k, k_early_s_per_rad=k, **extra),
                 SimConfig(h0_s=h0, duration_s=240.0, stop_after_converged_s=2.0))
     s, m = r.series, r.metrics
     big = np.abs(s["s"]) > 1.0
@@ -54,7 +58,10 @@ def _k_one(job):
 
 def _k_sweep(args, prog) -> int:
     ks = floats(args.k_sweep, None, "--k-sweep")
-    jobs = [(k, h0) for k in ks for h0 in (10.0, -10.0)]
+    if args.rate_exponent is not None and not 0 <= args.rate_exponent <= 4:
+        print(f"{prog}: --rate-exponent must be in 0..4", file=sys.stderr)
+        return 2
+    jobs = [(k, h0, args.rate_exponent) for k in ks for h0 in (10.0, -10.0)]
     with get_context("spawn").Pool(args.jobs) as pool:
         rows = list(pool.imap(_k_one, jobs))
     lines = ["| k [s/rad] | side | outcome | removed per period [s] | linear theory 2 pi k [s] | t_converge [s] | max abs u [N*m] |",

@@ -19,6 +19,8 @@ def add_arguments(p, with_law=True):
     p.add_argument("--k", type=float, help="sync gain k (s/rad), both sides")
     p.add_argument("--k-early", type=float, dest="k_early", help="sync gain when early (s < 0)")
     p.add_argument("--eps", type=float, help="boundary layer of sign(s), s (0 = exact sign)")
+    p.add_argument("--rate-exponent", type=float, dest="rate_exponent",
+                   help="time scaling of the sync term (dvarphi/theta_dot*)^p (default 1.5; 0 = law (21))")
     p.add_argument("--h-max", type=float, dest="h_max", help="lateness saturation of law (17), s")
     p.add_argument("--delay", type=float, default=0.0, help="camera delay of the ball channel, s")
     p.add_argument("--camera-rate", type=float, default=0.0, dest="camera_rate",
@@ -50,6 +52,8 @@ def law_config(args, cfg):
         ch["k_early_s_per_rad"] = args.k_early
     if args.eps is not None:
         ch["eps_s"] = args.eps
+    if getattr(args, "rate_exponent", None) is not None:
+        ch["rate_exponent"] = args.rate_exponent
     if args.h_max is not None:
         ch["h_max_s"] = args.h_max
     if args.torque_limit is not None:

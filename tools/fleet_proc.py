@@ -532,7 +532,7 @@ def merge_robot_records(cfg: FleetSimConfig, procs: dict[int, _Proc], origin: fl
                               for i, s in sorted(summaries.items())},
         "loop_timing": {str(i): ((s or {}).get("loop") or {}).get("timing")
                         for i, s in sorted(summaries.items())},
-        "sync_torque_bound_nm": sync_torque_bound(table, law_k),
+        "sync_torque_bound_nm": sync_torque_bound(table, law_k, law_cfg.rate_exponent),
         # CPU per robot process: its CPU time over its lifetime (includes start-up imports)
         "cpu_fraction_per_robot": {str(i): (round(s["cpu_s"] / s["wall_s"], 4) if s and s.get("wall_s") else None)
                                    for i, s in sorted(summaries.items())},

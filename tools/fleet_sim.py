@@ -646,7 +646,7 @@ def run_fleet_lockstep(cfg: FleetSimConfig, table: GainTable | None = None,
         "max_abs_u_sync_nm": {str(i): r.max_abs_u_sync for i, r in sorted(everyone.items())},
         "max_abs_u_nm": {str(i): r.max_abs_u for i, r in sorted(everyone.items())},
         "sync_torque_bound_nm": sync_torque_bound(
-            table, max(law_cfg.k_late_s_per_rad, law_cfg.k_early_s_per_rad)),
+            table, max(law_cfg.k_late_s_per_rad, law_cfg.k_early_s_per_rad), law_cfg.rate_exponent),
         "network": dict(net.counters),
         "mode": "lockstep", "rate_hz": cfg.rate_hz, "wall_s": wall,
         "speed_x_realtime": (n_ticks * dt) / wall if wall > 0 else None,
