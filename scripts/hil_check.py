@@ -7,9 +7,10 @@ on this machine the real-time pair is not reliable. Two causes in our code are g
 all waiting bytes, process CPU per tick 904 -> 477 us; the garbage collector's full passes
 held the interpreter 13-38 ms - the loop now freezes the objects alive before its first
 tick). What remains is the host: a bare Python sleep loop at 500 Hz with nothing else
-running is up to 18-42 ms late (p99 4-18 ms; `bfly bench control`, figure
-host_sleep_lateness_*; even a busy loop sees ~2 gaps > 5 ms per second), the hypervisor
-descheduling the VM's CPUs. Both processes of the pair stall that way, the torque is held
+running is up to 18-47 ms late (p99 4-35 ms; `bfly bench control`, figures
+host_sleep_lateness_* and host_busy_gap_max_ms: even a loop that never sleeps is not run for
+> 5 ms several times a second), the hypervisor descheduling the VM's CPUs. The timing of a
+run: `scripts/telemetry_timing.py TELEMETRY.csv`; GC pauses: `scripts/gc_pauses.py run ...`. Both processes of the pair stall that way, the torque is held
 through each stall, and from h0 = 15 s (the sync law pushing xi to ~2.7 rad/s) the ball is
 usually lost within 5-30 s; held on the orbit (h0 = 0) it survives 30 s.
 

@@ -669,12 +669,29 @@ def host_sleep_baseline(rate_hz: float, duration_s: float) -> dict:
         lat.append(now - deadline)
         if now - t0 >= duration_s:
             break
+    gaps = _busy_gaps_ms(min(2.0, duration_s))
     s1 = _steal_ticks()
     steal = None if s0 is None or s1 is None else (s1 - s0) / os.sysconf("SC_CLK_TCK")
     ms = np.asarray(lat) * 1e3
     return {"n": len(lat), "p50_ms": float(np.percentile(ms, 50)),
             "p99_ms": float(np.percentile(ms, 99)), "max_ms": float(ms.max()),
-            "over_5ms": int(np.sum(ms > 5.0)), "steal_s": steal}
+            "over_5ms": int(np.sum(ms > 5.0)), "steal_s": steal,
+            "busy_gaps_over_5ms": int(np.sum(gaps > 5.0)),
+            "busy_gap_max_ms": float(gaps.max()) if gaps.size else 0.0,
+            "busy_s": min(2.0, duration_s)}
+
+
+def _busy_gaps_ms(duration_s: float) -> np.ndarray:
+    """Gaps (ms) between consecutive clock reads of a loop that never sleeps: the time
+    the process was not running at all."""
+    t0 = last = time.monotonic()
+    gaps = []
+    while last - t0 < duration_s:
+        now = time.monotonic()
+        if now - last > 1e-3:
+            gaps.append(now - last)
+        last = now
+    return np.asarray(gaps) * 1e3
 
 
 def _loop_lateness(ctx) -> list[Figure]:
@@ -684,11 +701,14 @@ def _loop_lateness(ctx) -> list[Figure]:
     b = host_sleep_baseline(500.0, d)
     ctx.details["host_sleep_baseline_500hz"] = b
     bnote = (f"no bfly code: time.sleep to absolute deadlines, {b['n']} ticks, "
-             f"{b['over_5ms']} later than 5 ms; hypervisor steal time "
+             f"{b['over_5ms']} later than 5 ms; a loop that never sleeps was not run for "
+             f"> 5 ms {b['busy_gaps_over_5ms']} times in {b['busy_s']:g} s (max "
+             f"{b['busy_gap_max_ms']:.1f} ms); hypervisor steal time "
              f"{'n/a' if b['steal_s'] is None else format(b['steal_s'], '.2f') + ' s'} meanwhile "
              "- the floor under every real-time figure here")
     figs = [Figure("host_sleep_lateness_p99_500hz_ms", b["p99_ms"], "ms", note=bnote),
-            Figure("host_sleep_lateness_max_500hz_ms", b["max_ms"], "ms", note=bnote)]
+            Figure("host_sleep_lateness_max_500hz_ms", b["max_ms"], "ms", note=bnote),
+            Figure("host_busy_gap_max_ms", b["busy_gap_max_ms"], "ms", note=bnote)]
     for rate in (500.0, 1000.0):
         ctx.say(f"control: loop timing at {rate:g} Hz for {d:g} s (measure_timing)")
         m = measure_timing(rate, d)
