@@ -140,6 +140,16 @@ def _closed_loop_sync(tm: TransverseModel, lqr: PeriodicLQRResult, Q, R: float):
     return A1, A2
 
 
+def _lqr_cross_checked(A_of, B_of, Q, R, n_cells: int, method: str):
+    """Periodic LQR by `method` on one Hamiltonian flow, and the largest relative
+    difference of P (N, n, n) from the other method's solution: (result, rel)."""
+    flow = HamiltonianFlow(A_of, B_of, Q, R, n_cells=n_cells)
+    other = "sweep" if method == "schur" else "schur"
+    res = periodic_lqr(A_of, B_of, Q, R, flow=flow, method=method)
+    check = periodic_lqr(A_of, B_of, Q, R, flow=flow, method=other)
+    return res, float(np.max(np.abs(res.P - check.P)) / np.max(np.abs(res.P)))
+
+
 def design(params: ButterflyParams | None = None, orbit_spec: OrbitSpec = OrbitSpec(),
            config: DesignConfig = DesignConfig(), progress: Callable[[str], None] | None = None) -> Design:
     """Run the whole synthesis. Raises OrbitError / RiccatiError / SyncDesignError with reasons."""
@@ -161,21 +171,14 @@ def design(params: ButterflyParams | None = None, orbit_spec: OrbitSpec = OrbitS
     Bf = lambda s: tm.matrices(s).B_xi
     say("riccati: periodic LQR on (A_xi, B_xi), two methods")
     t1 = time.perf_counter()
-    flow = HamiltonianFlow(Af, Bf, Q, R, n_cells=N)
-    other = "sweep" if config.method == "schur" else "schur"
-    lqr = periodic_lqr(Af, Bf, Q, R, flow=flow, method=config.method)
-    lqr_check = periodic_lqr(Af, Bf, Q, R, flow=flow, method=other)
-    rel = float(np.max(np.abs(lqr.P - lqr_check.P)) / np.max(np.abs(lqr.P)))
+    lqr, rel = _lqr_cross_checked(Af, Bf, Q, R, N, config.method)
     timings["riccati"] = time.perf_counter() - t1
     say("riccati: extended (xi, h) design for law (17)")
     t2 = time.perf_counter()
     Ae = lambda s: tm.matrices(s).extended()[0]
     Be = lambda s: tm.matrices(s).extended()[1]
     Qe = np.diag(list(config.Q) + [config.q_h])
-    flow_e = HamiltonianFlow(Ae, Be, Qe, R, n_cells=N)
-    lqr_e = periodic_lqr(Ae, Be, Qe, R, flow=flow_e, method=config.method)
-    lqr_e_check = periodic_lqr(Ae, Be, Qe, R, flow=flow_e, method=other)
-    rel_e = float(np.max(np.abs(lqr_e.P - lqr_e_check.P)) / np.max(np.abs(lqr_e.P)))
+    lqr_e, rel_e = _lqr_cross_checked(Ae, Be, Qe, R, N, config.method)
     timings["riccati_extended"] = time.perf_counter() - t2
     say("sync: periodic n(theta) of (19) and b(theta)")
     t3 = time.perf_counter()

@@ -505,9 +505,13 @@ class SimulatedCanMotor(CanMotorDriver):
         self.drive: SimulatedDrive | None = None
         self._drive_bus = None
 
-    def _open_hook(self) -> None:
+    def _drive_side_bus(self):
+        """The simulated drive's end of the virtual channel (a subclass may wrap it)."""
         import can
-        self._drive_bus = can.Bus(interface="virtual", channel=self._bus_arg.channel)
+        return can.Bus(interface="virtual", channel=self._bus_arg.channel)
+
+    def _open_hook(self) -> None:
+        self._drive_bus = self._drive_side_bus()
         self.drive = SimulatedDrive(self.drive_config, self.plant, self._drive_bus, self.codec)
         try:
             if isinstance(self.clock, SimClock):

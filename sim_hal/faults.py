@@ -48,7 +48,7 @@ from typing import Callable, Iterable, Sequence
 
 from hal.can_codec import CMD_ID_BITS, CanSimpleCodec, default_codec
 from hal.interfaces import BallSample, BallSensor, Clock, SimClock
-from sim_hal.can_drive import SimDriveConfig, SimulatedCanMotor, SimulatedDrive
+from sim_hal.can_drive import SimDriveConfig, SimulatedCanMotor
 
 _CMD_MASK = (1 << CMD_ID_BITS) - 1
 
@@ -227,21 +227,10 @@ class FaultyCanMotor(SimulatedCanMotor):
         self.tx_filter = tx_filter
         self.unplugged_at: float | None = None
 
-    def _open_hook(self) -> None:
-        # SimulatedCanMotor._open_hook with the drive's bus wrapped by the tx filter
-        import can
-        raw = can.Bus(interface="virtual", channel=self._bus_arg.channel)
-        self._drive_bus = _TxFilterBus(raw, self.tx_filter) if self.tx_filter else raw
-        self.drive = SimulatedDrive(self.drive_config, self.plant, self._drive_bus, self.codec)
-        try:
-            if isinstance(self.clock, SimClock):
-                self.drive.attach(self.clock)
-            else:
-                self.drive.start_realtime()
-            super(SimulatedCanMotor, self)._open_hook()
-        except Exception:
-            self._stop_drive()
-            raise
+    def _drive_side_bus(self):
+        """The drive's bus, wrapped by the tx filter."""
+        raw = super()._drive_side_bus()
+        return _TxFilterBus(raw, self.tx_filter) if self.tx_filter else raw
 
     def unplug(self) -> None:
         """The controller's CAN adapter goes away: its bus is shut down under the driver
@@ -487,12 +476,8 @@ class FaultyLaw:
         if self.calls >= self._at:
             if self._mode == "raise":
                 raise InjectedFault(f"injected fault in the law at call {self.calls}")
-            if hasattr(out, "_replace"):                     # a LawOutput (NamedTuple)
+            if hasattr(out, "_replace"):                 # a LawOutput (NamedTuple)
                 return out._replace(torque_nm=math.nan, request_nm=math.nan)
-            if dataclasses.is_dataclass(out):
-                fields = {f.name for f in dataclasses.fields(out)}
-                changes = {k: math.nan for k in ("torque_nm", "request_nm") if k in fields}
-                return dataclasses.replace(out, **changes)
             return math.nan
         return out
 

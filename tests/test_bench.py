@@ -15,6 +15,7 @@ import time
 
 import pytest
 
+from leaks import children, leaked_fds, new_threads, open_fds
 from tools.bench_sections import Figure
 from tools.cli import main
 from tools.cmd_bench import figure_records, format_table, resolve_sections
@@ -35,34 +36,18 @@ TARGETS = {("gains", "synthesis_s"): "<= 2", ("gains", "synthesis_blas1_s"): "<=
            ("control", "lateness_p99_500hz_ms"): "<= 0.5"}
 
 
-def _fds() -> set[str]:
-    return set(os.listdir("/proc/self/fd")) if os.path.isdir("/proc/self/fd") else set()
-
-
-def _children() -> set[str]:
-    path = f"/proc/{os.getpid()}/task/{os.getpid()}/children"
-    try:
-        with open(path) as fh:
-            return set(fh.read().split())
-    except OSError:
-        return set()
 
 
 @pytest.fixture
 def no_leaks():
     """Fail a test that leaves threads, file descriptors or child processes behind."""
-    threads, fds, kids = set(threading.enumerate()), _fds(), _children()
+    threads, fds, kids = set(threading.enumerate()), open_fds(), children()
     yield
-    deadline = time.monotonic() + 3.0
-    while time.monotonic() < deadline:
-        extra = [t for t in threading.enumerate() if t not in threads and t.is_alive()]
-        if not extra:
-            break
-        time.sleep(0.02)
+    extra = new_threads(threads, 3.0)
     assert not extra, f"leaked threads: {extra}"
-    leaked = {fd for fd in _fds() - fds if os.path.exists(f"/proc/self/fd/{fd}")}
+    leaked = leaked_fds(fds)
     assert not leaked, f"leaked file descriptors: {leaked}"
-    assert not (_children() - kids), f"leaked child processes: {_children() - kids}"
+    assert not (children() - kids), f"leaked child processes: {children() - kids}"
 
 
 @pytest.fixture(scope="module")

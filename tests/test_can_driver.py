@@ -31,6 +31,7 @@ import numpy as np
 import pytest
 
 from hal.can_bus import CanBusConfig, CanLink
+from leaks import leaked_fds, new_threads, open_fds
 from hal.can_codec import AxisState, ControlMode, InputMode, default_codec
 from hal.can_motor import CanMotorConfig, CanMotorDriver
 from hal.interfaces import (DriveFault, DriveStatus, HalError, MonotonicClock, SimClock)
@@ -46,23 +47,16 @@ TRANSPORTS = ["virtual", "slcan"]
 
 
 # -- leak guard ------------------------------------------------------------------------
-def _fds() -> set[str]:
-    return set(os.listdir("/proc/self/fd")) if os.path.isdir("/proc/self/fd") else set()
 
 
 @pytest.fixture(autouse=True)
 def no_leaks():
     """Fail a test that leaves threads or file descriptors behind."""
-    threads, fds = set(threading.enumerate()), _fds()
+    threads, fds = set(threading.enumerate()), open_fds()
     yield
-    deadline = time.monotonic() + 2.0
-    while time.monotonic() < deadline:
-        extra = [t for t in threading.enumerate() if t not in threads and t.is_alive()]
-        if not extra:
-            break
-        time.sleep(0.01)
+    extra = new_threads(threads, 2.0, poll_s=0.01)
     assert not extra, f"leaked threads: {extra}"
-    leaked = {fd for fd in _fds() - fds if os.path.exists(f"/proc/self/fd/{fd}")}
+    leaked = leaked_fds(fds)
     assert not leaked, f"leaked file descriptors: {leaked}"
 
 

@@ -25,6 +25,7 @@ from firmware_py.lifecycle import ExitCode, LifecycleState
 from firmware_py.loop import ControlLoop, ControlOutput, LoopConfig, open_loop_telemetry
 from firmware_py.telemetry import read_telemetry
 from hal.can_bus import CanBusConfig
+from leaks import new_threads
 from hal.can_motor import CanMotorConfig, CanMotorDriver
 from hal.interfaces import MonotonicClock
 from sim_hal.can_drive import SimDriveConfig, SimulatedDrive
@@ -101,10 +102,5 @@ def test_slcan_socket_closed_stops_the_loop(tmp_path, record_property):
     # the wall-clock steps (+1 h, -2 h) left the tick grid alone: no tick a second late
     assert wall.steps == [3600.0, -7200.0]
     assert np.max(tel["lateness_s"]) < 0.5 and np.all(np.diff(tel["t_start_s"]) >= 0)
-    deadline = time.monotonic() + 3.0
-    while time.monotonic() < deadline:
-        extra = [t for t in threading.enumerate() if t not in threads and t.is_alive()]
-        if not extra:
-            break
-        time.sleep(0.02)
+    extra = new_threads(threads, 3.0)
     assert not extra, f"leaked threads: {extra}"

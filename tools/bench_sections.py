@@ -673,8 +673,7 @@ def host_sleep_baseline(rate_hz: float, duration_s: float) -> dict:
     s1 = _steal_ticks()
     steal = None if s0 is None or s1 is None else (s1 - s0) / os.sysconf("SC_CLK_TCK")
     ms = np.asarray(lat) * 1e3
-    return {"n": len(lat), "p50_ms": float(np.percentile(ms, 50)),
-            "p99_ms": float(np.percentile(ms, 99)), "max_ms": float(ms.max()),
+    return {"n": len(lat), "p50_ms": _pct(ms, 50), "p99_ms": _pct(ms, 99), "max_ms": float(ms.max()),
             "over_5ms": int(np.sum(ms > 5.0)), "steal_s": steal,
             "busy_gaps_over_5ms": int(np.sum(gaps > 5.0)),
             "busy_gap_max_ms": float(gaps.max()) if gaps.size else 0.0,
