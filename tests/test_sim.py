@@ -162,3 +162,15 @@ def test_sim_cli_json_and_bad_input(tmp_path, capsys):
         assert "error" in capsys.readouterr().err
     with pytest.raises(SystemExit):
         main(["sim", "--law", "pid"])
+
+
+def test_metrics_report_the_true_lateness_beside_the_estimate(default_table):
+    """`bfly sim`'s JSON carries the plant's true lateness (final, RMS over the last 20 s)
+    next to the controller's estimate h, which has the sensors' noise and delay in it."""
+    r = _sim(default_table, h0=0.5, duration=30.0, delay_s=0.015, camera_rate_hz=60.0, noise=True)
+    m, s = r.metrics, r.series
+    assert m["true_final_abs_h"] == pytest.approx(abs(s["h_true"][-1]))
+    tail = s["t"] >= s["t"][-1] - 20.0
+    assert m["true_rms_h_last_20s"] == pytest.approx(np.sqrt(np.mean(s["h_true"][tail] ** 2)))
+    assert m["true_rms_h_last_20s"] < 0.05
+    assert not np.allclose(s["h_true"], s["h"])      # the estimate is not the truth

@@ -187,6 +187,7 @@ def run_sim(table: GainTable, law_cfg: LawConfig, sc: SimConfig,
     series["h_true"] = true_lateness(table, series)
     metrics = _metrics(series, law_cfg, sc, diverged, reason, clipped, active, k + 1, max_abs_u,
                        max_xi, ctl, wall, dt)
+    metrics.update(_true_lateness_metrics(series))
     return SimResult(metrics, series)
 
 
@@ -222,6 +223,17 @@ def _metrics(s, law_cfg, sc, diverged, reason, clipped, active, ticks, max_abs_u
         "estimator_rejected": ctl.estimator.rejected,
         "wall_s": wall, "speed_x_realtime": (ticks * dt) / wall if wall > 0 else None,
     }
+
+
+def _true_lateness_metrics(s: dict, tail_s: float = 20.0) -> dict:
+    """The lateness of the true plant state (h above is the controller's estimate, with the
+    sensors' noise and delay in it): its final |value| and its RMS over the last tail_s."""
+    t, h = s["t"], s["h_true"]
+    if not t.size:
+        return {"true_final_abs_h": None, "true_rms_h_last_20s": None}
+    tail = t >= t[-1] - tail_s
+    return {"true_final_abs_h": float(abs(h[-1])),
+            "true_rms_h_last_20s": float(np.sqrt(np.mean(h[tail] ** 2)))}
 
 
 def true_lateness(table: GainTable, series: dict) -> np.ndarray:
