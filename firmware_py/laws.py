@@ -84,7 +84,7 @@ class LawConfig:
 
     law: str = "sync"
     k_late_s_per_rad: float = 0.25
-    k_early_s_per_rad: float = 0.3
+    k_early_s_per_rad: float = 0.25
     eps_s: float = 0.15
     h_max_s: float = math.inf
     torque_limit_nm: float = 0.1

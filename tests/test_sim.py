@@ -23,7 +23,7 @@ def _sim(table, law="sync", h0=15.0, duration=60.0, plant=PlantConfig(), est=Est
     return run_sim(table, LawConfig(law=law, **lk), SimConfig(h0_s=h0, duration_s=duration, **kw), plant, est)
 
 
-@pytest.mark.parametrize("h0,duration", [(15.0, 60.0), (-15.0, 75.0), (-40.0, 170.0)])
+@pytest.mark.parametrize("h0,duration", [(15.0, 60.0), (-15.0, 85.0), (-40.0, 190.0)])
 def test_sync_converges_from_large_lateness(default_table, h0, duration):
     r = _sim(default_table, h0=h0, duration=duration)
     m, s = r.metrics, r.series
@@ -174,3 +174,12 @@ def test_metrics_report_the_true_lateness_beside_the_estimate(default_table):
     assert m["true_rms_h_last_20s"] == pytest.approx(np.sqrt(np.mean(s["h_true"][tail] ** 2)))
     assert m["true_rms_h_last_20s"] < 0.05
     assert not np.allclose(s["h_true"], s["h"])      # the estimate is not the truth
+
+
+@pytest.mark.parametrize("theta0", [math.pi / 2, 0.6 * math.pi, 1.5 * math.pi, 1.6 * math.pi])
+def test_default_early_gain_does_not_stall_the_ball_from_the_slow_phases(default_table, theta0):
+    """Starting early where the ball is slowest (b(theta) small, the braking term largest)
+    must not stop it: k_early = 0.3 stalls the ball from pi/2 and 3 pi/2, 0.25 from none (a
+    3-robot ring, whose robots start at spread phases, found it)."""
+    m = _sim(default_table, h0=-2.0, duration=12.0, theta0_rad=theta0).metrics
+    assert not m["diverged"], m["divergence_reason"]
