@@ -4,6 +4,10 @@
 
 - `send(msg)` transmits (and records); a failing bus raises `CanLinkError`.
 - `drain()` returns every frame that has arrived, without blocking.
+- error frames (SocketCAN's, or an slcan adapter's status reports, see `hal.can_state`)
+  are taken out of the traffic: counted (`stats["error_frames"]`), the controller state
+  kept in `bus_state`, and a bus-off or error-passive state reported in `bus_fault` with
+  the recovery hint (ENOBUFS on send, SocketCAN's "No buffer space available", too);
 - optional recording of all traffic (rx and tx) with python-can's `can.Logger`
   (`.blf`, `.asc`, `.log`, `.csv`, `.trc`), flushed on `close()`; frames are recorded
   without their channel name, and a failing recorder never breaks the traffic.
@@ -27,6 +31,7 @@ from dataclasses import dataclass
 from typing import Literal
 
 from gains.strict import require_positive
+from hal.can_state import BusEvent, BusState, decode_error_frame, recovery_hint
 from hal.interfaces import BackendUnavailable, HalError
 
 LOOPBACK_HOSTS = ("127.0.0.1", "localhost", "::1")
@@ -119,9 +124,9 @@ def open_python_can_bus(cfg: CanBusConfig):
         kwargs["bitrate"] = cfg.bitrate
     try:
         if cfg.interface == "slcan" and cfg.slcan_reader == "bulk":
-            from hal.slcan_bulk import BulkSlcanBus
+            from hal.slcan_status import StatusSlcanBus
             del kwargs["interface"]
-            bus = BulkSlcanBus(**kwargs)
+            bus = StatusSlcanBus(**kwargs)
         else:
             bus = can.Bus(**kwargs)
     except (can.CanError, OSError, ValueError, ImportError) as exc:
@@ -144,6 +149,16 @@ def _no_delay(bus) -> None:
             sock.setsockopt(socket.IPPROTO_TCP, socket.TCP_NODELAY, 1)
         except OSError:
             pass
+
+
+def _no_buffer_space(exc: BaseException) -> bool:
+    """ENOBUFS anywhere in the exception chain (SocketCAN's bus-off / no-ACK symptom)."""
+    import errno
+    while exc is not None:
+        if getattr(exc, "errno", None) == errno.ENOBUFS or "No buffer space" in str(exc):
+            return True
+        exc = exc.__cause__ or exc.__context__
+    return False
 
 
 def _shutdown_bus(bus) -> None:
@@ -177,8 +192,13 @@ class CanLink:
 
     def __init__(self, bus, *, owns_bus: bool = False, rx_thread: bool = False,
                  record_path: str = "", description: str = "",
-                 send_timeout_s: float | None = SEND_TIMEOUT_S) -> None:
+                 send_timeout_s: float | None = SEND_TIMEOUT_S,
+                 hint: str = "") -> None:
         self._bus = bus
+        self._hint = hint or recovery_hint("", "can0", 1_000_000)
+        self.bus_state: BusState | None = None
+        self.bus_fault: str | None = None
+        self.last_bus_event: BusEvent | None = None
         self._send_timeout_s = send_timeout_s
         self._owns_bus = owns_bus
         self.description = description or str(getattr(bus, "channel_info", "can"))
@@ -208,7 +228,8 @@ class CanLink:
             return cls(bus, owns_bus=True, rx_thread=cfg.uses_rx_thread,
                        record_path=cfg.record_path,
                        description=f"{cfg.interface}:{cfg.channel}",
-                       send_timeout_s=None if cfg.interface == "slcan" else cls.SEND_TIMEOUT_S)
+                       send_timeout_s=None if cfg.interface == "slcan" else cls.SEND_TIMEOUT_S,
+                       hint=recovery_hint(cfg.interface, cfg.channel, cfg.bitrate))
         except Exception:
             _shutdown_bus(bus)
             raise
@@ -232,7 +253,11 @@ class CanLink:
             self._bus.send(msg, timeout=self._send_timeout_s)
         except Exception as exc:  # can.CanError, serial errors, OSError
             self._stats["tx_errors"] += 1
-            self._failed = self._failed or f"send failed on {self.description}: {exc}"
+            why = f"send failed on {self.description}: {exc}"
+            if _no_buffer_space(exc):
+                why += (" - the CAN controller is bus-off or no node acknowledges its frames "
+                        f"(transmit queue full). Recover: {self._hint}")
+            self._failed = self._failed or why
             raise CanLinkError(self._failed) from exc
         self._stats["tx"] += 1
         if self._logger is not None:
@@ -247,11 +272,37 @@ class CanLink:
         if self._closed:
             return []
         out = self._drain_queue(max_frames) if self._queue is not None else self._poll(max_frames)
-        self._stats["rx"] += len(out)
         if self._logger is not None:
             for msg in out:
                 self._record(msg)
+        if any(m.is_error_frame for m in out):
+            out = [m for m in out if not (m.is_error_frame and self._on_error_frame(m))]
+        self._stats["rx"] += len(out)
         return out
+
+    def _on_error_frame(self, msg) -> bool:
+        """Count an error frame and take the state it reports (always True: consumed)."""
+        ev = decode_error_frame(msg)
+        self._stats["error_frames"] += 1
+        self.last_bus_event = ev
+        if ev.state is not None:
+            self.bus_state = ev.state
+        if ev.is_fault and self.bus_fault is None:
+            self.bus_fault = (f"CAN {ev.state.value} on {self.description}: {ev.describe()}. "
+                              f"The robot was stopped. Recover: {self._hint}")
+        return True
+
+    def request_status(self) -> bool:
+        """Ask an slcan adapter for its status flags (answer: an error frame in drain);
+        False if the bus cannot be asked (SocketCAN reports changes by itself)."""
+        ask = getattr(self._bus, "request_status", None)
+        if ask is None or self._closed:
+            return False
+        try:
+            ask()
+        except Exception:  # noqa: BLE001 - a status query must not break the link
+            return False
+        return True
 
     def _record(self, msg) -> None:
         """Log one frame; a failing recorder is counted, never breaks the traffic."""
@@ -308,10 +359,10 @@ class CanLink:
 
     @property
     def stats(self) -> dict:
-        """Counters: tx, rx (drained), rx_received, tx_errors, rx_errors, rx_overflow,
-        record_errors."""
+        """Counters: tx, rx (drained, error frames not counted), rx_received, tx_errors,
+        rx_errors, rx_overflow, record_errors, error_frames."""
         out = {k: 0 for k in ("tx", "rx", "tx_errors", "rx_errors", "rx_overflow",
-                              "record_errors")}
+                              "record_errors", "error_frames")}
         out.update(self._stats)
         out["rx_received"] = self.rx_received
         return out

@@ -123,13 +123,40 @@ class AxisError(enum.IntFlag):
     CALIBRATION_ERROR = 0x40000000
 
 
-def error_names(code: int) -> str:
-    """'DRV_FAULT|ESTOP_REQUESTED' for the set bits of `code` ('NONE' for 0; unknown
-    bits as hex)."""
+class AxisError05(enum.IntFlag):
+    """ODrive 0.5.x axis error bits (Heartbeat.Axis_Error of that firmware line)."""
+
+    NONE = 0
+    INVALID_STATE = 0x1
+    MOTOR_FAILED = 0x40
+    SENSORLESS_ESTIMATOR_FAILED = 0x80
+    ENCODER_FAILED = 0x100
+    CONTROLLER_FAILED = 0x200
+    WATCHDOG_TIMER_EXPIRED = 0x800
+    MIN_ENDSTOP_PRESSED = 0x1000
+    MAX_ENDSTOP_PRESSED = 0x2000
+    ESTOP_REQUESTED = 0x4000
+    HOMING_WITHOUT_ENDSTOP = 0x20000
+    OVER_TEMP = 0x40000
+    UNKNOWN_POSITION = 0x80000
+
+
+#: firmware line -> its axis error table ("0.6" also covers later firmware)
+ERROR_TABLES = {"0.5": AxisError05, "0.6": AxisError}
+
+
+def firmware_line(major: int, minor: int) -> str:
+    """The error-table key of firmware major.minor ("0.5" for 0.5.x and older)."""
+    return "0.5" if (major, minor) < (0, 6) else "0.6"
+
+
+def error_names(code: int, table: str = "0.6") -> str:
+    """'DRV_FAULT|ESTOP_REQUESTED' for the set bits of `code` in the error table of
+    firmware line `table` ("0.5" or "0.6"); 'NONE' for 0; unknown bits as hex."""
     if code == 0:
         return "NONE"
     names, rest = [], int(code)
-    for flag in AxisError:
+    for flag in ERROR_TABLES[table]:
         if flag.value and code & flag.value:
             names.append(flag.name)
             rest &= ~flag.value

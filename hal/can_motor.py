@@ -12,7 +12,8 @@ Conventions (output = frame joint, motor = drive shaft):
                  = motor torque / Kt  (A)      otherwise
 Samples are timestamped with `clock.now()` when the driver sees them (in `read`).
 
-Supervision (`check(now)`, raises DriveFault): link failure, an error in the heartbeat,
+Supervision (`check(now)`, raises DriveFault): link failure, a bus-off or error-passive
+controller (error frames, `hal.can_state`; counted apart from malformed frames), an error in the heartbeat,
 no heartbeat for > heartbeat_timeout_s, no encoder frame for encoder_stale_s or more,
 and while armed: not in CLOSED_LOOP_CONTROL within heartbeat_timeout_s of arming, or
 leaving it afterwards. Malformed frames are counted (`stats`) and ignored.
@@ -24,10 +25,11 @@ import dataclasses
 import math
 import time
 from dataclasses import dataclass
+from typing import Literal
 
 from gains.strict import require_finite, require_positive
 from hal.can_bus import CanBusConfig, CanLink, CanLinkError
-from hal.can_codec import (MAX_NODE_ID, AxisState, CanDecodeError, CanSimpleCodec,
+from hal.can_codec import (ERROR_TABLES, MAX_NODE_ID, AxisState, CanDecodeError, CanSimpleCodec,
                            ControlMode, InputMode, default_codec, error_names)
 from hal.interfaces import (Clock, DriveFault, DriveStatus, EncoderSample, MonotonicClock,
                             MotorDriver)
@@ -52,6 +54,10 @@ class CanMotorConfig:
     torque_limit_nm: commands are clamped to +-this at the output, N*m.
     rtt_probe_period_s: period of Get_Error RTR probes that measure the CAN round trip
       and read the error detail, s; 0 disables them.
+    max_velocity_rad_s / max_angle_rad: plausibility limits; an encoder frame beyond them
+      is garbage (counted as a decode error), not a measurement.
+    firmware: the drive's firmware line, "0.5" or "0.6" (and later): which error-bit
+      table names the heartbeat's error bits (`bfly check` asks the drive: Get_Version).
     """
 
     node_id: int = 0
@@ -65,8 +71,11 @@ class CanMotorConfig:
     rtt_probe_period_s: float = 0.1
     max_velocity_rad_s: float = 200.0
     max_angle_rad: float = 1.0e6
+    firmware: Literal["0.5", "0.6"] = "0.6"
 
     def __post_init__(self) -> None:
+        if self.firmware not in ERROR_TABLES:
+            raise ValueError(f"firmware must be one of {sorted(ERROR_TABLES)}, got {self.firmware!r}")
         if isinstance(self.node_id, bool) or not 0 <= self.node_id <= MAX_NODE_ID:
             raise ValueError(f"node_id must be 0..{MAX_NODE_ID}, got {self.node_id!r}")
         require_positive("gear_ratio", self.gear_ratio)
@@ -327,12 +336,15 @@ class CanMotorDriver(MotorDriver):
                 raise DriveFault(reason)
 
     def _link_fault(self, now: float) -> str | None:
-        return f"CAN link failed: {self._link.failed}" if self._link.failed else None
+        link = self._link
+        if link.bus_fault:
+            return link.bus_fault
+        return f"CAN link failed: {link.failed}" if link.failed else None
 
     def _heartbeat_fault(self, now: float) -> str | None:
         hb, n = self._hb, self.config.node_id
         if hb is not None and hb.error:
-            return (f"drive node {n} reports error 0x{hb.error:x} ({error_names(hb.error)}), "
+            return (f"drive node {n} reports error 0x{hb.error:x} ({error_names(hb.error, self.config.firmware)}), "
                     f"axis state {_state_name(hb.state)}")
         age = now - (hb.t if hb else self._t_open)
         if age > self.config.heartbeat_timeout_s:

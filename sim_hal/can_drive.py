@@ -12,7 +12,11 @@ clamped to the drive's own `max_torque_nm`. Entering IDLE zeroes the torque inpu
 Bus faults (seeded): `can_drop` (each frame, both directions, lost with this
 probability), `can_delay_s` (each frame delivered/processed that much later),
 `can_silence_at_s` (from then on the drive neither sends nor listens), `error_at_s`
-(the drive latches `error_code`, drops to IDLE and reports it in its heartbeat).
+(the drive latches `error_code`, drops to IDLE and reports it in its heartbeat),
+`bus_off_at_s` / `error_passive_at_s` (an error frame reporting that controller state is
+put on the bus, as SocketCAN delivers it, see `hal.can_state`; after a bus-off the bus
+carries nothing more). `firmware` "0.5" models a 0.5.x drive: no answer to Get_Version,
+the 0.5.x error bits (e.g. WATCHDOG_TIMER_EXPIRED = 0x800).
 All times are drive-local: seconds since `attach` / `run_realtime` started.
 
 Two ways to run:
@@ -34,12 +38,14 @@ import random
 import threading
 import uuid
 from dataclasses import dataclass
+from typing import Literal
 
 from gains.strict import require_finite, require_positive
 from hal.can_bus import CanBusConfig
-from hal.can_codec import (MAX_NODE_ID, AxisError, AxisState, CanDecodeError,
+from hal.can_codec import (ERROR_TABLES, MAX_NODE_ID, AxisError, AxisState, CanDecodeError,
                            CanSimpleCodec, ControlMode, InputMode, default_codec)
 from hal.can_motor import CanMotorConfig, CanMotorDriver
+from hal.can_state import BusState, error_frame
 from hal.interfaces import Clock, MonotonicClock, SimClock
 from sim_hal.plant_protocol import FramePlant
 
@@ -49,7 +55,7 @@ _REALTIME_MAX_WAIT_S = 0.01
 REALTIME_WATCHDOG_MIN_S = 0.5
 
 # event kinds, in firing order for equal times
-_RX, _TORQUE, _ERROR, _ENCODER, _HEARTBEAT, _TX = range(6)
+_RX, _TORQUE, _ERROR, _BUS_STATE, _ENCODER, _HEARTBEAT, _TX = range(7)
 
 
 @dataclass(frozen=True)
@@ -75,6 +81,11 @@ class SimDriveConfig:
       time at least REALTIME_WATCHDOG_MIN_S).
     error_code: the error bits injected at error_at_s (default DRV_FAULT).
     seed: seed of the fault random generator.
+    bus_off_at_s / error_passive_at_s: inject that bus state (an error frame) at this
+      time (None: never); bus-off also silences the drive.
+    firmware: "0.6" (answers Get_Version, 0.6 error bits) or "0.5" (see module doc).
+    bitrate_bit_s: the drive's CAN bitrate; an slcan server bridges frames only to a
+      client that opened the channel at the same bitrate (`sim_hal.slcan_server`).
     """
 
     node_id: int = 0
@@ -95,8 +106,16 @@ class SimDriveConfig:
     watchdog_timeout_s: float = 0.1
     error_code: int = int(AxisError.DRV_FAULT)
     seed: int = 0
+    bus_off_at_s: float | None = None
+    error_passive_at_s: float | None = None
+    firmware: Literal["0.5", "0.6"] = "0.6"
+    bitrate_bit_s: int = 1_000_000
 
     def __post_init__(self) -> None:
+        if self.firmware not in ("0.5", "0.6"):
+            raise ValueError(f"firmware must be '0.5' or '0.6', got {self.firmware!r}")
+        if isinstance(self.bitrate_bit_s, bool) or self.bitrate_bit_s <= 0:
+            raise ValueError(f"bitrate_bit_s must be > 0, got {self.bitrate_bit_s!r}")
         if isinstance(self.node_id, bool) or not 0 <= self.node_id <= MAX_NODE_ID:
             raise ValueError(f"node_id must be 0..{MAX_NODE_ID}, got {self.node_id!r}")
         for name in ("encoder_rate_hz", "heartbeat_rate_hz", "command_latency_s",
@@ -112,7 +131,7 @@ class SimDriveConfig:
         if not 0.0 <= self.can_drop <= 1.0:
             raise ValueError(f"can_drop must be a probability 0..1, got {self.can_drop!r}")
         require_positive("watchdog_timeout_s", self.watchdog_timeout_s, allow_zero=True)
-        for name in ("can_silence_at_s", "error_at_s"):
+        for name in ("can_silence_at_s", "error_at_s", "bus_off_at_s", "error_passive_at_s"):
             if getattr(self, name) is not None:
                 require_finite(name, getattr(self, name))
         if not 0 < self.error_code < 1 << 32:
@@ -161,6 +180,7 @@ class SimulatedDrive:
         self.input_torque = 0.0          # as received: N*m, or A if a torque constant is set
         self.axis_error = 0
         self.disarm_reason = 0
+        self.bus_state: BusState | None = None
 
     # -- running ---------------------------------------------------------------------
     def _start(self, origin: float) -> None:
@@ -176,6 +196,10 @@ class SimulatedDrive:
             self._schedule(0.0, _HEARTBEAT, 0)
         if cfg.error_at_s is not None:
             self._schedule(max(cfg.error_at_s, 0.0), _ERROR, None)
+        for at, state in ((cfg.error_passive_at_s, BusState.PASSIVE),
+                          (cfg.bus_off_at_s, BusState.BUS_OFF)):
+            if at is not None:
+                self._schedule(max(at, 0.0), _BUS_STATE, state)
 
     def attach(self, clock: SimClock) -> None:
         """Lock-step: advance with `clock` (a SimClock listener) from its time now."""
@@ -269,7 +293,7 @@ class SimulatedDrive:
         if self._last_cmd_t is None:
             self._last_cmd_t = t
         elif t - self._last_cmd_t > wd:
-            self._latch_error(int(AxisError.WATCHDOG_TIMER_EXPIRED))
+            self._latch_error(int(self._errors.WATCHDOG_TIMER_EXPIRED))
 
     def _integrate_to(self, t: float) -> None:
         while self._t < t - _EPS_S:
@@ -285,6 +309,9 @@ class SimulatedDrive:
             self.input_torque = payload
         elif kind == _ERROR:
             self._latch_error(self.config.error_code)
+        elif kind == _BUS_STATE:
+            self._send(error_frame(payload, tx_errors=255 if payload is BusState.BUS_OFF else 128))
+            self.bus_state = payload
         elif kind == _ENCODER:
             self._emit(t, "Get_Encoder_Estimates", self._encoder_signals())
             self._schedule((payload + 1) / self.config.encoder_rate_hz, _ENCODER, payload + 1)
@@ -323,6 +350,8 @@ class SimulatedDrive:
 
     # -- bus side --------------------------------------------------------------------
     def _silent(self, t: float) -> bool:
+        if self.bus_state is BusState.BUS_OFF:
+            return True
         s = self.config.can_silence_at_s
         return s is not None and t >= s - _EPS_S
 
@@ -419,7 +448,12 @@ class SimulatedDrive:
         self.axis_error = 0
 
     def _estop(self, sig, t: float) -> None:
-        self._latch_error(int(AxisError.ESTOP_REQUESTED))
+        self._latch_error(int(self._errors.ESTOP_REQUESTED))
+
+    @property
+    def _errors(self):
+        """The error-bit table of the simulated firmware line."""
+        return ERROR_TABLES[self.config.firmware]
 
     def _ignore(self, sig, t: float) -> None:
         self._stats["frames_ignored"] += 1
@@ -444,8 +478,8 @@ class SimulatedDrive:
                    "Get_Torques": self._torque_signals,
                    "Get_Version": self._version_signals,
                    "Get_Bus_Voltage_Current": self._bus_signals}.get(name)
-        if signals is None:
-            self._stats["frames_ignored"] += 1
+        if signals is None or (name == "Get_Version" and self.config.firmware == "0.5"):
+            self._stats["frames_ignored"] += 1       # 0.5.x has no Get_Version
             return
         self._stats["requests_answered"] += 1
         self._emit(t, name, signals())
@@ -488,19 +522,22 @@ class SimulatedCanMotor(CanMotorDriver):
     (it follows the clock); any other Clock runs it in real time in a thread.
     drive_config / motor_config: defaults SimDriveConfig() / CanMotorConfig(node_id of
     the drive). channel: the virtual channel name (default: a fresh private one).
+    record_path: record the bus traffic (see hal.can_bus.CanBusConfig).
     `drive` is the SimulatedDrive while open (for tests and fault injection).
     """
 
     def __init__(self, plant: FramePlant, clock: Clock,
                  drive_config: SimDriveConfig | None = None,
-                 motor_config: CanMotorConfig | None = None, channel: str = "") -> None:
+                 motor_config: CanMotorConfig | None = None, channel: str = "",
+                 record_path: str = "") -> None:
         self.drive_config = drive_config or SimDriveConfig()
         motor_config = motor_config or CanMotorConfig(node_id=self.drive_config.node_id)
         if motor_config.node_id != self.drive_config.node_id:
             raise ValueError(f"motor node_id {motor_config.node_id} != simulated drive "
                              f"node_id {self.drive_config.node_id}")
         channel = channel or f"bfly-sim-{uuid.uuid4().hex}"
-        super().__init__(motor_config, CanBusConfig(interface="virtual", channel=channel), clock)
+        super().__init__(motor_config, CanBusConfig(interface="virtual", channel=channel,
+                                                    record_path=record_path), clock)
         self.plant = plant
         self.drive: SimulatedDrive | None = None
         self._drive_bus = None

@@ -9,9 +9,15 @@ answers '\\r' (ok) or '\\a' (bell, error):
   tIIILDD..       standard data frame  -> answered 'z\\r'   (only while open, not L)
   TIIIIIIIILDD..  extended data frame  -> answered 'Z\\r'
   rIIIL / RIIIIIIIIL  remote frames    -> 'z\\r' / 'Z\\r'
-  V, v, N, F      version, serial number, status flags
+  V, v, N         version, serial number
+  F               status flags (Lawicel: bit 2 error warning, 5 error passive, 7 bus error)
   Z0, M.., m.., X.., W..  accepted (no-ops); Z1 (timestamps) is refused
-Frames on the bus are written to the client as t/T/r/R lines while the channel is open.
+Frames on the bus are written to the client as t/T/r/R lines while the channel is open;
+an error frame on the bus (the simulated drive injects bus-off / error-passive) is written
+as a CANable-2.5-style error report `Exxxxxxxx` (bus status, last error, flags, tx / rx
+error counters; `hal.slcan_status` reads it) and sets the F flags. With `drive_bitrate`
+set, a client that opened the channel at another bit rate gets no frames either way (as on
+a real bus) but an error-passive report: the adapter sees only errors.
 
 One client at a time (a second is refused with a bell and closed); a client that
 disconnects closes the channel and the server waits for the next one. `close()` stops
@@ -93,7 +99,7 @@ class SlcanServer:
     """
 
     def __init__(self, bus, host: str = "127.0.0.1", port: int = 0, *,
-                 owns_bus: bool = False) -> None:
+                 owns_bus: bool = False, drive_bitrate: int | None = None) -> None:
         if host not in _LOOPBACK:
             raise ValueError(f"SlcanServer serves loopback only, not {host!r}")
         self._bus = bus
@@ -107,6 +113,8 @@ class SlcanServer:
         self._open = False
         self._listen_only = False
         self.bitrate: int | None = None
+        self.drive_bitrate = drive_bitrate
+        self.flags = 0
         self.stats = dict.fromkeys(("clients", "refused_clients", "disconnects", "commands",
                                     "bad_commands", "frames_to_bus", "frames_from_bus",
                                     "frames_to_client", "frames_discarded", "bus_errors"), 0)
@@ -259,6 +267,9 @@ class SlcanServer:
             return self._frame_to_bus(line)
         if line in ("O", "L"):
             self._open, self._listen_only = True, line == "L"
+            if self._bitrate_mismatch:
+                self.flags |= 0x20 | 0x80
+                return OK + b"E21000080\r"     # error passive, bit stuffing errors, rx 128
             return OK
         if line == "C":
             self._open = False
@@ -268,18 +279,25 @@ class SlcanServer:
                 raise SlcanProtocolError("bit rate change while open")
             self.bitrate = BITRATES.get(line, self.bitrate)
             return OK
-        answers = {"V": b"V1013\r", "v": b"v1013\r", "N": b"NBFLY\r", "F": b"F00\r",
-                   "Z0": OK}
+        answers = {"V": b"V1013\r", "v": b"v1013\r", "N": b"NBFLY\r",
+                   "F": f"F{self.flags:02X}\r".encode(), "Z0": OK}
         if line in answers:
             return answers[line]
         if c in "MmXW" and len(line) > 1:
             return OK
         raise SlcanProtocolError(f"unknown command {line!r}")
 
+    @property
+    def _bitrate_mismatch(self) -> bool:
+        return bool(self.drive_bitrate and self.bitrate and self.bitrate != self.drive_bitrate)
+
     def _frame_to_bus(self, line: str) -> bytes:
         if not self._open or self._listen_only:
             raise SlcanProtocolError("channel not open for sending")
         msg = parse_frame(line)
+        if self._bitrate_mismatch:          # nobody on the bus can ACK it
+            self.stats["frames_discarded"] += 1
+            return b"z\r"
         try:
             self._bus.send(msg)
         except Exception:  # noqa: BLE001 - report as a bell, keep serving
@@ -298,7 +316,9 @@ class SlcanServer:
                 return
             if msg is None:
                 continue
-            line = format_frame(msg)
+            line = self._error_report(msg) if msg.is_error_frame else format_frame(msg)
+            if self._bitrate_mismatch:
+                line = None
             if line is None or not (self._open and self._client is not None):
                 self.stats["frames_discarded"] += 1
             else:
@@ -306,6 +326,17 @@ class SlcanServer:
                 self.stats["frames_to_client"] += 1
             # counted last: every frame in frames_from_bus has been forwarded or discarded
             self.stats["frames_from_bus"] += 1
+
+
+    def _error_report(self, msg) -> bytes:
+        """The `E` report of an error frame (and the F flags it sets)."""
+        from hal.can_state import BusState, decode_error_frame
+        ev = decode_error_frame(msg)
+        digit = {BusState.ACTIVE: 0, BusState.WARNING: 1, BusState.PASSIVE: 2,
+                 BusState.BUS_OFF: 3}.get(ev.state, 0)
+        self.flags |= {1: 0x04, 2: 0x20, 3: 0xA0}.get(digit, 0)
+        return (f"E{digit}{3 if 'no ACK' in ev.classes else 0}00{ev.tx_errors or 0:02X}"
+                f"{ev.rx_errors or 0:02X}\r").encode()
 
 
 # -- a simulated drive served over slcan (hardware-in-the-loop) --------------------------
@@ -336,7 +367,8 @@ def serve_simulated_drive(drive_config, plant, port: int = 0, on_ready=None,
     server_bus = can.Bus(interface="virtual", channel=channel)
     drive_bus = can.Bus(interface="virtual", channel=channel)
     try:
-        with SlcanServer(server_bus, port=port) as server, \
+        with SlcanServer(server_bus, port=port,
+                         drive_bitrate=getattr(drive_config, "bitrate_bit_s", None)) as server, \
                 SimulatedDrive(drive_config, plant, drive_bus) as drive:
             drive.start_realtime()
             if on_ready is not None:

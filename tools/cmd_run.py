@@ -17,6 +17,8 @@ import math
 import sys
 from pathlib import Path
 
+TWO_PI = 2.0 * math.pi
+
 from gains.strict import ConfigError
 from tools.common import Progress, emit_json, floats
 
@@ -27,26 +29,32 @@ def add_arguments(p):
     sim_args(p)
     p.set_defaults(h0=0.0, duration=60.0, delay=0.015, camera_rate=60.0)
     p.add_argument("--telemetry", metavar="FILE", default="out/run/telemetry.csv")
-    p.add_argument("--camera", choices=["render", "ideal"], default="render",
-                   help="sim: the ball through rendered images and the tracker, or ideal")
+    p.add_argument("--camera", choices=["render", "ideal"],
+                   help="sim: the ball through rendered images and the tracker (default), or ideal")
     p.add_argument("--dropout", action="append", default=[], metavar="T0,T1",
                    help="sim: camera delivers no frame for exposures in [T0, T1) (repeatable)")
-    p.add_argument("--can-interface", default="virtual", dest="can_interface",
-                   choices=["socketcan", "slcan", "virtual"])
-    p.add_argument("--can-channel", default="bfly", dest="can_channel")
-    p.add_argument("--can-bitrate", type=int, default=1_000_000, dest="can_bitrate")
-    p.add_argument("--can-record", metavar="FILE.blf|.asc", dest="can_record", default="")
-    p.add_argument("--node-id", type=int, default=0, dest="node_id")
     p.add_argument("--encoder-stale-periods", type=float, default=3.0, dest="stale_periods",
                    help="encoder samples older than this many control periods stop the robot")
-    p.add_argument("--can-drop", type=float, default=0.0, dest="can_drop", help="sim: frame drop probability")
-    p.add_argument("--can-delay", type=float, default=0.0, dest="can_delay", help="sim: extra frame delay, s")
+    p.add_argument("--can-drop", type=float, dest="can_drop", help="sim: frame drop probability")
+    p.add_argument("--can-delay", type=float, dest="can_delay", help="sim: extra frame delay, s")
     p.add_argument("--can-silence-at", type=float, default=None, dest="can_silence_at",
                    help="sim: the drive stops answering at this time, s")
-    p.add_argument("--ball", choices=["camera", "udp"], default="udp", help="can: ball source")
-    p.add_argument("--ball-listen", default="127.0.0.1:47001", dest="ball_listen")
-    p.add_argument("--camera-source", default="0", dest="camera_source")
-    p.add_argument("--calib", metavar="FILE", help="camera calibration (JSON)")
+    p.add_argument("--can-bus-off-at", type=float, dest="can_bus_off_at",
+                   help="sim: the bus goes bus-off at this time, s (an error frame, then silence)")
+    p.add_argument("--can-error-passive-at", type=float, dest="can_error_passive_at",
+                   help="sim: the controller reports error-passive at this time, s")
+    p.add_argument("--ball", choices=["camera", "udp"], help="can: ball source (default udp)")
+    p.add_argument("--ball-listen", dest="ball_listen", help="can, --ball udp: loopback HOST:PORT "
+                   "(default 127.0.0.1:47001)")
+    from tools.lab_config import add_lab_arguments
+    add_lab_arguments(p)
+
+
+#: options only the simulated robot uses (an error with --backend can)
+SIM_ONLY = ("camera", "dropout", "can_drop", "can_delay", "can_silence_at", "can_bus_off_at",
+            "can_error_passive_at")
+#: options only the rig uses beyond the lab options
+CAN_ONLY_EXTRA = ("ball", "ball_listen")
 
 
 def _law_and_table(args, cfg):
@@ -71,8 +79,12 @@ def _loop_config(args, lc):
         raise ConfigError(str(exc)) from None
 
 
-def build_sim(args, cfg, table, ctl, clock):
-    """The simulated robot behind the HAL: (driver, ball sensor, plant)."""
+def build_sim(args, cfg, table, ctl, clock, lab=None):
+    """The simulated robot behind the HAL: (driver, ball sensor, plant).
+
+    The simulated drive mirrors [motor] (node id, gear ratio, sign, zero offset, torque
+    constant, firmware), so the driver's conversions run as on the rig; [can] record_file
+    (--can-record) records the simulated bus."""
     from gains.table import IDX
     from hal.can_motor import CanMotorConfig
     from sim_hal.can_drive import SimDriveConfig, SimulatedCanMotor
@@ -82,13 +94,24 @@ def build_sim(args, cfg, table, ctl, clock):
     row = table.lookup(0.0)
     x0 = [row[IDX["x_star_0"]] + xi0[0], 0.0, row[IDX["x_star_2"]] + xi0[1], row[IDX["x_star_3"]] + xi0[2]]
     plant = ButterflyPlant(cfg.plant, x0, plant_config(args))
+    if lab is None:
+        from tools.config import load_config
+        from tools.lab_config import lab_setup
+        lab = lab_setup(args, load_config(None))
+    m = lab.motor
     try:
-        dcfg = SimDriveConfig(can_drop=args.can_drop, can_delay_s=args.can_delay,
-                              can_silence_at_s=args.can_silence_at, seed=args.seed)
-        mcfg = CanMotorConfig(encoder_stale_s=args.stale_periods / args.rate, torque_limit_nm=ctl.law.lim)
+        dcfg = SimDriveConfig(can_drop=args.can_drop or 0.0, can_delay_s=args.can_delay or 0.0,
+                              can_silence_at_s=args.can_silence_at, seed=args.seed,
+                              bus_off_at_s=getattr(args, "can_bus_off_at", None),
+                              error_passive_at_s=getattr(args, "can_error_passive_at", None),
+                              node_id=m.node_id, gear_ratio=m.gear_ratio, sign=m.sign,
+                              encoder_offset_turns=m.sign * m.gear_ratio * m.zero_offset_rad / TWO_PI,
+                              torque_constant_nm_per_a=m.torque_constant_nm_per_a,
+                              firmware=m.firmware, bitrate_bit_s=lab.can.bitrate_bit_s)
+        mcfg = m.motor_config(encoder_stale_s=args.stale_periods / args.rate, torque_limit_nm=ctl.law.lim)
     except ValueError as exc:
         raise ConfigError(str(exc)) from None
-    driver = SimulatedCanMotor(plant, clock, dcfg, mcfg)
+    driver = SimulatedCanMotor(plant, clock, dcfg, mcfg, record_path=lab.can.record_file)
     dropouts = tuple(tuple(floats(d, 2, "--dropout")) for d in args.dropout)
     if args.camera == "ideal":
         from sim_hal.ball_sensors import PlantBallSensor
@@ -108,30 +131,54 @@ def build_sim(args, cfg, table, ctl, clock):
     return driver, ball, plant
 
 
-def build_can(args, ctl, clock):
-    from hal.can_bus import CanBusConfig
-    from hal.can_motor import CanMotorConfig, CanMotorDriver
+def build_can(args, ctl, clock, lab=None):
+    """The rig: (CAN driver, ball sensor) from the [motor], [can], [camera] sections."""
+    from hal.can_motor import CanMotorDriver
+    if lab is None:
+        from tools.config import load_config
+        from tools.lab_config import lab_setup
+        lab = lab_setup(args, load_config(None))
     try:
-        bus = CanBusConfig(interface=args.can_interface, channel=args.can_channel,
-                           bitrate=args.can_bitrate, record_path=args.can_record)
-        mcfg = CanMotorConfig(node_id=args.node_id, encoder_stale_s=args.stale_periods / args.rate,
-                              torque_limit_nm=ctl.law.lim)
+        mcfg = lab.motor.motor_config(encoder_stale_s=args.stale_periods / args.rate,
+                                      torque_limit_nm=ctl.law.lim)
+        bus = lab.can.bus_config()
     except ValueError as exc:
         raise ConfigError(str(exc)) from None
     driver = CanMotorDriver(mcfg, bus, clock)
-    if args.ball == "udp":
+    if (args.ball or "udp") == "udp":
         from sim_hal.ball_sensors import UdpBallSensor
         try:
-            ball = UdpBallSensor(args.ball_listen)
+            ball = UdpBallSensor(args.ball_listen or "127.0.0.1:47001")
         except ValueError as exc:
             raise ConfigError(str(exc)) from None
     else:
-        from vision.capture import CameraBallSensor, CaptureConfig
-        from vision.geometry import CameraCalibration, default_sim_calibration
-        calib = CameraCalibration.load(args.calib) if args.calib else default_sim_calibration()
-        ball = CameraBallSensor(CaptureConfig(source=args.camera_source), calib, clock,
+        from vision.capture import CameraBallSensor
+        calib = load_calibration(lab.camera)
+        ball = CameraBallSensor(lab.camera.capture_config(), calib, clock,
                                 vartheta_at=ctl.vartheta_at)
     return driver, ball
+
+
+def load_calibration(camera):
+    """The [camera] calibration_file, checked against the configured image size
+    (ConfigError if missing, unreadable or of another size)."""
+    from vision.geometry import CalibrationError, CameraCalibration
+    if not camera.calibration_file:
+        raise ConfigError("--ball camera needs the camera's calibration: set [camera] "
+                          "calibration_file or --calib FILE (made by `bfly calibrate`); the "
+                          "simulator's calibration would give a wrong varphi on a rig")
+    try:
+        calib = CameraCalibration.load(camera.calibration_file)
+    except (OSError, ValueError, CalibrationError) as exc:
+        raise ConfigError(f"calibration {camera.calibration_file}: {exc}") from None
+    for key in ("width_px", "height_px"):
+        want = getattr(camera, key)
+        if want and want != getattr(calib, key):
+            raise ConfigError(f"calibration {camera.calibration_file} is for "
+                              f"{calib.width_px}x{calib.height_px} px, the camera is set to "
+                              f"{camera.width_px or '?'}x{camera.height_px or '?'} px: "
+                              "calibrate at the size you run")
+    return calib
 
 
 class TruthLog:
@@ -163,6 +210,28 @@ class TruthLog:
         return out
 
 
+def _realtime(args, lab, prog):
+    """[realtime] for the loop thread (this one), after the helper threads started; the
+    simulated clock runs in lock-step, so there it is recorded as not applied."""
+    from firmware_py.realtime import RealtimeReport, apply_realtime
+    if args.backend == "sim":
+        rep = RealtimeReport()
+        if lab.realtime.enabled:
+            rep.warnings.append("[realtime] not applied: --backend sim runs on a simulated clock")
+    else:
+        rep = apply_realtime(lab.realtime)
+    for w in rep.warnings:
+        print(f"bfly run: warning: {w}", file=sys.stderr)
+    if rep.applied:
+        prog(f"run: real-time {rep.applied}")
+    return rep
+
+
+def _lab_dict(lab) -> dict:
+    from gains.strict import to_dict
+    return {name: to_dict(getattr(lab, name)) for name in ("motor", "can", "camera", "realtime")}
+
+
 def _check_options(args) -> None:
     """Refuse bad numbers before anything is built (clear message, exit code 2)."""
     if not math.isfinite(args.h0):
@@ -187,26 +256,39 @@ def run(args) -> int:
     prog = Progress(quiet=args.quiet)
     ctl = _controller(args, cfg, table, lc)
     lcfg = _loop_config(args, lc)
+    from tools.lab_config import CAN_ONLY, lab_setup, refuse_ignored
+    refuse_ignored(args, args.backend, SIM_ONLY)
+    if args.backend == "sim":
+        refuse_ignored(args, "sim", CAN_ONLY + CAN_ONLY_EXTRA)
+    args.camera = args.camera or "render"
+    lab = lab_setup(args, cfg)
     truth = None
     if args.backend == "sim":
         clock = SimClock()
-        driver, ball, plant = build_sim(args, cfg, table, ctl, clock)
+        driver, ball, plant = build_sim(args, cfg, table, ctl, clock, lab)
         truth = TruthLog(plant, table)
         clock.add_listener(truth)
     else:
         clock = MonotonicClock()
-        driver, ball = build_can(args, ctl, clock)
+        driver, ball = build_can(args, ctl, clock, lab)
         sys.setswitchinterval(2e-4)     # hand the GIL to the CAN receive thread promptly
     Path(args.telemetry).parent.mkdir(parents=True, exist_ok=True)
-    tel = open_loop_telemetry(args.telemetry, ctl, lcfg,
-                              metadata={"backend": args.backend, "law": lc.law, "h0_s": args.h0})
     prog(f"run: backend {args.backend}, law {lc.law}, h0 = {args.h0:g} s, {args.rate:g} Hz, "
          f"{args.duration:g} s; telemetry {args.telemetry}")
     try:
         with driver:
             ball.open()
             try:
-                result = ControlLoop(driver, ball, clock, ctl, lcfg, tel).run()
+                for w in getattr(ball, "settings_warnings", ()):
+                    print(f"bfly run: warning: {w}", file=sys.stderr)
+                rt = _realtime(args, lab, prog)
+                try:
+                    tel = open_loop_telemetry(args.telemetry, ctl, lcfg, metadata={
+                        "backend": args.backend, "law": lc.law, "h0_s": args.h0,
+                        "realtime": rt.as_dict(), "config": _lab_dict(lab)})
+                    result = ControlLoop(driver, ball, clock, ctl, lcfg, tel).run()
+                finally:
+                    rt.restore()
             finally:
                 ball.close()
     except Exception as exc:                  # opening the device failed: nothing ran

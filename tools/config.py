@@ -32,6 +32,9 @@ from firmware_py.laws import LawConfig  # noqa: E402
 section("control")(LawConfig)
 from firmware_py.estimate import EstimatorConfig  # noqa: E402
 section("estimator")(EstimatorConfig)
+from tools.lab_config import SECTIONS as _LAB_SECTIONS  # noqa: E402
+for _name, _cls in _LAB_SECTIONS.items():
+    section(_name)(_cls)
 
 
 class Config:

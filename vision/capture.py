@@ -16,6 +16,11 @@ Timestamps (on the injected monotonic `Clock`), `CaptureConfig.timestamps`:
 - "media": open time + CAP_PROP_POS_MSEC (for video files: their own time line).
 Statistics (`stats()`): frames read/processed/dropped, fps, latency mean/max,
 processing time, timestamp source counts.
+
+Settings (`CaptureConfig`: backend, fourcc, size, fps, exposure, buffer size) are applied
+with `cap.set()` in that order and every one is read back (`apply_settings`; backends
+ignore some): a mismatch is a warning in `settings_warnings`, a frame rate read back below
+`min_fps_hz` an error (HalError: the estimator cannot work with it).
 """
 from __future__ import annotations
 
@@ -44,6 +49,12 @@ class CaptureConfig:
     width_px / height_px / fps_hz: requested from the device (0 = leave).
     pace_file: deliver a file's frames at its own fps (like a camera) instead of at once.
     ball_radius_m: for the tracker's expected radius. open_timeout_s: first-frame wait.
+    backend: "auto" (OpenCV's choice), "v4l2", "gstreamer" or "ffmpeg".
+    fourcc: pixel format to request, e.g. "MJPG" (high rates over USB); "" = leave.
+    exposure_s: manual exposure time, s (auto exposure off; V4L2 takes it in 100 us
+      units); 0 = leave the camera's (auto exposure caps the rate in dim light).
+    buffer_size_frames: driver queue length (1 keeps the latency low); 0 = leave.
+    min_fps_hz: a frame rate read back below this is an error (0: no minimum).
     """
 
     source: str = "0"
@@ -56,8 +67,21 @@ class CaptureConfig:
     pace_file: bool = True
     ball_radius_m: float = 0.017
     open_timeout_s: float = 5.0
+    backend: Literal["auto", "v4l2", "gstreamer", "ffmpeg"] = "auto"
+    fourcc: str = ""
+    exposure_s: float = 0.0
+    buffer_size_frames: int = 1
+    min_fps_hz: float = 0.0
 
     def __post_init__(self):
+        if self.backend not in BACKENDS:
+            raise ValueError(f"backend must be one of {sorted(BACKENDS)}, got {self.backend!r}")
+        if self.fourcc and (len(self.fourcc) != 4 or not self.fourcc.isascii()):
+            raise ValueError(f"fourcc must be 4 ASCII characters (e.g. MJPG) or empty, got {self.fourcc!r}")
+        if not (math.isfinite(self.exposure_s) and 0 <= self.exposure_s < 1):
+            raise ValueError(f"exposure_s must be in [0, 1) s, got {self.exposure_s!r}")
+        if self.buffer_size_frames < 0 or not (math.isfinite(self.min_fps_hz) and self.min_fps_hz >= 0):
+            raise ValueError("buffer_size_frames and min_fps_hz must be >= 0")
         if not self.source:
             raise ValueError("source must be a device index, a file path or a pipeline")
         if self.latency_s < 0 or self.max_driver_age_s <= 0:
@@ -66,15 +90,87 @@ class CaptureConfig:
             raise ValueError("width_px, height_px, fps_hz must be >= 0")
 
 
-def open_capture(source: str) -> tuple[cv2.VideoCapture, str]:
+#: CaptureConfig.backend -> OpenCV API preference
+BACKENDS = {"auto": cv2.CAP_ANY, "v4l2": cv2.CAP_V4L2, "gstreamer": cv2.CAP_GSTREAMER,
+            "ffmpeg": cv2.CAP_FFMPEG}
+
+
+@dataclass(frozen=True)
+class Setting:
+    """One `cap.set()` and its read-back: name, wanted, got (None: unreadable), ok."""
+
+    name: str
+    wanted: float | str
+    got: float | str | None
+    ok: bool
+
+
+def _fourcc_text(code: float) -> str:
+    c = int(code)
+    return "".join(chr((c >> 8 * i) & 0xFF) for i in range(4)) if c > 0 else ""
+
+
+def apply_settings(cap, cfg: "CaptureConfig", kind: str = "device") -> list[Setting]:
+    """Set what `cfg` asks (fourcc, size, fps, buffer size, exposure) and read each back.
+
+    The buffer size is a device setting (not applied to files and pipelines)."""
+    out: list[Setting] = []
+
+    def put(name, prop, wanted, tol=0.0, conv=float, value=None):
+        cap.set(prop, float(wanted if value is None else value))
+        raw = cap.get(prop)
+        got = conv(raw) if raw is not None and raw == raw else None
+        if isinstance(wanted, str):
+            ok = got == wanted
+        else:
+            ok = got is not None and abs(got - wanted) <= tol * max(abs(wanted), 1e-12)
+        out.append(Setting(name, wanted, got, ok))
+    if cfg.fourcc:
+        put("fourcc", cv2.CAP_PROP_FOURCC, cfg.fourcc, conv=_fourcc_text,
+            value=cv2.VideoWriter_fourcc(*cfg.fourcc))
+    if cfg.width_px:
+        put("width_px", cv2.CAP_PROP_FRAME_WIDTH, cfg.width_px)
+    if cfg.height_px:
+        put("height_px", cv2.CAP_PROP_FRAME_HEIGHT, cfg.height_px)
+    if cfg.fps_hz:
+        put("fps_hz", cv2.CAP_PROP_FPS, cfg.fps_hz, tol=0.01)
+    if cfg.buffer_size_frames and kind == "device":
+        put("buffer_size_frames", cv2.CAP_PROP_BUFFERSIZE, cfg.buffer_size_frames)
+    if cfg.exposure_s:
+        cap.set(cv2.CAP_PROP_AUTO_EXPOSURE, 1)          # V4L2: 1 = manual, 3 = auto
+        scale = 1e4 if cfg.backend in ("v4l2", "auto") else 1.0
+        put("exposure_s", cv2.CAP_PROP_EXPOSURE, cfg.exposure_s, tol=0.05,
+            conv=lambda v: v / scale, value=cfg.exposure_s * scale)
+    return out
+
+
+def settings_problems(settings: list[Setting], cfg: "CaptureConfig") -> tuple[list[str], str | None]:
+    """(warnings for settings the camera did not take, the error if the rate read back is
+    below cfg.min_fps_hz)."""
+    warn = [f"camera {st.name}: asked {st.wanted}, the camera reports "
+            f"{'nothing' if st.got is None else st.got}" for st in settings if not st.ok]
+    err = None
+    for st in settings:
+        if st.name == "fps_hz" and cfg.min_fps_hz and st.got and st.got < cfg.min_fps_hz:
+            err = (f"camera delivers {st.got:g} fps, below the {cfg.min_fps_hz:g} fps the "
+                   f"estimator needs (asked {st.wanted:g}): set a smaller size, fourcc MJPG "
+                   f"or a shorter manual exposure")
+    return warn, err
+
+
+def open_capture(source: str, backend: str = "auto") -> tuple[cv2.VideoCapture, str]:
     """Open a VideoCapture for a device index, file or GStreamer pipeline.
 
+    backend: CaptureConfig.backend (used for devices and files; pipelines are GStreamer).
     Returns (capture, kind) with kind "device" | "file" | "gstreamer"; raises HalError
     with the reason when it cannot be opened.
     """
     s = source.strip()
+    api = BACKENDS.get(backend)
+    if api is None:
+        raise HalError(f"unknown camera backend {backend!r}; known: {sorted(BACKENDS)}")
     if s.isdigit():
-        cap, kind = cv2.VideoCapture(int(s)), "device"
+        cap, kind = cv2.VideoCapture(int(s), api), "device"
     elif "!" in s:
         if not re.search(r"GStreamer:\s*YES", cv2.getBuildInformation()):
             raise HalError("GStreamer pipeline given but this OpenCV has no GStreamer support")
@@ -82,7 +178,7 @@ def open_capture(source: str) -> tuple[cv2.VideoCapture, str]:
     else:
         if not os.path.exists(s):
             raise HalError(f"video source not found: {s}")
-        cap, kind = cv2.VideoCapture(s), "file"
+        cap, kind = cv2.VideoCapture(s, api if backend in ("auto", "ffmpeg") else cv2.CAP_ANY), "file"
     if not cap.isOpened():
         cap.release()
         raise HalError(f"cannot open video source {source!r} ({kind})")
@@ -119,6 +215,8 @@ class CameraBallSensor(BallSensor):
         self._eof = False
         self._error: BaseException | None = None
         self._processing = False
+        self.settings: list[Setting] = []
+        self.settings_warnings: list[str] = []
         self._reset_stats()
 
     def _reset_stats(self):
@@ -133,16 +231,13 @@ class CameraBallSensor(BallSensor):
     def open(self) -> None:
         if self._threads:
             return
-        cap, kind = open_capture(self.config.source)
+        cap, kind = open_capture(self.config.source, self.config.backend)
         c = self.config
-        if kind == "device":
-            cap.set(cv2.CAP_PROP_BUFFERSIZE, 1)
-            if c.width_px:
-                cap.set(cv2.CAP_PROP_FRAME_WIDTH, c.width_px)
-            if c.height_px:
-                cap.set(cv2.CAP_PROP_FRAME_HEIGHT, c.height_px)
-            if c.fps_hz:
-                cap.set(cv2.CAP_PROP_FPS, c.fps_hz)
+        self.settings = apply_settings(cap, c, kind)
+        self.settings_warnings, err = settings_problems(self.settings, c)
+        if err is not None:
+            cap.release()
+            raise HalError(err)
         self._cap, self._kind = cap, kind
         self._file_fps = cap.get(cv2.CAP_PROP_FPS) if kind == "file" else 0.0
         self._t_open = self.clock.now()

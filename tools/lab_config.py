@@ -1,0 +1,185 @@
+"""The rig's configuration: [motor], [can], [camera], [realtime] and their options.
+
+`bfly run` and `bfly check` take the same options (added by `add_lab_arguments`); an
+option given on the command line overrides the TOML key, the TOML overrides the default
+(`lab_setup(args, cfg)` -> `LabSetup`). Units are in the key names; the strict loader
+(`tools.config`) refuses unknown keys, so `bitrate = 500000` (no unit) is an error naming
+`bitrate_bit_s`.
+"""
+from __future__ import annotations
+
+import dataclasses
+from dataclasses import dataclass
+from typing import Literal
+
+from firmware_py.realtime import RealtimeConfig
+from gains.strict import ConfigError
+
+
+@dataclass(frozen=True)
+class MotorSection:
+    """[motor]: the drive axis turning the frame (see hal.can_motor for the conventions).
+
+    node_id: CAN Simple node id 0..63 (`odrv0.axis0.config.can.node_id`).
+    gear_ratio: motor turns per frame turn. sign: +1 / -1, motor direction vs the frame
+    angle. zero_offset_rad: the frame angle reading at the frame's zero (`bfly zero`
+    measures it). torque_constant_nm_per_a: 0 if the drive takes N*m, else Kt (A sent).
+    max_velocity_rad_s / max_angle_rad: plausibility limits of encoder frames.
+    heartbeat_timeout_s: longest accepted heartbeat gap. firmware: "0.5" / "0.6" error bits.
+    """
+
+    node_id: int = 0
+    gear_ratio: float = 1.0
+    sign: int = 1
+    zero_offset_rad: float = 0.0
+    torque_constant_nm_per_a: float = 0.0
+    max_velocity_rad_s: float = 200.0
+    max_angle_rad: float = 1.0e6
+    heartbeat_timeout_s: float = 0.3
+    firmware: Literal["0.5", "0.6"] = "0.6"
+
+    def __post_init__(self) -> None:
+        self.motor_config()          # the driver's own validation
+
+    def motor_config(self, **extra):
+        """The hal.can_motor.CanMotorConfig of this section (+ loop-derived fields)."""
+        from hal.can_motor import CanMotorConfig
+        return CanMotorConfig(**dataclasses.asdict(self), **extra)
+
+
+@dataclass(frozen=True)
+class CanSection:
+    """[can]: interface ("socketcan", "slcan", "virtual"), channel ("can0", a serial port,
+    socket://127.0.0.1:PORT), bitrate_bit_s (the bus's nominal bit rate), record_file
+    (record all traffic: .blf/.asc/.log/.csv/.trc; "" = none)."""
+
+    interface: Literal["socketcan", "slcan", "virtual"] = "virtual"
+    channel: str = "bfly"
+    bitrate_bit_s: int = 1_000_000
+    record_file: str = ""
+
+    def __post_init__(self) -> None:
+        self.bus_config()
+
+    def bus_config(self):
+        from hal.can_bus import CanBusConfig
+        return CanBusConfig(interface=self.interface, channel=self.channel,
+                            bitrate=self.bitrate_bit_s, record_path=self.record_file)
+
+
+@dataclass(frozen=True)
+class CameraSection:
+    """[camera]: source ("0" = /dev/video0, a file, a GStreamer pipeline), backend
+    ("auto", "v4l2", "gstreamer", "ffmpeg"), width_px / height_px / fps_hz (0 = leave),
+    fourcc ("MJPG" for high rates over USB; "" = leave), exposure_s (manual exposure;
+    0 = leave auto), buffer_size_frames (1 = lowest latency), calibration_file (JSON from
+    `bfly calibrate`; required with `--ball camera`), latency_s (exposure -> arrival when
+    the driver gives no timestamp), min_fps_hz (a rate read back below it is an error)."""
+
+    source: str = "0"
+    backend: Literal["auto", "v4l2", "gstreamer", "ffmpeg"] = "auto"
+    width_px: int = 0
+    height_px: int = 0
+    fps_hz: float = 0.0
+    fourcc: str = ""
+    exposure_s: float = 0.0
+    buffer_size_frames: int = 1
+    calibration_file: str = ""
+    latency_s: float = 0.015
+    min_fps_hz: float = 30.0
+
+    def __post_init__(self) -> None:
+        self.capture_config()
+
+    def capture_config(self):
+        from vision.capture import CaptureConfig
+        return CaptureConfig(source=self.source, backend=self.backend, width_px=self.width_px,
+                             height_px=self.height_px, fps_hz=self.fps_hz, fourcc=self.fourcc,
+                             exposure_s=self.exposure_s, buffer_size_frames=self.buffer_size_frames,
+                             latency_s=self.latency_s, min_fps_hz=self.min_fps_hz)
+
+
+SECTIONS = {"motor": MotorSection, "can": CanSection, "camera": CameraSection,
+            "realtime": RealtimeConfig}
+
+
+@dataclass(frozen=True)
+class LabSetup:
+    """The four sections after command-line overrides."""
+
+    motor: MotorSection
+    can: CanSection
+    camera: CameraSection
+    realtime: RealtimeConfig
+
+
+#: option dest -> (section, key); None default = not given
+OVERRIDES = {
+    "node_id": ("motor", "node_id"), "gear_ratio": ("motor", "gear_ratio"),
+    "motor_sign": ("motor", "sign"), "zero_offset_rad": ("motor", "zero_offset_rad"),
+    "firmware": ("motor", "firmware"),
+    "can_interface": ("can", "interface"), "can_channel": ("can", "channel"),
+    "can_bitrate": ("can", "bitrate_bit_s"), "can_record": ("can", "record_file"),
+    "camera_source": ("camera", "source"), "camera_backend": ("camera", "backend"),
+    "camera_fps": ("camera", "fps_hz"), "calib": ("camera", "calibration_file"),
+    "realtime": ("realtime", "enabled"), "rt_priority": ("realtime", "priority"),
+}
+#: options that only the CAN backend (the rig) uses
+CAN_ONLY = ("can_interface", "can_channel", "can_bitrate", "camera_source", "camera_backend",
+            "camera_fps", "calib")
+
+
+def add_lab_arguments(p) -> None:
+    """The rig options shared by `bfly run` and `bfly check` (each overrides its TOML key)."""
+    a = p.add_argument
+    a("--can-interface", dest="can_interface", choices=["socketcan", "slcan", "virtual"],
+      help="[can] interface")
+    a("--can-channel", dest="can_channel", help="[can] channel: can0, /dev/ttyACM0, socket://127.0.0.1:PORT")
+    a("--can-bitrate", type=int, dest="can_bitrate", help="[can] bitrate_bit_s")
+    a("--can-record", metavar="FILE.blf|.asc", dest="can_record", help="[can] record_file")
+    a("--node-id", type=int, dest="node_id", help="[motor] node_id")
+    a("--gear-ratio", type=float, dest="gear_ratio", help="[motor] gear_ratio")
+    a("--motor-sign", type=int, choices=[1, -1], dest="motor_sign", help="[motor] sign")
+    a("--zero-offset-rad", type=float, dest="zero_offset_rad", help="[motor] zero_offset_rad")
+    a("--firmware", choices=["0.5", "0.6"], help="[motor] firmware (error-bit table)")
+    a("--camera-source", dest="camera_source", help="[camera] source")
+    a("--camera-backend", dest="camera_backend", choices=["auto", "v4l2", "gstreamer", "ffmpeg"],
+      help="[camera] backend")
+    a("--camera-fps", type=float, dest="camera_fps", help="[camera] fps_hz")
+    a("--calib", metavar="FILE", help="[camera] calibration_file (JSON from bfly calibrate)")
+    a("--realtime", action="store_true", default=None, help="[realtime] enabled = true")
+    a("--no-realtime", action="store_false", dest="realtime", help="[realtime] enabled = false")
+    a("--rt-priority", type=int, dest="rt_priority", help="[realtime] priority (1..99)")
+    a("--cpu", dest="cpu", help="[realtime] cpu_affinity, e.g. 1 or 2,3")
+
+
+def lab_setup(args, cfg) -> LabSetup:
+    """The sections of `cfg` with the options given in `args` applied (ConfigError)."""
+    changes: dict[str, dict] = {name: {} for name in SECTIONS}
+    for dest, (section, key) in OVERRIDES.items():
+        value = getattr(args, dest, None)
+        if value is not None:
+            changes[section][key] = value
+    cpu = getattr(args, "cpu", None)
+    if cpu is not None:
+        try:
+            changes["realtime"]["cpu_affinity"] = tuple(int(c) for c in cpu.split(","))
+        except ValueError:
+            raise ConfigError(f"--cpu: expected CPU numbers like 1 or 2,3, got {cpu!r}") from None
+    out = {}
+    for name in SECTIONS:
+        try:
+            out[name] = dataclasses.replace(getattr(cfg, name), **changes[name])
+        except (ValueError, TypeError) as exc:
+            raise ConfigError(f"[{name}] with the command-line options: {exc}") from None
+    return LabSetup(**out)
+
+
+def refuse_ignored(args, backend: str, sim_only: tuple[str, ...] = ()) -> None:
+    """An option the chosen backend would ignore is an error (ConfigError naming it)."""
+    wrong = CAN_ONLY if backend == "sim" else sim_only
+    given = [d for d in wrong if getattr(args, d, None) not in (None, [], False)]
+    if given:
+        names = ", ".join("--" + d.replace("_", "-") for d in given)
+        other = "can" if backend == "sim" else "sim"
+        raise ConfigError(f"{names}: only used with --backend {other}, not --backend {backend}")
