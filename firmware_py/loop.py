@@ -52,7 +52,7 @@ from firmware_py.telemetry import TelemetryWriter
 from gains.strict import ConfigError, to_dict
 from hal.interfaces import BallSample, BallSensor, Clock, EncoderSample, MotorDriver
 
-__all__ = ["Controller", "ControlOutput", "LoopConfig", "ControlLoop", "LoopResult",
+__all__ = ["Controller", "ControlOutput", "LoopConfig", "ControlLoop", "LoopResult", "TickSink",
            "TimingStats", "ExitCode", "LifecycleState", "telemetry_columns",
            "open_loop_telemetry", "measure_timing", "bench_main"]
 
@@ -96,6 +96,23 @@ class Controller(Protocol):
 
     def step(self, t: float, enc: EncoderSample | None,
              ball: BallSample | None) -> ControlOutput: ...
+
+
+class TickSink(Protocol):
+    """Something that sees every tick's telemetry row (the live stream).
+
+    on_tick(row): called in the loop thread after each tick with the row tuple in
+      `telemetry_columns(controller)` order (whether or not a file is written). Must be
+      O(1) and never block: hand the row on, do the work elsewhere. An exception drops the
+      sink for the rest of the run (recorded in `LoopResult.shutdown_errors`); the robot
+      runs on.
+    on_stop(result): called once with the `LoopResult`, after zero torque and the
+      telemetry file are done.
+    """
+
+    def on_tick(self, row: tuple) -> None: ...
+
+    def on_stop(self, result: "LoopResult") -> None: ...
 
 
 @contextlib.contextmanager
@@ -321,12 +338,13 @@ class ControlLoop:
     source (MonotonicClock in real time, SimClock in lock-step); controller: `Controller`;
     config: `LoopConfig`; telemetry: a writer with `telemetry_columns(controller)` as its
     columns (see `open_loop_telemetry`), or None. The loop closes the telemetry writer.
+    sink: a `TickSink` (e.g. the live stream, `firmware_py.stream.RobotStream`) or None.
     One run per instance.
     """
 
     def __init__(self, driver: MotorDriver, ball: BallSensor | None, clock: Clock,
                  controller: Controller, config: LoopConfig | None = None,
-                 telemetry: TelemetryWriter | None = None) -> None:
+                 telemetry: TelemetryWriter | None = None, sink: "TickSink | None" = None) -> None:
         if not (callable(getattr(controller, "ready", None)) and callable(getattr(controller, "step", None))):
             raise TypeError(f"controller {type(controller).__name__} needs ready() and step()")
         self.driver = driver
@@ -343,6 +361,8 @@ class ControlLoop:
             raise ValueError("telemetry columns do not match the loop's; create the writer with "
                              f"open_loop_telemetry() or columns={telemetry_columns(controller)}")
         self.telemetry = telemetry
+        self.sink = sink
+        self._sink_error: str | None = None
         self.lifecycle = Lifecycle()
         self._signal: int | None = None
         self._shutting_down = False
@@ -383,7 +403,7 @@ class ControlLoop:
                 self._shutting_down = True
                 shutdown_errors = self._shutdown_drive()
         result = self._result(shutdown_errors)
-        shutdown_errors += self._close_telemetry(result)
+        shutdown_errors += self._close_telemetry(result) + self._stop_sink(result)
         if shutdown_errors != result.shutdown_errors:
             result = self._result(shutdown_errors)
         if reraise is not None:
@@ -536,7 +556,7 @@ class ControlLoop:
         if lc.stopped:
             cmd = 0.0
             t_written = self.clock.now()
-        if self.telemetry is not None:
+        if self.telemetry is not None or self.sink is not None:
             self._write_row(k, deadline, start, t_written, skipped, enc, b, req, cmd, clipped, fvals)
         return t_written
 
@@ -551,12 +571,30 @@ class ControlLoop:
             else:
                 bv = (_NAN, _NAN, _NAN, _NAN, _NAN)
             r = req if isinstance(req, (int, float)) else _NAN
-            self.telemetry.write((k, int(self.lifecycle.state), deadline, start, start - deadline,
-                                  t_written - start, skipped) + e + bv + (r, cmd, clipped) + fvals)
+            row = (k, int(self.lifecycle.state), deadline, start, start - deadline,
+                   t_written - start, skipped) + e + bv + (r, cmd, clipped) + fvals
+            if self.telemetry is not None:
+                self.telemetry.write(row)
         except Exception as exc:
             self._error = traceback.format_exc()
             self.lifecycle.stop(start, f"telemetry exception: {type(exc).__name__}: {exc}",
                                 ExitCode.INTERNAL_ERROR)
+            return
+        if self.sink is not None:
+            try:
+                self.sink.on_tick(row)
+            except Exception as exc:   # a broken sink is dropped; it never stops the robot
+                self._sink_error = f"sink failed: {type(exc).__name__}: {exc}"
+                self.sink = None
+
+    def _stop_sink(self, result: LoopResult) -> tuple[str, ...]:
+        errors = (self._sink_error,) if self._sink_error else ()
+        if self.sink is not None:
+            try:
+                self.sink.on_stop(result)
+            except Exception as exc:
+                errors += (f"sink stop failed: {type(exc).__name__}: {exc}",)
+        return errors
 
     # exits ------------------------------------------------------------------------------
     def _shutdown_drive(self) -> tuple[str, ...]:
@@ -643,13 +681,15 @@ class _IdleController:
 
 
 def measure_timing(rate_hz: float = 500.0, duration_s: float = 2.0,
-                   telemetry_path: str | None = None) -> dict:
+                   telemetry_path: str | None = None, stream=None) -> dict:
     """Run the loop in real time (MonotonicClock) with a zero-torque controller on a
     `sim_hal.direct_drive.DirectDrive` frame, and return its timing.
 
-    Returns a dict: rate_hz, duration_s, n_ticks, lateness_p50_ms / _p99_ms / _max_ms,
-    compute_p50_ms / _p99_ms / _max_ms, overruns, skipped_deadlines, exit_code,
-    load_avg_1m (the machine's 1-minute load average at the end, for context).
+    stream: a `firmware_py.stream.StreamConfig` to run the live stream too (its thread
+    and Zenoh session), or None. Returns a dict: rate_hz, duration_s, n_ticks,
+    lateness_p50_ms / _p99_ms / _max_ms, compute_p50_ms / _p99_ms / _max_ms, overruns,
+    skipped_deadlines, exit_code, load_avg_1m (the machine's 1-minute load average at the
+    end, for context), and with a stream stream_messages / stream_samples.
     Blocks for duration_s. (Imports sim_hal lazily: a bench tool, not run-time code.)
     """
     import os
@@ -661,10 +701,23 @@ def measure_timing(rate_hz: float = 500.0, duration_s: float = 2.0,
     controller = _IdleController()
     cfg = LoopConfig(rate_hz=rate_hz, duration_s=duration_s)
     tel = open_loop_telemetry(telemetry_path, controller, cfg) if telemetry_path else None
-    with DirectDrive(RigidFramePlant(), clock, record_max=16) as drive:
-        res = ControlLoop(drive, None, clock, controller, cfg, tel).run()
+    hub = sink = None
+    if stream is not None:
+        from firmware_py.stream import StreamHub
+        hub = StreamHub(stream)
+        sink = hub.robot("bench", 0, telemetry_columns(controller), rate_hz=rate_hz)
+        hub.start()
+    try:
+        with DirectDrive(RigidFramePlant(), clock, record_max=16) as drive:
+            res = ControlLoop(drive, None, clock, controller, cfg, tel, sink=sink).run()
+    finally:
+        if hub is not None:
+            hub.close()
     out = {"rate_hz": float(rate_hz), "duration_s": float(duration_s)}
     out.update(res.timing.as_ms())
+    if hub is not None:
+        out.update(stream_messages=hub.messages_sent, stream_samples=sink.offered,
+                   stream_error=hub.error)
     out["exit_code"] = int(res.exit_code)
     try:
         out["load_avg_1m"] = os.getloadavg()[0]

@@ -251,6 +251,8 @@ def bench_control(ctx: BenchContext) -> list[Figure]:
     figs += _lockstep_tick(ctx)
     figs += _realtime_can_ticks(ctx)
     figs += _loop_lateness(ctx)
+    from tools.bench_monitor import stream_cost
+    figs += stream_cost(ctx)
     return figs
 
 
@@ -834,5 +836,11 @@ def bench_fleet(ctx: BenchContext) -> list[Figure]:
     return figs
 
 
+def bench_monitor(ctx: BenchContext) -> list[Figure]:
+    """`bfly monitor --file` of 10 minutes at 500 Hz (tools.bench_monitor)."""
+    from tools.bench_monitor import bench_monitor as run
+    return run(ctx)
+
+
 SECTION_FUNCS = {"gains": bench_gains, "control": bench_control, "sim": bench_sim,
-                 "vision": bench_vision, "fleet": bench_fleet}
+                 "vision": bench_vision, "fleet": bench_fleet, "monitor": bench_monitor}

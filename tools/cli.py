@@ -23,6 +23,7 @@ COMMANDS = {
     "track": ("tools.cmd_track", "run the ball tracker on a recorded video"),
     "demo": ("tools.cmd_demo", "the main job: simulated robot end to end"),
     "bench": ("tools.cmd_bench", "measure speed and accuracy on this machine"),
+    "monitor": ("tools.cmd_monitor", "a live web page of a robot or a fleet (or a recorded run)"),
 }
 
 

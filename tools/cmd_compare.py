@@ -131,11 +131,11 @@ def run(args) -> int:
     out.mkdir(parents=True, exist_ok=True)
     prog(f"{len(jobs)} simulations on {args.jobs} processes")
     rows = []
-    with get_context("spawn").Pool(args.jobs) as pool:
+    from tools.progress import Progress as Bar
+    with get_context("spawn").Pool(args.jobs) as pool, Bar(len(jobs), "compare") as bar:
         for i, r in enumerate(pool.imap(_run_one, jobs), 1):
             rows.append(r)
-            if i % 8 == 0 or i == len(jobs):
-                prog(f"{i}/{len(jobs)} done")
+            bar.update(1)
         basins = {}
         steps = 4 if args.quick else 7
         if "lqr" in laws:

@@ -11,6 +11,7 @@ import json
 import math
 
 from gains.strict import ConfigError
+from tools.cmd_run import stream_config
 from tools.common import Progress, emit_json
 
 
@@ -41,6 +42,8 @@ def add_arguments(p):
     p.add_argument("--duration", type=float, default=60.0, help="run length, s")
     p.add_argument("--lockstep", action="store_true",
                    help="one process on a simulated clock (default: real-time processes)")
+    p.add_argument("--realtime", action="store_true",
+                   help="lock-step paced to the wall clock (to watch it live in bfly monitor)")
     p.add_argument("--rate", type=float, help="control rate, Hz (default 500 lock-step, "
                                               "200 processes)")
     p.add_argument("--spread", type=float, default=4.0, help="initial self-time spread, s")
@@ -77,8 +80,12 @@ def add_arguments(p):
     p.add_argument("--workdir", help="processes: directory for the robots' CSV/JSON")
     p.add_argument("--json", metavar="FILE", help="write the metrics JSON here ('-' = stdout)")
     p.add_argument("--plot", metavar="FILE.png", help="write the Fig. 5/6/7 style plot")
+    p.add_argument("--series", metavar="FILE.npz", help="write the recorded series (t, tau, h, "
+                                                        "u_sync, status, ... per robot)")
     p.add_argument("--quiet", action="store_true")
     p.set_defaults(law=None, h_max=None)
+    from tools.cmd_run import add_stream_arguments
+    add_stream_arguments(p, fleet=True)
 
 
 def fleet_sim_config(args):
@@ -122,21 +129,81 @@ def run(args) -> int:
     mode = "lock-step" if args.lockstep else "real-time processes"
     prog(f"fleet: {fc.robots} robots, scheme {fc.scheme}, {fc.duration_s:g} s at "
          f"{fc.rate_hz:g} Hz ({mode})")
+    if not args.quiet:
+        from tools.progress import Progress as Bar
+        prog = Bar(fc.duration_s, "fleet (simulated s)" if args.lockstep else "fleet (s)")
+    try:
+        res = _run_fleet(args, fc, lc, table, cfg, prog)
+    finally:
+        if hasattr(prog, "close"):
+            prog.close()
+    return _report(args, res)
+
+
+def _run_fleet(args, fc, lc, table, cfg, prog):
+    """The lock-step or process fleet run (with its live streams and progress)."""
     if args.lockstep:
         from tools.fleet_sim import HostilePeer, run_fleet_lockstep
         hostile = None
         if args.hostile_at is not None:
             hostile = HostilePeer(t_start_s=args.hostile_at, t_end_s=args.hostile_at + 5.0)
+        observer = None
+        streaming = args.stream if args.stream is not None else args.realtime
+        if streaming or args.realtime:
+            from tools.fleet_stream import FleetStreams
+            scfg = stream_config(args) if streaming else None
+            observer = FleetStreams(scfg, args.fleet_name or "lab", lc.torque_limit_nm,
+                                    1.0 if args.realtime else None)
+            if scfg is not None:
+                prog(f"live streams bfly/{args.fleet_name or 'lab'}/<id>/telemetry -> "
+                     f"{' '.join(scfg.connect_endpoints)} (watch: bfly monitor)")
         res = run_fleet_lockstep(fc, table, lc, params=cfg.plant, disturbance=hostile,
-                                 progress=prog)
+                                 progress=prog, fleet=args.fleet_name or "lab", observer=observer)
     else:
         from tools.fleet_proc import run_fleet_procs
         if args.table or args.config:
             raise ConfigError("the process fleet runs the shipped gain table and default "
                               "plant; use --lockstep with --table/--config")
-        res = run_fleet_procs(fc, lc, workdir=args.workdir, hostile_at_s=args.hostile_at,
-                              camera_rate_hz=fc.camera_rate_hz, progress=prog)
+        if args.realtime:
+            raise ConfigError("--realtime paces the lock-step fleet; the process fleet is real time")
+        scfg = stream_config(args) if args.stream is not False else None
+        stop = _wall_progress(prog)
+        try:
+            res = run_fleet_procs(fc, lc, workdir=args.workdir, hostile_at_s=args.hostile_at,
+                                  camera_rate_hz=fc.camera_rate_hz, progress=prog,
+                                  fleet=args.fleet_name, stream=scfg)
+        finally:
+            stop.set()
+    return res
+
+
+def _wall_progress(bar):
+    """Advance a progress bar with the wall clock (the process fleet runs in real time)
+    from a daemon thread; returns the Event that stops it."""
+    import threading
+    import time
+    stop = threading.Event()
+    set_ = getattr(bar, "set", None)
+    if set_ is None:
+        return stop
+    t0 = time.monotonic()
+
+    def run():
+        while not stop.wait(0.5):
+            set_(time.monotonic() - t0)
+
+    threading.Thread(target=run, name="bfly-progress", daemon=True).start()
+    return stop
+
+
+def _report(args, res) -> int:
+    """Series, plot and the metrics (JSON or text)."""
+    prog = Progress(quiet=args.quiet)
     m = res.metrics
+    if args.series:
+        import numpy as np
+        np.savez(args.series, **{k: np.asarray(v) for k, v in res.series.items()})
+        prog(f"series written to {args.series}")
     if args.plot:
         from tools.plots_fleet import plot_fleet
         plot_fleet(res, args.plot)

@@ -6,7 +6,6 @@ import math
 from pathlib import Path
 
 from tools.common import Progress, floats
-from tools.config import load_config
 
 
 def add_arguments(p):
@@ -22,6 +21,7 @@ def add_arguments(p):
 
 
 def build_config(args):
+    from tools.config import load_config      # scipy: imported only when designing
     cfg = load_config(args.config)
     if args.params:
         from gains.models.butterfly import ButterflyParams

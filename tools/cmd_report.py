@@ -17,7 +17,6 @@ import time
 from multiprocessing import get_context
 from pathlib import Path
 
-from tools.common import Progress
 
 
 def add_arguments(p):
@@ -68,7 +67,8 @@ def run(args) -> int:
     from tools.plots import plot_orbit, plot_sim
     from tools.simulate import SimConfig, run_sim, tracking_error
     t_start = time.perf_counter()
-    prog = Progress()
+    from tools.progress import StepProgress
+    prog = StepProgress(8, "report")
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
     table = GainTable.default()
@@ -124,6 +124,7 @@ def run(args) -> int:
     (out / "report.md").write_text(md)
     (out / "report.html").write_text(_html(md, out))
     prog(f"report written: {out / 'report.md'}, {out / 'report.html'} ({R['wall_s']:.0f} s)")
+    prog.close()
     return 0
 
 

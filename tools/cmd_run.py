@@ -48,13 +48,68 @@ def add_arguments(p):
                    "(default 127.0.0.1:47001)")
     from tools.lab_config import add_lab_arguments
     add_lab_arguments(p)
+    p.add_argument("--clock", choices=["sim", "wall"],
+                   help="sim: lock-step as fast as it goes (default); wall: paced to real time")
+    add_stream_arguments(p)
 
 
 #: options only the simulated robot uses (an error with --backend can)
 SIM_ONLY = ("camera", "dropout", "can_drop", "can_delay", "can_silence_at", "can_bus_off_at",
-            "can_error_passive_at")
+            "can_error_passive_at", "clock")
 #: options only the rig uses beyond the lab options
 CAN_ONLY_EXTRA = ("ball", "ball_listen")
+
+
+def add_stream_arguments(p, fleet: bool = False):
+    """The live telemetry stream's options (`firmware_py.stream`, watched by `bfly monitor`).
+    fleet=True: for `bfly fleet` (no --robot-id; --stream / --no-stream, default auto)."""
+    from firmware_py.stream import DEFAULT_FLEET, DEFAULT_MONITOR_ENDPOINT
+    g = p.add_argument_group("live stream (bfly monitor)")
+    if fleet:
+        g.add_argument("--stream", action="store_true", default=None, dest="stream",
+                       help="publish every robot's live stream (default: real-time runs do)")
+    g.add_argument("--no-stream", action="store_false", dest="stream",
+                   help="do not publish the live telemetry stream")
+    g.add_argument("--stream-connect", metavar="ENDPOINT", nargs="+", dest="stream_connect",
+                   default=[DEFAULT_MONITOR_ENDPOINT],
+                   help=f"Zenoh endpoints the stream connects to (default {DEFAULT_MONITOR_ENDPOINT}, "
+                        "where bfly monitor listens)")
+    g.add_argument("--stream-listen", metavar="ENDPOINT", dest="stream_listen",
+                   help="also listen here (a monitor on another machine connects to it)")
+    g.add_argument("--stream-rate", type=float, default=50.0, dest="stream_rate",
+                   help="samples per second (default 50)")
+    g.add_argument("--fleet-name", default=None, dest="fleet_name",
+                   help="key space bfly/<fleet>/<robot id>/telemetry (default "
+                        f"{'lab (lock-step), random (processes)' if fleet else DEFAULT_FLEET})")
+    if not fleet:
+        g.add_argument("--robot-id", type=int, default=0, dest="robot_id", help="robot id (default 0)")
+    g.add_argument("--allow-non-loopback", action="store_true", dest="allow_non_loopback",
+                   help="permit stream endpoints off 127.0.0.0/8")
+
+
+def stream_config(args):
+    """The StreamConfig the stream options describe (ConfigError when they are bad)."""
+    from firmware_py.stream import StreamConfig
+    try:
+        return StreamConfig(rate_hz=args.stream_rate, connect_endpoints=tuple(args.stream_connect),
+                            listen_endpoint=args.stream_listen,
+                            allow_non_loopback=args.allow_non_loopback)
+    except ValueError as exc:
+        raise ConfigError(f"live stream: {exc}") from None
+
+
+def open_stream(args, columns, torque_limit_nm: float, rate_hz: float):
+    """(hub, sink) for the live stream, or (None, None) with --no-stream. Started."""
+    from firmware_py.stream import DEFAULT_FLEET, StreamHub
+    if not args.stream:
+        return None, None
+    scfg = stream_config(args)
+    if not 0 <= args.robot_id <= 255:
+        raise ConfigError(f"--robot-id: must be 0..255, got {args.robot_id}")
+    hub = StreamHub(scfg)
+    sink = hub.robot(args.fleet_name or DEFAULT_FLEET, args.robot_id, columns,
+                     torque_limit_nm=torque_limit_nm, rate_hz=rate_hz)
+    return hub.start(), sink
 
 
 def _law_and_table(args, cfg):
@@ -245,7 +300,7 @@ def _check_options(args) -> None:
 
 
 def run(args) -> int:
-    from firmware_py.loop import ControlLoop, open_loop_telemetry
+    from firmware_py.loop import ControlLoop, open_loop_telemetry, telemetry_columns
     from firmware_py.telemetry import read_columns
     from hal.interfaces import MonotonicClock, SimClock
     from tools.config import load_config
@@ -264,7 +319,11 @@ def run(args) -> int:
     lab = lab_setup(args, cfg)
     truth = None
     if args.backend == "sim":
-        clock = SimClock()
+        if args.clock == "wall":
+            from sim_hal.paced_clock import PacedSimClock
+            clock = PacedSimClock()
+        else:
+            clock = SimClock()
         driver, ball, plant = build_sim(args, cfg, table, ctl, clock, lab)
         truth = TruthLog(plant, table)
         clock.add_listener(truth)
@@ -275,6 +334,10 @@ def run(args) -> int:
     Path(args.telemetry).parent.mkdir(parents=True, exist_ok=True)
     prog(f"run: backend {args.backend}, law {lc.law}, h0 = {args.h0:g} s, {args.rate:g} Hz, "
          f"{args.duration:g} s; telemetry {args.telemetry}")
+    hub, sink = open_stream(args, telemetry_columns(ctl), lcfg.torque_limit_nm, lcfg.rate_hz)
+    if sink is not None:
+        prog(f"live stream bfly/{sink.fleet}/{sink.robot_id}/telemetry at {args.stream_rate:g} Hz "
+             f"-> {' '.join(args.stream_connect)} (watch: bfly monitor; off: --no-stream)")
     try:
         with driver:
             ball.open()
@@ -286,13 +349,16 @@ def run(args) -> int:
                     tel = open_loop_telemetry(args.telemetry, ctl, lcfg, metadata={
                         "backend": args.backend, "law": lc.law, "h0_s": args.h0,
                         "realtime": rt.as_dict(), "config": _lab_dict(lab)})
-                    result = ControlLoop(driver, ball, clock, ctl, lcfg, tel).run()
+                    result = ControlLoop(driver, ball, clock, ctl, lcfg, tel, sink=sink).run()
                 finally:
                     rt.restore()
             finally:
                 ball.close()
     except Exception as exc:                  # opening the device failed: nothing ran
         raise ConfigError(f"cannot start the {args.backend} backend: {type(exc).__name__}: {exc}") from None
+    finally:
+        if hub is not None:
+            hub.close()
     tel_data = read_columns(args.telemetry, ("state", "t_start_s", "h", "xi1", "xi2", "xi3",
                                              "torque_cmd_nm", "clipped", "nu"))
     m = metrics_from_telemetry(tel_data, lc.law, args.h0, args.rate)

@@ -9,6 +9,9 @@ from gains.strict import ConfigError
 from tools.common import Progress, emit_json, floats
 
 
+LONG_S = 60.0    #: `bfly sim` shows a progress bar from this simulated duration on
+
+
 def add_arguments(p, with_law=True):
     p.add_argument("--law", choices=["sync", "lqr", "orbital", "tvlqr"], help="control law (default sync)")
     p.add_argument("--h0", type=float, default=15.0, help="initial lateness, s (positive = late)")
@@ -99,9 +102,14 @@ def run(args) -> int:
     table = load_table(args, cfg)
     sc = sim_config(args)
     prog = Progress(quiet=args.quiet)
+    if sc.duration_s >= LONG_S and not args.quiet:
+        from tools.progress import Progress as Bar
+        prog = Bar(sc.duration_s, "sim (simulated s)")
     prog(f"simulating law {lc.law} from h0 = {sc.h0_s:g} s for {sc.duration_s:g} s at {sc.rate_hz:g} Hz")
     res = run_sim(table, lc, sc, plant_config(args), EstimatorConfig(mode=args.estimator), cfg.plant,
                   progress=prog)
+    if hasattr(prog, "close"):
+        prog.close()
     m = res.metrics
     if args.plot:
         from tools.plots import plot_sim

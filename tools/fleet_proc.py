@@ -152,7 +152,23 @@ def _robot_args(argv):
                    help="do not gc.freeze() the start-up objects before the loop")
     p.add_argument("--csv", required=True)
     p.add_argument("--summary", required=True)
+    p.add_argument("--stream-connect", nargs="+", default=[], dest="stream_connect",
+                   help="publish the live telemetry stream to these endpoints (bfly monitor)")
+    p.add_argument("--stream-rate", type=float, default=50.0, dest="stream_rate")
     return p.parse_args(argv)
+
+
+def _open_stream(a, node, clock, columns, torque_limit_nm: float):
+    """(hub, sink) of the robot's live stream (None, None without --stream-connect); the
+    status carries its fleet view: active list and exchange counters."""
+    if not a.stream_connect:
+        return None, None
+    from firmware_py.stream import StreamConfig, StreamHub
+    hub = StreamHub(StreamConfig(rate_hz=a.stream_rate, connect_endpoints=tuple(a.stream_connect)))
+    sink = hub.robot(a.fleet, a.robot_id, columns, torque_limit_nm=torque_limit_nm, rate_hz=a.rate,
+                     extra=lambda t: {"active": list(node.active_peers(clock.now())),
+                                      **node.counters()})
+    return hub.start(), sink
 
 
 def robot_main(argv=None) -> int:
@@ -210,7 +226,14 @@ def robot_main(argv=None) -> int:
                 ball = DirectBallSensor(drive, rate_hz=a.camera_rate)
                 ball.open()
                 try:
-                    res = ControlLoop(drive, ball, clock, wrapped, loop_cfg).run()
+                    from firmware_py.loop import telemetry_columns
+                    hub, sink = _open_stream(a, node, clock, telemetry_columns(wrapped),
+                                             law_cfg.torque_limit_nm)
+                    try:
+                        res = ControlLoop(drive, ball, clock, wrapped, loop_cfg, sink=sink).run()
+                    finally:
+                        if hub is not None:
+                            hub.close()
                 finally:
                     ball.close()
             finally:
@@ -316,7 +339,7 @@ class _Proc:
 
 def _robot_command(cfg: FleetSimConfig, plan, fleet: str, listen: str, connect: list[str],
                    origin: float, t_end_abs: float, law_cfg: LawConfig, workdir: Path,
-                   camera_rate_hz: float) -> list[str]:
+                   camera_rate_hz: float, stream=None) -> list[str]:
     cmd = [sys.executable, "-m", "tools.fleet_proc", "robot", "--fleet", fleet,
            "--id", str(plan.robot_id), "--scheme", cfg.scheme, "--listen", listen,
            "--rate", repr(cfg.rate_hz), "--camera-rate", repr(camera_rate_hz),
@@ -334,6 +357,8 @@ def _robot_command(cfg: FleetSimConfig, plan, fleet: str, listen: str, connect: 
         cmd += ["--connect", ep]
     if cfg.friction:
         cmd.append("--friction")
+    if stream is not None and stream.enabled:
+        cmd += ["--stream-rate", repr(stream.rate_hz), "--stream-connect", *stream.connect_endpoints]
     return cmd
 
 
@@ -341,14 +366,15 @@ def run_fleet_procs(cfg: FleetSimConfig, law_cfg: LawConfig = LawConfig(),
                     workdir: str | None = None, hostile_at_s: float | None = None,
                     camera_rate_hz: float = 100.0, progress=None,
                     fleet: str | None = None, hostile_forged: int = 30,
-                    hostile_flood: int = 2000) -> FleetResult:
+                    hostile_flood: int = 2000, stream=None) -> FleetResult:
     """Run the fleet as real-time robot processes; returns the merged FleetResult.
 
     Times in `cfg` are seconds after the start. hostile_at_s: a `ZenohHostile` bursts bad
     traffic at this time and 1 s later (`hostile_forged` messages forged under robot 1's
     id per burst: the others distrust that id for 2 s, FleetConfig.duplicate_hold_s;
     `hostile_flood` flood messages per burst - see the module docstring on what a large
-    burst does to the robots' loops). workdir: where the robots write (default: a fresh
+    burst does to the robots' loops). stream: a `firmware_py.stream.StreamConfig`: every
+    robot publishes its live telemetry stream there (None: no stream). workdir: where the robots write (default: a fresh
     temporary directory, kept; its path is in metrics["workdir"]). Every child is reaped
     (SIGTERM, then SIGKILL after 10 s) even if this raises.
     """
@@ -384,7 +410,7 @@ def run_fleet_procs(cfg: FleetSimConfig, law_cfg: LawConfig = LawConfig(),
             if kind == "launch":
                 connect = [ep[j] for j in launched_order if procs[j].popen.poll() is None]
                 cmd = _robot_command(cfg, p, fleet, ep[p.robot_id], connect, origin, t_end,
-                                     law_cfg, wd, camera_rate_hz)
+                                     law_cfg, wd, camera_rate_hz, stream)
                 out = open(wd / f"robot_{p.robot_id}.out", "w")
                 err = open(wd / f"robot_{p.robot_id}.err", "w")
                 try:

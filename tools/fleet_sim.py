@@ -484,6 +484,7 @@ class _SimRobot:
         self.diverged: str | None = None
         self.max_abs_u_sync = 0.0
         self.max_abs_u = 0.0
+        self.fields: dict = {}
 
     def tick(self, t: float, dt: float) -> bool:
         """One control tick and the plant step; False if the robot diverged."""
@@ -496,6 +497,7 @@ class _SimRobot:
         else:
             out = self.ctl.step(t, enc, ball)
             self.u = out.torque_nm
+            self.fields = out.fields
             if out.stop_reason:
                 self.diverged = out.stop_reason
                 return False
@@ -572,10 +574,12 @@ def run_fleet_lockstep(cfg: FleetSimConfig, table: GainTable | None = None,
                        params: ButterflyParams | None = None,
                        disturbance: Callable[[float, EmulatedNetwork], None] | None = None,
                        progress: Callable[[str], None] | None = None,
-                       fleet: str = "lab") -> FleetResult:
+                       fleet: str = "lab", observer=None) -> FleetResult:
     """Simulate the fleet in lock-step; returns metrics, series and events.
 
     disturbance(t, net): called every tick before the robots (e.g. a `HostilePeer`).
+    observer: e.g. `tools.fleet_stream.FleetStreams` (real-time pacing, live streams):
+    launched(i, robot, t), tick(t, dt, robots), removed(i, robot, t, how, reason), close().
     Never raises on a diverging robot: it is removed (as a crash) and reported.
     """
     table = table or GainTable.default()
@@ -598,6 +602,7 @@ def run_fleet_lockstep(cfg: FleetSimConfig, table: GainTable | None = None,
     diverged: dict[int, str | None] = {p.robot_id: None for p in plans}
     sync_off_done = False
     t_wall = time.perf_counter()
+    bar_set, per_s = getattr(progress, "set", None), max(1, int(cfg.rate_hz))
     try:
         for k in range(n_ticks):
             t = k * dt
@@ -608,6 +613,8 @@ def run_fleet_lockstep(cfg: FleetSimConfig, table: GainTable | None = None,
                 robots[p.robot_id] = _SimRobot(p, cfg, table, law_cfg, est_cfg, params, net,
                                                fleet, t)
                 events["launches"][p.robot_id] = t
+                if observer is not None:
+                    observer.launched(p.robot_id, robots[p.robot_id], t)
                 if sync_off_done:
                     robots[p.robot_id].agent.set_sync(False)
             for i in [i for i, r in robots.items() if min(r.plan.stop_s, r.plan.kill_s) <= t]:
@@ -616,6 +623,8 @@ def run_fleet_lockstep(cfg: FleetSimConfig, table: GainTable | None = None,
                 net.remove(i, t, crashed=crashed)
                 events["kills" if crashed else "stops"][i] = t
                 gone[i] = r
+                if observer is not None:
+                    observer.removed(i, r, t, "kill" if crashed else "stop", "stopped by the plan")
             if not sync_off_done and t >= cfg.sync_off_at_s:
                 sync_off_done = True
                 events["sync_off_s"] = t
@@ -629,13 +638,21 @@ def run_fleet_lockstep(cfg: FleetSimConfig, table: GainTable | None = None,
                     diverged[i] = r.diverged
                     net.remove(i, t, crashed=True)
                     gone[i] = robots.pop(i)
+                    if observer is not None:
+                        observer.removed(i, gone[i], t, "diverged", f"diverged: {r.diverged}")
             if k % rec_every == 0:
                 rec.row(t, robots)
+            if observer is not None:
+                observer.tick(t, dt, robots)
+            if k % per_s == 0 and bar_set is not None:
+                bar_set(t)                       # a tools.progress.Progress bar
             if progress and k and k % int(10 * cfg.rate_hz) == 0:
                 progress(f"t = {t:6.1f} s / {cfg.duration_s:g} s, {len(robots)} robots live")
             clock.sleep_until((k + 1) * dt)
     finally:
         net.detach()
+        if observer is not None:
+            observer.close()
     wall = time.perf_counter() - t_wall
     everyone = {**gone, **robots}
     series = rec.series()

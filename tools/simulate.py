@@ -136,6 +136,7 @@ def run_sim(table: GainTable, law_cfg: LawConfig, sc: SimConfig,
     law = ctl.law
     conv_since = None
     hold = sc.stop_after_converged_s
+    bar_set, per_s = getattr(progress, "set", None), max(1, int(sc.rate_hz))
     for k in range(n):
         t = k * dt
         enc = sens.encoder(t)
@@ -180,6 +181,8 @@ def run_sim(table: GainTable, law_cfg: LawConfig, sc: SimConfig,
         except BallOff as exc:
             diverged, reason = True, str(exc)
             break
+        if k % per_s == 0 and bar_set is not None:
+            bar_set(t)                           # a tools.progress.Progress bar
         if progress and k % int(10 * sc.rate_hz) == 0 and k:
             progress(f"t = {t:6.1f} s / {sc.duration_s:g} s   h = {rec['h'][-1] if rec['h'] else float('nan'):+.3f} s")
     wall = time.perf_counter() - t_wall

@@ -1,0 +1,151 @@
+"""`bfly monitor` in a real browser: headless Chromium (Debian's) driven by Playwright.
+
+A lock-step fleet of three paced to real time (`bfly fleet --lockstep --realtime`) streams
+to `bfly monitor`; the page must plot every robot's lateness h as it changes, the plotted
+values must be the robots' own recorded h (the fleet's series) at the same times, and the
+robot killed at 12 s must be shown as gone within 2 s of its last sample. The screenshot is
+saved as out/monitor-fleet.png (the README shows a copy, docs/img/monitor-fleet.png).
+Skips, saying why, where Chromium or Playwright is not installed (.ci/run installs them).
+"""
+from __future__ import annotations
+
+import os
+import shutil
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+REPO = Path(__file__).resolve().parents[1]
+CHROMIUM = shutil.which("chromium") or "/usr/bin/chromium"
+KILL_AT_S = 10.5
+DURATION_S = 15.0
+
+try:
+    from playwright.sync_api import sync_playwright
+except ImportError:                                   # pragma: no cover - environment
+    sync_playwright = None
+
+pytestmark = [
+    pytest.mark.skipif(not os.path.exists(CHROMIUM),
+                       reason="no Chromium browser installed (apt-get install chromium chromium-driver)"),
+    pytest.mark.skipif(sync_playwright is None, reason="playwright is not installed (pip install playwright)"),
+]
+
+BROWSER_ARGS = ["--no-sandbox", "--disable-gpu", "--disable-quic", "--no-first-run",
+                "--disable-background-networking", "--disable-component-update", "--disable-sync"]
+
+
+def _bfly(*args, **kw) -> subprocess.Popen:
+    return subprocess.Popen([sys.executable, "-m", "tools.cli", *args], cwd=REPO,
+                            stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True, **kw)
+
+
+def _stop(p: subprocess.Popen) -> str:
+    if p.poll() is None:
+        p.terminate()
+        try:
+            p.wait(10)
+        except subprocess.TimeoutExpired:
+            p.kill()
+            p.wait(5)
+    return p.stdout.read() if p.stdout else ""
+
+
+def _page_state(page) -> dict:
+    """What the page plots: per robot (t, h) from the chart's own data, and the table."""
+    return page.evaluate("""() => {
+        const S = window.bfly, out = {robots: {}, now_x: S.snap ? S.snap.now_x : null};
+        const ch = S.charts.fleet_h;
+        const keys = S.chartKeys.fleet_h ? S.chartKeys.fleet_h.split(",") : [];
+        keys.forEach((k, i) => {
+            const st = S.robots.get(k), ys = ch ? ch.data[i + 1] : [];
+            out.robots[k] = {plotted: ys.filter(v => v !== null && v !== undefined),
+                             t: st.t.filter((v, j) => st.h[j] !== null),
+                             h: st.h.filter(v => v !== null),
+                             x_last: st.x.filter((v, j) => st.h[j] !== null).slice(-1)[0],
+                             condition: st.info.condition, cell: null};
+        });
+        for (const tr of document.querySelectorAll('#robots tbody tr'))
+            if (out.robots[tr.dataset.key]) out.robots[tr.dataset.key].cell = tr.cells[1].textContent;
+        return out;
+    }""")
+
+
+def test_monitor_page_shows_a_fleet_live(tmp_path):
+    from firmware_py.fleet_zenoh import free_loopback_port
+    zport, hport = free_loopback_port(), free_loopback_port()
+    ep = f"tcp/127.0.0.1:{zport}"
+    series = tmp_path / "series.npz"
+    mon = _bfly("monitor", "--zenoh-listen", ep, "--http", f"127.0.0.1:{hport}", "--stale-s", "0.5")
+    fleet = None
+    try:
+        line = mon.stdout.readline()
+        assert line.startswith("bfly monitor: http://127.0.0.1:"), line
+        fleet = _bfly("fleet", "--lockstep", "--realtime", "--robots", "3", "--rate", "200", "--spread", "3",
+                      "--duration", str(DURATION_S), f"--kill=-,-,{KILL_AT_S}", "--fleet-name", "lab",
+                      "--stream-connect", ep, "--series", str(series), "--quiet")
+        with sync_playwright() as pw:
+            browser = pw.chromium.launch(executable_path=CHROMIUM, args=BROWSER_ARGS)
+            page = browser.new_page(viewport={"width": 1400, "height": 1250})
+            errors: list[str] = []
+            page.on("pageerror", lambda e: errors.append(str(e)))
+            page.goto(f"http://127.0.0.1:{hport}/")
+            page.wait_for_function("() => window.bfly && window.bfly.chartKeys.fleet_h "
+                                   "&& window.bfly.chartKeys.fleet_h.split(',').length == 3",
+                                   timeout=20_000)
+            page.wait_for_timeout(1500)
+            a = _page_state(page)
+            page.wait_for_timeout(2500)
+            b = _page_state(page)
+            # the plotted lateness changes over time, for every robot
+            for k in ("lab/0", "lab/1", "lab/2"):
+                assert len(b["robots"][k]["plotted"]) > len(a["robots"][k]["plotted"]) + 50
+                assert b["robots"][k]["plotted"][-1] != a["robots"][k]["plotted"][-1]
+                assert b["robots"][k]["plotted"] == b["robots"][k]["h"]      # chart = its data
+                assert b["robots"][k]["condition"] == "live" and b["robots"][k]["cell"] == "live"
+            # robot 2 is killed at KILL_AT_S: gone on the page within 2 s of its last sample
+            gone_at = None
+            t_end = time.monotonic() + KILL_AT_S + 15
+            while time.monotonic() < t_end:
+                s = _page_state(page)
+                r2 = s["robots"]["lab/2"]
+                if r2["cell"] and r2["cell"].startswith("gone"):
+                    gone_at = s["now_x"]
+                    break
+                page.wait_for_timeout(100)
+            assert gone_at is not None, "robot 2 was never shown as gone"
+            assert gone_at - r2["x_last"] < 2.0, (gone_at, r2["x_last"])
+            assert [s["robots"][k]["cell"] for k in ("lab/0", "lab/1")] == ["live", "live"]
+            out = REPO / "out"
+            out.mkdir(exist_ok=True)
+            page.screenshot(path=str(out / "monitor-fleet.png"), full_page=True)
+            assert fleet.wait(DURATION_S + 30) == 0, fleet.stdout.read()
+            final = _page_state(page)
+            assert not errors, errors
+            browser.close()
+        # what the page plotted is each robot's own h (recorded every 0.05 s by the fleet)
+        d = np.load(series)
+        for i in range(3):
+            r = final["robots"][f"lab/{i}"]
+            t, h = np.asarray(r["t"]), np.asarray(r["h"])
+            ok = np.isfinite(d["h"][i])
+            ts, hs = d["t"][ok], d["h"][i][ok]
+            inside = (t >= ts[0]) & (t <= ts[-1])
+            assert inside.sum() > 100
+            err = np.abs(np.interp(t[inside], ts, hs) - h[inside])
+            assert err.max() < 0.01, (i, err.max())                   # within the decimation
+            common = np.isin(np.round(t, 6), np.round(ts, 6))
+            assert common.sum() > 30
+            assert np.allclose(h[common], np.interp(t[common], ts, hs), atol=1e-9)
+        # and the fleet converged on the page: h spread at the end well below the start's
+        h_start = [final["robots"][f"lab/{i}"]["h"][0] for i in range(2)]
+        h_end = [final["robots"][f"lab/{i}"]["h"][-1] for i in range(2)]
+        assert abs(h_end[0] - h_end[1]) < 0.25 * abs(h_start[0] - h_start[1])
+    finally:
+        if fleet is not None:
+            _stop(fleet)
+        _stop(mon)

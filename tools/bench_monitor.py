@@ -1,0 +1,128 @@
+"""`bfly bench` figures of the live stream and `bfly monitor` (issue 14).
+
+- `stream_cost` (section control): the loop's p99 lateness at 500 Hz with the live stream
+  off and on, alternating runs (off, on, off, on, ...) so that a change of the host's load
+  hits both alike; a real monitor session on loopback receives the stream meanwhile.
+  Target: on - off <= 0.05 ms.
+- `bench_monitor` (section monitor): `bfly monitor --file` of a 10-minute 500 Hz
+  telemetry file (300,000 rows in the loop's layout): the server side (read, decimate,
+  serialize the page's data) and, where Chromium and Playwright are installed, the whole
+  command as a person sees it: from starting `bfly monitor --file` to the plots drawn in a
+  (headless, already open) browser. Target < 3 s.
+"""
+from __future__ import annotations
+
+import json
+import os
+import shutil
+import statistics
+import subprocess
+import sys
+import tempfile
+import time
+from pathlib import Path
+
+from tools.bench_sections import REPO, BenchContext, Figure, _unavailable
+
+CHROMIUM_ARGS = ["--no-sandbox", "--disable-gpu", "--disable-quic", "--no-first-run",
+                 "--disable-background-networking", "--disable-component-update", "--disable-sync"]
+
+
+def stream_cost(ctx: BenchContext) -> list[Figure]:
+    from firmware_py.fleet_zenoh import free_loopback_port
+    from firmware_py.loop import measure_timing
+    from firmware_py.stream import StreamConfig
+    from tools.monitor import MonitorNode, MonitorState
+    pairs, d = ctx.pick(2, 4), ctx.pick(2.0, 5.0)
+    ep = f"tcp/127.0.0.1:{free_loopback_port()}"
+    st = MonitorState()
+    ctx.say(f"control: loop lateness at 500 Hz, live stream off / on, {pairs} pairs of {d:g} s")
+    off, on, runs = [], [], []
+    with MonitorNode(st, ep):
+        for _ in range(pairs):
+            a = measure_timing(500.0, d)
+            b = measure_timing(500.0, d, stream=StreamConfig(connect_endpoints=(ep,)))
+            off.append(a["lateness_p99_ms"])
+            on.append(b["lateness_p99_ms"])
+            runs.append({"off": a, "on": b})
+        time.sleep(0.3)
+        received = sum(len(r["rows"]) for r in st.snapshot()["robots"])
+    ctx.details["stream_cost_runs"] = runs
+    p_off, p_on = statistics.median(off), statistics.median(on)
+    note = (f"median of {pairs} alternating {d:g} s runs each (p99 per run off: "
+            f"{', '.join(f'{v:.3f}' for v in off)}; on: {', '.join(f'{v:.3f}' for v in on)} ms); "
+            f"the monitor received {received} samples")
+    if received == 0:
+        return [_unavailable("stream_p99_cost_500hz_ms", "ms", "the monitor received nothing; " + note,
+                             ("<=", 0.05))]
+    return [Figure("lateness_p99_stream_off_500hz_ms", p_off, "ms", note=note),
+            Figure("lateness_p99_stream_on_500hz_ms", p_on, "ms",
+                   baseline="lateness_p99_stream_off_500hz_ms", note=note),
+            Figure("stream_p99_cost_500hz_ms", p_on - p_off, "ms", ("<=", 0.05), note=note)]
+
+
+def bench_monitor(ctx: BenchContext) -> list[Figure]:
+    from tools.monitor import MonitorState
+    from tools.monitor_file import load_track, write_synthetic
+    from tools.monitor_web import to_json
+    tmp = Path(tempfile.mkdtemp(prefix="bfly_bench_monitor_"))
+    try:
+        path = tmp / "telemetry.csv"
+        ctx.say("monitor: writing a 10-minute 500 Hz telemetry file (300,000 rows)")
+        n = write_synthetic(path, 10.0, 500.0)
+        size_mb = path.stat().st_size / 1e6
+        reps = ctx.pick(2, 3)
+        times = []
+        for _ in range(reps):
+            t0 = time.perf_counter()
+            st = MonitorState(mode="file")
+            st.add_track(load_track(path))
+            body = to_json(st.snapshot(0))
+            times.append(time.perf_counter() - t0)
+        note = (f"{n} rows, {size_mb:.0f} MB: read + decimate to {len(st.tracks[('file', 0)].rows)} "
+                f"points + serialize {len(body) / 1e6:.1f} MB of JSON; best of {reps} "
+                f"({', '.join(f'{v:.2f}' for v in times)} s)")
+        figs = [Figure("monitor_file_10min_500hz_server_s", min(times), "s", note=note)]
+        figs.append(_browser_render(ctx, path, n))
+        return figs
+    finally:
+        shutil.rmtree(tmp, ignore_errors=True)
+
+
+def _browser_render(ctx: BenchContext, path: Path, n: int) -> Figure:
+    name = "monitor_file_10min_500hz_render_s"
+    chromium = shutil.which("chromium") or "/usr/bin/chromium"
+    if not os.path.exists(chromium):
+        return _unavailable(name, "s", "no Chromium installed", ("<=", 3.0))
+    try:
+        from playwright.sync_api import sync_playwright
+    except ImportError:
+        return _unavailable(name, "s", "playwright is not installed", ("<=", 3.0))
+    from firmware_py.fleet_zenoh import free_loopback_port
+    ctx.say("monitor: bfly monitor --file in headless Chromium, start to plots drawn")
+    with sync_playwright() as pw:
+        browser = pw.chromium.launch(executable_path=chromium, args=CHROMIUM_ARGS)
+        try:
+            page = browser.new_page(viewport={"width": 1400, "height": 1200})
+            port = free_loopback_port()
+            t0 = time.perf_counter()
+            proc = subprocess.Popen([sys.executable, "-m", "tools.cli", "monitor", "--file", str(path),
+                                     "--http", f"127.0.0.1:{port}"], cwd=REPO,
+                                    stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
+            try:
+                line = proc.stdout.readline()
+                if not line.startswith("bfly monitor:"):
+                    return _unavailable(name, "s", f"monitor did not start: {line.strip()}", ("<=", 3.0))
+                page.goto(f"http://127.0.0.1:{port}/")
+                page.wait_for_function("() => window.bfly && window.bfly.charts.fleet_h && "
+                                       "window.bfly.charts.r_tm", timeout=30_000)
+                dt = time.perf_counter() - t0
+                drawn = page.evaluate("() => window.bfly.charts.fleet_h.data[0].length")
+            finally:
+                proc.terminate()
+                proc.wait(10)
+        finally:
+            browser.close()
+    return Figure(name, dt, "s", ("<=", 3.0),
+                  note=f"from starting `bfly monitor --file` ({n} rows) to all plots drawn in an "
+                       f"open headless Chromium ({drawn} points per line; Python start-up included)")

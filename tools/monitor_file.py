@@ -1,0 +1,183 @@
+"""`bfly monitor --file`: a finished run's telemetry CSV as the same page, decimated.
+
+`load_track(path)` reads only the columns the page plots (numpy's C reader), and reduces
+them to at most `max_points` samples: each sample is the last row of a bucket of rows,
+except that `lateness_max_s` / `compute_max_s` are the bucket's maxima, `clipped` is 1 if
+any row of the bucket was clipped and `overruns` counts the ticks that skipped deadlines
+up to the bucket's end - the same meaning as in the live stream, so a timing spike or a
+clipped tick survives any decimation. A truncated last line (a killed run) is dropped.
+
+`write_synthetic(path, minutes, rate_hz)` writes a file of the loop's layout for the
+benchmark (`bfly bench sim`: 10 minutes at 500 Hz).
+"""
+from __future__ import annotations
+
+import math
+from pathlib import Path
+
+import numpy as np
+
+from firmware_py.lifecycle import LifecycleState
+from firmware_py.stream import STREAM_COLUMNS
+from firmware_py.telemetry import TelemetryError
+from tools.monitor import Track
+
+DEFAULT_MAX_POINTS = 4000
+#: stream column -> loop telemetry column (loaded as-is, last row of each bucket)
+_PLAIN = {"t": "t_start_s", "state": "state", "lateness_s": "lateness_s", "theta": "theta",
+          "nu": "nu", "tau": "tau", "h": "h", "s": "s", "xi1": "xi1", "xi2": "xi2",
+          "xi3": "xi3", "u_ff": "u_ff", "u_stab": "u_stab", "u_sync": "u_sync",
+          "torque_request_nm": "torque_request_nm", "torque_nm": "torque_cmd_nm",
+          "ball_quality": "ball_quality", "innovation": "ball_innovation"}
+_EXTRA = ("compute_s", "skipped", "clipped")
+
+
+def _read_lines(path: Path) -> tuple[list[bytes], list[str], list[bytes]]:
+    """(comment lines, header column names, data lines) of a telemetry file."""
+    try:
+        data = path.read_bytes()
+    except OSError as exc:
+        raise TelemetryError(f"cannot read telemetry file {path}: {exc}") from exc
+    lines = data.split(b"\n")
+    if not data.endswith(b"\n"):
+        lines = lines[:-1]                        # a line cut by a crash
+    i = 0
+    while i < len(lines) and lines[i].startswith(b"#"):
+        i += 1
+    if i >= len(lines):
+        raise TelemetryError(f"{path}: no header line (not a telemetry file or empty)")
+    header = lines[i].decode("ascii", "replace").split(",")
+    body = lines[i + 1:]
+    comments = lines[:i]
+    while body and (not body[-1] or body[-1].startswith(b"#")):
+        if body[-1]:
+            comments.append(body[-1])             # the trailer
+        body.pop()
+    return comments, header, body
+
+
+def _loadtxt(lines: list[bytes], usecols: list[int], n_cols: int) -> np.ndarray:
+    """float64 (len(lines), len(usecols)); rows with a wrong field count are dropped."""
+    if not lines:
+        return np.zeros((0, len(usecols)))
+    try:
+        return np.loadtxt(lines, delimiter=",", dtype=float, usecols=usecols, ndmin=2)
+    except ValueError:                            # a damaged row somewhere: filter, retry
+        good = [ln for ln in lines if ln.count(b",") == n_cols - 1 and not ln.startswith(b"#")]
+        if not good:
+            return np.zeros((0, len(usecols)))
+        return np.loadtxt(good, delimiter=",", dtype=float, usecols=usecols, ndmin=2)
+
+
+def _bucket(a: np.ndarray, b: int, how: str) -> np.ndarray:
+    """Reduce a (n,) array in buckets of b rows: last / max (NaN-aware)."""
+    n = a.size
+    m = math.ceil(n / b)
+    pad = np.full(m * b, np.nan)
+    pad[:n] = a
+    pad = pad.reshape(m, b)
+    if how == "max":
+        with np.errstate(all="ignore"):
+            out = np.where(np.all(np.isnan(pad), axis=1), np.nan,
+                           np.nanmax(np.where(np.isnan(pad), -np.inf, pad), axis=1))
+        return out
+    last = np.minimum(np.arange(1, m + 1) * b, n) - 1
+    return a[last]
+
+
+def load_track(path, max_points: int = DEFAULT_MAX_POINTS) -> Track:
+    """A `Track` (fleet "file", id 0) with at most max_points decimated rows; x = t - (t of
+    the first row).
+
+    Reads every row only for the columns reduced by max (lateness, compute time, skipped,
+    clipped); the other columns only on each bucket's last row."""
+    path = Path(path)
+    comments, header, body = _read_lines(path)
+    if "t_start_s" not in header:
+        raise TelemetryError(f"{path}: not a loop telemetry file (no column t_start_s)")
+    nh = len(header)
+    if body and body[-1].count(b",") != nh - 1:
+        body = [ln for ln in body if ln.count(b",") == nh - 1]
+    n = len(body)
+    b = max(1, math.ceil(n / max(1, int(max_points))))
+    nan = np.full(n, np.nan)
+    every = [c for c in _EXTRA + ("lateness_s",) if c in header]
+    full = _loadtxt(body, [header.index(c) for c in every], nh)
+    n = full.shape[0]
+    allrows = {c: full[:, j] for j, c in enumerate(every)}
+    m = math.ceil(n / b) if n else 0
+    picked = [body[i] for i in (np.minimum(np.arange(1, m + 1) * b, n) - 1)] if m else []
+    plain = [c for c in _PLAIN.values() if c in header]
+    sub = _loadtxt(picked, [header.index(c) for c in plain], nh)
+    subcols = {c: sub[:, j] for j, c in enumerate(plain)}
+    out: dict[str, np.ndarray] = {}
+    for sc, src in _PLAIN.items():
+        out[sc] = subcols.get(src, np.full(m, np.nan))
+    get = lambda c: allrows.get(c, nan[:n])                        # noqa: E731
+    out["lateness_max_s"] = _bucket(get("lateness_s"), b, "max") if n else nan[:0]
+    out["compute_max_s"] = _bucket(get("compute_s"), b, "max") if n else nan[:0]
+    out["clipped"] = _bucket(get("clipped"), b, "max") if n else nan[:0]
+    over = np.cumsum(np.nan_to_num(get("skipped")) > 0).astype(float)
+    out["overruns"] = _bucket(over, b, "last") if n else nan[:0]
+    t_first = float(_loadtxt(body[:1], [header.index("t_start_s")], nh)[0, 0]) if n else 0.0
+    return _to_track(_metadata(comments), out, n, b, t_first)
+
+
+def _metadata(comments: list[bytes]) -> dict:
+    """{"header": first comment's JSON, "trailer": the trailer's JSON or {}}."""
+    import json
+    head, trailer = {}, {}
+    for i, c in enumerate(comments):
+        try:
+            obj = json.loads(c[1:].decode("ascii", "replace"))
+        except ValueError:
+            continue
+        if isinstance(obj, dict) and "trailer" in obj:
+            trailer = obj["trailer"] or {}
+        elif i == 0 and isinstance(obj, dict):
+            head = obj
+    return {"header": head, "trailer": trailer}
+
+
+def _to_track(meta: dict, out: dict, n: int, b: int, t_first: float) -> Track:
+    tr = Track("file", 0)
+    m = len(out["t"]) if n else 0
+    if m:
+        t0 = t_first
+        table = np.column_stack([out[c] for c in STREAM_COLUMNS])
+        xs = np.round(out["t"] - t0, 6)
+        for i in range(m):
+            row = [None if not math.isfinite(v) else v for v in table[i].tolist()]
+            tr.rows.append([0, float(xs[i])] + row)
+    head, trailer = meta.get("header") or {}, meta.get("trailer") or {}
+    lcfg = head.get("loop_config") or {}
+    state = "STOPPED" if trailer else (LifecycleState(int(out["state"][-1])).name if m and
+                                       math.isfinite(out["state"][-1]) else "unknown")
+    tr.status = {"state": state, "stop_reason": trailer.get("stop_reason") if trailer else
+                 "no trailer: the run did not end cleanly (killed?)",
+                 "exit_code": trailer.get("exit_code"), "torque_limit_nm": lcfg.get("torque_limit_nm"),
+                 "rate_hz": lcfg.get("rate_hz"), "rows": n, "rows_per_point": b, "final": True}
+    tr.gone_reason = "recorded run: " + str(tr.status["stop_reason"])
+    tr.final = True
+    return tr
+
+
+def write_synthetic(path, minutes: float = 10.0, rate_hz: float = 500.0) -> int:
+    """A telemetry file in the loop's layout (controller fields included), a smooth fake
+    motion; returns the row count. For the `--file` benchmark only."""
+    from firmware_py.controller import FIELDS
+    from firmware_py.loop import LoopConfig, open_loop_telemetry
+
+    class _Fields:
+        telemetry_fields = FIELDS
+
+    n = int(round(minutes * 60 * rate_hz))
+    w = open_loop_telemetry(path, _Fields(), LoopConfig(rate_hz=rate_hz), flush_every_rows=5000)
+    nf = len(FIELDS)
+    with w:
+        for k in range(n):
+            t = 100.0 + k / rate_hz
+            s = math.sin(0.7 * t)
+            w.write((k, 2, t, t + 2e-5, 2e-5, 3e-5, 0, t, s, 1.0, 8, t, 0.1, 0.01, 0.02, 1.0,
+                     0.02 * s, 0.02 * s, 0) + (0.01 * s,) * nf)
+    return n
