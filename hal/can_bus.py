@@ -360,11 +360,13 @@ class CanLink:
     @property
     def stats(self) -> dict:
         """Counters: tx, rx (drained, error frames not counted), rx_received, tx_errors,
-        rx_errors, rx_overflow, record_errors, error_frames."""
+        rx_errors, rx_overflow, record_errors, error_frames, rx_garbage_lines (slcan lines
+        dropped as garbage by `hal.slcan_bulk`; 0 for other buses)."""
         out = {k: 0 for k in ("tx", "rx", "tx_errors", "rx_errors", "rx_overflow",
                               "record_errors", "error_frames")}
         out.update(self._stats)
         out["rx_received"] = self.rx_received
+        out["rx_garbage_lines"] = int(getattr(self._bus, "garbage_lines", 0))
         return out
 
     # -- lifecycle -------------------------------------------------------------------

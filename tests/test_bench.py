@@ -28,7 +28,9 @@ CONTROL_KEYS = ("law_tick_median_us", "law_tick_p99_us", "controller_step_median
                 "loop_tick_virtual_cpu_median_us", "loop_tick_virtual_rt_cpu_median_us",
                 "loop_tick_slcan_rt_cpu_median_us", "can_rtt_virtual_mean_ms",
                 "can_rtt_slcan_mean_ms", "lateness_p50_500hz_ms", "lateness_p99_500hz_ms",
-                "lateness_max_500hz_ms", "overruns_500hz", "lateness_p99_1000hz_ms")
+                "lateness_max_500hz_ms", "overruns_500hz", "lateness_p99_1000hz_ms",
+                "slcan_garbage_no_terminator_1MB_ms", "slcan_garbage_random_1MB_ms",
+                "slcan_garbage_short_lines_1MB_ms")
 #: figures with a target from the issues, and the target as printed
 TARGETS = {("gains", "synthesis_s"): "<= 2", ("gains", "synthesis_blas1_s"): "<= 2",
            ("gains", "lookup_median_us"): "<= 5",

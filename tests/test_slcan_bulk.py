@@ -118,3 +118,62 @@ def test_a_peer_that_hangs_up_is_an_error(bus_and_peer):
     with pytest.raises(can.CanOperationError):
         for _ in range(50):
             bus.recv(timeout=0.05)
+
+
+def _recv_frame(bus, arb_id: int, timeout_s: float):
+    """The first received frame with `arb_id` within timeout_s (None if none)."""
+    deadline = time.monotonic() + timeout_s
+    while time.monotonic() < deadline:
+        m = bus.recv(timeout=0.05)
+        if m is not None and m.arbitration_id == arb_id:
+            return m
+    return None
+
+
+def test_a_megabyte_of_garbage_is_dropped_and_counted(bus_and_peer):
+    """Bug 16.1: the old reader reran a regex over its whole buffer on every read -
+    quadratic in a line without terminator (16 KB took 3 s, 64 KB 44 s). 512 KB without
+    a terminator and 512 KB of random bytes are dropped (and counted), and the frame sent
+    after them arrives intact. (The speed itself: `bfly bench control`, figures
+    slcan_garbage_*.)"""
+    import random
+    bus, peer = bus_and_peer
+    rng = random.Random(16)
+    no_term = bytes(rng.choice(b"0123456789ABCDEFtxyz") for _ in range(1 << 19))
+    noise = rng.randbytes(1 << 19)
+    peer.write(b"t1011AA\r" + no_term + noise + b"\rt1232ABCD\r")
+    first = _recv_frame(bus, 0x101, 5.0)
+    assert first is not None and bytes(first.data) == b"\xaa"
+    m = _recv_frame(bus, 0x123, 10.0)
+    assert m is not None and bytes(m.data) == b"\xab\xcd"
+    # the unterminated half is one overlong line; the random half splits into many
+    assert bus.garbage_lines > 1000
+    assert bus.garbage_bytes >= len(no_term) + len(noise) - 20_000
+
+
+def test_a_malformed_frame_line_is_garbage_not_a_dead_link(bus_and_peer):
+    """python-can's own parser raises on 'tXYZ...' (int('XYZ', 16)) inside recv, which the
+    CAN link took for a dead adapter. Malformed frames (bad hex, DLC 9, data shorter or
+    longer than the DLC, id above 11 bits) are dropped and counted."""
+    bus, peer = bus_and_peer
+    bad = [b"tXYZ2ABCD", b"t1239" + b"00" * 9, b"t1232AB", b"t1232ABCDEF", b"t8001AB",
+           b"T2000000001AB", b"r12", b"d1231AB", b"\xff\xfe"]
+    peer.write(b"\r".join(bad) + b"\rt1232ABCD\r")
+    m = _recv_frame(bus, 0x123, 3.0)
+    assert m is not None and bytes(m.data) == b"\xab\xcd"
+    assert bus.garbage_lines == len(bad)
+
+
+def test_the_reader_keeps_replies_and_frames_with_timestamps():
+    """What passes the filter: frames (with python-can's optional 4-digit timestamp) and
+    the adapter's version / serial / status replies; z/Z acknowledgements and empty lines
+    are dropped without counting as garbage."""
+    from hal.slcan_bulk import LineFilter
+    p = LineFilter()
+    got = []
+    for piece in (b"t1232ABCD12", b"34\rz\rZ\r\r\aV1013\rNA1B2\rF00\rE10000805\rr7FF0\rT1FFFFFFF0\r",
+                  b"x" * 40, b"y" * 40, b"\rt0011AB\r"):
+        p.take(piece, got.append)
+    assert got == ["t1232ABCD1234\r", "V1013\r", "NA1B2\r", "F00\r", "E10000805\r", "r7FF0\r",
+                   "T1FFFFFFF0\r", "t0011AB\r"]
+    assert p.garbage_lines == 1 and p.garbage_bytes == 80

@@ -253,6 +253,31 @@ def bench_control(ctx: BenchContext) -> list[Figure]:
     figs += _loop_lateness(ctx)
     from tools.bench_monitor import stream_cost
     figs += stream_cost(ctx)
+    figs += slcan_garbage_figures()
+    return figs
+
+
+def slcan_garbage_figures(size: int = 1 << 20, reps: int = 5) -> list[Figure]:
+    """The slcan reader's parser (`hal.slcan_bulk.LineFilter`) on 1 MB of garbage fed in
+    the reader's 64 KB reads: without any line terminator, random bytes, and the worst
+    case for it, short bad lines ("t\\r" repeated); best of `reps`."""
+    import random
+    from hal.slcan_bulk import LineFilter
+    rng = random.Random(0)
+    kinds = {"no_terminator": bytes(rng.choice(b"0123456789ABCDEFtT") for _ in range(size)),
+             "random": rng.randbytes(size), "short_lines": b"t\r" * (size // 2)}
+    figs = []
+    for kind, data in kinds.items():
+        best = math.inf
+        for _ in range(reps):
+            f = LineFilter()
+            t0 = time.perf_counter()
+            for i in range(0, size, 1 << 16):
+                f.take(data[i:i + (1 << 16)], lambda line: None)
+            best = min(best, time.perf_counter() - t0)
+        figs.append(Figure(f"slcan_garbage_{kind}_1MB_ms", best * 1e3, "ms", ("<=", 50.0),
+                           note=f"{f.garbage_lines} garbage lines, {f.garbage_bytes} bytes "
+                                f"dropped; best of {reps}"))
     return figs
 
 
