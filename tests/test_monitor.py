@@ -122,3 +122,15 @@ def test_server_serves_page_vendored_files_and_strict_json(tmp_path):
     finally:
         loop.call_soon_threadsafe(loop.stop)
         th.join(5)
+
+
+def test_file_with_a_damaged_row_is_read_line_by_line(tmp_path):
+    p = tmp_path / "d.csv"
+    _write(p, 2000, spike_at=1500)
+    text = p.read_text().split("\n")
+    hdr = next(i for i, ln in enumerate(text) if not ln.startswith("#"))
+    text[hdr + 100] = "1,2,3"                         # a damaged row in the middle
+    p.write_text("\n".join(text))
+    tr = load_track(p, max_points=100)
+    assert tr.status["rows"] == 1999 and tr.status["stop_reason"] == "duration reached"
+    assert max(r[5] for r in tr.rows) == pytest.approx(4e-3)     # lateness_max_s kept

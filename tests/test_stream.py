@@ -183,3 +183,42 @@ def test_bfly_run_sim_streams_by_default_endpoint_option(tmp_path):
     assert len(ts) >= 95 and ts[-1] > 1.9                        # 50 Hz over 2 s
     assert main(["run", "--backend", "sim", "--duration", "1", "--stream-connect",
                  "tcp/192.168.1.5:7450"]) == 2                    # loopback only
+
+
+def test_process_fleet_robots_stream_with_their_fleet_view(tmp_path):
+    """Real-time robot processes (tools.fleet_proc) publish their streams; the status
+    carries whom each robot counts and its exchange counters."""
+    from tools.fleet_proc import run_fleet_procs
+    from tools.fleet_sim import FleetSimConfig
+    ep = f"tcp/127.0.0.1:{free_loopback_port()}"
+    st = MonitorState(stale_s=0.5)
+    seen = {}
+    with MonitorNode(st, ep):
+        import threading
+        done = threading.Event()
+
+        def watch():
+            while not done.wait(0.1):
+                for r in st.snapshot()["robots"]:
+                    if r["condition"] == "live" and r["status"].get("active"):
+                        seen[r["key"]] = r["status"]
+        th = threading.Thread(target=watch, daemon=True)
+        th.start()
+        res = run_fleet_procs(FleetSimConfig(robots=2, duration_s=6.0, rate_hz=200.0),
+                              workdir=str(tmp_path), fleet="pstream",
+                              stream=StreamConfig(connect_endpoints=(ep,)))
+        done.set()
+        th.join(2)
+        assert _wait(lambda: all(r["condition"] == "gone" for r in st.snapshot()["robots"]))
+        robots = st.snapshot()["robots"]
+    assert [r["key"] for r in robots] == ["pstream/0", "pstream/1"]
+    for r in robots:                        # each said goodbye with its stop reason in words
+        assert r["status"]["final"] and r["gone_reason"].startswith("stopped: ")
+        assert sum(1 for row in r["rows"] if row[2] is not None) > 0
+    if set(res.metrics["exit_codes"].values()) <= {0, 143}:
+        # both ran to the end (a starved host can make a robot leave its tube: then the
+        # fleet view is not what this test is about)
+        assert seen["pstream/0"]["active"] == [1] and seen["pstream/1"]["active"] == [0]
+        assert seen["pstream/0"]["accepted"] > 0
+        for r in robots:
+            assert sum(1 for row in r["rows"] if row[2] is not None) > 100

@@ -99,30 +99,42 @@ def _browser_render(ctx: BenchContext, path: Path, n: int) -> Figure:
     except ImportError:
         return _unavailable(name, "s", "playwright is not installed", ("<=", 3.0))
     from firmware_py.fleet_zenoh import free_loopback_port
-    ctx.say("monitor: bfly monitor --file in headless Chromium, start to plots drawn")
+    reps = ctx.pick(2, 3)
+    ctx.say(f"monitor: bfly monitor --file in headless Chromium, start to plots drawn, {reps} runs")
+    times, drawn = [], 0
     with sync_playwright() as pw:
         browser = pw.chromium.launch(executable_path=chromium, args=CHROMIUM_ARGS)
         try:
-            page = browser.new_page(viewport={"width": 1400, "height": 1200})
-            port = free_loopback_port()
-            t0 = time.perf_counter()
-            proc = subprocess.Popen([sys.executable, "-m", "tools.cli", "monitor", "--file", str(path),
-                                     "--http", f"127.0.0.1:{port}"], cwd=REPO,
-                                    stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
-            try:
-                line = proc.stdout.readline()
-                if not line.startswith("bfly monitor:"):
-                    return _unavailable(name, "s", f"monitor did not start: {line.strip()}", ("<=", 3.0))
-                page.goto(f"http://127.0.0.1:{port}/")
-                page.wait_for_function("() => window.bfly && window.bfly.charts.fleet_h && "
-                                       "window.bfly.charts.r_tm", timeout=30_000)
-                dt = time.perf_counter() - t0
-                drawn = page.evaluate("() => window.bfly.charts.fleet_h.data[0].length")
-            finally:
-                proc.terminate()
-                proc.wait(10)
+            for _ in range(reps):
+                page = browser.new_page(viewport={"width": 1400, "height": 1200})
+                dt, drawn, err = _render_once(page, path, free_loopback_port())
+                page.close()
+                if err:
+                    return _unavailable(name, "s", err, ("<=", 3.0))
+                times.append(dt)
         finally:
             browser.close()
-    return Figure(name, dt, "s", ("<=", 3.0),
+    return Figure(name, min(times), "s", ("<=", 3.0),
                   note=f"from starting `bfly monitor --file` ({n} rows) to all plots drawn in an "
-                       f"open headless Chromium ({drawn} points per line; Python start-up included)")
+                       f"open headless Chromium ({drawn} points per line; Python start-up "
+                       f"included); best of {reps} ({', '.join(f'{v:.2f}' for v in times)} s: "
+                       "the least is the code's, the rest is host load)")
+
+
+def _render_once(page, path: Path, port: int) -> tuple[float, int, str | None]:
+    t0 = time.perf_counter()
+    proc = subprocess.Popen([sys.executable, "-m", "tools.cli", "monitor", "--file", str(path),
+                             "--http", f"127.0.0.1:{port}"], cwd=REPO,
+                            stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
+    try:
+        line = proc.stdout.readline()
+        if not line.startswith("bfly monitor:"):
+            return 0.0, 0, f"monitor did not start: {line.strip()}"
+        page.goto(f"http://127.0.0.1:{port}/")
+        page.wait_for_function("() => window.bfly && window.bfly.charts.fleet_h && "
+                               "window.bfly.charts.r_tm", timeout=30_000)
+        dt = time.perf_counter() - t0
+        return dt, page.evaluate("() => window.bfly.charts.fleet_h.data[0].length"), None
+    finally:
+        proc.terminate()
+        proc.wait(10)

@@ -46,15 +46,26 @@ class UserError(Exception):
     """Bad input from the user: printed as one line, exit code 2."""
 
 
+#: input errors of the design modules (module, class): exit code 2 like ConfigError
+_INPUT_ERRORS = (("gains.orbit", "OrbitError"), ("gains.riccati", "RiccatiError"),
+                 ("gains.sync", "SyncDesignError"), ("gains.table", "GainTableError"))
+
+
+def _input_errors() -> tuple[type, ...]:
+    """ConfigError, UserError and the design modules' input errors - only of the modules
+    already imported (one that was not cannot have raised), so that a command that needs
+    no design (`bfly monitor`) does not import scipy just to name its errors."""
+    return (ConfigError, UserError) + tuple(getattr(sys.modules[m], c) for m, c in _INPUT_ERRORS
+                                            if m in sys.modules)
+
+
 def main(argv=None) -> int:
     args = _parser().parse_args(argv)
-    from gains.orbit import OrbitError
-    from gains.riccati import RiccatiError
-    from gains.sync import SyncDesignError
-    from gains.table import GainTableError
     try:
         return int(args._run(args) or 0)
-    except (ConfigError, OrbitError, RiccatiError, SyncDesignError, GainTableError, UserError) as exc:
+    except Exception as exc:
+        if not isinstance(exc, _input_errors()):
+            raise
         print(f"bfly {args.command}: error: {exc}", file=sys.stderr)
         return 2
     except KeyboardInterrupt:

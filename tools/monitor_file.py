@@ -32,12 +32,8 @@ _PLAIN = {"t": "t_start_s", "state": "state", "lateness_s": "lateness_s", "theta
 _EXTRA = ("compute_s", "skipped", "clipped")
 
 
-def _read_lines(path: Path) -> tuple[list[bytes], list[str], list[bytes]]:
-    """(comment lines, header column names, data lines) of a telemetry file."""
-    try:
-        data = path.read_bytes()
-    except OSError as exc:
-        raise TelemetryError(f"cannot read telemetry file {path}: {exc}") from exc
+def _read_lines(data: bytes, path: Path) -> tuple[list[bytes], list[str], list[bytes]]:
+    """(comment lines, header column names, data lines) of a telemetry file's bytes."""
     lines = data.split(b"\n")
     if not data.endswith(b"\n"):
         lines = lines[:-1]                        # a line cut by a crash
@@ -90,37 +86,146 @@ def load_track(path, max_points: int = DEFAULT_MAX_POINTS) -> Track:
     the first row).
 
     Reads every row only for the columns reduced by max (lateness, compute time, skipped,
-    clipped); the other columns only on each bucket's last row."""
+    clipped); the other columns only on each bucket's last row. A regular file (every row
+    with the header's field count: what the loop writes) is scanned with numpy on its bytes;
+    anything else goes line by line, dropping the damaged rows."""
     path = Path(path)
-    comments, header, body = _read_lines(path)
-    if "t_start_s" not in header:
-        raise TelemetryError(f"{path}: not a loop telemetry file (no column t_start_s)")
+    try:
+        data = path.read_bytes()
+    except OSError as exc:
+        raise TelemetryError(f"cannot read telemetry file {path}: {exc}") from exc
+    lay = _layout(data)
+    fast = None
+    if lay is not None:
+        comments, header, b0, b1 = lay
+        if "t_start_s" not in header:
+            raise TelemetryError(f"{path}: not a loop telemetry file (no column t_start_s)")
+        fast = _scan_rows(data, b0, b1, header)
+    if fast is not None:
+        allrows, lines = fast
+    else:
+        comments, header, body = _read_lines(data, path)
+        if "t_start_s" not in header:
+            raise TelemetryError(f"{path}: not a loop telemetry file (no column t_start_s)")
+        nh = len(header)
+        body = [ln for ln in body if ln.count(b",") == nh - 1 and not ln.startswith(b"#")]
+        every = [c for c in _EXTRA + ("lateness_s",) if c in header]
+        full = _loadtxt(body, [header.index(c) for c in every], nh)
+        allrows = {c: full[:, j] for j, c in enumerate(every)}
+        lines = body
     nh = len(header)
-    if body and body[-1].count(b",") != nh - 1:
-        body = [ln for ln in body if ln.count(b",") == nh - 1]
-    n = len(body)
+    n = len(lines)
     b = max(1, math.ceil(n / max(1, int(max_points))))
     nan = np.full(n, np.nan)
-    every = [c for c in _EXTRA + ("lateness_s",) if c in header]
-    full = _loadtxt(body, [header.index(c) for c in every], nh)
-    n = full.shape[0]
-    allrows = {c: full[:, j] for j, c in enumerate(every)}
     m = math.ceil(n / b) if n else 0
-    picked = [body[i] for i in (np.minimum(np.arange(1, m + 1) * b, n) - 1)] if m else []
+    picked = [lines[i] for i in (np.minimum(np.arange(1, m + 1) * b, n) - 1)] if m else []
     plain = [c for c in _PLAIN.values() if c in header]
     sub = _loadtxt(picked, [header.index(c) for c in plain], nh)
     subcols = {c: sub[:, j] for j, c in enumerate(plain)}
     out: dict[str, np.ndarray] = {}
     for sc, src in _PLAIN.items():
         out[sc] = subcols.get(src, np.full(m, np.nan))
-    get = lambda c: allrows.get(c, nan[:n])                        # noqa: E731
-    out["lateness_max_s"] = _bucket(get("lateness_s"), b, "max") if n else nan[:0]
-    out["compute_max_s"] = _bucket(get("compute_s"), b, "max") if n else nan[:0]
-    out["clipped"] = _bucket(get("clipped"), b, "max") if n else nan[:0]
+    get = lambda c: allrows.get(c, nan)                            # noqa: E731
+    out["lateness_max_s"] = _bucket(get("lateness_s"), b, "max") if n else nan
+    out["compute_max_s"] = _bucket(get("compute_s"), b, "max") if n else nan
+    out["clipped"] = _bucket(get("clipped"), b, "max") if n else nan
     over = np.cumsum(np.nan_to_num(get("skipped")) > 0).astype(float)
-    out["overruns"] = _bucket(over, b, "last") if n else nan[:0]
-    t_first = float(_loadtxt(body[:1], [header.index("t_start_s")], nh)[0, 0]) if n else 0.0
+    out["overruns"] = _bucket(over, b, "last") if n else nan
+    t_first = float(_loadtxt([lines[0]], [header.index("t_start_s")], nh)[0, 0]) if n else 0.0
     return _to_track(_metadata(comments), out, n, b, t_first)
+
+
+class _Lines:
+    """Lines of a byte buffer by index, sliced on demand (the fast path keeps no list)."""
+
+    def __init__(self, data: bytes, starts: np.ndarray, ends: np.ndarray) -> None:
+        self.data, self.starts, self.ends = data, starts, ends
+
+    def __len__(self) -> int:
+        return int(self.starts.size)
+
+    def __getitem__(self, i) -> bytes:
+        return self.data[int(self.starts[i]):int(self.ends[i])]
+
+
+def _layout(data: bytes):
+    """(comments, header, body start, body end) of a regular file: comment lines first,
+    the header, the rows, comment lines (the trailer) last; a cut last line is left out.
+    None when a comment line sits between rows or there is no header."""
+    pos, comments = 0, []
+    while data.startswith(b"#", pos):
+        e = data.find(b"\n", pos)
+        if e < 0:
+            return None
+        comments.append(data[pos:e])
+        pos = e + 1
+    e = data.find(b"\n", pos)
+    if e < 0:
+        return None
+    header = data[pos:e].decode("ascii", "replace").split(",")
+    b0 = e + 1
+    end = len(data) if data.endswith(b"\n") else data.rfind(b"\n") + 1
+    tail = []
+    while end > b0:
+        k = data.rfind(b"\n", b0 - 1, end - 1) + 1           # start of the last line
+        if not data.startswith(b"#", k):
+            break
+        tail.insert(0, data[k:end - 1])
+        end = k
+    if data.find(b"\n#", b0 - 1, end) >= 0:
+        return None
+    return comments + tail, header, b0, max(b0, end)
+
+
+def _scan_rows(data: bytes, b0: int, b1: int, header: list[str]):
+    """({lateness_s, compute_s, skipped, clipped: (n,) float}, _Lines) for the rows in
+    data[b0:b1], or None if any row's field count differs from the header's.
+
+    Finds every comma and newline with numpy; the two float columns are gathered into a
+    small "lateness,compute,..." text for numpy's C parser; skipped and clipped (integers)
+    are read as 'is the field other than "0"'."""
+    need = ("lateness_s", "compute_s", "skipped", "clipped")
+    if b1 <= b0 or any(c not in header for c in need):
+        return None
+    idx = [header.index(c) for c in need]
+    if idx[1] != idx[0] + 1 or min(idx) == 0:
+        return None
+    buf = np.frombuffer(data, dtype=np.uint8)[b0:b1]
+    ends = np.flatnonzero(buf == 10)
+    nh = len(header)
+    commas = np.flatnonzero(buf == 44)
+    n = ends.size
+    if n == 0 or commas.size != n * (nh - 1):
+        return None
+    commas = commas.reshape(n, nh - 1)
+    starts = np.empty(n, dtype=np.int64)
+    starts[0] = 0
+    starts[1:] = ends[:-1] + 1
+    if np.any(commas[:, 0] <= starts) or np.any(commas[:, -1] >= ends):
+        return None                                 # commas spread unevenly over the lines
+    field = lambda j: (commas[:, j - 1] + 1, commas[:, j] if j < nh - 1 else ends)  # noqa: E731
+    fb, _ = field(idx[0])
+    _, fe = field(idx[1])
+    pair = np.fromstring(_gather(buf, fb, fe), dtype=float, sep=",")
+    if pair.size != 2 * n:
+        return None
+    pair = pair.reshape(n, 2)
+    out = {"lateness_s": pair[:, 0], "compute_s": pair[:, 1]}
+    for name, j in (("skipped", idx[2]), ("clipped", idx[3])):
+        fb, fe = field(j)
+        out[name] = (~((fe - fb == 1) & (buf[fb] == ord("0")))).astype(float)
+    return out, _Lines(data, starts + b0, ends + b0)
+
+
+def _gather(buf: np.ndarray, begin: np.ndarray, end: np.ndarray) -> bytes:
+    """The byte ranges [begin, end) of buf joined by commas, as one bytes."""
+    lens = end - begin + 1
+    offs = np.cumsum(lens) - lens
+    total = int(lens.sum())
+    src = np.arange(total, dtype=np.int64) - np.repeat(offs - begin, lens)
+    out = buf[np.minimum(src, buf.size - 1)].copy()
+    out[offs + lens - 1] = 44                 # one comma-separated list for np.fromstring
+    return out[:-1].tobytes()
 
 
 def _metadata(comments: list[bytes]) -> dict:
