@@ -155,6 +155,7 @@ class MonitorState:
             why = "stopped: " + str(status.get("stop_reason") or "stream closed")
             self._set_gone(tr, rx, why)
             tr.gone_reason = why              # even if the token vanished first
+            self._break(tr)                   # (then these rows came after its break)
         self._trim(tr, rx)
 
     def _break(self, tr: Track) -> None:
