@@ -29,7 +29,23 @@ def add_arguments(p):
     p.add_argument("--camera-rate", type=float, default=60.0, dest="camera_rate")
     p.add_argument("--delay", type=float, default=0.015, help="camera latency, s")
     p.add_argument("--noise", action="store_true", help="camera noise (0.2 deg)")
-    p.add_argument("--encoder-rate", type=float, default=1000.0, dest="encoder_rate")
+    p.add_argument("--encoder-rate-hz", "--encoder-rate", type=float, default=1000.0, dest="encoder_rate",
+                   help="cyclic encoder estimates, Hz (ODrive's default: 100)")
+    p.add_argument("--heartbeat-rate-hz", type=float, default=20.0, dest="heartbeat_rate",
+                   help="cyclic heartbeats, Hz (ODrive's default: 10)")
+    p.add_argument("--bitrate", type=int, default=1_000_000,
+                   help="the drive's CAN bitrate, bit/s (slcan: a client at another rate hears nothing)")
+    p.add_argument("--firmware", choices=["0.5", "0.6"], default="0.6",
+                   help="0.5: no Get_Version answer, 0.5.x error bits")
+    p.add_argument("--watchdog", choices=["on", "off"], default="on",
+                   help="the drive's axis watchdog (off: a cut-off drive keeps its torque)")
+    p.add_argument("--node-id", type=int, default=0, dest="node_id")
+    p.add_argument("--gear-ratio", type=float, default=1.0, dest="gear_ratio")
+    p.add_argument("--encoder-offset-turns", type=float, default=0.0, dest="encoder_offset_turns",
+                   help="motor position reported at frame angle 0, turns (for bfly zero)")
+    p.add_argument("--bus-off-at", type=float, dest="bus_off_at", help="inject a bus-off at t, s")
+    p.add_argument("--error-passive-at", type=float, dest="error_passive_at",
+                   help="inject error-passive at t, s")
     p.add_argument("--xi0", default="0,0,0")
     p.add_argument("--friction", action="store_true")
     p.add_argument("--param-error", type=float, default=0.0, dest="param_error")
@@ -76,7 +92,12 @@ def run(args) -> int:
     try:
         dcfg = SimDriveConfig(encoder_rate_hz=args.encoder_rate, can_drop=args.can_drop,
                               can_delay_s=args.can_delay, can_silence_at_s=args.can_silence_at,
-                              seed=args.seed)
+                              seed=args.seed, heartbeat_rate_hz=args.heartbeat_rate,
+                              bitrate_bit_s=args.bitrate, firmware=args.firmware,
+                              watchdog_timeout_s=0.1 if args.watchdog == "on" else 0.0,
+                              node_id=args.node_id, gear_ratio=args.gear_ratio,
+                              encoder_offset_turns=args.encoder_offset_turns,
+                              bus_off_at_s=args.bus_off_at, error_passive_at_s=args.error_passive_at)
         pcfg = PlantConfig(friction=args.friction, inertia_error=args.param_error, seed=args.seed)
         sender = UdpBallSender(args.ball_send)
         host, port = parse_endpoint(args.listen) if args.can_interface == "slcan" else ("", 0)
@@ -94,8 +115,10 @@ def run(args) -> int:
     ball = threading.Thread(target=_ball_loop, daemon=True,
                             args=(plant, sender, args.camera_rate, args.delay, args.noise, stop,
                                   np.random.default_rng(args.seed)))
-    if args.duration > 0:
-        threading.Timer(args.duration, stop.set).start()
+    timer = threading.Timer(args.duration, stop.set) if args.duration > 0 else None
+    if timer is not None:
+        timer.daemon = True           # a signal ends the process now, not at --duration
+        timer.start()
     try:
         if args.can_interface == "slcan":
             from sim_hal.slcan_server import serve_simulated_drive
@@ -115,5 +138,7 @@ def run(args) -> int:
                     pass
     finally:
         stop.set()
+        if timer is not None:
+            timer.cancel()
         sender.close()
     return 0

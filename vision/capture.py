@@ -217,6 +217,7 @@ class CameraBallSensor(BallSensor):
         self._processing = False
         self.settings: list[Setting] = []
         self.settings_warnings: list[str] = []
+        self.frame_size: tuple[int, int] | None = None     # (width, height) of the first frame
         self._reset_stats()
 
     def _reset_stats(self):
@@ -326,6 +327,8 @@ class CameraBallSensor(BallSensor):
                         break
                     raise HalError("the camera stopped delivering frames")
                 k += 1
+                if self.frame_size is None:
+                    self.frame_size = (int(frame.shape[1]), int(frame.shape[0]))
                 t_exp = self._exposure_time(arrival)
                 self._last_ts = t_exp
                 with self._new:

@@ -1,0 +1,208 @@
+"""`bfly check` against simulated drives in their own processes (`bfly sim-robot`, slcan
+over socket://127.0.0.1, real frames): every CAN check against a drive that passes it and
+one that fails it. The robots start side by side; each robot's checks run in turn (one
+slcan client at a time), the robots' in parallel."""
+import json
+import re
+import socket
+import subprocess
+import sys
+import threading
+from pathlib import Path
+
+import pytest
+
+ROOT = Path(__file__).resolve().parents[1]
+BFLY = [sys.executable, "-m", "tools.cli"]
+
+#: robot name -> sim-robot options
+ROBOTS = {
+    "good": [],
+    "odrive_defaults": ["--encoder-rate-hz", "100", "--heartbeat-rate-hz", "10"],
+    "no_watchdog_250k": ["--watchdog", "off", "--bitrate", "250000"],
+    "fw05_slow_heartbeat": ["--firmware", "0.5", "--heartbeat-rate-hz", "2"],
+    "silent": ["--can-silence-at", "0"],
+}
+
+
+def _free_port(kind=socket.SOCK_STREAM) -> int:
+    with socket.socket(socket.AF_INET, kind) as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
+def _check(robot, *extra, config=None):
+    cmd = BFLY + ["check", "--can-interface", "slcan", "--can-channel",
+                  f"socket://127.0.0.1:{robot['tcp']}", "--ball", "udp", "--ball-listen",
+                  f"127.0.0.1:{robot['udp']}", "--non-interactive", "--measure-s", "0.6", "--watchdog-wait-s", "0.8",
+                  "--json", "-"] + list(extra)
+    if config:
+        cmd = BFLY + ["check", "--config", str(config), "--ball", "udp", "--ball-listen",
+                      f"127.0.0.1:{robot['udp']}", "--non-interactive", "--measure-s", "0.6", "--watchdog-wait-s", "0.8",
+                      "--json", "-"] + list(extra)
+    p = subprocess.run(cmd, cwd=ROOT, capture_output=True, text=True, timeout=120)
+    assert p.returncode in (0, 1), p.stderr
+    doc = json.loads(p.stdout)
+    return p.returncode, {c["name"]: c for c in doc["checks"]}
+
+
+def _toml(tmp, robot) -> Path:
+    path = tmp / "lab.toml"
+    path.write_text(f"""
+[motor]
+node_id = 0
+gear_ratio = 1.0
+sign = 1
+zero_offset_rad = 0.0
+torque_constant_nm_per_a = 0.0
+max_velocity_rad_s = 200.0
+firmware = "0.6"
+
+[can]
+interface = "slcan"
+channel = "socket://127.0.0.1:{robot['tcp']}"
+bitrate_bit_s = 1000000
+
+[camera]
+source = "0"
+backend = "v4l2"
+width_px = 640
+height_px = 480
+fps_hz = 120.0
+fourcc = "MJPG"
+exposure_s = 0.004
+buffer_size_frames = 1
+
+[realtime]
+enabled = true
+priority = 50
+lock_memory = true
+""")
+    return path
+
+
+#: robot -> list of (key, extra options, use the TOML)
+PLAN = {
+    "good": [("wrong_node_no_camera", ("--node-id", "5", "--ball", "camera", "--camera-source",
+                                       "/nonexistent/cam.avi", "--skip", "watchdog"), False),
+             ("toml", (), True)],
+    "odrive_defaults": [("defaults", ("--skip", "watchdog"), False)],
+    "no_watchdog_250k": [("at_250k", ("--can-bitrate", "250000"), False),
+                         ("at_1M", ("--can-bitrate", "1000000", "--skip", "watchdog"), False)],
+    "fw05_slow_heartbeat": [("fw05", (), False)],
+    "silent": [("silent", (), False)],
+}
+
+
+@pytest.fixture(scope="module")
+def results(tmp_path_factory):
+    tmp = tmp_path_factory.mktemp("check")
+    robots, procs = {}, []
+    try:
+        for name, opts in ROBOTS.items():
+            r = {"tcp": _free_port(), "udp": _free_port(socket.SOCK_DGRAM)}
+            p = subprocess.Popen(BFLY + ["sim-robot", "--listen", f"127.0.0.1:{r['tcp']}",
+                                         "--ball-send", f"127.0.0.1:{r['udp']}", "--duration", "90"]
+                                 + opts, cwd=ROOT, stdout=subprocess.PIPE, stderr=subprocess.PIPE,
+                                 text=True)
+            procs.append(p)
+            robots[name] = r
+        for p in procs:
+            line = p.stdout.readline()
+            assert line.startswith("SIM_ROBOT_READY"), p.stderr.read()
+        out, errors = {}, []
+
+        def work(name):
+            try:
+                for key, extra, toml in PLAN[name]:
+                    cfg = _toml(tmp, robots[name]) if toml else None
+                    out[key] = _check(robots[name], *extra, config=cfg)
+            except Exception as exc:  # noqa: BLE001 - reported below
+                errors.append(f"{name}: {exc!r}")
+        threads = [threading.Thread(target=work, args=(n,)) for n in PLAN]
+        for t in threads:
+            t.start()
+        for t in threads:
+            t.join()
+        assert not errors, errors
+        yield out
+    finally:
+        for p in procs:
+            p.terminate()
+        for p in procs:
+            p.communicate(timeout=10)
+
+
+def test_odrive_default_rates_fail_naming_the_encoder_setting(results):
+    rc, c = results["defaults"]
+    assert rc == 1
+    enc = c["encoder rate"]
+    assert enc["status"] == "FAIL"
+    hz = float(re.match(r"encoder rate (\d+) Hz", enc["value"]).group(1))
+    assert 85 <= hz <= 115                                  # the drive sends at 100 Hz
+    assert "encoder_msg_rate_ms = 1" in enc["fix"]
+    assert c["heartbeat rate"]["status"] == "WARN"          # 10 Hz: inside the timeout, late
+
+
+def test_good_drive_from_the_toml_passes(results):
+    rc, c = results["toml"]
+    assert rc == 0, {k: v for k, v in c.items() if v["status"] == "FAIL"}
+    for name in ("can interface", "can state", "drive node", "firmware", "heartbeat rate",
+                 "encoder rate", "bus load", "drive watchdog", "ball", "rt privileges"):
+        assert c[name]["status"] == "PASS", c[name]
+    assert "WATCHDOG_TIMER_EXPIRED" in c["drive watchdog"]["value"]
+
+
+def test_wrong_node_and_camera_that_does_not_open(results):
+    rc, c = results["wrong_node_no_camera"]
+    assert rc == 1
+    assert c["drive node"]["status"] == "FAIL" and "node_id = 0" in c["drive node"]["fix"]
+    assert c["camera"]["status"] == "FAIL" and "/nonexistent/cam.avi" in c["camera"]["value"]
+    assert c["calibration"]["status"] == "FAIL"              # --ball camera without one
+
+
+def test_bitrate_the_load_does_not_fit_and_watchdog_off(results):
+    rc, c = results["at_250k"]
+    assert rc == 1
+    assert c["bus load"]["status"] == "FAIL" and "250 kbit/s" in c["bus load"]["value"]
+    assert "bitrate 1000000" in c["bus load"]["fix"]
+    assert c["drive watchdog"]["status"] == "WARN" and "keeps its last torque" in c["drive watchdog"]["value"]
+    assert "enable_watchdog = True" in c["drive watchdog"]["fix"]
+    assert c["encoder rate"]["status"] == "PASS"
+
+
+def test_bitrate_mismatch_is_error_passive_and_silence(results):
+    rc, c = results["at_1M"]
+    assert rc == 1
+    assert c["can state"]["status"] == "FAIL" and "error-passive" in c["can state"]["value"]
+    assert c["drive node"]["status"] == "FAIL"
+
+
+def test_firmware_05_and_slow_heartbeat(results):
+    rc, c = results["fw05"]
+    assert rc == 1
+    assert c["firmware"]["status"] == "FAIL" and 'firmware = "0.5"' in c["firmware"]["fix"]
+    assert c["heartbeat rate"]["status"] == "FAIL" and "heartbeat_rate_ms" in c["heartbeat rate"]["fix"]
+    # the 0.5.x watchdog bit (0x800) named from the 0.5 table
+    assert c["drive watchdog"]["status"] == "PASS", c["drive watchdog"]
+
+
+def test_drive_that_never_answers(results):
+    rc, c = results["silent"]
+    assert rc == 1
+    assert c["drive node"]["status"] == "FAIL" and "never answered" in c["drive node"]["value"]
+
+
+def test_no_adapter_and_config_errors(tmp_path):
+    p = subprocess.run(BFLY + ["check", "--can-interface", "slcan", "--can-channel",
+                               f"socket://127.0.0.1:{_free_port()}", "--non-interactive",
+                               "--skip", "camera", "--skip", "realtime", "--json", "-"],
+                       cwd=ROOT, capture_output=True, text=True, timeout=60)
+    assert p.returncode == 1
+    c = {x["name"]: x for x in json.loads(p.stdout)["checks"]}
+    assert c["can interface"]["status"] == "FAIL" and "sim-robot" in c["can interface"]["fix"]
+    bad = tmp_path / "bad.toml"
+    bad.write_text("[can]\nbitrate = 500000\n")           # no unit: refused
+    p = subprocess.run(BFLY + ["check", "--config", str(bad)], cwd=ROOT, capture_output=True,
+                       text=True, timeout=60)
+    assert p.returncode == 2 and "bitrate_bit_s" in p.stderr

@@ -1,0 +1,106 @@
+"""`bfly check`: the pre-flight of a rig, with the drive idle (no torque).
+
+Takes the options and TOML of `bfly run --backend can` ([motor], [can], [camera],
+[realtime], --rate, --encoder-stale-periods, --ball) and prints one line per check:
+PASS / WARN / FAIL / SKIP, the measured value, and under it the fix (the drive setting or
+command to change). Checks: the CAN interface (up, state, bitrate where the OS tells),
+the drive answering at its node id, its firmware (Get_Version) and error-bit table, the
+heartbeat and encoder rates against what the loop needs, the bus load against the
+bitrate, the drive's watchdog (probed: closed loop at zero torque, then silence), the
+encoder sign (interactive: you turn the frame), the camera (rate, exposure, latency, the
+ball found) and its calibration, real-time privileges and the kernel, fleet clocks.
+What each FAIL means: docs/lab.md. Exit code 0: no FAIL; 1: a FAIL; 2: bad options.
+"""
+from __future__ import annotations
+
+import sys
+import threading
+
+from gains.strict import ConfigError
+from tools.common import emit_json
+
+
+def add_arguments(p):
+    from tools.lab_config import add_lab_arguments
+    p.add_argument("--backend", choices=["can"], default="can",
+                   help="the rig (rehearse with `bfly sim-robot` and --can-interface slcan)")
+    p.add_argument("--rate", type=float, default=500.0, help="the loop's control rate, Hz")
+    p.add_argument("--encoder-stale-periods", type=float, default=3.0, dest="stale_periods")
+    p.add_argument("--ball", choices=["camera", "udp"], default="camera",
+                   help="ball source as for bfly run (udp: a simulated robot's)")
+    p.add_argument("--ball-listen", default="127.0.0.1:47001", dest="ball_listen")
+    p.add_argument("--measure-s", type=float, default=1.0, dest="measure_s",
+                   help="how long to listen to the bus and the camera, s")
+    p.add_argument("--watchdog-wait-s", type=float, default=1.5, dest="watchdog_wait_s",
+                   help="how long the watchdog probe waits for the drive to drop out, s")
+    p.add_argument("--skip", action="append", default=[],
+                   choices=["watchdog", "sign", "camera", "realtime"], help="leave a check out")
+    p.add_argument("--non-interactive", action="store_true", dest="non_interactive",
+                   help="skip the steps that need a person at the rig (the encoder sign)")
+    p.add_argument("--json", metavar="FILE", help="write the results as JSON ('-' = stdout)")
+    p.add_argument("--quiet", action="store_true", help="no lines, only the exit code / JSON")
+    add_lab_arguments(p)
+
+
+def _ask(prompt: str) -> str:
+    print(prompt, end="", file=sys.stderr, flush=True)
+    line = sys.stdin.readline()
+    return line if line else "s"          # end of input: skip
+
+
+def _options(args) -> None:
+    if not (args.rate > 0 and args.stale_periods > 0):
+        raise ConfigError("--rate and --encoder-stale-periods must be > 0")
+    if not (0.2 <= args.measure_s <= 30):
+        raise ConfigError(f"--measure-s must be in [0.2, 30] s, got {args.measure_s!r}")
+    if not (0.1 <= args.watchdog_wait_s <= 30):
+        raise ConfigError(f"--watchdog-wait-s must be in [0.1, 30] s, got {args.watchdog_wait_s!r}")
+
+
+def collect(args, lab) -> list:
+    """Run every check (CAN and ball side by side) and return the Check list in order."""
+    from tools import preflight_host as host
+    from tools.preflight_can import CanProbe, Check, Needs
+    needs = Needs(args.rate, args.stale_periods / args.rate)
+    ball: list = []
+
+    def ball_side():
+        if "camera" in args.skip:
+            ball.append(Check("camera", "SKIP", "--skip camera"))
+        elif args.ball == "udp":
+            ball.extend(host.udp_ball_checks(args.ball_listen, args.measure_s))
+        else:
+            ball.extend(host.camera_checks(lab, args.measure_s))
+    th = threading.Thread(target=ball_side, name="bfly-check-ball", daemon=True)
+    th.start()
+    probe = CanProbe(lab, needs, args.measure_s, args.watchdog_wait_s, tuple(args.skip))
+    out = probe.run(None if args.non_interactive else _ask)
+    th.join()
+    out += ball
+    out += [Check("rt privileges", "SKIP", "--skip realtime")] if "realtime" in args.skip \
+        else host.realtime_checks(lab)
+    out.append(host.fleet_check())
+    return out
+
+
+def run(args) -> int:
+    from gains.strict import to_dict
+    from tools.config import load_config
+    from tools.lab_config import lab_setup
+    _options(args)
+    cfg = load_config(args.config)
+    lab = lab_setup(args, cfg)
+    checks = collect(args, lab)
+    fails = [c for c in checks if c.status == "FAIL"]
+    summary = {s: sum(c.status == s for c in checks) for s in ("PASS", "WARN", "FAIL", "SKIP")}
+    doc = {"ok": not fails, "summary": summary,
+           "checks": [{"name": c.name, "status": c.status, "value": c.value, "fix": c.fix}
+                      for c in checks],
+           "config": {n: to_dict(getattr(lab, n)) for n in ("motor", "can", "camera", "realtime")}}
+    to_stdout = emit_json(doc, args.json)
+    if not args.quiet and not to_stdout:
+        for c in checks:
+            print(c.line())
+        print(f"bfly check: {summary['PASS']} PASS, {summary['WARN']} WARN, {summary['FAIL']} FAIL, "
+              f"{summary['SKIP']} SKIP" + (" - see docs/lab.md for what each FAIL means" if fails else ""))
+    return 1 if fails else 0
