@@ -19,7 +19,7 @@ BFLY = [sys.executable, "-m", "tools.cli"]
 ROBOTS = {
     "good": [],
     "odrive_defaults": ["--encoder-rate-hz", "100", "--heartbeat-rate-hz", "10"],
-    "no_watchdog_250k": ["--watchdog", "off", "--bitrate", "250000"],
+    "no_watchdog_125k": ["--watchdog", "off", "--bitrate", "125000"],
     "fw05_slow_heartbeat": ["--firmware", "0.5", "--heartbeat-rate-hz", "2"],
     "silent": ["--can-silence-at", "0"],
 }
@@ -87,7 +87,7 @@ PLAN = {
                                        "/nonexistent/cam.avi", "--skip", "watchdog"), False),
              ("toml", (), True)],
     "odrive_defaults": [("defaults", ("--skip", "watchdog"), False)],
-    "no_watchdog_250k": [("at_250k", ("--can-bitrate", "250000"), False),
+    "no_watchdog_125k": [("at_125k", ("--can-bitrate", "125000"), False),
                          ("at_1M", ("--can-bitrate", "1000000", "--skip", "watchdog"), False)],
     "fw05_slow_heartbeat": [("fw05", (), False)],
     "silent": [("silent", (), False)],
@@ -162,10 +162,10 @@ def test_wrong_node_and_camera_that_does_not_open(results):
 
 
 def test_bitrate_the_load_does_not_fit_and_watchdog_off(results):
-    rc, c = results["at_250k"]
+    rc, c = results["at_125k"]
     assert rc == 1
-    assert c["bus load"]["status"] == "FAIL" and "250 kbit/s" in c["bus load"]["value"]
-    assert "bitrate 1000000" in c["bus load"]["fix"]
+    assert c["bus load"]["status"] == "FAIL" and "125 kbit/s" in c["bus load"]["value"]
+    assert "bitrate_bit_s = 1000000" in c["bus load"]["fix"]
     assert c["drive watchdog"]["status"] == "WARN" and "keeps its last torque" in c["drive watchdog"]["value"]
     assert "enable_watchdog = True" in c["drive watchdog"]["fix"]
     assert c["encoder rate"]["status"] == "PASS"

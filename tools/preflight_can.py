@@ -304,9 +304,11 @@ class CanProbe:
         value = (f"{bits / 1e3:.0f} kbit/s = {100 * load:.0f} % of {bitrate / 1e3:g} kbit/s "
                  f"({heard:.0f} frames/s heard + {ours:.0f}/s the loop sends; worst-case bit stuffing)")
         better = 1_000_000 if bitrate < 1_000_000 else bitrate
+        ch = self.lab.can.channel
+        host = (f"`ip link set {ch} down && ip link set {ch} up type can bitrate {better}` and "
+                if self.lab.can.interface == "socketcan" else "")
         fix = (f"raise the bitrate on both sides: drive {odrive_setting('0.6', 'baud', better)}, {SAVE}; "
-               f"host `ip link set {self.lab.can.channel} down && ip link set {self.lab.can.channel} up type "
-               f"can bitrate {better}` and [can] bitrate_bit_s = {better}")
+               f"host {host}[can] bitrate_bit_s = {better}")
         if load > LOAD_FAIL:
             return Check("bus load", "FAIL", value + f"; more than {100 * LOAD_FAIL:.0f} % leaves no "
                          "room for retransmissions", fix)
