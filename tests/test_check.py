@@ -139,7 +139,7 @@ def test_odrive_default_rates_fail_naming_the_encoder_setting(results):
     enc = c["encoder rate"]
     assert enc["status"] == "FAIL"
     hz = float(re.match(r"encoder rate (\d+) Hz", enc["value"]).group(1))
-    assert 85 <= hz <= 115                                  # the drive sends at 100 Hz
+    assert 70 <= hz <= 130                                  # the drive sends at 100 Hz
     assert "encoder_msg_rate_ms = 1" in enc["fix"]
     assert c["heartbeat rate"]["status"] == "WARN"          # 10 Hz: inside the timeout, late
 

@@ -95,11 +95,14 @@ class Traffic:
     """Frames heard in a listening window, per (node id, message name).
 
     Rates count the frames taken off the link after `warmup_s` (what was queued before the
-    window started does not count) over the time from then to the last drain."""
+    window started does not count) over the time from then to the last drain; for 50 frames
+    or more, the median count per 0.1 s bin (a host that stalls and then delivers a burst
+    moves a few bins, not the median)."""
 
     def __init__(self, warmup_s: float = 0.1) -> None:
         self.times: dict = collections.defaultdict(list)
         self.counted: collections.Counter = collections.Counter()
+        self.bins: dict = collections.defaultdict(collections.Counter)
         self.last: dict = {}
         self.other = 0
         self.version: dict | None = None
@@ -115,15 +118,24 @@ class Traffic:
         key = (frame.node_id, frame.name)
         self.times[key].append(t)
         self.last[key] = frame.signals
-        if time.monotonic() >= self._t_warm:
+        now = time.monotonic()
+        if now >= self._t_warm:
             self.counted[key] += 1
+            self.bins[key][int((now - self._t_warm) / self.BIN_S)] += 1
 
     @property
     def window_s(self) -> float:
         return max(self._t_end - self._t_warm, 1e-3)
 
+    BIN_S = 0.1
+
     def rate_hz(self, node: int, name: str, window_s: float | None = None) -> float:
-        return self.counted[(node, name)] / self.window_s
+        key = (node, name)
+        n_bins = int(self.window_s / self.BIN_S)
+        if self.counted[key] < 50 or n_bins < 3:
+            return self.counted[key] / self.window_s
+        counts = sorted(self.bins[key].get(i, 0) for i in range(n_bins))
+        return counts[len(counts) // 2] / self.BIN_S
 
     def max_gap_s(self, node: int, name: str) -> float | None:
         ts = self.times.get((node, name), [])
