@@ -25,7 +25,9 @@ from hal.interfaces import BackendUnavailable
 TWO_PI = 2.0 * math.pi
 #: bits/s that are still fine / the most we accept, as a fraction of the bitrate
 LOAD_WARN, LOAD_FAIL = 0.5, 0.8
-HEARTBEAT_GOOD_HZ = 20.0
+#: heartbeats per heartbeat timeout: below HB_FAIL one lost heartbeat stops the robot;
+#: below HB_GOOD drive errors are seen late
+HB_FAIL, HB_GOOD = 2.0, 4.0
 
 
 @dataclass
@@ -281,14 +283,14 @@ class CanProbe:
     def heartbeat_rate(self, tr: Traffic, fw: str) -> Check:
         timeout = self.lab.motor.heartbeat_timeout_s
         r = tr.rate_hz(self.node, "Heartbeat", self.measure_s)
-        need = 2.0 / timeout
+        need, good = HB_FAIL / timeout, HB_GOOD / timeout
         value = f"{r:.1f} Hz (the loop stops after {timeout * 1e3:.0f} ms without one; drive errors " \
                 f"are seen up to {1e3 / max(r, 1e-9):.0f} ms late)"
         fix = f"on the drive {odrive_setting(fw, 'heartbeat', 20)}, {SAVE}"
         if r < need:
             return Check("heartbeat rate", "FAIL", value + f"; needs >= {need:.1f} Hz", fix)
-        if r < HEARTBEAT_GOOD_HZ * 0.95:
-            return Check("heartbeat rate", "WARN", value + f"; {HEARTBEAT_GOOD_HZ:g} Hz or more advised", fix)
+        if r < good:
+            return Check("heartbeat rate", "WARN", value + f"; {good:.1f} Hz or more advised", fix)
         return Check("heartbeat rate", "PASS", value)
 
     def encoder_rate(self, tr: Traffic, fw: str) -> Check:
