@@ -130,9 +130,21 @@ def open_python_can_bus(cfg: CanBusConfig):
         else:
             bus = can.Bus(**kwargs)
     except (can.CanError, OSError, ValueError, ImportError) as exc:
-        raise CanLinkError(f"cannot open CAN bus {cfg.interface}:{cfg.channel}: {exc}") from exc
+        raise CanLinkError(f"cannot open CAN bus {cfg.interface}:{cfg.channel}: "
+                           f"{_open_failure(cfg, exc)}") from exc
     _no_delay(bus)
     return bus
+
+
+def _open_failure(cfg: CanBusConfig, exc: Exception) -> str:
+    """Why opening failed, in words: an slcan TCP peer that hangs up at once (python-can
+    says "Could not write to serial device") is a server refusing a second client."""
+    if cfg.interface == "slcan" and cfg.channel.startswith("socket://") \
+            and "Could not write" in str(exc):
+        return (f"the slcan server closed the connection at once ({exc}); a simulated "
+                f"robot (`bfly sim-robot`) serves one controller at a time - is another "
+                f"controller connected to it?")
+    return str(exc)
 
 
 def _no_delay(bus) -> None:

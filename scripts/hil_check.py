@@ -44,7 +44,8 @@ def _free_port(kind=socket.SOCK_STREAM) -> int:
 
 def _start_robot(tcp, udp, duration):
     p = subprocess.Popen(BFLY + ["sim-robot", "--can-interface", "slcan", "--listen", f"127.0.0.1:{tcp}",
-                                 "--ball-send", f"127.0.0.1:{udp}", "--duration", str(duration)],
+                                 "--ball-send", f"127.0.0.1:{udp}", "--ball-source", f"127.0.0.1:{udp + 1}",
+                                 "--duration", str(duration)],
                          cwd=ROOT, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
     line = p.stdout.readline()
     assert line.startswith("SIM_ROBOT_READY"), p.stderr.read()
@@ -54,7 +55,8 @@ def _start_robot(tcp, udp, duration):
 def _controller(tcp, udp, tmp_path, h0, duration):
     return subprocess.Popen(BFLY + ["run", "--backend", "can", "--can-interface", "slcan",
                                     "--can-channel", f"socket://127.0.0.1:{tcp}", "--ball", "udp",
-                                    "--ball-listen", f"127.0.0.1:{udp}", "--h0", str(h0),
+                                    "--ball-listen", f"127.0.0.1:{udp}",
+                                    "--ball-from", f"127.0.0.1:{udp + 1}", "--h0", str(h0),
                                     "--duration", str(duration), "--encoder-stale-periods", "100",
                                     "--quiet", "--json", str(tmp_path / "m.json"),
                                     "--telemetry", str(tmp_path / "tel.csv")],

@@ -7,7 +7,13 @@
   simulated robot sends its ball samples over a loopback UDP socket to the controller
   process (both stamp with the host's monotonic clock, which the processes share). The
   datagram layout is `BALL_FORMAT` (magic, version, seq, exposure time, varphi, quality);
-  malformed or non-finite datagrams are dropped and counted.
+  malformed or non-finite datagrams are dropped and counted. The sensor takes datagrams
+  only from its configured sender address (the sender binds its socket to it; `bfly run
+  --ball-from`, `bfly sim-robot --ball-source`, by default on both the port after the
+  ball port: 127.0.0.1:47002 for 127.0.0.1:47001, `default_ball_source`) and
+  refuses samples stamped in the future (exposure time more than `future_tolerance_s`
+  after its clock's now): one datagram with an exposure time of 1e300 used to become the
+  newest sample for good, and every valid sample after it was skipped (bug 16.10).
 """
 from __future__ import annotations
 
@@ -18,7 +24,7 @@ from collections import deque
 
 import numpy as np
 
-from hal.interfaces import BallSample, BallSensor, Clock
+from hal.interfaces import BallSample, BallSensor, Clock, MonotonicClock
 
 BALL_MAGIC = b"BFB1"
 BALL_FORMAT = "<4sIddd"          # magic, seq (u32), t_exposure_s, varphi_rad, quality
@@ -29,6 +35,14 @@ def _loopback(host: str) -> str:
     if host not in ("127.0.0.1", "localhost"):
         raise ValueError(f"ball UDP endpoints are loopback only (127.0.0.1), got {host!r}")
     return "127.0.0.1"
+
+
+def default_ball_source(ball_endpoint: str) -> str:
+    """The default sender address for a ball port: the same host, the next port."""
+    host, port = parse_endpoint(ball_endpoint)
+    if not 0 < port < 65535:
+        raise ValueError(f"no default sender for {ball_endpoint!r}: give the sender address")
+    return f"{host}:{port + 1}"
 
 
 def parse_endpoint(text: str) -> tuple[str, int]:
@@ -77,11 +91,20 @@ class PlantBallSensor(BallSensor):
 
 
 class UdpBallSender:
-    """Sends ball samples (exposure time, varphi) to a loopback UDP endpoint."""
+    """Sends ball samples (exposure time, varphi) to a loopback UDP endpoint.
 
-    def __init__(self, endpoint: str):
+    source: the loopback HOST:PORT its socket is bound to (the address the controller's
+    sensor accepts; port 0 = any free port). OSError if it cannot be bound (in use)."""
+
+    def __init__(self, endpoint: str, source: str = "127.0.0.1:0"):
         self.addr = parse_endpoint(endpoint)
+        src = parse_endpoint(source)
         self.sock = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+        try:
+            self.sock.bind(src)
+        except OSError:
+            self.sock.close()
+            raise
         self.seq = 0
 
     def send(self, t_exposure: float, varphi: float, quality: float = 1.0) -> None:
@@ -109,13 +132,29 @@ def decode_ball(data: bytes) -> BallSample:
 
 
 class UdpBallSensor(BallSensor):
-    """Receives ball samples on a loopback UDP port (non-blocking, newest wins)."""
+    """Receives ball samples on a loopback UDP port (non-blocking, newest wins).
 
-    def __init__(self, endpoint: str):
+    endpoint: the loopback HOST:PORT to listen on. sender: the only source address
+    accepted ("HOST:PORT"; None or "any": every local process may send - no protection
+    against another process on the host). clock: the loop's clock (default monotonic),
+    against which exposure times more than future_tolerance_s ahead are refused.
+    Counters: received (accepted samples), rejected (malformed), rejected_sender (other
+    source), rejected_future (from the future).
+    """
+
+    def __init__(self, endpoint: str, sender: str | None = None, clock: Clock | None = None,
+                 future_tolerance_s: float = 0.05):
         self.addr = parse_endpoint(endpoint)
+        self.sender = None if sender in (None, "", "any") else parse_endpoint(sender)
+        if not (math.isfinite(future_tolerance_s) and 0 <= future_tolerance_s <= 1.0):
+            raise ValueError(f"future_tolerance_s must be 0..1 s, got {future_tolerance_s!r}")
+        self.clock = clock if clock is not None else MonotonicClock()
+        self.future_tolerance_s = future_tolerance_s
         self.sock = None
         self._latest = None
         self.rejected = 0
+        self.rejected_sender = 0
+        self.rejected_future = 0
         self.received = 0
 
     def open(self) -> None:
@@ -132,17 +171,24 @@ class UdpBallSensor(BallSensor):
     def latest(self) -> BallSample | None:
         if self.sock is None:
             return None
+        horizon = None
         while True:
             try:
-                data = self.sock.recv(256)
-            except (BlockingIOError, InterruptedError):
+                data, src = self.sock.recvfrom(256)
+            except OSError:                     # nothing waiting (BlockingIOError) or gone
                 break
-            except OSError:
-                break
+            if self.sender is not None and src != self.sender:
+                self.rejected_sender += 1
+                continue
             try:
                 b = decode_ball(data)
             except ValueError:
                 self.rejected += 1
+                continue
+            if horizon is None:
+                horizon = self.clock.now() + self.future_tolerance_s
+            if b.t > horizon:
+                self.rejected_future += 1
                 continue
             self.received += 1
             if self._latest is None or b.t > self._latest.t:

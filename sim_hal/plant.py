@@ -155,12 +155,27 @@ class HeldOnOrbit:
     torque arrives, the state follows x*(t) from the gain table's time-indexed orbit
     (so sensors see the orbit and the controller can arm); from then on the plant is free.
     Implements FramePlant; everything else is forwarded to the wrapped plant.
+
+    rest_after_s: the rest state between controllers (None: none, the plant stays free).
+    When the ball falls (`BallOff`) the plant is not integrated further: it stays where
+    the ball left the rim with both velocities zero, `ball_on` turns False (a camera
+    shows no ball) and `step` no longer raises; after rest_after_s s of zero torque (the
+    drive idle: the controller ended, stopped or is gone) the plant is held on the orbit
+    again, as at the start, for the next controller. on_event(text): told of each fall
+    and each return to rest (e.g. to print it).
     """
 
-    def __init__(self, plant: ButterflyPlant, table):
+    def __init__(self, plant: ButterflyPlant, table, rest_after_s: float | None = None,
+                 on_event=None):
         from gains.table import IDX
         self.plant, self.table = plant, table
         self.held = True
+        self.ball_on = True
+        self.rest_after_s = rest_after_s
+        self.on_event = on_event
+        self.falls = 0
+        self.rests = 0
+        self._zero_s = 0.0                 # how long the torque has been zero, s
         self._ix = [IDX[f"tv_x_{i}"] for i in range(4)]
         self._t0 = 0.0
 
@@ -174,15 +189,46 @@ class HeldOnOrbit:
         return x
 
     def step(self, torque_nm: float, dt_s: float) -> None:
+        p = self.plant
+        if self.rest_after_s is not None and not self.held:
+            self._zero_s = self._zero_s + dt_s if torque_nm == 0.0 else 0.0
+            if self._zero_s >= self.rest_after_s:
+                self._rest()
         if self.held and torque_nm != 0.0:
             self.held = False
         if self.held:
-            p = self.plant
             p._t += dt_s
             p.x = self._orbit_state(p._t)
             p._record()
+        elif not self.ball_on:             # fallen: the frame lies still until the rest
+            p._t += dt_s
+            p._record()
         else:
-            self.plant.step(torque_nm, dt_s)
+            try:
+                p.step(torque_nm, dt_s)
+            except BallOff as exc:
+                if self.rest_after_s is None:
+                    raise
+                self._fall(exc)
+
+    def _fall(self, exc: BallOff) -> None:
+        p = self.plant
+        p.x = [p.x[0], p.x[1], 0.0, 0.0] if math.isfinite(sum(p.x)) else self._orbit_state(p._t)
+        p._record()
+        self.ball_on = False
+        self.falls += 1
+        self._tell(f"the ball fell ({exc}); holding the robot at rest on its orbit once "
+                   f"the torque has been zero for {self.rest_after_s:g} s")
+
+    def _rest(self) -> None:
+        self.held, self.ball_on, self._zero_s = True, True, 0.0
+        self.rests += 1
+        self._tell(f"at rest: held on the orbit from t = {self.plant.t_s:.3f} s, ready for "
+                   f"the next controller")
+
+    def _tell(self, text: str) -> None:
+        if self.on_event is not None:
+            self.on_event(text)
 
     def __getattr__(self, name):
         return getattr(self.plant, name)

@@ -46,6 +46,9 @@ def add_arguments(p):
     p.add_argument("--ball", choices=["camera", "udp"], help="can: ball source (default udp)")
     p.add_argument("--ball-listen", dest="ball_listen", help="can, --ball udp: loopback HOST:PORT "
                    "(default 127.0.0.1:47001)")
+    p.add_argument("--ball-from", dest="ball_from", help="can, --ball udp: the only sender "
+                   "accepted, loopback HOST:PORT (default: the --ball-listen port + 1, as "
+                   "`bfly sim-robot --ball-source`); 'any' accepts every local process")
     from tools.lab_config import add_lab_arguments
     add_lab_arguments(p)
     p.add_argument("--clock", choices=["sim", "wall"],
@@ -57,7 +60,7 @@ def add_arguments(p):
 SIM_ONLY = ("camera", "dropout", "can_drop", "can_delay", "can_silence_at", "can_bus_off_at",
             "can_error_passive_at", "clock")
 #: options only the rig uses beyond the lab options
-CAN_ONLY_EXTRA = ("ball", "ball_listen")
+CAN_ONLY_EXTRA = ("ball", "ball_listen", "ball_from")
 
 
 def add_stream_arguments(p, fleet: bool = False):
@@ -201,9 +204,11 @@ def build_can(args, ctl, clock, lab=None):
         raise ConfigError(str(exc)) from None
     driver = CanMotorDriver(mcfg, bus, clock)
     if (args.ball or "udp") == "udp":
-        from sim_hal.ball_sensors import UdpBallSensor
+        from sim_hal.ball_sensors import UdpBallSensor, default_ball_source
+        listen = args.ball_listen or "127.0.0.1:47001"
         try:
-            ball = UdpBallSensor(args.ball_listen or "127.0.0.1:47001")
+            ball = UdpBallSensor(listen, sender=args.ball_from or default_ball_source(listen),
+                                 clock=clock)
         except ValueError as exc:
             raise ConfigError(str(exc)) from None
     else:

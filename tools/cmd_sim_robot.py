@@ -4,8 +4,18 @@ The simulated drive (same DBC and codec as the real driver) turns the simulated 
 real time and answers on a CAN bus: slcan over TCP on 127.0.0.1 (--listen), SocketCAN
 (--can-channel vcan0; see scripts/vcan_up.sh) or virtual. Its camera sends ball samples
 (exposure time on the host's monotonic clock, varphi) to the controller over loopback
-UDP (--ball-send). Prints `SIM_ROBOT_READY port=<tcp port>` once serving; stops on
-SIGINT/SIGTERM or after --duration.
+UDP (--ball-send, from --ball-source: the one sender `bfly run --ball-from` accepts; by
+default the port after the ball port, 127.0.0.1:47002 for 47001).
+Prints `SIM_ROBOT_READY port=<tcp port>` once serving; stops on SIGINT/SIGTERM or after
+--duration (exit 0).
+
+Between controllers the robot rests: until a controller's first non-zero torque the
+plant is held on the reference orbit (the lab's launch); when the ball falls the plant
+stops (the frame lies still, the camera sends no ball) - `bfly run` stops on "ball lost";
+after 0.5 s of zero torque (the drive idle: the controller ended, stopped or went away)
+the plant is held on the orbit again for the next controller. Each fall and each return
+to rest is printed on stderr. A simulation that fails otherwise (an exception in the
+drive, camera or server thread) is reported in one line and the process exits 1.
 """
 from __future__ import annotations
 
@@ -26,6 +36,10 @@ def add_arguments(p):
     p.add_argument("--can-channel", default="vcan0", dest="can_channel", help="socketcan/virtual channel")
     p.add_argument("--ball-send", default="127.0.0.1:47001", dest="ball_send",
                    help="loopback UDP HOST:PORT of the controller's ball sensor")
+    p.add_argument("--ball-source", dest="ball_source",
+                   help="loopback UDP HOST:PORT the ball samples are sent from, the one sender "
+                        "`bfly run --ball-from` accepts (default: the --ball-send port + 1, "
+                        "127.0.0.1:47002; port 0: any free port)")
     p.add_argument("--camera-rate", type=float, default=60.0, dest="camera_rate")
     p.add_argument("--delay", type=float, default=0.015, help="camera latency, s")
     p.add_argument("--noise", action="store_true", help="camera noise (0.2 deg)")
@@ -56,6 +70,57 @@ def add_arguments(p):
     p.add_argument("--duration", type=float, default=0.0, help="seconds to serve (0: until a signal)")
 
 
+#: zero torque this long returns a free (or fallen) robot to its rest state, s
+REST_AFTER_S = 0.5
+
+
+def _check_options(args) -> None:
+    """Refuse bad numbers before anything starts (ConfigError naming the option)."""
+    def bad(opt, v, what):
+        raise ConfigError(f"{opt}: {what}, got {v!r}")
+
+    def finite(v):
+        return isinstance(v, (int, float)) and math.isfinite(v)
+
+    if not (finite(args.camera_rate) and 0 < args.camera_rate <= 1000):
+        bad("--camera-rate", args.camera_rate, "the camera rate must be > 0 and <= 1000 Hz")
+    if not (finite(args.delay) and 0 <= args.delay <= 1):
+        bad("--delay", args.delay, "the camera latency must be 0..1 s")
+    if not (finite(args.encoder_rate) and 0 < args.encoder_rate <= 10_000):
+        bad("--encoder-rate", args.encoder_rate, "the encoder rate must be > 0 and <= 10000 Hz")
+    if not (finite(args.param_error) and -0.5 <= args.param_error <= 0.5):
+        bad("--param-error", args.param_error, "the inertia error must be -0.5..0.5")
+    if not (finite(args.can_drop) and 0 <= args.can_drop <= 1):
+        bad("--can-drop", args.can_drop, "the drop probability must be 0..1")
+    if not (finite(args.can_delay) and 0 <= args.can_delay <= 1):
+        bad("--can-delay", args.can_delay, "the CAN delay must be 0..1 s")
+    if args.can_silence_at is not None and not (finite(args.can_silence_at) and args.can_silence_at >= 0):
+        bad("--can-silence-at", args.can_silence_at, "the time must be finite and >= 0 s")
+    if args.seed < 0:
+        bad("--seed", args.seed, "the seed must be >= 0")
+    if not (finite(args.duration) and 0 <= args.duration <= 1e7):
+        bad("--duration", args.duration, "the duration must be 0 (until a signal) or up to 1e7 s")
+    xi0 = floats(args.xi0, 3, "--xi0")
+    if not all(math.isfinite(v) and abs(v) <= 1.0 for v in xi0):
+        bad("--xi0", args.xi0, "each initial error must be finite and within +-1")
+    from sim_hal.ball_sensors import default_ball_source, parse_endpoint
+    try:
+        parse_endpoint(args.ball_send)
+        if args.ball_source is None:
+            args.ball_source = default_ball_source(args.ball_send)
+    except ValueError as exc:
+        raise ConfigError(f"--ball-send: {exc}") from None
+    try:
+        parse_endpoint(args.ball_source)
+    except ValueError as exc:
+        raise ConfigError(f"--ball-source: {exc}") from None
+    if args.can_interface == "slcan":
+        host = args.listen.rpartition(":")[0]
+        if host not in ("127.0.0.1", "localhost"):
+            bad("--listen", args.listen, "the slcan server serves loopback only "
+                "(127.0.0.1:PORT)")
+
+
 def _ball_loop(plant, sender, rate, latency, noise, stop, rng):
     """Every 1/rate: the ball angle `latency` ago, stamped on the host's monotonic clock.
 
@@ -71,6 +136,8 @@ def _ball_loop(plant, sender, rate, latency, noise, stop, rng):
         wait = t_next - time.monotonic()
         if wait > 0:
             stop.wait(wait)
+        if not plant.ball_on:               # fallen: no ball in view
+            continue
         mono = time.monotonic()
         t_plant = plant.t_s
         origin = min(origin, mono - t_plant)
@@ -88,6 +155,7 @@ def run(args) -> int:
     from sim_hal.can_drive import SimDriveConfig, SimulatedDrive
     from sim_hal.plant import ButterflyPlant, HeldOnOrbit, PlantConfig
     from tools.config import load_config
+    _check_options(args)
     cfg = load_config(args.config)
     try:
         dcfg = SimDriveConfig(encoder_rate_hz=args.encoder_rate, can_drop=args.can_drop,
@@ -99,19 +167,30 @@ def run(args) -> int:
                               encoder_offset_turns=args.encoder_offset_turns,
                               bus_off_at_s=args.bus_off_at, error_passive_at_s=args.error_passive_at)
         pcfg = PlantConfig(friction=args.friction, inertia_error=args.param_error, seed=args.seed)
-        sender = UdpBallSender(args.ball_send)
+        sender = UdpBallSender(args.ball_send, args.ball_source)
         host, port = parse_endpoint(args.listen) if args.can_interface == "slcan" else ("", 0)
     except ValueError as exc:
         raise ConfigError(str(exc)) from None
+    except OSError as exc:
+        raise ConfigError(f"--ball-source {args.ball_source}: cannot send from it: {exc}") from None
     table = GainTable.default()
     xi0 = floats(args.xi0, 3, "--xi0")
     row = table.lookup(0.0)
     x0 = [row[IDX["x_star_0"]] + xi0[0], 0.0, row[IDX["x_star_2"]] + xi0[1], row[IDX["x_star_3"]] + xi0[2]]
-    plant = HeldOnOrbit(ButterflyPlant(cfg.plant, x0, pcfg), table)
+    plant = HeldOnOrbit(ButterflyPlant(cfg.plant, x0, pcfg), table, rest_after_s=REST_AFTER_S,
+                        on_event=lambda text: print(f"bfly sim-robot: {text}", file=sys.stderr,
+                                                    flush=True))
     sys.setswitchinterval(2e-4)         # the drive, link and camera threads share the GIL
     stop = threading.Event()
     for sig in (signal.SIGINT, signal.SIGTERM):
         signal.signal(sig, lambda *_: stop.set())
+    failed: list[str] = []
+
+    def thread_failed(a):                   # a simulation thread died: report it, stop
+        failed.append(f"{a.thread.name if a.thread else 'a thread'}: "
+                      f"{a.exc_type.__name__}: {a.exc_value}")
+        stop.set()
+    previous_hook, threading.excepthook = threading.excepthook, thread_failed
     ball = threading.Thread(target=_ball_loop, daemon=True,
                             args=(plant, sender, args.camera_rate, args.delay, args.noise, stop,
                                   np.random.default_rng(args.seed)))
@@ -126,7 +205,10 @@ def run(args) -> int:
             def ready(p):
                 print(f"SIM_ROBOT_READY port={p}", flush=True)
                 ball.start()
-            serve_simulated_drive(dcfg, plant, port, ready, stop)
+            try:
+                serve_simulated_drive(dcfg, plant, port, ready, stop)
+            except OSError as exc:
+                raise ConfigError(f"--listen {args.listen}: cannot serve slcan there: {exc}") from None
         else:
             from hal.can_bus import CanBusConfig
             with SimulatedDrive(dcfg, plant, CanBusConfig(interface=args.can_interface,
@@ -141,4 +223,8 @@ def run(args) -> int:
         if timer is not None:
             timer.cancel()
         sender.close()
+        threading.excepthook = previous_hook
+    if failed:
+        print(f"bfly sim-robot: the simulation ended: {failed[0]}", file=sys.stderr)
+        return 1
     return 0
