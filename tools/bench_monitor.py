@@ -33,7 +33,7 @@ def stream_cost(ctx: BenchContext) -> list[Figure]:
     from firmware_py.loop import measure_timing
     from firmware_py.stream import StreamConfig
     from tools.monitor import MonitorNode, MonitorState
-    pairs, d = ctx.pick(2, 4), ctx.pick(2.0, 5.0)
+    pairs, d = ctx.pick(2, 6), ctx.pick(2.0, 3.0)
     ep = f"tcp/127.0.0.1:{free_loopback_port()}"
     st = MonitorState()
     ctx.say(f"control: loop lateness at 500 Hz, live stream off / on, {pairs} pairs of {d:g} s")
@@ -55,10 +55,46 @@ def stream_cost(ctx: BenchContext) -> list[Figure]:
     if received == 0:
         return [_unavailable("stream_p99_cost_500hz_ms", "ms", "the monitor received nothing; " + note,
                              ("<=", 0.05))]
-    return [Figure("lateness_p99_stream_off_500hz_ms", p_off, "ms", note=note),
+    return _stream_unit_costs() + [
+            Figure("lateness_p99_stream_off_500hz_ms", p_off, "ms", note=note),
             Figure("lateness_p99_stream_on_500hz_ms", p_on, "ms",
                    baseline="lateness_p99_stream_off_500hz_ms", note=note),
             Figure("stream_p99_cost_500hz_ms", p_on - p_off, "ms", ("<=", 0.05), note=note)]
+
+
+def _stream_unit_costs() -> list[Figure]:
+    """What the stream costs the loop thread per tick (`on_tick`, loop columns), and how
+    long the stream thread holds the interpreter to build one message (5 samples: 0.1 s at
+    50 Hz) - the most a tick can wait for it, which happens only if it wakes just then."""
+    from firmware_py.loop import BASE_COLUMNS
+    from firmware_py.controller import FIELDS
+    from firmware_py.stream import StreamConfig, StreamHub
+    cols = tuple(n for n, _ in BASE_COLUMNS) + FIELDS
+    hub = StreamHub(StreamConfig(queue_max=10_000))           # not started: no session
+    s = hub.robot("bench", 0, cols)
+    it = cols.index("t_start_s")
+    n = 50_000
+    rows = [tuple(float(k) / 500 if j == it else 0.001 for j in range(len(cols))) for k in range(n)]
+    on_tick = s.on_tick
+    t0 = time.perf_counter()
+    for r in rows:
+        on_tick(r)
+    per_tick = (time.perf_counter() - t0) / n
+    items = [s._q.popleft() for _ in range(5)]
+    builds = []
+    for _ in range(300):
+        s._q.clear()
+        s._q.extend(items)
+        t0 = time.perf_counter()
+        s._message()
+        builds.append(time.perf_counter() - t0)
+    b = sorted(builds)
+    return [Figure("stream_on_tick_us", per_tick * 1e6, "us",
+                   note=f"RobotStream.on_tick per tick, loop's {len(cols)} columns, {n} ticks"),
+            Figure("stream_message_build_median_us", b[len(b) // 2] * 1e6, "us",
+                   note=f"stream thread: one message of 5 samples to JSON, 10 a second "
+                        f"(median of {len(b)}; the slowest {b[-1] * 1e6:.0f} us includes the "
+                        "host preempting the process)")]
 
 
 def bench_monitor(ctx: BenchContext) -> list[Figure]:

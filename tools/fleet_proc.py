@@ -26,6 +26,10 @@ The clock scheme uses the machine's monotonic clock as the shared clock: tau* = 
 schedule origin (the parent's start), valid for processes on one machine (across machines
 it needs a synchronized clock, e.g. PTP).
 
+With a `StreamConfig` (`bfly fleet` streams by default) each robot also publishes its live
+telemetry stream (`firmware_py.stream`) for `bfly monitor`, with its active list and
+exchange counters in the status.
+
 Cost: ~1-2 % of a core per robot at 200 Hz plus Zenoh; start-up ~0.6 s per process.
 """
 from __future__ import annotations

@@ -54,8 +54,11 @@ class FleetStreams:
             # the messages it holds would count nobody
             return {"active": list(ex.active_peers(self._t_now)), **ex.counters()}
 
-        self.sinks[i] = hub.robot(self.fleet, i, COLUMNS, extra=extra, torque_limit_nm=self.lim,
-                                  rate_hz=None)
+        self.sinks[i] = s = hub.robot(self.fleet, i, COLUMNS, extra=extra,
+                                      torque_limit_nm=self.lim, rate_hz=None)
+        s.status["timing_note"] = ("lock-step fleet paced to the wall clock: loop lateness is how "
+                                   "far the simulation ran behind real time" if self.speed
+                                   else "lock-step fleet, not paced: loop lateness is not measured")
         self.hubs[i] = hub.start()
 
     def tick(self, t: float, dt: float, robots: dict) -> None:

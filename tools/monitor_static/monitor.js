@@ -164,6 +164,8 @@
   });
 
   function render() {
+    const notes = new Set([...S.robots.values()].map((st) => st.info && st.info.status && st.info.status.timing_note).filter(Boolean));
+    document.getElementById("late_note").textContent = notes.size ? "- " + [...notes].join("; ") : "";
     renderTable();
     renderTabs();
     fleetChart("fleet_h", "h", 1, "h (s)");
