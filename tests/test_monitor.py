@@ -134,3 +134,18 @@ def test_file_with_a_damaged_row_is_read_line_by_line(tmp_path):
     tr = load_track(p, max_points=100)
     assert tr.status["rows"] == 1999 and tr.status["stop_reason"] == "duration reached"
     assert max(r[5] for r in tr.rows) == pytest.approx(4e-3)     # lateness_max_s kept
+
+
+def test_run_fleet_and_monitor_default_to_the_same_loopback_endpoint():
+    from firmware_py.stream import DEFAULT_MONITOR_ENDPOINT, StreamConfig
+    from tools.cli import _parser
+    p = _parser()
+    run = p.parse_args(["run", "--backend", "sim"])
+    fleet = p.parse_args(["fleet"])
+    mon = p.parse_args(["monitor"])
+    assert DEFAULT_MONITOR_ENDPOINT == "tcp/127.0.0.1:7450"
+    assert run.stream is True and run.stream_connect == [DEFAULT_MONITOR_ENDPOINT]
+    assert fleet.stream is None and fleet.stream_connect == [DEFAULT_MONITOR_ENDPOINT]
+    assert mon.zenoh_listen == DEFAULT_MONITOR_ENDPOINT and mon.http == "127.0.0.1:8050"
+    assert StreamConfig().connect_endpoints == (DEFAULT_MONITOR_ENDPOINT,)
+    assert p.parse_args(["run", "--backend", "sim", "--no-stream"]).stream is False

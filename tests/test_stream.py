@@ -222,3 +222,33 @@ def test_process_fleet_robots_stream_with_their_fleet_view(tmp_path):
         assert seen["pstream/0"]["accepted"] > 0
         for r in robots:
             assert sum(1 for row in r["rows"] if row[2] is not None) > 100
+
+
+def test_monitor_survives_a_robot_coming_back_and_trims_its_window():
+    from firmware_py.stream import STREAM_COLUMNS as C
+    clock = [100.0]
+    st = MonitorState(keep_s=5.0, stale_s=1.0, clock=lambda: clock[0])
+
+    def msg(boot, t0, n, final=False):
+        rows = [[t0 + 0.02 * k if c == "t" else 0.5 for c in C] for k in range(n)]
+        return json.dumps({"v": 1, "id": 4, "boot": boot, "cols": list(C), "rows": rows,
+                           "status": {"state": "ACTIVE", "final": final}}).encode()
+
+    key = key_telemetry("f", 4)
+    assert st.on_message(key, msg(1, 0.0, 50))
+    clock[0] += 1.0
+    st.on_liveliness("bfly/f/4/telemetry_alive", False)          # it dies ...
+    assert st.snapshot()["robots"][0]["condition"] == "gone"
+    clock[0] += 2.0
+    st.on_liveliness("bfly/f/4/telemetry_alive", True)
+    assert st.on_message(key, msg(2, 7.0, 50))                   # ... and comes back, new boot
+    r = st.snapshot()["robots"][0]
+    assert r["condition"] == "live" and r["restarts"] == 1 and r["gone_reason"] is None
+    xs = [row[1] for row in r["rows"]]
+    assert xs == sorted(xs)                                      # one time axis, in order
+    assert sum(1 for row in r["rows"] if row[2] is None) == 1    # a break between the boots
+    clock[0] += 1.5
+    assert st.snapshot()["robots"][0]["condition"] == "no data"  # silent: not its old values
+    clock[0] += 10.0
+    assert st.on_message(key, msg(2, 18.5, 1))
+    assert len(st.snapshot()["robots"][0]["rows"]) <= 1 + 1     # older than keep_s: trimmed

@@ -36,6 +36,7 @@ class FleetStreams:
         self.cfg, self.fleet, self.lim = stream, fleet, float(torque_limit_nm)
         self.speed = pace_speed
         self.hubs: dict[int, StreamHub] = {}
+        self._closing: list[StreamHub] = []     # streams of removed robots, still finishing
         self.sinks: dict = {}
         self._wall0: float | None = None
         self._late = 0.0
@@ -87,12 +88,12 @@ class FleetStreams:
         else:
             s.end(final=True, reason=reason or how)
         hub.close(timeout_s=0.0)          # the stream thread finishes on its own
-        self._closing = getattr(self, "_closing", []) + [hub]
+        self._closing.append(hub)
 
     def close(self, reason: str = "duration reached") -> None:
         for i in list(self.sinks):
             self.sinks[i].end(final=True, reason=reason)
-        for hub in list(self.hubs.values()) + getattr(self, "_closing", []):
+        for hub in list(self.hubs.values()) + self._closing:
             hub.close()
         self.hubs.clear()
         self.sinks.clear()
