@@ -2,15 +2,18 @@
 
 Implements the loop's `Controller` protocol (`firmware_py.loop`): `ready()` during ARMED,
 `step()` during ACTIVE, both given the tick time and the latest timestamped samples. The
-reference time comes from a callable `t_ref_of(t)` (the clock, or the fleet); when it
-returns None the robot has no schedule to keep and runs orbital stabilization only (the
-sync term off), and says so in its telemetry (`sync_active` = 0).
+reference time comes from the *reference stage* the controller is built with
+(`reference=`, a `ReferenceStage`: the robot's own clock schedule `ClockSchedule`, or the
+fleet's `firmware_py.fleet_agent.FleetAgent`); when it returns None the robot has no
+schedule to keep and runs orbital stabilization only (the sync term off), and says so in
+its telemetry (`sync_active` = 0).
 """
 from __future__ import annotations
 
 import math
 from collections import deque
 from dataclasses import dataclass
+from typing import Protocol
 
 from gains.models.butterfly import Butterfly, ButterflyParams
 from gains.models.butterfly_fast import FastButterfly
@@ -42,6 +45,34 @@ class ControllerConfig:
             require_positive(k, getattr(self, k))
 
 
+class ReferenceStage(Protocol):
+    """Where the controller's reference time tau* comes from.
+
+    attach(controller): called once by the Controller built with this stage (the stage may
+      keep it: the fleet agent reads the phase tracker and may set the period count).
+    t_ref(t, phase) -> tau* (s) or None: called every ACTIVE tick with the tick time t (s,
+      loop clock) and this tick's `Phase` (theta, nu, tau, xi, ...). None: no reference,
+      orbital stabilization only. Must not block or read a clock.
+    """
+
+    def attach(self, controller) -> None: ...
+
+    def t_ref(self, t: float, phase) -> float | None: ...
+
+
+class _CallableReference:
+    """A plain function t -> tau* (or None) as a reference stage."""
+
+    def __init__(self, fn) -> None:
+        self.fn = fn
+
+    def attach(self, controller) -> None:
+        pass
+
+    def t_ref(self, t: float, phase) -> float | None:
+        return self.fn(t)
+
+
 class ClockSchedule:
     """The reference time of one robot keeping a schedule on its clock.
 
@@ -62,6 +93,14 @@ class ClockSchedule:
     def __call__(self, t: float):
         return None if self.offset is None else t + self.offset
 
+    # ReferenceStage
+    def attach(self, controller) -> None:
+        pass
+
+    def t_ref(self, t: float, phase) -> float | None:
+        self.anchor(t, phase.tau)
+        return self(t)
+
 
 FIELDS = ("est_vartheta", "est_varphi", "est_dvartheta", "est_dvarphi", "theta", "xi1", "xi2",
           "xi3", "nu", "tau", "t_ref", "h", "s", "u_ff", "u_stab", "u_sync", "sync_active",
@@ -75,7 +114,10 @@ class Controller:
 
     def __init__(self, table, law_cfg: LawConfig = LawConfig(), est_cfg: EstimatorConfig = EstimatorConfig(),
                  params: ButterflyParams | None = None, t_ref_of=None,
-                 cfg: ControllerConfig = ControllerConfig(), nu0: int = 0):
+                 cfg: ControllerConfig = ControllerConfig(), nu0: int = 0,
+                 reference: ReferenceStage | None = None):
+        """reference: the reference stage (see `ReferenceStage`); t_ref_of: instead, a plain
+        callable t -> tau* (a `ClockSchedule` is a stage itself). Neither: tau* = t."""
         params = params or ButterflyParams()
         table.check_plant(params)
         self.table = table
@@ -84,12 +126,18 @@ class Controller:
         iv = IDX["x_star_3"]
         self.estimator.dphi_prior = lambda ph: float(table.lookup(ph)[iv])
         self.tracker = PhaseTracker(table, nu0)
-        self.t_ref_of = t_ref_of or (lambda t: t)
+        if reference is not None and t_ref_of is not None:
+            raise ValueError("give the controller either reference= or t_ref_of=, not both")
+        if reference is None:
+            ref = t_ref_of if t_ref_of is not None else (lambda t: t)
+            reference = ref if hasattr(ref, "t_ref") else _CallableReference(ref)
+        self.reference = reference
         self.cfg = cfg
         self.u_prev = 0.0
         self.last = None          # (phase, LawOutput) of the last step
         self._enc_hist: deque = deque(maxlen=512)   # (t, vartheta) for the camera geometry
         self.record_fields = True     # False: skip the telemetry dict (fast simulations)
+        reference.attach(self)
 
     def _remember(self, enc) -> None:
         if enc is not None and (not self._enc_hist or enc.t > self._enc_hist[-1][0]):
@@ -134,10 +182,7 @@ class Controller:
         if x is None:
             return ControlOutput(0.0, {}, "no estimate (missing encoder or ball samples)")
         ph = self.tracker.update(x)
-        anchor = getattr(self.t_ref_of, "anchor", None)
-        if anchor is not None:
-            anchor(t, ph.tau)
-        t_ref = self.t_ref_of(t)
+        t_ref = self.reference.t_ref(t, ph)
         sync_active = t_ref is not None
         law = self.law
         if not sync_active:

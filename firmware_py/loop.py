@@ -26,6 +26,11 @@ telemetry flushed/fsynced/closed with a trailer, and a `LoopResult` whose `exit_
 (`ExitCode`) says why. The loop never closes devices: the caller opens and closes them
 (context managers); `run()` opens the driver if needed (idempotent) and arms it.
 
+Stepped execution: `start()`, then `step(t)` once per tick (t = the tick's deadline, the
+clock already there), then `finish()`: the same ticks, supervision and exits as `run()`,
+driven by an executor that owns the clock (`firmware_py.lockstep.LockstepExecutor`
+advances N loops on one `SimClock`). `request_stop(reason)` stops at the next tick.
+
 Execution context: `run()` blocks the calling thread; signal handlers are installed only
 when it runs in the main thread, and the previous handlers are restored afterwards.
 A second SIGINT while stopping raises KeyboardInterrupt (force), still ending at zero torque.
@@ -377,6 +382,10 @@ class ControlLoop:
         self._t0 = _NAN
         self._last_ball_t: float | None = None
         self._not_ready = "no tick yet"
+        self._stop_request: tuple[str, ExitCode] | None = None
+        self._shutdown_errors: tuple[str, ...] = ()
+        self._finished: LoopResult | None = None
+        self._k = 0                   # next tick index of a stepped run
 
     # public -----------------------------------------------------------------------------
     def run(self, install_signal_handlers: bool = True) -> LoopResult:
@@ -384,7 +393,6 @@ class ControlLoop:
         if self.lifecycle.state is not LifecycleState.CONFIGURED:
             raise RuntimeError("a ControlLoop runs once; build a new one")
         lc = self.lifecycle
-        shutdown_errors: tuple[str, ...] = ()
         reraise: BaseException | None = None
         with self._signal_handlers(install_signal_handlers):
             try:
@@ -401,13 +409,72 @@ class ControlLoop:
                 reraise = exc
             finally:
                 self._shutting_down = True
-                shutdown_errors = self._shutdown_drive()
+                self._shutdown_errors = self._shutdown_drive()
+        result = self._finish_result()
+        if reraise is not None:
+            raise reraise
+        return result
+
+    # stepping (an executor owns time: `firmware_py.lockstep`) ------------------------------
+    def start(self) -> bool:
+        """CONFIGURED -> ARMED without running: open and arm the driver, so that `step(t)`
+        can be called by an executor that owns the clock. False if arming failed (the
+        loop is STOPPED; call `finish()`). No signal handlers, no gc freeze (the
+        executor's business)."""
+        if self.lifecycle.state is not LifecycleState.CONFIGURED:
+            raise RuntimeError("a ControlLoop runs once; build a new one")
+        return self._start()
+
+    def step(self, t: float) -> bool:
+        """One tick whose deadline is t (s on the loop's clock; the executor has slept until
+        it): read, supervise, control, write, record - the very tick `run()` executes.
+        Returns True while the loop runs on, False once it stopped (then call `finish()`).
+        The duration counts ticks as `run()` does; overruns are not possible on a clock
+        that does not advance during a tick."""
+        lc = self.lifecycle
+        if lc.stopped:
+            return False
+        if lc.state is LifecycleState.CONFIGURED:
+            raise RuntimeError("step() before start()")
+        cfg = self.config
+        if self._k >= (math.inf if math.isinf(cfg.duration_s) else
+                       math.ceil(cfg.duration_s * cfg.rate_hz - 1e-9)):
+            self._end_of_duration()
+            return False
+        try:
+            self._one_tick(self._k, float(t), 0)
+        except Exception as exc:  # a bug in the loop itself
+            self._error = traceback.format_exc()
+            lc.stop(self._now(), f"loop error: {type(exc).__name__}: {exc}", ExitCode.INTERNAL_ERROR)
+        self._k += 1
+        return not lc.stopped
+
+    def request_stop(self, reason: str, code: ExitCode = ExitCode.TERMINATED) -> None:
+        """Ask the loop to stop at its next tick (as a signal does: that tick only reads and
+        records, state STOPPED, zero torque). Thread-safe (one attribute write)."""
+        if self._stop_request is None:
+            self._stop_request = (str(reason), ExitCode(code))
+
+    def finish(self) -> LoopResult:
+        """End a stepped run: zero torque, disarm, telemetry closed, the sink told; returns
+        the LoopResult. Idempotent (the second call returns the same result)."""
+        if self._finished is not None:
+            return self._finished
+        lc = self.lifecycle
+        if not lc.stopped:
+            reason, code = self._stop_request or ("finished by the executor", ExitCode.OK)
+            lc.stop(self._now(), reason, code)
+        self._shutting_down = True
+        self._shutdown_errors = self._shutdown_drive()
+        return self._finish_result()
+
+    def _finish_result(self) -> LoopResult:
+        shutdown_errors = self._shutdown_errors
         result = self._result(shutdown_errors)
         shutdown_errors += self._close_telemetry(result) + self._stop_sink(result)
         if shutdown_errors != result.shutdown_errors:
             result = self._result(shutdown_errors)
-        if reraise is not None:
-            raise reraise
+        self._finished = result
         return result
 
     # phases -----------------------------------------------------------------------------
@@ -439,29 +506,15 @@ class ControlLoop:
         period = 1.0 / rate
         t0 = self._t0
         n_max = math.inf if math.isinf(cfg.duration_s) else math.ceil(cfg.duration_s * rate - 1e-9)
-        late_add, comp_add = self._late.add, self._comp.add
         k = 0
         skipped = 0
         while True:
             if k >= n_max:
-                if lc.state is LifecycleState.ACTIVE:
-                    lc.stop(clock.now(), "duration reached", ExitCode.OK)
-                else:
-                    lc.stop(clock.now(), f"duration reached before ready: {self._not_ready}",
-                            ExitCode.ARM_TIMEOUT)
+                self._end_of_duration()
                 return
             deadline = t0 + k * period
             clock.sleep_until(deadline)
-            start = clock.now()
-            if self._signal is not None:
-                # stop first: this last tick only reads and records (state STOPPED, zero torque)
-                sig = self._signal
-                lc.stop(start, f"signal {signal.Signals(sig).name}", _SIGNAL_CODES.get(sig, ExitCode.TERMINATED))
-            t_written = self._tick(k, deadline, start, skipped)
-            t_end = clock.now()
-            self._n_ticks += 1
-            late_add(start - deadline)
-            comp_add(t_written - start)
+            t_end = self._one_tick(k, deadline, skipped)
             if lc.stopped:
                 return
             k_next = k + 1
@@ -471,6 +524,33 @@ class ControlLoop:
             skipped = k_next - (k + 1)
             self._skipped_total += skipped
             k = k_next
+
+    def _end_of_duration(self) -> None:
+        lc = self.lifecycle
+        if lc.state is LifecycleState.ACTIVE:
+            lc.stop(self.clock.now(), "duration reached", ExitCode.OK)
+        else:
+            lc.stop(self.clock.now(), f"duration reached before ready: {self._not_ready}",
+                    ExitCode.ARM_TIMEOUT)
+
+    def _one_tick(self, k: int, deadline: float, skipped: int) -> float:
+        """Tick k at its deadline (the clock has reached it): a pending signal or stop
+        request first, then the work; timing recorded. Returns the tick's end time."""
+        clock = self.clock
+        lc = self.lifecycle
+        start = clock.now()
+        if self._signal is not None:
+            # stop first: this last tick only reads and records (state STOPPED, zero torque)
+            sig = self._signal
+            lc.stop(start, f"signal {signal.Signals(sig).name}", _SIGNAL_CODES.get(sig, ExitCode.TERMINATED))
+        elif self._stop_request is not None:
+            lc.stop(start, *self._stop_request)
+        t_written = self._tick(k, deadline, start, skipped)
+        t_end = clock.now()
+        self._n_ticks += 1
+        self._late.add(start - deadline)
+        self._comp.add(t_written - start)
+        return t_end
 
     def _tick(self, k: int, deadline: float, start: float, skipped: int) -> float:
         """One tick's work; returns the time the torque was written. Errors -> STOPPED."""

@@ -23,6 +23,7 @@ from __future__ import annotations
 
 import collections
 import math
+import random
 from typing import Protocol
 
 from hal.interfaces import (BallSample, BallSensor, Clock, DriveFault, DriveStatus,
@@ -55,6 +56,8 @@ class DirectDrive(MotorDriver):
       (an ideal velocity estimate).
     max_substep_s: integration substep bound, s (<= 1 ms by default).
     record_max: how many writes/events to keep in `writes` / `events` (newest kept).
+    velocity_noise_rad_s: standard deviation of white noise on the reported velocity
+      (seeded with `seed`; 0 = exact).
 
     Attributes for tests: `writes` deque of (t_s, torque_nm) as received by the hook
     (i.e. after the base class zeroes torque when disarmed); `events` deque of
@@ -62,7 +65,8 @@ class DirectDrive(MotorDriver):
     """
 
     def __init__(self, plant: FramePlant, clock: Clock, counts_per_rev: int | None = None,
-                 max_substep_s: float = 1e-3, record_max: int = 100_000) -> None:
+                 max_substep_s: float = 1e-3, record_max: int = 100_000,
+                 velocity_noise_rad_s: float = 0.0, seed: int = 0) -> None:
         super().__init__()
         if not isinstance(plant, FramePlant):
             raise TypeError(f"plant must implement FramePlant, got {type(plant).__name__}")
@@ -74,6 +78,8 @@ class DirectDrive(MotorDriver):
         self.clock = clock
         self.counts_per_rev = None if counts_per_rev is None else int(counts_per_rev)
         self.max_substep_s = float(max_substep_s)
+        self.velocity_noise_rad_s = float(velocity_noise_rad_s)
+        self._rng = random.Random(seed)
         self.writes: collections.deque[tuple[float, float]] = collections.deque(maxlen=record_max)
         self.events: collections.deque[tuple[float, str]] = collections.deque(maxlen=record_max)
         self._t = clock.now()          # clock time the plant state corresponds to
@@ -121,7 +127,12 @@ class DirectDrive(MotorDriver):
                 obs.observe(t_next, plant)
 
     def _on_clock(self, t_from: float, t_to: float) -> None:
-        self.sync(t_to)
+        try:
+            self.sync(t_to)
+        except Exception:
+            # a clock listener must not raise into whoever moved the clock (other robots
+            # share it in lock-step): the drive is in ERROR and `check` reports why
+            pass
 
     def add_observer(self, obs: PlantObserver) -> None:
         self._observers.append(obs)
@@ -169,7 +180,10 @@ class DirectDrive(MotorDriver):
         cpr = self.counts_per_rev
         if cpr is not None:
             q = round(q * cpr / _TWO_PI) * _TWO_PI / cpr
-        s = EncoderSample(self._t, q, self.plant.frame_velocity_rad_s, self._status, self._error_code)
+        v = self.plant.frame_velocity_rad_s
+        if self.velocity_noise_rad_s:
+            v += self._rng.gauss(0.0, self.velocity_noise_rad_s)
+        s = EncoderSample(self._t, q, v, self._status, self._error_code)
         self._held = s
         return s
 
@@ -208,10 +222,12 @@ class DirectBallSensor(BallSensor):
       x_m/y_m are the ball centre in the plane (p = R(vartheta) r(varphi) e(varphi)),
       otherwise NaN. varphi_rad is always the plant's ball angle.
     When the plant's ball angle is NaN (no ball), no sample is produced for that exposure.
+    noise_rad: standard deviation of white noise on varphi (seeded with `seed`; 0 = exact).
     """
 
     def __init__(self, drive: DirectDrive, rate_hz: float = 60.0, delay_s: float = 0.0,
-                 quality: float = 1.0, centre_path=None, keep: int = 64) -> None:
+                 quality: float = 1.0, centre_path=None, keep: int = 64,
+                 noise_rad: float = 0.0, seed: int = 0) -> None:
         if not (math.isfinite(rate_hz) and rate_hz > 0):
             raise ValueError("rate_hz must be finite and > 0")
         if not (math.isfinite(delay_s) and delay_s >= 0):
@@ -221,6 +237,8 @@ class DirectBallSensor(BallSensor):
         self.delay_s = float(delay_s)
         self.quality = float(quality)
         self.centre_path = centre_path
+        self.noise_rad = float(noise_rad)
+        self._rng = random.Random(seed)
         self._j = 0
         self._t_first = math.inf
         self._pending: collections.deque[BallSample] = collections.deque(maxlen=keep)
@@ -237,6 +255,8 @@ class DirectBallSensor(BallSensor):
             return
         phi = plant.ball_angle_rad
         if math.isfinite(phi):
+            if self.noise_rad:
+                phi += self._rng.gauss(0.0, self.noise_rad)
             x = y = math.nan
             if self.centre_path is not None:
                 r = float(self.centre_path.r(phi))

@@ -4,7 +4,7 @@ status, dtau/dt), mixed with garbage bytes and liveliness changes - makes the ro
 fleet side crash, or its controller command a non-finite or out-of-limit torque.
 
 The chain under test is the production one: bytes -> `FleetExchange.on_message` ->
-`peer_taus` -> `tools.fleet_sim.FleetAgent.t_ref_of` (reference scheme, joiner's period
+`peer_taus` -> `firmware_py.fleet_agent.FleetAgent.t_ref` (reference scheme, joiner's period
 count) -> `Controller.step` (law (21)) -> torque. The robot itself runs on its orbit
 (ideal samples). Codec-level fuzzing is tests/test_fleet_codec.py.
 """
@@ -20,7 +20,7 @@ from firmware_py.fleet import (DTAU_DT_MAX, SENDER_TIME_ABS_MAX_S, TAU_ABS_MAX_S
                                FleetExchange, PeerStatus, SelfTimeMessage, encode)
 from gains.table import IDX, GainTable
 from hal.interfaces import BallSample, DriveStatus, EncoderSample
-from tools.fleet_sim import FleetAgent, fleet_config
+from firmware_py.fleet_agent import FleetAgent, fleet_config
 
 TABLE = GainTable.default()
 DT = 0.002
@@ -53,8 +53,8 @@ class _Robot:
         row = TABLE.lookup(0.0)
         self.x0, self.v, self.dphi = row[IDX["x_star_0"]], row[IDX["x_star_2"]], row[IDX["x_star_3"]]
         self.ex = FleetExchange(fleet_config("lab", 0, 60.0), boot_id=77)
-        self.ctl = Controller(TABLE)
-        self.agent = FleetAgent(scheme, 0, self.ex, self.ctl, join_wait_s=0.2)
+        self.agent = FleetAgent(scheme, 0, self.ex, join_wait_s=0.2)
+        self.ctl = Controller(TABLE, reference=self.agent)
         self.t = 0.0
         self.active = False
 

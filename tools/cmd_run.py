@@ -125,7 +125,7 @@ def _controller(args, cfg, table, lc):
     from firmware_py.estimate import EstimatorConfig
     import dataclasses
     est = dataclasses.replace(cfg.estimator, mode=args.estimator)
-    return Controller(table, lc, est, cfg.plant, t_ref_of=ClockSchedule(args.h0))
+    return Controller(table, lc, est, cfg.plant, reference=ClockSchedule(args.h0))
 
 
 def _loop_config(args, lc):
@@ -241,33 +241,7 @@ def load_calibration(camera):
     return calib
 
 
-class TruthLog:
-    """Ground truth of the simulated robot (sim backend only; never seen by the controller):
-    the plant's true transverse error, sampled as the simulated clock advances."""
-
-    def __init__(self, plant, table, every_s: float = 0.01):
-        from firmware_py.phase import PhaseTracker
-        self.plant, self.tracker, self.every = plant, PhaseTracker(table), every_s
-        self.t, self.xi = [], []
-        self._next = 0.0
-
-    def __call__(self, t0: float, t1: float) -> None:
-        if t1 >= self._next:
-            self._next = t1 + self.every
-            ph = self.tracker.update(self.plant.x)
-            self.t.append(t1)
-            self.xi.append(ph.xi)
-
-    def metrics(self, t_converged: float) -> dict:
-        """max |xi| and the RMS of the true xi after the (clock) time t_converged."""
-        import numpy as np
-        t = np.asarray(self.t)
-        xi = np.asarray(self.xi)
-        m = t >= t_converged
-        out = {"max_abs_xi_true": np.max(np.abs(xi), axis=0).tolist()}
-        if m.any():
-            out["rms_xi_true_after_converge"] = np.sqrt(np.mean(xi[m] ** 2, axis=0)).tolist()
-        return out
+from firmware_py.truth import TruthLog  # noqa: E402  (the sim backend's ground truth)
 
 
 def _realtime(args, lab, prog):

@@ -9,7 +9,8 @@ same metrics as the lock-step fleet, `tools.fleet_sim.fleet_metrics`).
 Robot (`robot_main`): the robot's own controller in the production loop
 (`firmware_py.loop.ControlLoop` on `MonotonicClock`) against its own simulated robot
 (`ButterflyPlant` behind `sim_hal.direct_drive.DirectDrive` + `DirectBallSensor`, stepped by
-elapsed real time), with its `FleetAgent` (`tools.fleet_sim`) on a `ZenohFleet` node:
+elapsed real time), with its `FleetAgent` / `FleetController` (`firmware_py.fleet_agent`)
+on a `ZenohFleet` node:
 peer mode, listening on its own ``tcp/127.0.0.1:PORT`` and connecting to the robots launched
 before it (gossip completes the mesh over those links), multicast scouting off. Each tick
 it publishes its tau (rate-limited to 60 Hz by the exchange).
@@ -52,8 +53,9 @@ import numpy as np
 
 from firmware_py.fleet import FleetConfig, PeerStatus, SelfTimeMessage, encode
 from firmware_py.laws import LawConfig
-from tools.fleet_sim import (FleetAgent, FleetResult, FleetSimConfig, fleet_config,
-                             fleet_metrics, initial_state, plan_robots)
+from firmware_py.fleet_agent import FleetAgent, FleetController, fleet_config
+from sim_hal.orbit import initial_state
+from tools.fleet_sim import FleetResult, FleetSimConfig, fleet_metrics, plan_robots
 
 REPO = Path(__file__).resolve().parents[1]
 CSV_COLUMNS = ("t_s", "on_orbit", "status", "tau_s", "h_s", "s_s", "xi1_rad", "xi2_rad_s",
@@ -94,38 +96,6 @@ class _Recorder:
     def close(self) -> None:
         self.fh.flush()
         self.fh.close()
-
-
-class _LoopController:
-    """The robot's Controller as the loop sees it, plus the fleet: after each ready/step
-    it publishes its tau and records a row. Never blocks (Zenoh's put is non-blocking with
-    congestion control DROP)."""
-
-    def __init__(self, ctl, agent: FleetAgent, node, recorder: _Recorder,
-                 sync_off_at_s: float) -> None:
-        self.ctl, self.agent, self.node, self.rec = ctl, agent, node, recorder
-        self.telemetry_fields = ctl.telemetry_fields
-        self.sync_off_at_s = sync_off_at_s
-        self.max_abs_u_sync = 0.0
-        self.t_on_orbit: float | None = None
-
-    def ready(self, t, enc, ball):
-        out = self.ctl.ready(t, enc, ball)
-        self.agent.publish(t)
-        self.rec.maybe(t, self.agent, self.node)
-        return out
-
-    def step(self, t, enc, ball):
-        if self.agent.sync_enabled and t >= self.sync_off_at_s:
-            self.agent.set_sync(False)
-        out = self.ctl.step(t, enc, ball)
-        if self.t_on_orbit is None:
-            self.t_on_orbit = t
-        if self.ctl.last is not None:
-            self.max_abs_u_sync = max(self.max_abs_u_sync, abs(self.ctl.last[1].u_sync))
-        self.agent.publish(t)
-        self.rec.maybe(t, self.agent, self.node)
-        return out
 
 
 def _robot_args(argv):
@@ -212,10 +182,11 @@ def robot_main(argv=None) -> int:
             theta0, nu0, x0 = initial_state(table, tau0)
             plant = ButterflyPlant(params, x0, PlantConfig(friction=a.friction,
                                                            inertia_error=a.inertia_error))
-            ctl = Controller(table, law_cfg, params=params, nu0=nu0)
-            agent = FleetAgent(a.scheme, a.robot_id, node, ctl, schedule_origin_s=a.origin,
+            agent = FleetAgent(a.scheme, a.robot_id, node, schedule_origin_s=a.origin,
                                join_wait_s=a.join_wait)
-            wrapped = _LoopController(ctl, agent, node, rec, a.sync_off_at)
+            ctl = Controller(table, law_cfg, params=params, nu0=nu0, reference=agent)
+            wrapped = FleetController(ctl, agent, a.sync_off_at,
+                                      on_tick=lambda t, fc: rec.maybe(t, agent, node))
             loop_cfg = LoopConfig(rate_hz=a.rate, duration_s=a.duration,
                                   torque_limit_nm=law_cfg.torque_limit_nm)
             if not a.no_gc_freeze:

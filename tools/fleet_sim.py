@@ -1,39 +1,16 @@
 """The lock-step fleet behind `bfly fleet --lockstep` (paper section V-B/V-C, Figs. 5-7).
 
 N simulated robots in one process on one simulated clock (`hal.interfaces.SimClock`), each
-the robot's own `Controller` (estimator, phase, law (21)) against its own `ButterflyPlant`
-with the sensor models of `tools.simulate` (encoder every tick, ball channel at the camera
-rate and delay), plus a `FleetExchange` on the `EmulatedNetwork` (per-link delay, jitter,
-loss; emulated liveliness). Everything is stepped on one tick grid, so the fleet runs
-faster than real time and is reproducible from its seed.
-
-The fleet side of one robot is `FleetAgent`; the real-time process fleet
-(`tools.fleet_proc`) uses the very same class over Zenoh.
-
-Reference time (`FleetAgent.t_ref_of`, given to the controller as its `t_ref_of`)
----------------------------------------------------------------------------------
-- ``clock``: tau* = t - schedule_origin_s (the shared schedule, absolute).
-- ``ring`` / ``average``: tau* from `reference` with the exchange's `peer_taus(now)` and the
-  robot's own tau; None while it has no active peer (orbital stabilization only, status
-  ORBITAL_ONLY, "alone").
-
-The period count of a joiner (ring / average)
----------------------------------------------
-A robot reaching its orbit publishes status STARTING (its tau does not count for anybody)
-until its period count nu is *settled*:
-
-- if within `join_wait_s` it sees active (settled) peers, it joins them: it picks
-  ``nu = reference.choose_period_count(s, T, tau*_peers)`` (s = t*(theta) its place in the
-  period; tau*_peers = the scheme's reference over the peers alone), so its lateness is at
-  most T/2: it catches up its phase, never the fleet's count;
-- otherwise (it is the first, or starts together with the others) it keeps its own count.
-
-A robot never picks relative to another unsettled robot (those publish STARTING and are not
-active), so two robots can never jump past each other. The jump is applied in the tick it is
-decided (the controller's h and the published tau already use the new count); receivers see
-one deliberate jump of tau (the exchange's rebase) - but the robot was not counting for them
-yet. With ``clock`` the schedule is absolute and there is no choice: the count comes from
-the robot's start on the schedule.
+the production `firmware_py.loop.ControlLoop` of `bfly run` (lifecycle, watchdogs, safety,
+zero torque on every exit) around the robot's own `Controller` (estimator, phase, law (21))
+built with its `firmware_py.fleet_agent.FleetAgent` as reference stage, against its own
+`ButterflyPlant` behind `sim_hal.direct_drive.DirectDrive` (encoder every tick) and
+`DirectBallSensor` (ball channel at the camera rate and delay), plus a `FleetExchange` on
+the `EmulatedNetwork` (per-link delay, jitter, loss; emulated liveliness). The loops are
+advanced together by `firmware_py.lockstep.LockstepExecutor`, so the fleet runs faster than
+real time and is reproducible from its seed. The reference schemes and the joiner's period
+count are `firmware_py.fleet_agent`'s (the same classes run over Zenoh in `bfly run
+--fleet` and the process fleet).
 
 Initial conditions (`plan_robots`, seeded)
 ------------------------------------------
@@ -72,27 +49,36 @@ from __future__ import annotations
 import math
 import random
 import time
-from dataclasses import dataclass, field, replace
+from dataclasses import dataclass, field
 from typing import Callable
 
 import numpy as np
 
 from firmware_py.controller import Controller
 from firmware_py.estimate import EstimatorConfig
-from firmware_py.fleet import (FleetConfig, PeerStatus, SelfTimeMessage, encode)
+from firmware_py.fleet import PeerStatus, SelfTimeMessage, encode
+from firmware_py.fleet_agent import TAU_RATE_MIN, FleetAgent, FleetController, fleet_config
 from firmware_py.fleet_emulated import EmulatedNetwork, EmulatedNetworkConfig, LinkSpec
 from firmware_py.laws import LawConfig, sync_torque_bound
-from firmware_py.reference import (SCHEMES, Reference, choose_period_count, message_status,
-                                   ring_reference)
+from firmware_py.lifecycle import LifecycleState
+from firmware_py.lockstep import LockstepExecutor
+from firmware_py.loop import ControlLoop, LoopConfig
+from firmware_py.reference import SCHEMES
 from gains.models.butterfly import ButterflyParams
 from gains.strict import require_finite, require_positive
-from gains.table import IDX, GainTable
+from gains.table import GainTable
 from hal.interfaces import SimClock
-from sim_hal.plant import BallOff, ButterflyPlant, PlantConfig
+from sim_hal.direct_drive import DirectBallSensor, DirectDrive
+from sim_hal.orbit import initial_state
+from sim_hal.plant import ButterflyPlant, PlantConfig
+
+#: moved to firmware_py.fleet_agent / sim_hal.orbit; re-exported for the callers here
+__all__ = ["FleetAgent", "FleetController", "TAU_RATE_MIN", "fleet_config", "initial_state",
+           "FleetSimConfig", "RobotPlan", "plan_robots", "run_fleet_lockstep", "FleetResult",
+           "fleet_metrics", "relative_lateness", "HostilePeer", "bench_lockstep",
+           "study_schemes", "compare_schemes", "aggregate_rejections", "active_timeline"]
 
 TWO_PI = 2.0 * math.pi
-_IX3 = IDX["x_star_3"]
-_ITS = IDX["t_star"]
 NO_STOP = math.inf
 
 # status codes in the recorded series (PeerStatus values; 0 = not live)
@@ -212,22 +198,6 @@ class RobotPlan:
     joiner: bool
 
 
-#: The fleet layer's plausible tau rate, s/s. A robot correcting a lateness slows its tau to
-#: ~0.39 s/s over 1 s windows with the shipped gains (k_early = 0.2 s/rad; measured in the
-#: lock-step fleet), below `FleetConfig`'s default tau_rate_min = 0.5, which would reject
-#: its messages as "implausible_rate"; 0.25 keeps a margin.
-TAU_RATE_MIN = 0.25
-
-
-def fleet_config(fleet: str, robot_id: int, publish_rate_hz: float,
-                 listen_endpoint: str = "tcp/127.0.0.1:7447",
-                 connect_endpoints: tuple[str, ...] = ()) -> FleetConfig:
-    """The FleetConfig every fleet robot here uses (TAU_RATE_MIN; other fields default)."""
-    return FleetConfig(fleet=fleet, robot_id=robot_id, publish_rate_hz=publish_rate_hz,
-                       listen_endpoint=listen_endpoint, connect_endpoints=connect_endpoints,
-                       tau_rate_min=TAU_RATE_MIN)
-
-
 def plan_robots(cfg: FleetSimConfig, period_s: float) -> list[RobotPlan]:
     """The seeded per-robot plan (see the module docstring, "Initial conditions")."""
     rng = random.Random(cfg.seed)
@@ -257,152 +227,6 @@ def plan_robots(cfg: FleetSimConfig, period_s: float) -> list[RobotPlan]:
         out.append(RobotPlan(i, launches[i], cfg.stop_of(i), cfg.kill_of(i), ierr[i], tau0,
                              h0, joiner))
     return out
-
-
-def initial_state(table: GainTable, tau0_s: float) -> tuple[float, int, list[float]]:
-    """(theta0, nu0, x0) of a robot exactly on its orbit with self-time tau0_s.
-
-    nu0 = floor(tau0 / T), s = tau0 - nu0 T in [0, T), theta0 = t*^{-1}(s) (the table's
-    t_star inverted by interpolation), x0 = x*(theta0) = [vartheta*, theta0, dvartheta*,
-    dvarphi*].
-    """
-    require_finite("tau0_s", tau0_s)
-    T = table.period_s
-    nu0 = math.floor(tau0_s / T)
-    s = tau0_s - nu0 * T
-    ts = np.append(table.column("t_star"), T)
-    th = np.append(table.theta, TWO_PI)
-    theta0 = float(np.interp(s, ts, th)) % TWO_PI
-    row = table.lookup(theta0)
-    x0 = [float(row[IDX["x_star_0"]]), theta0, float(row[IDX["x_star_2"]]),
-          float(row[IDX["x_star_3"]])]
-    return theta0, int(nu0), x0
-
-
-# --------------------------------------------------------------------------- the agent
-class FleetAgent:
-    """The fleet side of one robot's controller: its reference time, count, status, tau.
-
-    scheme: clock | ring | average. robot_id: its id. exchange: its fleet node (a
-    `FleetExchange` or a `ZenohFleet`: `peer_taus(now)`, `publish(now, tau, status,
-    dtau_dt)`). controller: the robot's `Controller`; this agent installs itself as the
-    controller's `t_ref_of`. schedule_origin_s: clock scheme, tau* = t - origin.
-    join_wait_s: see the module docstring.
-
-    Per tick the loop calls `controller.ready/step` (which calls `t_ref_of(t)` on ACTIVE
-    ticks) and then `publish(t)`. Never blocks, never reads a clock (t is the tick time).
-    Attributes: status (PeerStatus it publishes), result (last ReferenceResult or None),
-    settled, join (dict describing how its count was settled, or None), sync_enabled.
-    """
-
-    def __init__(self, scheme: str, robot_id: int, exchange, controller: Controller,
-                 schedule_origin_s: float = 0.0, join_wait_s: float = 1.0) -> None:
-        self.reference = Reference(scheme)
-        self.scheme = scheme
-        self.robot_id = int(robot_id)
-        self.exchange = exchange
-        self.ctl = controller
-        self.T = controller.table.period_s
-        self.origin = float(schedule_origin_s)
-        self.join_wait_s = float(join_wait_s)
-        self.settled = scheme == "clock"
-        self.join: dict | None = None
-        self.status = PeerStatus.STARTING
-        self.result = None
-        self.sync_enabled = True
-        self._t_on_orbit: float | None = None
-        self._jump = 0
-        controller.t_ref_of = self.t_ref_of
-
-    # ------------------------------------------------------------------ controls
-    def set_sync(self, enabled: bool) -> None:
-        """Switch the sync term on/off (orbital stabilization stays on)."""
-        self.sync_enabled = bool(enabled)
-        law = self.ctl.law
-        if hasattr(law, "sync_enabled"):
-            law.sync_enabled = self.sync_enabled
-
-    @property
-    def on_orbit(self) -> bool:
-        return self._t_on_orbit is not None
-
-    def own_tau(self) -> float | None:
-        """The self-time for the tracker's latest phase and current count, s (or None)."""
-        tr = self.ctl.tracker
-        th = tr.counter.theta
-        if th is None:
-            return None
-        return float(tr.table.lookup(th)[_ITS]) + tr.counter.nu * self.T
-
-    # ------------------------------------------------------------------ per tick
-    def t_ref_of(self, t: float) -> float | None:
-        """tau* for the controller at tick time t (None: orbital only). See the class doc."""
-        self._jump = 0
-        if self._t_on_orbit is None:
-            self._t_on_orbit = t
-        if self.scheme == "clock":
-            res = self.reference.evaluate(self.robot_id, 0.0, t - self.origin, {})
-        else:
-            peers = self.exchange.peer_taus(t)
-            if not self.settled:
-                self._settle(t, peers)
-                if not self.settled:
-                    self.result = None
-                    self.status = PeerStatus.STARTING
-                    return None
-            res = self.reference.evaluate(self.robot_id, self.own_tau(), t, peers)
-        self.result = res
-        if not self.sync_enabled:
-            self.status = PeerStatus.SYNC_OFF
-            if not hasattr(self.ctl.law, "sync_enabled"):
-                return None
-        else:
-            self.status = message_status(res)
-        if res.tau_star is None:
-            return None
-        return res.tau_star - self._jump * self.T
-
-    def _settle(self, t: float, peers: dict[int, float]) -> None:
-        """The joiner rule: join settled peers within join_wait_s, else keep own count."""
-        if peers:
-            if self.scheme == "ring":
-                ref = ring_reference(self.robot_id, 0.0, None, peers).tau_star
-            else:
-                ref = math.fsum(peers.values()) / len(peers)
-            counter = self.ctl.tracker.counter
-            s = self.own_tau() - counter.nu * self.T
-            nu = choose_period_count(s, self.T, ref)
-            self._jump = nu - counter.nu
-            self.join = {"t_s": t, "nu_shift": self._jump, "reference_s": ref,
-                         "h_after_s": ref - (s + nu * self.T), "peers": sorted(peers)}
-            counter.nu = nu
-            self.settled = True
-        elif t - self._t_on_orbit >= self.join_wait_s:
-            self.join = {"t_s": t, "nu_shift": 0, "reference_s": None, "h_after_s": None,
-                         "peers": []}
-            self.settled = True
-
-    def current(self) -> tuple[float | None, float | None, float | None]:
-        """(tau_s, h_s, dtau_dt) after this tick's step: tau with this tick's count, h the
-        lateness used (None without a reference), dtau/dt = 1 + xi3 / dvarphi*(theta)."""
-        last = self.ctl.last
-        if last is None or not self.on_orbit:
-            return self.own_tau(), None, None
-        ph, lo = last
-        tau = ph.tau + self._jump * self.T
-        h = None if self.result is None or self.result.tau_star is None else lo.h
-        rate = 1.0 + ph.xi[2] / ph.row[_IX3]
-        if not (math.isfinite(rate) and 0.0 <= rate <= 100.0):
-            rate = None
-        return tau, h, rate
-
-    def publish(self, t: float) -> bool:
-        """Publish this tick's tau and status (the exchange rate-limits to its rate)."""
-        tau, _, rate = self.current()
-        if tau is None:
-            return False
-        status = self.status if self.on_orbit else PeerStatus.STARTING
-        return self.exchange.publish(t, tau, status, rate)
 
 
 # --------------------------------------------------------------------------- hostile peer
@@ -457,68 +281,68 @@ class HostilePeer:
 
 # --------------------------------------------------------------------------- one robot
 class _SimRobot:
-    """One lock-step robot: plant + sensors + controller + agent on the emulated network."""
+    """One lock-step robot: its plant behind a `DirectDrive` + `DirectBallSensor`, its
+    `Controller` built with its `FleetAgent`, wrapped in a `FleetController`, in the
+    production `ControlLoop` (stepped by the fleet's `LockstepExecutor`)."""
 
     def __init__(self, plan: RobotPlan, cfg: FleetSimConfig, table: GainTable,
                  law_cfg: LawConfig, est_cfg: EstimatorConfig, params: ButterflyParams,
-                 net: EmulatedNetwork, fleet: str, t: float) -> None:
-        from tools.simulate import SimConfig, _Sensors
+                 net: EmulatedNetwork, fleet: str, clock: SimClock, t: float) -> None:
         self.plan = plan
         self.id = plan.robot_id
         tau0 = plan.tau0_s if plan.tau0_s is not None else t - plan.h0_s
         self.theta0, nu0, x0 = initial_state(table, tau0)
+        seed = cfg.seed * 1000 + self.id
         self.plant = ButterflyPlant(params, x0, PlantConfig(
-            friction=cfg.friction, inertia_error=plan.inertia_error,
-            seed=cfg.seed * 1000 + self.id), t0=t)
-        sc = SimConfig(h0_s=0.0, duration_s=cfg.duration_s, rate_hz=cfg.rate_hz,
-                       delay_s=cfg.camera_delay_s, camera_rate_hz=cfg.camera_rate_hz,
-                       noise=cfg.noise, seed=cfg.seed * 1000 + self.id)
-        self.sens = _Sensors(self.plant, sc)
-        self.sens.next_exposure = t
-        self.ctl = Controller(table, law_cfg, est_cfg, params, nu0=nu0)
+            friction=cfg.friction, inertia_error=plan.inertia_error, seed=seed), t0=t)
+        self.drive = DirectDrive(self.plant, clock, counts_per_rev=32768 if cfg.noise else None,
+                                 max_substep_s=1.0 / cfg.rate_hz, record_max=1,
+                                 velocity_noise_rad_s=0.005 if cfg.noise else 0.0, seed=seed + 1)
+        self.drive.open()
+        self.ball = DirectBallSensor(self.drive, cfg.camera_rate_hz or cfg.rate_hz,
+                                     cfg.camera_delay_s, noise_rad=0.0035 if cfg.noise else 0.0,
+                                     seed=seed + 2)
+        self.ball.open()
         self.ex = net.add(fleet_config(fleet, self.id, cfg.publish_rate_hz), t)
-        self.agent = FleetAgent(cfg.scheme, self.id, self.ex, self.ctl,
-                                schedule_origin_s=0.0, join_wait_s=cfg.join_wait_s)
-        self.active = False
-        self.u = 0.0
+        self.agent = FleetAgent(cfg.scheme, self.id, self.ex, schedule_origin_s=0.0,
+                                join_wait_s=cfg.join_wait_s)
+        self.ctl = Controller(table, law_cfg, est_cfg, params, nu0=nu0, reference=self.agent)
+        self.fc = FleetController(self.ctl, self.agent)
+        self.loop = ControlLoop(self.drive, self.ball, clock, self.fc, LoopConfig(
+            rate_hz=cfg.rate_hz, torque_limit_nm=law_cfg.torque_limit_nm, gc_freeze=False))
         self.diverged: str | None = None
-        self.max_abs_u_sync = 0.0
-        self.max_abs_u = 0.0
-        self.fields: dict = {}
 
-    def tick(self, t: float, dt: float) -> bool:
-        """One control tick and the plant step; False if the robot diverged."""
-        enc = self.sens.encoder(t)
-        ball = self.sens.ball_sample(t)
-        if not self.active:
-            ok, _ = self.ctl.ready(t, enc, ball)
-            self.u = 0.0
-            self.active = ok
-        else:
-            out = self.ctl.step(t, enc, ball)
-            self.u = out.torque_nm
-            self.fields = out.fields
-            if out.stop_reason:
-                self.diverged = out.stop_reason
-                return False
-            lo = self.ctl.last[1]
-            a = abs(lo.u_sync)
-            if a > self.max_abs_u_sync:
-                self.max_abs_u_sync = a
-            if abs(self.u) > self.max_abs_u:
-                self.max_abs_u = abs(self.u)
-        self.agent.publish(t)
-        try:
-            self.plant.step(self.u, dt)
-        except BallOff as exc:
-            self.diverged = str(exc)
-            return False
-        return True
+    @property
+    def active(self) -> bool:
+        return self.loop.lifecycle.state is LifecycleState.ACTIVE
+
+    @property
+    def u(self) -> float:
+        return self.fc.u
+
+    @property
+    def fields(self) -> dict:
+        return self.fc.fields
+
+    @property
+    def max_abs_u_sync(self) -> float:
+        return self.fc.max_abs_u_sync
+
+    @property
+    def max_abs_u(self) -> float:
+        return self.fc.max_abs_u
 
     @property
     def counts(self) -> bool:
         """On its orbit with a contributing status (counts in the fleet's average)."""
         return self.active and self.agent.on_orbit and self.agent.status.contributing
+
+    def close(self) -> None:
+        self.ball.close()
+        try:
+            self.drive.close()
+        except Exception:        # a failed plant: the drive ends closed anyway
+            pass
 
 
 # --------------------------------------------------------------------------- results
@@ -568,6 +392,35 @@ class _Recorder:
 
 
 # --------------------------------------------------------------------------- the run
+def _plan_events(t, cfg, pending, robots, gone, events, state, ex, net, observer, make):
+    """Launches, planned stops/kills and the sync switch-off due at tick time t."""
+    while pending and pending[0].launch_s <= t + 1e-12:
+        p = pending.pop(0)
+        if min(p.stop_s, p.kill_s) <= t:
+            continue
+        r = robots[p.robot_id] = make(p, t)
+        ex.add(p.robot_id, r.loop)
+        events["launches"][p.robot_id] = t
+        if observer is not None:
+            observer.launched(p.robot_id, r, t)
+        if state["sync_off_done"]:
+            r.agent.set_sync(False)
+    for i in [i for i, r in robots.items() if min(r.plan.stop_s, r.plan.kill_s) <= t]:
+        r = robots.pop(i)
+        crashed = r.plan.kill_s <= r.plan.stop_s
+        ex.remove(i, "killed by the plan" if crashed else "stopped by the plan")
+        net.remove(i, t, crashed=crashed)
+        events["kills" if crashed else "stops"][i] = t
+        gone[i] = r
+        if observer is not None:
+            observer.removed(i, r, t, "kill" if crashed else "stop", "stopped by the plan")
+    if not state["sync_off_done"] and t >= cfg.sync_off_at_s:
+        state["sync_off_done"] = True
+        events["sync_off_s"] = t
+        for r in robots.values():
+            r.agent.set_sync(False)
+
+
 def run_fleet_lockstep(cfg: FleetSimConfig, table: GainTable | None = None,
                        law_cfg: LawConfig = LawConfig(),
                        est_cfg: EstimatorConfig = EstimatorConfig(),
@@ -595,51 +448,31 @@ def run_fleet_lockstep(cfg: FleetSimConfig, table: GainTable | None = None,
         seed=cfg.seed, default_link=LinkSpec(cfg.link_delay_s, cfg.link_jitter_s,
                                              cfg.link_loss)))
     net.attach(clock)
+    ex = LockstepExecutor(clock)
     robots: dict[int, _SimRobot] = {}
     gone: dict[int, _SimRobot] = {}
     pending = sorted(plans, key=lambda p: (p.launch_s, p.robot_id))
     events = {"launches": {}, "stops": {}, "kills": {}, "sync_off_s": None}
     diverged: dict[int, str | None] = {p.robot_id: None for p in plans}
-    sync_off_done = False
+    state = {"sync_off_done": False}
     t_wall = time.perf_counter()
     bar_set, per_s = getattr(progress, "set", None), max(1, int(cfg.rate_hz))
     try:
         for k in range(n_ticks):
             t = k * dt
-            while pending and pending[0].launch_s <= t + 1e-12:
-                p = pending.pop(0)
-                if min(p.stop_s, p.kill_s) <= t:
-                    continue
-                robots[p.robot_id] = _SimRobot(p, cfg, table, law_cfg, est_cfg, params, net,
-                                               fleet, t)
-                events["launches"][p.robot_id] = t
-                if observer is not None:
-                    observer.launched(p.robot_id, robots[p.robot_id], t)
-                if sync_off_done:
-                    robots[p.robot_id].agent.set_sync(False)
-            for i in [i for i, r in robots.items() if min(r.plan.stop_s, r.plan.kill_s) <= t]:
-                r = robots.pop(i)
-                crashed = r.plan.kill_s <= r.plan.stop_s
-                net.remove(i, t, crashed=crashed)
-                events["kills" if crashed else "stops"][i] = t
-                gone[i] = r
-                if observer is not None:
-                    observer.removed(i, r, t, "kill" if crashed else "stop", "stopped by the plan")
-            if not sync_off_done and t >= cfg.sync_off_at_s:
-                sync_off_done = True
-                events["sync_off_s"] = t
-                for r in robots.values():
-                    r.agent.set_sync(False)
+            clock.sleep_until(t)                 # the world (plants, network) moves to t
+            _plan_events(t, cfg, pending, robots, gone, events, state, ex, net, observer,
+                         lambda p, t: _SimRobot(p, cfg, table, law_cfg, est_cfg, params, net,
+                                                fleet, clock, t))
             if disturbance is not None:
                 disturbance(t, net)
-            for i in list(robots):
-                r = robots[i]
-                if not r.tick(t, dt):
-                    diverged[i] = r.diverged
-                    net.remove(i, t, crashed=True)
-                    gone[i] = robots.pop(i)
-                    if observer is not None:
-                        observer.removed(i, gone[i], t, "diverged", f"diverged: {r.diverged}")
+            for i in ex.tick(t):                 # one production-loop tick of every robot
+                r = robots.pop(i)
+                diverged[i] = r.diverged = ex.results[i].stop_reason
+                net.remove(i, t, crashed=True)
+                gone[i] = r
+                if observer is not None:
+                    observer.removed(i, r, t, "diverged", f"diverged: {r.diverged}")
             if k % rec_every == 0:
                 rec.row(t, robots)
             if observer is not None:
@@ -648,9 +481,12 @@ def run_fleet_lockstep(cfg: FleetSimConfig, table: GainTable | None = None,
                 bar_set(t)                       # a tools.progress.Progress bar
             if progress and k and k % int(10 * cfg.rate_hz) == 0:
                 progress(f"t = {t:6.1f} s / {cfg.duration_s:g} s, {len(robots)} robots live")
-            clock.sleep_until((k + 1) * dt)
+        clock.sleep_until(n_ticks * dt)
     finally:
+        ex.close()
         net.detach()
+        for r in list(robots.values()) + list(gone.values()):
+            r.close()
         if observer is not None:
             observer.close()
     wall = time.perf_counter() - t_wall
