@@ -17,9 +17,15 @@ from gains.models.butterfly import Butterfly, ButterflyParams
 from gains.orbit import Orbit, OrbitSpec, build_orbit
 from gains.riccati import (HamiltonianFlow, PeriodicLQRResult, RiccatiError,
                            controllability_gramian, periodic_lqr)
-from gains.strict import require_finite, require_positive
+from gains.strict import require_finite, require_positive, require_range
 from gains.sync import SyncTerms, hermite_gain, riccati_derivative, solve_n, sync_terms
 from gains.transverse import TransverseModel
+
+
+#: bounds of the design numerics: weights beyond 1e9 (or R below 1e-9) leave the Riccati
+#: solution to rounding; a grid beyond 16384 cells needs GBs (the cost is linear in cells)
+MAX_WEIGHT = 1e9
+MAX_CELLS = 16384
 
 
 @dataclass(frozen=True)
@@ -45,10 +51,15 @@ class DesignConfig:
         require_finite("Q", *self.Q)
         if min(self.Q) < 0:
             raise ValueError(f"Q must be positive semidefinite (all diagonal entries >= 0), got {self.Q}")
+        if max(self.Q) > MAX_WEIGHT or max(self.Q_tvlqr) > MAX_WEIGHT:
+            raise ValueError(f"Q entries must be at most {MAX_WEIGHT:g}, got {self.Q}")
         require_positive("R", self.R)
+        require_range("R", self.R, 1.0 / MAX_WEIGHT, MAX_WEIGHT)
         require_positive("q_h", self.q_h)
-        if self.cells < 64 or self.cells % 32:
-            raise ValueError(f"cells must be a multiple of 32, >= 64, got {self.cells}")
+        require_range("q_h", self.q_h, 0.0, MAX_WEIGHT)
+        if self.cells < 64 or self.cells % 32 or self.cells > MAX_CELLS:
+            raise ValueError(f"cells must be a multiple of 32 in 64..{MAX_CELLS} (memory and time "
+                             f"grow with it: the default 2048 takes ~2 s), got {self.cells}")
         require_positive("b_min", self.b_min)
         require_finite("Q_tvlqr", *self.Q_tvlqr)
         if min(self.Q_tvlqr) < 0:
@@ -143,10 +154,16 @@ def _closed_loop_sync(tm: TransverseModel, lqr: PeriodicLQRResult, Q, R: float):
 def _lqr_cross_checked(A_of, B_of, Q, R, n_cells: int, method: str):
     """Periodic LQR by `method` on one Hamiltonian flow, and the largest relative
     difference of P (N, n, n) from the other method's solution: (result, rel)."""
-    flow = HamiltonianFlow(A_of, B_of, Q, R, n_cells=n_cells)
     other = "sweep" if method == "schur" else "schur"
-    res = periodic_lqr(A_of, B_of, Q, R, flow=flow, method=method)
-    check = periodic_lqr(A_of, B_of, Q, R, flow=flow, method=other)
+    try:
+        flow = HamiltonianFlow(A_of, B_of, Q, R, n_cells=n_cells)
+        res = periodic_lqr(A_of, B_of, Q, R, flow=flow, method=method)
+        check = periodic_lqr(A_of, B_of, Q, R, flow=flow, method=other)
+    except (ValueError, np.linalg.LinAlgError) as exc:     # overflow / NaN in the numerics
+        raise RiccatiError(f"the periodic Riccati solution broke down numerically "
+                           f"(Q = {np.diag(np.atleast_2d(Q)).tolist()}, R = {float(np.ravel(R)[0]):g}): {exc}; "
+                           f"the weights are too extreme - try Q/R closer to the "
+                           f"defaults (20,1,1 / 2e4)") from None
     return res, float(np.max(np.abs(res.P - check.P)) / np.max(np.abs(res.P)))
 
 

@@ -158,9 +158,10 @@ def solve_schur(flow: HamiltonianFlow, blocks: int = 32) -> tuple[np.ndarray, in
         C[jn * d:(jn + 1) * d, j * d:(j + 1) * d] = Phi
     T, Z, sdim = schur(C, output="real", sort="iuc")
     if sdim != m * n:
-        raise RiccatiError(f"the Hamiltonian monodromy has {sdim // m} eigenvalues inside the "
-                           f"unit circle, expected {n}: (A, B) is not stabilizable or Q is not "
-                           f"detectable")
+        raise RiccatiError(f"the Hamiltonian monodromy has {sdim} of {m * d} eigenvalues "
+                           f"inside the unit circle, expected {m * n}: (A, B) is not "
+                           f"stabilizable, Q is not detectable, or the weights Q, R are too "
+                           f"extreme for the numerics")
     U, sv, _ = np.linalg.svd(Z[:d, :sdim], full_matrices=False)
     if sv[n - 1] < 1e-10 * sv[0]:
         raise RiccatiError("degenerate stable subspace")

@@ -110,6 +110,12 @@ def load_toml(path: str | Path) -> dict:
         raise ConfigError(f"config file not found: {p}") from None
     except tomllib.TOMLDecodeError as exc:
         raise ConfigError(f"config file {p} is not valid TOML: {exc}") from None
+    except UnicodeDecodeError:
+        raise ConfigError(f"config file {p} is not valid TOML: not UTF-8 text") from None
+    except IsADirectoryError:
+        raise ConfigError(f"config file {p} is a directory") from None
+    except OSError as exc:
+        raise ConfigError(f"config file {p} cannot be read: {exc.strerror or exc}") from None
 
 
 def to_dict(obj) -> dict:
@@ -128,6 +134,13 @@ def require_finite(name: str, *values: float) -> None:
     for v in values:
         if not math.isfinite(v):
             raise ValueError(f"{name} must be finite, got {v!r}")
+
+
+def require_range(name: str, value: float, lo: float, hi: float, lo_open: bool = False) -> None:
+    """Raise ValueError unless lo <= value <= hi (lo < value with lo_open); NaN fails."""
+    ok = (lo < value if lo_open else lo <= value) and value <= hi
+    if not ok:
+        raise ValueError(f"{name} must be in {'(' if lo_open else '['}{lo:g}, {hi:g}], got {value!r}")
 
 
 def require_positive(name: str, value: float, allow_zero: bool = False) -> None:

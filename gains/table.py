@@ -18,13 +18,14 @@ import hashlib
 import io
 import json
 import math
-import os
 import zipfile
 from dataclasses import dataclass
 from importlib import resources
 from pathlib import Path
 
 import numpy as np
+
+from gains.files import atomic_write
 
 FORMAT = "bfly-gain-table"
 VERSION = 1
@@ -149,7 +150,8 @@ class GainTable:
 
     # --------------------------------------------------------------- file I/O
     def save(self, path: str | Path) -> Path:
-        """Write atomically (temp file + rename); returns the path."""
+        """Write atomically (`gains.files.atomic_write`: only a regular file or a new name in an
+        existing directory; OutputPathError otherwise); returns the path."""
         path = Path(path)
         cols = self.columns()
         meta = dict(self.meta)
@@ -158,13 +160,7 @@ class GainTable:
         buf = io.BytesIO()
         np.savez(buf, meta=np.frombuffer(json.dumps(meta, sort_keys=True).encode(), dtype=np.uint8),
                  **cols)
-        tmp = path.with_name(path.name + ".tmp")
-        path.parent.mkdir(parents=True, exist_ok=True)
-        with open(tmp, "wb") as fh:
-            fh.write(buf.getvalue())
-            fh.flush()
-            os.fsync(fh.fileno())
-        os.replace(tmp, path)
+        atomic_write(path, buf.getvalue())
         self.meta = meta
         return path
 
@@ -182,6 +178,10 @@ class GainTable:
 
     @classmethod
     def loads(cls, raw: bytes, name: str = "<bytes>") -> "GainTable":
+        if raw and not raw.startswith(b"PK"):     # a .bfg is a zip (numpy .npz) archive
+            kind = "a text file" if raw[:256].isascii() else "not a zip archive"
+            raise GainTableError(f"{name}: not a bfly gain table ({kind}: a .bfg file is the "
+                                 f"zip archive written by `bfly gains`)")
         try:
             with np.load(io.BytesIO(raw), allow_pickle=False) as z:
                 arrays = {k: z[k] for k in z.files}

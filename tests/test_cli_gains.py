@@ -27,9 +27,9 @@ def test_gains_json(tmp_path, capsys):
 
 @pytest.mark.parametrize("args,msg", [
     (["--period", "40"], "not reachable"),
-    (["--R", "-1"], "R must be"),
+    (["--R", "-1"], "--R: must be in"),
     (["--R", "2e5"], "changes sign"),
-    (["--Q", "20,-1,1"], "positive semidefinite"),
+    (["--Q", "20,-1,1"], "--Q: must be in"),
     (["--Q", "20,1"], "expected 3"),
 ])
 def test_bad_input_refused(tmp_path, capsys, args, msg):

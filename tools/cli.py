@@ -1,8 +1,14 @@
 """The `bfly` command line: one entry point, one sub-command per job.
 
-Every sub-command takes `--config FILE` (see `tools.config`); options override the file.
-Errors in input (bad config, impossible designs, bad tables) print one clear line to
-stderr and exit with code 2; internal failures exit 1.
+`--config FILE` (see `tools.config`; options override the file) is read by gains, sim,
+run, fleet, demo and sim-robot; compare, report, bench, track and calibrate run the
+shipped table, plant and laws and refuse it (`NO_CONFIG`) rather than ignore it.
+Before a command starts, every numeric option is checked against its range
+(`tools.bounds`) and every path option against the output rules (`tools.paths`,
+`gains.files`). Errors in input (bad config, impossible designs, bad tables, options
+out of range, unusable paths) print one clear line to stderr and exit with code 2;
+internal failures exit 1; SIGTERM ends a command through its clean-up (children
+stopped, what was measured written) with exit code 143.
 """
 from __future__ import annotations
 
@@ -28,6 +34,10 @@ COMMANDS = {
 }
 
 
+#: commands that take no config file: `--config` is refused, not ignored
+NO_CONFIG = ("compare", "report", "bench", "track", "calibrate")
+
+
 def _parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(prog="bfly", description="Orbital stabilization and time "
                                 "synchronization of underactuated robots (Butterfly robot).")
@@ -39,7 +49,7 @@ def _parser() -> argparse.ArgumentParser:
         sp.add_argument("--config", metavar="FILE", help="TOML config file (strict schema)")
         mod = importlib.import_module(module)
         mod.add_arguments(sp)
-        sp.set_defaults(_run=mod.run)
+        sp.set_defaults(_run=mod.run, _defaults={a.dest: a.default for a in sp._actions})
     return p
 
 
@@ -60,10 +70,25 @@ def _input_errors() -> tuple[type, ...]:
                                             if m in sys.modules)
 
 
+def check_options(args) -> None:
+    """Everything that can be checked before a command starts: --config refused where it
+    is not read, option ranges, output paths. Raises ConfigError (one line)."""
+    from tools.bounds import check_bounds
+    from tools.paths import check_paths
+    if args.config and args.command in NO_CONFIG:
+        raise UserError(f"--config: bfly {args.command} does not read a config file (it runs "
+                        f"the shipped gain table, plant and laws); drop --config")
+    check_bounds(args.command, args)
+    check_paths(args.command, args, args._defaults)
+
+
 def main(argv=None) -> int:
     args = _parser().parse_args(argv)
+    from tools.common import Terminated, sigterm_raises
     try:
-        return int(args._run(args) or 0)
+        with sigterm_raises():
+            check_options(args)
+            return int(args._run(args) or 0)
     except Exception as exc:
         if not isinstance(exc, _input_errors()):
             raise
@@ -72,6 +97,9 @@ def main(argv=None) -> int:
     except KeyboardInterrupt:
         print(f"bfly {args.command}: interrupted", file=sys.stderr)
         return 130
+    except Terminated:
+        print(f"bfly {args.command}: terminated (SIGTERM)", file=sys.stderr)
+        return 143
 
 
 if __name__ == "__main__":

@@ -186,8 +186,9 @@ def run(args) -> int:
     results = run_sections(names, args.quick, say)
     print(format_table(results))
     if args.json:
-        with open(args.json, "w") as fh:
-            json.dump(results, fh, indent=1, default=_json_default, allow_nan=False)
+        from gains.files import atomic_write
+        atomic_write(args.json, json.dumps(results, indent=1, default=_json_default, allow_nan=False),
+                     "--json")
         say(f"wrote {args.json}")
     return 1 if any(s["error"] for s in results["sections"].values()) else 0
 

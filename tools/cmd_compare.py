@@ -157,7 +157,8 @@ def run(args) -> int:
     result = {"rows": rows, "basins": {k: list(v) for k, v in basins.items()}}
     (out / "compare.json").write_text(json.dumps(result, indent=1))
     if args.json:
-        Path(args.json).write_text(json.dumps(result, indent=1))
+        from gains.files import atomic_write
+        atomic_write(args.json, json.dumps(result, indent=1), "--json")
     print(md)
     prog(f"wrote {out}/compare.csv, compare.md, compare.json, compare.png")
     return 0

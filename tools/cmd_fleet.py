@@ -3,12 +3,19 @@
 With --lockstep: one process, simulated clock, emulated network (`tools.fleet_sim`), faster
 than real time. Without: one real-time OS process per robot, self-times over Zenoh on
 loopback (`tools.fleet_proc`); keep such runs small (a process per robot, ~13 % of a core
-each at 200 Hz).
+each at 200 Hz; more robots than CPU cores is warned about).
+
+Exit code: 0 when every robot ran as planned; 3 when a robot diverged or failed (crashed,
+no result; named on stderr, the details in the JSON); 143 after SIGTERM (the robots are
+stopped at once and what they measured up to then is merged and written, marked
+"terminated_at_s"); 2 for bad input.
 """
 from __future__ import annotations
 
 import json
 import math
+import os
+import sys
 
 from gains.strict import ConfigError
 from tools.cmd_run import stream_config
@@ -166,6 +173,11 @@ def _run_fleet(args, fc, lc, table, cfg, prog):
                               "plant; use --lockstep with --table/--config")
         if args.realtime:
             raise ConfigError("--realtime paces the lock-step fleet; the process fleet is real time")
+        cores = os.cpu_count() or 1
+        if fc.robots > cores:
+            print(f"bfly fleet: warning: {fc.robots} robot processes on {cores} CPU cores: "
+                  f"their real-time loops will compete (use --lockstep for large fleets)",
+                  file=sys.stderr)
         scfg = stream_config(args) if args.stream is not False else None
         stop = _wall_progress(prog)
         try:
@@ -210,7 +222,22 @@ def _report(args, res) -> int:
         prog(f"plot written to {args.plot}")
     if not emit_json(_clean(m), args.json, default=_json_default):
         print(format_metrics(m))
-    return 0
+    return _exit_code(m)
+
+
+def _exit_code(m: dict) -> int:
+    """0 all robots as planned, 3 a robot diverged or failed, 143 terminated (SIGTERM)."""
+    failed = m.get("failed_robots")
+    if failed is None:                                  # lock-step: divergences only
+        failed = {k: f"diverged: {v}" for k, v in (m.get("diverged") or {}).items() if v}
+    for rid, why in sorted(failed.items()):
+        where = f" (see {m['workdir']}/robot_{rid}.err)" if m.get("workdir") else ""
+        print(f"bfly fleet: robot {rid} {why}{where}", file=sys.stderr)
+    if m.get("terminated_at_s") is not None:
+        print(f"bfly fleet: terminated (SIGTERM) at t = {m['terminated_at_s']:.2f} s; "
+              f"the results up to then are partial", file=sys.stderr)
+        return 143
+    return 3 if failed else 0
 
 
 def _clean(o):
@@ -260,20 +287,11 @@ def format_metrics(m: dict) -> str:
     if m.get("kill_dropout_s"):
         lines.append(f"SIGKILL dropout        {m['kill_dropout_s']} s")
     if m.get("speed_x_realtime"):
-        lines.append(f"speed                  {m['speed_x_realtime']:.1f}x real time")
+        lines.append(f"speed                  {m['speed_x_realtime']:.3g}x real time")
     return "\n".join(lines)
 
 
 def main(argv=None) -> int:
     """`bfly fleet` on its own (the same options, plus --config): returns the exit code."""
-    import argparse
-    import sys
-    p = argparse.ArgumentParser(prog="bfly fleet", description=__doc__.splitlines()[0])
-    p.add_argument("--config", metavar="FILE", help="TOML config file (strict schema)")
-    add_arguments(p)
-    args = p.parse_args(sys.argv[1:] if argv is None else argv)
-    try:
-        return int(run(args) or 0)
-    except ConfigError as exc:
-        print(f"bfly fleet: error: {exc}", file=sys.stderr)
-        return 2
+    from tools.cli import main as cli_main
+    return cli_main(["fleet", *(sys.argv[1:] if argv is None else argv)])

@@ -54,13 +54,36 @@ def _compare_rows(pool, quick):
 def _fleet(args_list, out: Path, name: str) -> dict:
     from tools.cli import main as bfly
     j, png = out / f"{name}.json", out / f"{name}.png"
-    rc = bfly(["fleet", "--lockstep", "--quiet", "--json", str(j), "--plot", str(png)] + args_list)
+    rc = _check_rc(bfly(["fleet", "--lockstep", "--quiet", "--json", str(j), "--plot", str(png)] + args_list))
     m = json.loads(j.read_text()) if j.exists() else {}
     m["_exit_code"] = rc
     return m
 
 
 def run(args) -> int:
+    """The report; after SIGTERM the workers are stopped (the pool is terminated), what was
+    measured so far is written to report.partial.json, and Terminated propagates (143)."""
+    from tools.common import Terminated
+    R: dict = {}
+    try:
+        return _run(args, R)
+    except Terminated:
+        if R:
+            R["terminated"] = "SIGTERM: partial results (the sections measured so far)"
+            from gains.files import atomic_write
+            atomic_write(Path(args.out) / "report.partial.json", json.dumps(R, indent=1, default=str))
+        raise
+
+
+def _check_rc(rc: int) -> int:
+    """A sub-command run in-process that was stopped by a signal stops the report."""
+    from tools.common import Terminated
+    if rc in (130, 143):
+        raise Terminated()
+    return rc
+
+
+def _run(args, R: dict) -> int:
     import numpy as np
     from firmware_py.laws import LawConfig
     from gains.table import GainTable
@@ -73,9 +96,9 @@ def run(args) -> int:
     out.mkdir(parents=True, exist_ok=True)
     table = GainTable.default()
     s = table.meta["summary"]
-    R = {"quick": args.quick, "design": {k: s[k] for k in ("period_s", "dvarphi0", "max_abs_u_ff",
-                                                          "floquet_abs_max", "floquet_abs_max_extended",
-                                                          "min_abs_b", "sup_inv_b")}}
+    R.update({"quick": args.quick, "design": {k: s[k] for k in ("period_s", "dvarphi0", "max_abs_u_ff",
+                                                               "floquet_abs_max", "floquet_abs_max_extended",
+                                                               "min_abs_b", "sup_inv_b")}})
     prog("Fig. 2: the reference orbit")
     plot_orbit(table, out / "fig2_orbit.png")
     prog("Figs. 3-4: one robot, 15 s late")
@@ -115,6 +138,7 @@ def run(args) -> int:
         rc = bfly(["run", "--backend", "sim", "--camera", "ideal", "--h0", "2", "--duration",
                    "20" if args.quick else "40", "--can-drop", str(p), "--quiet", "--json", str(j),
                    "--telemetry", str(out / f"can_loss_{p:g}.csv")])
+        _check_rc(rc)
         m = json.loads(j.read_text())
         R["can_loss"].append({"drop": p, "exit_code": rc, "final_abs_h": m["final_abs_h"],
                               "t_converge_s": m["t_converge_s"], "stop_reason": m["stop_reason"]})

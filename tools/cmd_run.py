@@ -278,6 +278,20 @@ def _check_options(args) -> None:
         raise ConfigError(f"--delay: the camera latency must be finite and >= 0 s, got {args.delay!r}")
 
 
+def _plot(args, table, m: dict, max_points: int = 20000) -> None:
+    """Figs. 3-4 style plot of the run from its telemetry (estimated state; at most
+    max_points samples, evenly decimated, so a long run plots in bounded memory)."""
+    from firmware_py.telemetry import read_columns
+    from tools.plots import plot_sim, series_from_telemetry
+    from tools.simulate import tracking_error
+    tel = read_columns(args.telemetry, ("state", "t_start_s", "h", "xi1", "xi2", "xi3", "est_vartheta",
+                                        "est_varphi", "est_dvartheta", "est_dvarphi", "t_ref"))
+    series = series_from_telemetry(tel)
+    step = max(1, series["t"].size // max_points)
+    series = {k: v[::step] for k, v in series.items()}
+    plot_sim(series, tracking_error(table, series), m, args.plot)
+
+
 def run(args) -> int:
     from firmware_py.loop import ControlLoop, open_loop_telemetry, telemetry_columns
     from firmware_py.telemetry import read_columns
@@ -349,6 +363,9 @@ def run(args) -> int:
              diverged=result.exit_code != 0, backend=args.backend,
              timing_ms=result.timing.as_ms().__dict__ if hasattr(result.timing.as_ms(), "__dict__") else result.timing.as_ms(),
              telemetry=args.telemetry)
+    if args.plot:
+        _plot(args, table, m)
+        prog(f"plot written to {args.plot}")
     to_stdout = emit_json(m, args.json, default=str)
     if not args.quiet and not to_stdout:
         from tools.cmd_sim import format_metrics

@@ -1,8 +1,12 @@
-"""Helpers shared by the sub-commands: parsing option values, progress output."""
+"""Helpers shared by the sub-commands: parsing option values, progress output, JSON
+output, SIGTERM as an exception."""
 from __future__ import annotations
 
+import contextlib
 import math
+import signal
 import sys
+import threading
 import time
 
 from gains.strict import ConfigError
@@ -45,6 +49,37 @@ def emit_json(obj, dest: str | None, default=None) -> bool:
     if dest == "-":
         print(text)
         return True
-    with open(dest, "w") as fh:
-        fh.write(text)
+    from gains.files import atomic_write
+    atomic_write(dest, text + "\n", "--json")
     return False
+
+
+class Terminated(BaseException):
+    """SIGTERM arrived: raised in the main thread by `sigterm_raises` so that `finally`
+    blocks and context managers (child processes, pools, files) clean up. A
+    BaseException, like KeyboardInterrupt, so `except Exception` does not swallow it."""
+
+
+@contextlib.contextmanager
+def sigterm_raises():
+    """While inside, SIGTERM raises `Terminated` in the main thread (no-op elsewhere).
+    `firmware_py.loop.ControlLoop` installs its own handler while it runs (a clean stop
+    at the next tick, exit 143) and restores this one afterwards."""
+    if threading.current_thread() is not threading.main_thread():
+        yield
+        return
+
+    def _raise(signum, frame):
+        raise Terminated()
+    previous = signal.signal(signal.SIGTERM, _raise)
+    try:
+        yield
+    finally:
+        signal.signal(signal.SIGTERM, previous if previous is not None else signal.SIG_DFL)
+
+
+def ignore_sigterm() -> None:
+    """After a Terminated: let the clean-up (reaping children) finish undisturbed; the
+    handler of `sigterm_raises` is restored when its block exits."""
+    if threading.current_thread() is threading.main_thread():
+        signal.signal(signal.SIGTERM, lambda signum, frame: None)

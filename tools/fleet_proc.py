@@ -52,6 +52,7 @@ from pathlib import Path
 import numpy as np
 
 from firmware_py.fleet import FleetConfig, PeerStatus, SelfTimeMessage, encode
+from tools.common import Terminated, ignore_sigterm
 from firmware_py.laws import LawConfig
 from firmware_py.fleet_agent import FleetAgent, FleetController, fleet_config
 from sim_hal.orbit import initial_state
@@ -357,7 +358,8 @@ def run_fleet_procs(cfg: FleetSimConfig, law_cfg: LawConfig = LawConfig(),
     from gains.table import GainTable
     table = GainTable.default()
     plans = plan_robots(cfg, table.period_s)
-    wd = Path(workdir or tempfile.mkdtemp(prefix="bfly_fleet_"))
+    # absolute: the robots run with the repository as their working directory
+    wd = Path(workdir).absolute() if workdir else Path(tempfile.mkdtemp(prefix="bfly_fleet_"))
     wd.mkdir(parents=True, exist_ok=True)
     fleet = fleet or f"f{os.getpid()}x{int(time.monotonic() * 1000) % 100000}"
     ports = {p.robot_id: free_loopback_port() for p in plans}
@@ -378,6 +380,7 @@ def run_fleet_procs(cfg: FleetSimConfig, law_cfg: LawConfig = LawConfig(),
     hostile = None
     origin = time.monotonic() + 0.2
     t_end = origin + cfg.duration_s
+    terminated_at = None
     try:
         for t_ev, _, kind, p in events:
             _sleep_until(origin + t_ev)
@@ -423,6 +426,12 @@ def run_fleet_procs(cfg: FleetSimConfig, law_cfg: LawConfig = LawConfig(),
         if math.isfinite(cfg.sync_off_at_s):
             ev["sync_off_s"] = cfg.sync_off_at_s
         _sleep_until(t_end)
+    except Terminated:
+        # SIGTERM to the parent: stop the robots now (below), merge what they measured
+        terminated_at = time.monotonic() - origin
+        ignore_sigterm()
+        if progress:
+            progress(f"t = {terminated_at:5.2f} s: SIGTERM - stopping the robots")
     finally:
         if hostile is not None:
             hostile.close()
@@ -430,7 +439,25 @@ def run_fleet_procs(cfg: FleetSimConfig, law_cfg: LawConfig = LawConfig(),
     result = merge_robot_records(cfg, procs, origin, ev, table, law_cfg)
     result.metrics["workdir"] = str(wd)
     result.metrics["fleet"] = fleet
+    result.metrics["terminated_at_s"] = terminated_at
+    result.metrics["failed_robots"] = failed_robots(result.metrics, ev)
     return result
+
+
+def failed_robots(m: dict, events: dict) -> dict:
+    """{robot id: why} for the robots that did not end as planned: an exit status other
+    than 0 or 143 (every robot still running at the end, or at a planned stop, is sent
+    SIGTERM) or -9 for a planned kill (SIGKILL), or a divergence in its summary."""
+    out = {}
+    kills = {str(k) for k in events.get("kills", {})}
+    for rid, code in (m.get("exit_codes") or {}).items():
+        if rid in kills and code == -signal.SIGKILL:
+            continue
+        if code not in (0, 143):
+            out[rid] = f"exit status {code}"
+        elif (m.get("diverged") or {}).get(rid):
+            out[rid] = f"diverged: {m['diverged'][rid]}"
+    return out
 
 
 def _sleep_until(t_abs: float) -> None:

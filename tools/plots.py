@@ -10,6 +10,20 @@ import matplotlib.pyplot as plt  # noqa: E402
 import numpy as np  # noqa: E402
 
 
+def save_figure(fig, path) -> None:
+    """Render `fig` as PNG and write it atomically to `path` (gains.files rules: a regular
+    file or a new name; '-' and directories are refused); closes the figure."""
+    import io
+    from gains.files import atomic_write, check_output_path
+    try:
+        check_output_path(path, "--plot")
+        buf = io.BytesIO()
+        fig.savefig(buf, format="png", dpi=90)
+        atomic_write(path, buf.getvalue(), "--plot")
+    finally:
+        plt.close(fig)
+
+
 def plot_sim(series: dict, err: np.ndarray, metrics: dict, path) -> None:
     """Paper Figs. 3 and 4: h, xi, dtheta/dt against t; x - x*(t)."""
     t = series["t"]
@@ -34,8 +48,7 @@ def plot_sim(series: dict, err: np.ndarray, metrics: dict, path) -> None:
     for a in ax:
         a.grid(alpha=0.3)
     fig.tight_layout()
-    fig.savefig(path, dpi=90)
-    plt.close(fig)
+    save_figure(fig, path)
 
 
 def plot_orbit(table, path) -> None:
@@ -55,8 +68,7 @@ def plot_orbit(table, path) -> None:
     for a in ax:
         a.grid(alpha=0.3)
     fig.tight_layout()
-    fig.savefig(path, dpi=90)
-    plt.close(fig)
+    save_figure(fig, path)
 
 
 def plot_compare(rows: list[dict], path) -> None:
@@ -76,8 +88,7 @@ def plot_compare(rows: list[dict], path) -> None:
     for a in ax:
         a.grid(alpha=0.3)
     fig.tight_layout()
-    fig.savefig(path, dpi=90)
-    plt.close(fig)
+    save_figure(fig, path)
 
 
 def series_from_telemetry(tel: dict) -> dict:

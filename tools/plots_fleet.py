@@ -15,6 +15,7 @@ import matplotlib.pyplot as plt  # noqa: E402
 import numpy as np  # noqa: E402
 
 from tools.fleet_sim import relative_lateness  # noqa: E402
+from tools.plots import save_figure  # noqa: E402
 
 
 def _markers(ax, events: dict, with_labels: bool = False) -> None:
@@ -59,8 +60,7 @@ def plot_fleet(result, path) -> None:
         _markers(a, ev, with_labels=a is ax[0])
         a.grid(alpha=0.3)
     fig.tight_layout()
-    fig.savefig(path, dpi=90)
-    plt.close(fig)
+    save_figure(fig, path)
 
 
 def _plot_clock(m, s, ev, path) -> None:
@@ -88,5 +88,4 @@ def _plot_clock(m, s, ev, path) -> None:
         a.axhline(0.0, color="k", lw=0.4)
         a.grid(alpha=0.3)
     fig.tight_layout()
-    fig.savefig(path, dpi=90)
-    plt.close(fig)
+    save_figure(fig, path)

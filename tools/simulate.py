@@ -44,6 +44,7 @@ class SimConfig:
     ball_noise_rad: float = 0.0035
     seed: int = 0
     record_every: int = 5
+    max_records: int = 1 << 16             # series kept in bounded memory (BoundedSeries)
     sync_off_at_s: float = math.inf
     stop_after_converged_s: float = math.inf   # end early once |h| < 0.01 s held this long
 
@@ -60,6 +61,31 @@ class SimConfig:
         require_positive("camera_rate_hz", self.camera_rate_hz, allow_zero=True)
         if self.record_every < 1:
             raise ValueError("record_every must be >= 1")
+        if self.max_records < 16:
+            raise ValueError("max_records must be >= 16")
+
+
+class BoundedSeries(dict):
+    """The recorded time series, {name: list}, in bounded memory for any run length: at
+    most `cap` samples per series; when full, every other sample is dropped and from then
+    on only every other record is kept (the spacing doubles, uniform over the run).
+    With the default record_every = 5 at 500 Hz the first halving comes after 655 s."""
+
+    def __init__(self, keys, cap: int = 1 << 16):
+        super().__init__((k, []) for k in keys)
+        self.cap, self.stride, self._n = cap, 1, 0
+
+    def add(self, pairs) -> None:
+        """One record: ((name, value), ...) for every series."""
+        n, self._n = self._n, self._n + 1
+        if n % self.stride:
+            return
+        for key, v in pairs:
+            self[key].append(v)
+        if len(self["t"]) >= self.cap:
+            for lst in self.values():
+                del lst[1::2]
+            self.stride *= 2
 
 
 @dataclass
@@ -123,8 +149,8 @@ def run_sim(table: GainTable, law_cfg: LawConfig, sc: SimConfig,
     ctl.record_fields = False
     sens = _Sensors(plant, sc)
     n = int(round(sc.duration_s * sc.rate_hz))
-    rec = {k: [] for k in ("t", "h", "s", "xi1", "xi2", "xi3", "dtheta", "u", "theta_unwrapped",
-                           "x0", "x1", "x2", "x3", "t_ref", "u_sync")}
+    rec = BoundedSeries(("t", "h", "s", "xi1", "xi2", "xi3", "dtheta", "u", "theta_unwrapped",
+                         "x0", "x1", "x2", "x3", "t_ref", "u_sync"), sc.max_records)
     clipped = 0
     active = 0
     u = 0.0
@@ -159,11 +185,10 @@ def run_sim(table: GainTable, law_cfg: LawConfig, sc: SimConfig,
                 break
             if k % sc.record_every == 0:
                 x = plant.x
-                for key, v in (("t", t), ("h", lo.h), ("s", lo.s), ("xi1", ph.xi[0]), ("xi2", ph.xi[1]),
-                               ("xi3", ph.xi[2]), ("dtheta", x[3]), ("u", u),
-                               ("theta_unwrapped", x[1]), ("x0", x[0]), ("x1", x[1]), ("x2", x[2]),
-                               ("x3", x[3]), ("t_ref", t + h0 + tau0), ("u_sync", lo.u_sync)):
-                    rec[key].append(v)
+                rec.add((("t", t), ("h", lo.h), ("s", lo.s), ("xi1", ph.xi[0]), ("xi2", ph.xi[1]),
+                         ("xi3", ph.xi[2]), ("dtheta", x[3]), ("u", u),
+                         ("theta_unwrapped", x[1]), ("x0", x[0]), ("x1", x[1]), ("x2", x[2]),
+                         ("x3", x[3]), ("t_ref", t + h0 + tau0), ("u_sync", lo.u_sync)))
             max_abs_u = max(max_abs_u, abs(u))
             if hold < math.inf:
                 if abs(lo.h) < 0.01:

@@ -1,6 +1,8 @@
 """`bfly calibrate` and `bfly track`: `calibrate_main(argv) -> int`, `track_main(argv) -> int`.
 
-Exit codes: 0 success, 1 failure (message on stderr), 2 bad usage (argparse).
+Exit codes: 0 success, 1 failure (message on stderr), 2 bad usage: argparse, an option out
+of range, an output path that must not be written (`gains.files`: not a regular file or
+new name, or one of the inputs) - all checked before anything is read or written.
 """
 from __future__ import annotations
 
@@ -13,7 +15,20 @@ from pathlib import Path
 import cv2
 import numpy as np
 
+from gains.files import check_distinct, check_output_path
+from gains.strict import ConfigError
 from vision.geometry import CalibrationError, CameraCalibration, CameraModel, varphi_from_plane
+
+
+def _in_range(option: str, value, lo: float, hi: float) -> None:
+    """Option bound (lo, hi], one line naming the option (exit 2)."""
+    if value is not None and not (lo < value <= hi):
+        raise ConfigError(f"{option}: must be in ({lo:g}, {hi:g}], got {value!r}")
+
+
+def _usage_error(prog: str, exc: Exception) -> int:
+    print(f"{prog}: error: {exc}", file=sys.stderr)
+    return 2
 
 
 def _board(text: str) -> tuple[int, int]:
@@ -78,6 +93,17 @@ def calibrate_main(argv=None) -> int:
     ap.add_argument("--free-k3", action="store_true", help="also estimate k3")
     ap.add_argument("--out", required=True, help="calibration JSON to write")
     args = ap.parse_args(_glue_negative_values(argv, ("--pivot-offset", "--board-z-m")))
+    try:
+        _in_range("--square-m", args.square_m, 0.0, 1.0)
+        if not abs(args.board_z_m) <= 1.0:
+            raise ConfigError(f"--board-z-m: must be in [-1, 1] m, got {args.board_z_m!r}")
+        if not (2 <= min(args.board) and max(args.board) <= 100):
+            raise ConfigError(f"--board: 2..100 inner corners per side, got {args.board}")
+        check_output_path(args.out, "--out")
+        check_distinct({f"image {p}": p for p in args.images} | {"--plane-image": args.plane_image},
+                       {"--out": args.out})
+    except ConfigError as exc:
+        return _usage_error("bfly calibrate", exc)
     try:
         board = BoardSpec(args.board[0], args.board[1], args.square_m)
         images = [_read_gray(p) for p in args.images]
@@ -144,6 +170,17 @@ def track_main(argv=None) -> int:
     ap.add_argument("--ball-radius-px", type=float, help="expected ball radius (no --calib)")
     ap.add_argument("--ball-radius-m", type=float, default=0.017)
     args = ap.parse_args(argv)
+    try:
+        _in_range("--ball-radius-px", args.ball_radius_px, 0.0, 10000.0)
+        _in_range("--ball-radius-m", args.ball_radius_m, 0.0, 1.0)
+        for opt in ("--csv", "--annotate"):
+            v = getattr(args, opt[2:])
+            if v:
+                check_output_path(v, opt)
+        check_distinct({"VIDEO": args.video, "--calib": args.calib, "--encoder-log": args.encoder_log},
+                       {"--csv": args.csv, "--annotate": args.annotate})
+    except ConfigError as exc:
+        return _usage_error("bfly track", exc)
     try:
         return _track(args, BallTracker, TrackerConfig)
     except (CalibrationError, ValueError, OSError) as exc:

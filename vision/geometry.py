@@ -130,10 +130,8 @@ class CameraCalibration:
 
     def save(self, path: str | Path) -> None:
         """Write as JSON (atomically: a temp file renamed into place)."""
-        p = Path(path)
-        tmp = p.with_name(p.name + ".tmp")
-        tmp.write_text(json.dumps(self.to_json_dict(), indent=2) + "\n")
-        tmp.replace(p)
+        from gains.files import atomic_write
+        atomic_write(path, json.dumps(self.to_json_dict(), indent=2) + "\n")
 
     @classmethod
     def load(cls, path: str | Path) -> "CameraCalibration":

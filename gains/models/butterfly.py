@@ -21,6 +21,12 @@ from gains.models.centre_path import CentrePath
 from gains.strict import ConfigError, from_dict, load_toml, require_finite, require_positive
 
 
+#: upper plausibility limits of the physical parameters (a robot on a desk on Earth-like
+#: gravity; an absurd value overflows the orbit search instead of failing cleanly)
+PLAUSIBLE = {"g_m_s2": 100.0, "ball_mass_kg": 10.0, "frame_inertia_kgm2": 10.0,
+             "ball_radius_m": 1.0}
+
+
 @dataclass(frozen=True)
 class ButterflyParams:
     """Physical parameters, SI. Defaults are the spec's (the lab robot).
@@ -45,6 +51,13 @@ class ButterflyParams:
         if self.half_gap_m >= self.ball_radius_m:
             raise ValueError("half_gap_m must be smaller than ball_radius_m (the ball must fit)")
         require_finite("rim_coeffs_m", *self.rim_coeffs_m)
+        for name, hi in PLAUSIBLE.items():
+            if getattr(self, name) > hi:
+                raise ValueError(f"{name} = {getattr(self, name)!r} is implausible (at most {hi:g})")
+        if any(abs(c) > 10.0 for c in self.rim_coeffs_m):
+            raise ValueError(f"rim_coeffs_m must be within +-10 m, got {self.rim_coeffs_m}")
+        if self.path_file or self.rim_coeffs_m:
+            self.centre_path()          # a bad path file or rim is refused here, naming it
 
     @property
     def rolling_radius_m(self) -> float:
@@ -80,6 +93,9 @@ class ButterflyParams:
                 raise ConfigError(f"cannot read parameters {p}: {exc}") from None
         else:
             data = load_toml(p)
+        if not isinstance(data, dict):
+            raise ConfigError(f"parameters {p}: expected a table of parameters, got "
+                              f"{type(data).__name__}")
         data = data.get("plant", data)
         return from_dict(cls, data, "plant")
 

@@ -14,6 +14,11 @@ from pathlib import Path
 import numpy as np
 
 
+#: plausibility limits of a centre path: a frame of metres, not of light years
+MAX_COEFF_M = 10.0
+MAX_TERMS = 4096
+
+
 @dataclass(frozen=True)
 class CentrePath:
     """Cosine series of the ball-centre distance from the pivot.
@@ -29,6 +34,9 @@ class CentrePath:
             raise ValueError("centre path coefficients must be a non-empty finite list")
         if a[0] <= 0:
             raise ValueError("centre path A_0 must be positive (mean radius)")
+        if np.max(np.abs(a)) > MAX_COEFF_M or a.size > MAX_TERMS:
+            raise ValueError(f"centre path coefficients must be within +-{MAX_COEFF_M:g} m and "
+                             f"at most {MAX_TERMS} terms (a desk-sized frame)")
 
     @property
     def _a(self) -> np.ndarray:
@@ -60,11 +68,23 @@ class CentrePath:
 
     @classmethod
     def from_file(cls, path: str | Path) -> "CentrePath":
-        """Load {"A_m": [...]} from a JSON file."""
-        data = json.loads(Path(path).read_text())
-        if "A_m" not in data:
+        """Load {"A_m": [...]} from a JSON file; ValueError naming the file otherwise."""
+        try:
+            data = json.loads(Path(path).read_text())
+        except FileNotFoundError:
+            raise ValueError(f"centre path file {path} not found") from None
+        except (OSError, UnicodeDecodeError, json.JSONDecodeError) as exc:
+            raise ValueError(f"centre path file {path} is not readable JSON: {exc}") from None
+        if not isinstance(data, dict) or not isinstance(data.get("A_m"), list):
             raise ValueError(f"{path}: no 'A_m' list of centre-path coefficients")
-        return cls(tuple(float(x) for x in data["A_m"]))
+        try:
+            coeffs = tuple(float(x) for x in data["A_m"])
+        except (TypeError, ValueError):
+            raise ValueError(f"{path}: 'A_m' must be a list of numbers") from None
+        try:
+            return cls(coeffs)
+        except ValueError as exc:
+            raise ValueError(f"{path}: {exc}") from None
 
     @classmethod
     def from_rim(cls, rim_coeffs_m, rolling_radius_m: float, n_terms: int = 65,

@@ -1,0 +1,221 @@
+"""Bad input to every `bfly` command: one line naming the option or path, exit code 2,
+no traceback, nothing created, changed or destroyed (issue 16, rough edges and bugs 5,
+6, 7, 11).
+
+Table-driven and in-process (`tools.cli.main`, which is what the `bfly` script runs):
+every case is refused before any work starts, so the whole file takes seconds. Each
+case runs in a fresh directory holding the fixtures below; the test snapshots every
+file under it before and after ("full" there is a twin of /dev/full: the real one is
+never touched, even by a regression), and asserts they are identical.
+"""
+from __future__ import annotations
+
+import hashlib
+import os
+import shutil
+import socket
+import stat
+from pathlib import Path
+
+import pytest
+
+from tools.cli import main
+
+ROOT = os.geteuid() == 0
+
+
+def _closed_port() -> int:
+    s = socket.socket()
+    s.bind(("127.0.0.1", 0))
+    port = s.getsockname()[1]
+    s.close()
+    return port
+
+
+@pytest.fixture
+def here(tmp_path, monkeypatch):
+    """A directory of fixtures: a gain table, a telemetry file, broken configs, a FIFO,
+    a symbolic link, a video stand-in, an image."""
+    monkeypatch.chdir(tmp_path)
+    shutil.copy(default_table_path(), "t.bfg")
+    Path("tel.csv").write_text("# bfly telemetry\nt_start_s,state\n0.0,1\n")
+    Path("x.csv").write_text("t_s,vartheta_rad\n0,0\n")
+    Path("bin.toml").write_bytes(b"\x00\x01\xff\xfe garbage")
+    Path("u16.toml").write_bytes("[plant]\ng_m_s2 = 9.81\n".encode("utf-16"))
+    Path("cfgdir.toml").mkdir()
+    Path("outdir").mkdir()
+    Path("unread.toml").write_text("[plant]\n")
+    os.chmod("unread.toml", 0)
+    Path("list.json").write_text("[1, 2, 3]\n")
+    Path("nopath.toml").write_text('[plant]\npath_file = "missing_path.json"\n')
+    Path("binpath.json").write_bytes(b"\x89PNG\r\n\x1a\n\x00\x00")
+    Path("binpath.toml").write_text('[plant]\npath_file = "binpath.json"\n')
+    Path("noam.json").write_text('{"B_m": [0.1]}\n')
+    Path("noam.toml").write_text('[plant]\npath_file = "noam.json"\n')
+    Path("rim.toml").write_text("[plant]\nrim_coeffs_m = [1e308]\n")
+    Path("g.toml").write_text("[plant]\ng_m_s2 = 1e308\n")
+    Path("cells.toml").write_text("[design]\ncells = 1048576\n")
+    Path("v.avi").write_bytes(b"RIFF....AVI not really a video")
+    Path("img.png").write_bytes(b"\x89PNG not really an image")
+    Path("existing.json").write_text("{}\n")
+    Path("report_file").write_text("a file where a directory is expected\n")
+    os.mkfifo("fifo")
+    os.symlink("existing.json", "link.json")
+    _full_device("full")
+    yield tmp_path
+
+
+def _full_device(name: str) -> None:
+    """A /dev/full twin inside the test directory (root: mknod c 1 7), so that a
+    regression replaces a throw-away node, never the host's /dev/full; not root: a FIFO
+    (refused by the same rule: not a regular file)."""
+    try:
+        os.mknod(name, stat.S_IFCHR | 0o666, os.makedev(1, 7))
+    except (PermissionError, AttributeError):
+        os.mkfifo(name)
+
+
+def default_table_path() -> str:
+    from importlib import resources
+    return str(resources.files("gains").joinpath("data/default.bfg"))
+
+
+def _snapshot(root: Path) -> dict:
+    out = {}
+    for p in sorted(root.rglob("*")):
+        st = os.lstat(p)
+        if stat.S_ISREG(st.st_mode):
+            out[str(p)] = ("file", hashlib.sha256(p.read_bytes()).hexdigest(), st.st_mode)
+        elif stat.S_ISLNK(st.st_mode):
+            out[str(p)] = ("link", os.readlink(p))
+        else:
+            out[str(p)] = (stat.S_IFMT(st.st_mode), st.st_mode, st.st_rdev)
+    return out
+
+
+PORT = _closed_port()
+
+#: (id, argv, words that must appear in the one stderr line)
+CASES = [
+    # output paths that do not exist, are directories, devices, FIFOs, links
+    ("sim --json in a missing dir", ["sim", "--json", "no_such_dir/m.json"], "no_such_dir"),
+    ("sim --json DIR", ["sim", "--json", "outdir"], "--json outdir"),
+    ("sim --json /dev/full", ["sim", "--json", "full"], "--json full"),
+    ("sim --plot DIR", ["sim", "--plot", "outdir"], "--plot outdir"),
+    ("sim --plot -", ["sim", "--plot", "-"], "--plot -"),
+    ("gains --out /dev/full", ["gains", "--out", "full"], "--out full: is not a regular file"),
+    ("gains --out DIR", ["gains", "--out", "outdir"], "--out outdir"),
+    ("gains --out FIFO", ["gains", "--out", "fifo"], "--out fifo"),
+    ("gains --out symlink", ["gains", "--out", "link.json"], "symbolic link"),
+    ("gains --out missing dir", ["gains", "--out", "no_such_dir/g.bfg"], "no_such_dir does not exist"),
+    ("report --out FILE", ["report", "--out", "report_file"], "--out report_file"),
+    ("compare --out FILE", ["compare", "--out", "report_file"], "--out report_file"),
+    ("compare --json DIR", ["compare", "--json", "outdir"], "--json outdir"),
+    ("bench --json DIR", ["bench", "--json", "outdir"], "--json outdir"),
+    ("bench --json /dev/full", ["bench", "--json", "full"], "--json full"),
+    ("run --telemetry DIR", ["run", "--backend", "sim", "--telemetry", "outdir"], "--telemetry outdir"),
+    ("run --telemetry FIFO", ["run", "--backend", "sim", "--telemetry", "fifo"], "--telemetry fifo"),
+    ("fleet --workdir FILE", ["fleet", "--workdir", "existing.json"], "--workdir existing.json"),
+    ("fleet --json /dev/full", ["fleet", "--lockstep", "--json", "full"], "--json full"),
+    # one path as input and output (bug 5)
+    ("run --table = --telemetry", ["run", "--backend", "sim", "--table", "t.bfg", "--telemetry", "t.bfg"],
+     "--telemetry t.bfg is the input --table"),
+    ("run --table = --telemetry (./)", ["run", "--backend", "sim", "--table", "t.bfg", "--telemetry", "./t.bfg"],
+     "is the input --table"),
+    ("sim --table = --json", ["sim", "--table", "t.bfg", "--json", "t.bfg"], "--json t.bfg is the input --table"),
+    ("run --telemetry = --json", ["run", "--backend", "sim", "--telemetry", "x.csv", "--json", "x.csv"],
+     "--telemetry and --json name the same file"),
+    ("run --telemetry = --plot", ["run", "--backend", "sim", "--telemetry", "x.csv", "--plot", "x.csv"],
+     "same file"),
+    ("gains --params = --out", ["gains", "--params", "g.toml", "--out", "g.toml"], "is the input --params"),
+    ("track VIDEO = --csv", ["track", "v.avi", "--ball-radius-px", "5", "--csv", "v.avi"],
+     "--csv v.avi is the input VIDEO"),
+    ("calibrate IMAGE = --out", ["calibrate", "img.png", "--out", "img.png"], "--out img.png is the input"),
+    # bad config files
+    ("config binary", ["sim", "--config", "bin.toml"], "bin.toml is not valid TOML"),
+    ("config UTF-16", ["sim", "--config", "u16.toml"], "u16.toml is not valid TOML"),
+    ("config a directory", ["sim", "--config", "cfgdir.toml"], "cfgdir.toml is a directory"),
+    ("config missing", ["gains", "--config", "missing.toml"], "missing.toml"),
+    pytest.param(["sim", "--config", "unread.toml"], "unread.toml", id="config unreadable",
+                 marks=pytest.mark.skipif(ROOT, reason="root reads a mode-000 file")),
+    ("[plant] path_file missing", ["sim", "--config", "nopath.toml"], "missing_path.json"),
+    ("[plant] path_file binary", ["sim", "--config", "binpath.toml"], "binpath.json"),
+    ("[plant] path_file without A_m", ["gains", "--config", "noam.toml"], "'A_m'"),
+    ("[plant] rim_coeffs_m 1e308", ["sim", "--config", "rim.toml"], "rim_coeffs_m"),
+    ("[plant] g_m_s2 1e308", ["gains", "--config", "g.toml"], "g_m_s2"),
+    ("[design] cells 1048576", ["gains", "--config", "cells.toml"], "cells"),
+    ("gains --params list.json", ["gains", "--params", "list.json"], "list.json"),
+    ("a telemetry file as a table", ["sim", "--table", "tel.csv"], "tel.csv: not a bfly gain table"),
+    # --config refused where it is not read (bug 7)
+    ("compare --config", ["compare", "--config", "/nonexistent.toml"], "--config"),
+    ("report --config", ["report", "--config", "/nonexistent.toml"], "--config"),
+    ("bench --config", ["bench", "--config", "/nonexistent.toml"], "--config"),
+    ("track --config", ["track", "--config", "/nonexistent.toml", "v.avi", "--csv", "o.csv"], "--config"),
+    ("calibrate --config", ["calibrate", "--config", "/nonexistent.toml", "img.png", "--out", "c.json"],
+     "--config"),
+    # absurd numbers (bug 11 and the rough edges)
+    ("gains --Q 1e308", ["gains", "--Q", "1e308,1,1"], "--Q"),
+    ("gains --R 1e308", ["gains", "--R", "1e308"], "--R: must be in"),
+    ("gains --cells 1048576", ["gains", "--cells", "1048576"], "--cells"),
+    ("gains --period inf", ["gains", "--period", "inf"], "--period"),
+    ("sim --seed -1", ["sim", "--seed", "-1"], "--seed"),
+    ("sim --rate 0.001", ["sim", "--rate", "0.001"], "--rate"),
+    ("sim --duration 1e308", ["sim", "--duration", "1e308"], "--duration"),
+    ("sim --duration nan", ["sim", "--duration", "nan"], "--duration"),
+    ("sim --camera-rate 1e9", ["sim", "--camera-rate", "1e9"], "--camera-rate"),
+    ("sim --xi0 1e308", ["sim", "--xi0", "1e308,0,0"], "--xi0"),
+    ("run --camera-rate 1e9", ["run", "--backend", "sim", "--camera-rate", "1e9"], "--camera-rate"),
+    ("run --duration 1e308", ["run", "--backend", "sim", "--duration", "1e308"], "--duration"),
+    ("run --xi0 1e308", ["run", "--backend", "sim", "--xi0", "1e308,0,0"], "--xi0"),
+    ("run --dropout 5,1", ["run", "--backend", "sim", "--dropout", "5,1"], "--dropout"),
+    ("run --can-bitrate -5", ["run", "--backend", "can", "--can-bitrate", "-5"], "--can-bitrate"),
+    ("run --rate 1e9", ["run", "--backend", "sim", "--rate", "1e9"], "--rate"),
+    ("report --jobs 0", ["report", "--jobs", "0"], "--jobs"),
+    ("compare --jobs 0", ["compare", "--jobs", "0"], "--jobs"),
+    ("fleet --robots 0", ["fleet", "--lockstep", "--robots", "0"], "--robots"),
+    ("fleet --duration 1e308", ["fleet", "--lockstep", "--duration", "1e308"], "--duration"),
+    ("demo --duration 1e308", ["demo", "--duration", "1e308"], "--duration"),
+    ("calibrate --square-m 1e308", ["calibrate", "img.png", "--square-m", "1e308", "--out", "c.json"],
+     "--square-m"),
+    ("track --ball-radius-px 0", ["track", "v.avi", "--ball-radius-px", "0", "--csv", "o.csv"],
+     "--ball-radius-px"),
+    # a refused CAN start leaves no telemetry file
+    ("run: refused CAN start", ["run", "--backend", "can", "--can-interface", "slcan", "--can-channel",
+                                f"socket://127.0.0.1:{PORT}", "--telemetry", "can_tel.csv", "--quiet"],
+     "cannot start the can backend"),
+]
+
+
+@pytest.mark.parametrize("argv,words", [pytest.param(*c[1:], id=c[0]) if type(c) is tuple else c
+                                        for c in CASES])
+def test_refused_with_one_line_and_nothing_touched(here, capsys, argv, words):
+    before = _snapshot(here)
+    rc = main(list(argv))
+    out, err = capsys.readouterr()
+    assert rc == 2, (rc, err)
+    assert err.count("\n") == 1 and err.endswith("\n"), err
+    assert err.startswith(f"bfly {argv[0]}: error: "), err
+    assert words in err, err
+    assert "Traceback" not in err + out
+    assert _snapshot(here) == before
+
+
+def test_gains_r_message_is_not_the_eigenvalue_riddle(here, capsys):
+    """`gains --R 1e308` used to say "has 3 eigenvalues inside the unit circle, expected 3"."""
+    assert main(["gains", "--R", "1e308"]) == 2
+    assert "eigenvalues" not in capsys.readouterr().err
+
+
+def test_a_telemetry_file_as_a_table_does_not_talk_of_pickles(here, capsys):
+    assert main(["sim", "--table", "tel.csv"]) == 2
+    assert "pickle" not in capsys.readouterr().err
+
+
+def test_the_input_survives_a_same_path_attempt(here, capsys):
+    """Bug 5: the table given as input and as telemetry output is left byte for byte."""
+    digest = hashlib.sha256(Path("t.bfg").read_bytes()).hexdigest()
+    assert main(["run", "--backend", "sim", "--table", "t.bfg", "--telemetry", "t.bfg"]) == 2
+    assert main(["sim", "--table", "t.bfg", "--json", "t.bfg"]) == 2
+    assert hashlib.sha256(Path("t.bfg").read_bytes()).hexdigest() == digest
+    from gains.table import GainTable
+    GainTable.load("t.bfg")
