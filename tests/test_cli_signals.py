@@ -68,7 +68,9 @@ def test_sigterm_to_a_process_fleet_stops_its_robots_and_writes_the_partial_resu
                              env=dict(os.environ, PYTHONPATH=str(REPO)))
     try:
         _wait_for(err, f"launched robot {robots - 1}", 30)
-        time.sleep(3.0)
+        for i in range(robots):                       # sessions open, loops starting
+            _wait_for(tmp_path / "rel_wd" / f"robot_{i}.out", "ready", 60)
+        time.sleep(2.0)
         kids = _children(p.pid)
         assert len(kids) >= robots
         took = _term_and_wait(p, 15)
@@ -84,7 +86,7 @@ def test_sigterm_to_a_process_fleet_stops_its_robots_and_writes_the_partial_resu
     assert m["failed_robots"] == {}
     # the robots wrote into tmp_path/rel_wd (not the repository) and stopped cleanly
     assert Path(m["workdir"]) == tmp_path / "rel_wd"
-    assert all(code == 143 for code in m["exit_codes"].values()), m["exit_codes"]
+    assert all(code == 143 for code in m["exit_codes"].values()), m["exit_codes"]   # loop stop
     for i in range(robots):
         assert (tmp_path / "rel_wd" / f"robot_{i}.json").exists()
     text = err.read_text()
@@ -150,6 +152,7 @@ def test_a_fleet_whose_robot_failed_exits_non_zero(capsys):
     m = {"exit_codes": {"0": 143, "1": 1, "2": -9, "3": 0}, "diverged": {"0": None, "3": "ball off"},
          "terminated_at_s": None, "workdir": "/w"}
     m["failed_robots"] = failed_robots(m, events)
+    assert failed_robots({"exit_codes": {"0": -15}}, {}) == {}    # SIGTERMed while starting
     assert m["failed_robots"] == {"1": "exit status 1", "3": "diverged: ball off"}
     assert _exit_code(m) == 3
     err = capsys.readouterr().err

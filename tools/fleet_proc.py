@@ -446,14 +446,15 @@ def run_fleet_procs(cfg: FleetSimConfig, law_cfg: LawConfig = LawConfig(),
 
 def failed_robots(m: dict, events: dict) -> dict:
     """{robot id: why} for the robots that did not end as planned: an exit status other
-    than 0 or 143 (every robot still running at the end, or at a planned stop, is sent
-    SIGTERM) or -9 for a planned kill (SIGKILL), or a divergence in its summary."""
+    than 0, 143 or -15 (every robot still running at the end, or at a planned stop, is
+    sent SIGTERM: 143 from its loop, -15 if it was still starting up) or -9 for a planned
+    kill (SIGKILL), or a divergence in its summary."""
     out = {}
     kills = {str(k) for k in events.get("kills", {})}
     for rid, code in (m.get("exit_codes") or {}).items():
         if rid in kills and code == -signal.SIGKILL:
             continue
-        if code not in (0, 143):
+        if code not in (0, 143, -signal.SIGTERM):
             out[rid] = f"exit status {code}"
         elif (m.get("diverged") or {}).get(rid):
             out[rid] = f"diverged: {m['diverged'][rid]}"
