@@ -265,6 +265,8 @@ class TimingStats:
     lateness: tick start - deadline. compute: tick start -> torque written (the control
     latency). overruns: ticks that ended after the next deadline; skipped_deadlines: grid
     points skipped because of them. Percentiles have 1 us resolution (max is exact).
+    lateness_first_s: tick 0's lateness; lateness_max_rest_s: the largest of the others
+    (the first tick pays for whatever ran just before the loop).
     """
 
     n_ticks: int
@@ -276,6 +278,8 @@ class TimingStats:
     compute_max_s: float
     overruns: int
     skipped_deadlines: int
+    lateness_first_s: float = _NAN
+    lateness_max_rest_s: float = _NAN
 
     def as_ms(self) -> dict[str, float]:
         """The same numbers with durations in milliseconds (keys end in _ms)."""
@@ -380,6 +384,7 @@ class ControlLoop:
         self._active_ticks = 0
         self._clipped_ticks = 0
         self._t0 = _NAN
+        self._late_first = self._late_rest_max = _NAN
         self._last_ball_t: float | None = None
         self._not_ready = "no tick yet"
         self._stop_request: tuple[str, ExitCode] | None = None
@@ -504,7 +509,9 @@ class ControlLoop:
         lc = self.lifecycle
         rate = cfg.rate_hz
         period = 1.0 / rate
-        t0 = self._t0
+        # the first deadline is now, not the arm time: the GC's collect + freeze just before
+        # took 7-15 ms that tick 0 would otherwise report as lateness (bfly bench control)
+        t0 = self._t0 = clock.now()
         n_max = math.inf if math.isinf(cfg.duration_s) else math.ceil(cfg.duration_s * rate - 1e-9)
         k = 0
         skipped = 0
@@ -550,6 +557,10 @@ class ControlLoop:
         self._n_ticks += 1
         self._late.add(start - deadline)
         self._comp.add(t_written - start)
+        if k == 0:
+            self._late_first = start - deadline
+        elif not start - deadline <= self._late_rest_max:     # also replaces the initial NaN
+            self._late_rest_max = start - deadline
         return t_end
 
     def _tick(self, k: int, deadline: float, start: float, skipped: int) -> float:
@@ -711,7 +722,8 @@ class ControlLoop:
             lateness_max_s=lt.max if lt.n else _NAN,
             compute_p50_s=cp.percentile(50), compute_p99_s=cp.percentile(99),
             compute_max_s=cp.max if cp.n else _NAN,
-            overruns=self._overruns, skipped_deadlines=self._skipped_total)
+            overruns=self._overruns, skipped_deadlines=self._skipped_total,
+            lateness_first_s=self._late_first, lateness_max_rest_s=self._late_rest_max)
 
     def _result(self, shutdown_errors: tuple[str, ...]) -> LoopResult:
         lc = self.lifecycle
@@ -761,7 +773,7 @@ class _IdleController:
 
 
 def measure_timing(rate_hz: float = 500.0, duration_s: float = 2.0,
-                   telemetry_path: str | None = None, stream=None) -> dict:
+                   telemetry_path: str | None = None, stream=None, realtime=None) -> dict:
     """Run the loop in real time (MonotonicClock) with a zero-torque controller on a
     `sim_hal.direct_drive.DirectDrive` frame, and return its timing.
 
@@ -769,7 +781,10 @@ def measure_timing(rate_hz: float = 500.0, duration_s: float = 2.0,
     and Zenoh session), or None. Returns a dict: rate_hz, duration_s, n_ticks,
     lateness_p50_ms / _p99_ms / _max_ms, compute_p50_ms / _p99_ms / _max_ms, overruns,
     skipped_deadlines, exit_code, load_avg_1m (the machine's 1-minute load average at the
-    end, for context), and with a stream stream_messages / stream_samples.
+    end, for context), lateness_first_ms / lateness_max_rest_ms (tick 0 / the others),
+    and with a stream stream_messages / stream_samples. realtime: a
+    `firmware_py.realtime.RealtimeConfig` applied to this thread for the run (undone after);
+    `realtime` in the result says what was applied and the warnings.
     Blocks for duration_s. (Imports sim_hal lazily: a bench tool, not run-time code.)
     """
     import os
@@ -787,14 +802,20 @@ def measure_timing(rate_hz: float = 500.0, duration_s: float = 2.0,
         hub = StreamHub(stream)
         sink = hub.robot("bench", 0, telemetry_columns(controller), rate_hz=rate_hz)
         hub.start()
+    from firmware_py.realtime import RealtimeConfig, apply_realtime
     try:
         with DirectDrive(RigidFramePlant(), clock, record_max=16) as drive:
-            res = ControlLoop(drive, None, clock, controller, cfg, tel, sink=sink).run()
+            rt = apply_realtime(realtime or RealtimeConfig())
+            try:
+                res = ControlLoop(drive, None, clock, controller, cfg, tel, sink=sink).run()
+            finally:
+                rt.restore()
     finally:
         if hub is not None:
             hub.close()
     out = {"rate_hz": float(rate_hz), "duration_s": float(duration_s)}
     out.update(res.timing.as_ms())
+    out["realtime"] = rt.as_dict()
     if hub is not None:
         out.update(stream_messages=hub.messages_sent, stream_samples=sink.offered,
                    stream_error=hub.error)

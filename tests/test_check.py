@@ -10,6 +10,7 @@ import sys
 import threading
 from pathlib import Path
 
+import numpy as np
 import pytest
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -44,6 +45,19 @@ def _check(robot, *extra, config=None):
     assert p.returncode in (0, 1), p.stderr
     doc = json.loads(p.stdout)
     return p.returncode, {c["name"]: c for c in doc["checks"]}
+
+
+def _run(robot, config, tmp):
+    """`bfly run --backend can` from the TOML: (exit code, telemetry header, rows)."""
+    from firmware_py.telemetry import read_telemetry, read_telemetry_metadata
+    tel = tmp / "run.csv"
+    p = subprocess.run(BFLY + ["run", "--backend", "can", "--config", str(config), "--ball", "udp",
+                               "--ball-listen", f"127.0.0.1:{robot['udp']}", "--h0", "0",
+                               "--duration", "3", "--encoder-stale-periods", "100", "--quiet",
+                               "--telemetry", str(tel)],
+                       cwd=ROOT, capture_output=True, text=True, timeout=120)
+    assert p.returncode != 2, p.stderr
+    return p.returncode, read_telemetry_metadata(tel), read_telemetry(tel)
 
 
 def _toml(tmp, robot) -> Path:
@@ -85,7 +99,7 @@ lock_memory = true
 PLAN = {
     "good": [("wrong_node_no_camera", ("--node-id", "5", "--ball", "camera", "--camera-source",
                                        "/nonexistent/cam.avi", "--skip", "watchdog"), False),
-             ("toml", (), True)],
+             ("toml", (), True), ("run", (), True)],
     "odrive_defaults": [("defaults", ("--skip", "watchdog"), False)],
     "no_watchdog_125k": [("at_125k", ("--can-bitrate", "125000"), False),
                          ("at_1M", ("--can-bitrate", "1000000", "--skip", "watchdog"), False)],
@@ -116,7 +130,10 @@ def results(tmp_path_factory):
             try:
                 for key, extra, toml in PLAN[name]:
                     cfg = _toml(tmp, robots[name]) if toml else None
-                    out[key] = _check(robots[name], *extra, config=cfg)
+                    if key == "run":
+                        out[key] = _run(robots[name], cfg, tmp)
+                    else:
+                        out[key] = _check(robots[name], *extra, config=cfg)
             except Exception as exc:  # noqa: BLE001 - reported below
                 errors.append(f"{name}: {exc!r}")
         threads = [threading.Thread(target=work, args=(n,)) for n in PLAN]
@@ -206,3 +223,15 @@ def test_no_adapter_and_config_errors(tmp_path):
     p = subprocess.run(BFLY + ["check", "--config", str(bad)], cwd=ROOT, capture_output=True,
                        text=True, timeout=60)
     assert p.returncode == 2 and "bitrate_bit_s" in p.stderr
+
+
+def test_toml_drives_bfly_run_with_realtime_in_the_header(results):
+    rc, meta, tel = results["run"]
+    head = meta["header"]
+    assert head["config"]["can"]["interface"] == "slcan" and head["config"]["camera"]["fourcc"] == "MJPG"
+    assert head["realtime"]["applied"]["sched_policy"] == "SCHED_FIFO"   # root here
+    assert head["realtime"]["applied"]["priority"] == 50
+    # the run itself may stop early on this loaded host (a stalled receive thread): the
+    # point here is that the TOML's drive, bus and real-time settings ran the loop
+    assert len(tel["tick"]) > 0 and np.isfinite(tel["enc_angle_rad"]).any()
+    assert meta["trailer"] is not None and tel["torque_cmd_nm"][-1] == 0.0

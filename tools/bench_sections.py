@@ -747,8 +747,30 @@ def _loop_lateness(ctx) -> list[Figure]:
                         ("<=", 0.5) if rate == 500.0 else None,
                         None if rate == 500.0 else "lateness_p99_500hz_ms", note),
                  Figure(f"lateness_max_{tag}_ms", m["lateness_max_ms"], "ms", note=note),
+                 Figure(f"lateness_first_tick_{tag}_ms", m["lateness_first_ms"], "ms",
+                        note="tick 0 alone (the loop's first deadline is taken after the GC freeze)"),
+                 Figure(f"lateness_max_after_first_{tag}_ms", m["lateness_max_rest_ms"], "ms",
+                        note="the largest lateness of ticks 1..n"),
                  Figure(f"overruns_{tag}", float(m["overruns"]), "", note=f"of {m['n_ticks']} ticks")]
+    figs += _realtime_lateness(ctx, d)
     return figs
+
+
+def _realtime_lateness(ctx, d: float) -> list[Figure]:
+    """The 500 Hz loop with [realtime] (SCHED_FIFO 50, mlockall) against without."""
+    from firmware_py.loop import measure_timing
+    from firmware_py.realtime import RealtimeConfig
+    ctx.say(f"control: loop timing at 500 Hz with [realtime] SCHED_FIFO 50 + mlockall for {d:g} s")
+    m = measure_timing(500.0, d, realtime=RealtimeConfig(enabled=True, priority=50, lock_memory=True))
+    ctx.details["measure_timing_500hz_realtime"] = m
+    rt = m["realtime"]
+    note = (f"{m['n_ticks']} ticks, applied {rt['applied'] or 'nothing'}"
+            f"{'; ' + '; '.join(rt['warnings']) if rt['warnings'] else ''}; load {m['load_avg_1m']:.2f}")
+    return [Figure("lateness_p99_500hz_realtime_ms", m["lateness_p99_ms"], "ms", ("<=", 0.5),
+                   "lateness_p99_500hz_ms", note),
+            Figure("lateness_max_500hz_realtime_ms", m["lateness_max_ms"], "ms", None,
+                   "lateness_max_500hz_ms", note),
+            Figure("lateness_first_tick_500hz_realtime_ms", m["lateness_first_ms"], "ms", note=note)]
 
 
 # -- sim ------------------------------------------------------------------------------------

@@ -24,6 +24,7 @@ COMMANDS = {
     "run": ("tools.cmd_run", "drive a robot through the HAL (CAN, or the simulated robot)"),
     "sim-robot": ("tools.cmd_sim_robot", "the simulated robot as a process (hardware-in-the-loop)"),
     "check": ("tools.cmd_check", "pre-flight of a rig: drive, bus, camera, real time (no torque)"),
+    "zero": ("tools.cmd_zero", "measure [motor] zero_offset_rad with the frame held level"),
     "fleet": ("tools.cmd_fleet", "a fleet of robots keeping one schedule (Figs. 5-7)"),
     "report": ("tools.cmd_report", "reproduce the paper's experiments: figures and a report"),
     "calibrate": ("tools.cmd_calibrate", "camera calibration from checkerboard images"),

@@ -305,9 +305,7 @@ def run(args) -> int:
     ctl = _controller(args, cfg, table, lc)
     lcfg = _loop_config(args, lc)
     from tools.lab_config import CAN_ONLY, lab_setup, refuse_ignored
-    refuse_ignored(args, args.backend, SIM_ONLY)
-    if args.backend == "sim":
-        refuse_ignored(args, "sim", CAN_ONLY + CAN_ONLY_EXTRA)
+    refuse_ignored(args, args.backend, CAN_ONLY + CAN_ONLY_EXTRA if args.backend == "sim" else SIM_ONLY)
     args.camera = args.camera or "render"
     lab = lab_setup(args, cfg)
     truth = None

@@ -175,9 +175,9 @@ def lab_setup(args, cfg) -> LabSetup:
     return LabSetup(**out)
 
 
-def refuse_ignored(args, backend: str, sim_only: tuple[str, ...] = ()) -> None:
-    """An option the chosen backend would ignore is an error (ConfigError naming it)."""
-    wrong = CAN_ONLY if backend == "sim" else sim_only
+def refuse_ignored(args, backend: str, wrong: tuple[str, ...]) -> None:
+    """An option (dest name in `wrong`) that --backend `backend` would ignore, given on
+    the command line, is an error (ConfigError naming it)."""
     given = [d for d in wrong if getattr(args, d, None) not in (None, [], False)]
     if given:
         names = ", ".join("--" + d.replace("_", "-") for d in given)

@@ -27,14 +27,19 @@ def _calibration(cam):
                         f"{calib.height_px} px, reprojection {calib.rms_reprojection_px or 'n/a'} px")
 
 
-def _watch(sensor, seconds: float) -> list:
+def _watch(sensor, seconds: float) -> tuple[list, str | None]:
+    """(samples, arrival time) seen in `seconds`, and the sensor's error if it failed."""
+    from hal.interfaces import HalError
     samples, t_end = [], time.monotonic() + seconds
     while time.monotonic() < t_end:
-        s = sensor.latest()
+        try:
+            s = sensor.latest()
+        except HalError as exc:
+            return samples, str(exc)
         if s is not None and (not samples or s.t != samples[-1][0].t):
             samples.append((s, time.monotonic()))
         time.sleep(0.002)
-    return samples
+    return samples, None
 
 
 def camera_checks(lab, measure_s: float, ball_seen_of=None) -> list[Check]:
@@ -54,11 +59,18 @@ def camera_checks(lab, measure_s: float, ball_seen_of=None) -> list[Check]:
                       "and that no other program holds the camera"), cal_check,
                 Check("ball", "SKIP", "no camera")]
     try:
-        samples = _watch(sensor, measure_s)
+        samples, err = _watch(sensor, measure_s)
         st = sensor.stats()
     finally:
         sensor.close()
-    return _camera_results(lab, sensor, st, samples, calib, cal_check)
+    out = _camera_results(lab, sensor, st, samples, calib, cal_check)
+    if err is not None:
+        name = "calibration" if "calibration" in err else "camera"
+        out = [c for c in out if c.name != name]
+        out.append(Check(name, "FAIL", err, "calibrate at the size you run, or set [camera] "
+                         "width_px/height_px to the calibration's" if name == "calibration" else
+                         "check the camera's cable and that no other program uses it"))
+    return out
 
 
 def _camera_results(lab, sensor, st, samples, calib, cal_check) -> list[Check]:
@@ -110,7 +122,7 @@ def udp_ball_checks(endpoint: str, measure_s: float) -> list[Check]:
     except (ValueError, OSError) as exc:
         return [Check("ball", "FAIL", f"cannot listen on udp {endpoint}: {exc}", "a free loopback port")]
     try:
-        samples = _watch(sensor, measure_s)
+        samples, _ = _watch(sensor, measure_s)
     finally:
         sensor.close()
     n = len(samples)
