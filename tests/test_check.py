@@ -165,7 +165,8 @@ def test_odrive_default_rates_fail_naming_the_encoder_setting(results):
 
 def test_good_drive_from_the_toml_passes(results):
     rc, c = results["toml"]
-    seen = {k: (v["status"], v["value"]) for k, v in c.items()}
+    seen = {k: v["status"] if v["status"] in ("PASS", "SKIP") else (v["status"], v["value"])
+            for k, v in c.items()}
     assert rc == 0, seen                                    # the acceptance: exit 0
     for name in ("can interface", "can state", "drive node", "firmware", "drive watchdog",
                  "ball", "rt privileges", "bus load"):

@@ -29,6 +29,8 @@ def add_arguments(p):
     p.add_argument("--ball", choices=["camera", "udp"], default="camera",
                    help="ball source as for bfly run (udp: a simulated robot's)")
     p.add_argument("--ball-listen", default="127.0.0.1:47001", dest="ball_listen")
+    p.add_argument("--ball-from", dest="ball_from", help="--ball udp: the only sender accepted "
+                   "(default: any local sender; bfly run's default is the listen port + 1)")
     p.add_argument("--measure-s", type=float, default=1.0, dest="measure_s",
                    help="how long to listen to the bus and the camera, s")
     p.add_argument("--watchdog-wait-s", type=float, default=1.5, dest="watchdog_wait_s",
@@ -68,7 +70,7 @@ def collect(args, lab) -> list:
         if "camera" in args.skip:
             ball.append(Check("camera", "SKIP", "--skip camera"))
         elif args.ball == "udp":
-            ball.extend(host.udp_ball_checks(args.ball_listen, args.measure_s))
+            ball.extend(host.udp_ball_checks(args.ball_listen, args.measure_s, args.ball_from))
         else:
             ball.extend(host.camera_checks(lab, args.measure_s))
     th = threading.Thread(target=ball_side, name="bfly-check-ball", daemon=True)

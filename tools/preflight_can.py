@@ -206,6 +206,18 @@ class CanProbe:
         return traffic
 
     # -- the checks ------------------------------------------------------------------
+    def _await_version(self, tr: Traffic, wait_s: float = 1.0) -> None:
+        """No Get_Version answer in the window: ask again for up to wait_s (a loaded host
+        or bus may answer late; a 0.5.x drive never does)."""
+        t_end = time.monotonic() + wait_s
+        next_ask = 0.0
+        while tr.version is None and time.monotonic() < t_end:
+            if time.monotonic() >= next_ask:
+                self._request("Get_Version")
+                next_ask = time.monotonic() + 0.25
+            time.sleep(0.005)
+            self._pump(tr)
+
     def interface(self) -> Check:
         can = self.lab.can
         where = f"{can.interface}:{can.channel}"
@@ -429,6 +441,7 @@ class CanProbe:
                 out.append(self.bus_load(tr))
                 return out + [Check(n, "SKIP", "the drive does not answer") for n in _LATER[2:]
                               if n != "bus load"]
+            self._await_version(tr)
             fw_check, fw = self.firmware(tr)
             out += [fw_check, self.heartbeat_rate(tr, fw), self.encoder_rate(tr, fw), self.bus_load(tr)]
             hb = tr.rate_hz(self.node, "Heartbeat", self.measure_s)

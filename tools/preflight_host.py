@@ -113,11 +113,11 @@ def _ball_check(found: int, of: int, what: str) -> Check:
     return Check("ball", "PASS", f"found in {found} of {of} {what}")
 
 
-def udp_ball_checks(endpoint: str, measure_s: float) -> list[Check]:
+def udp_ball_checks(endpoint: str, measure_s: float, sender: str | None = None) -> list[Check]:
     """The ball of a simulated robot over loopback UDP: rate, age at arrival."""
     from sim_hal.ball_sensors import UdpBallSensor
     try:
-        sensor = UdpBallSensor(endpoint)
+        sensor = UdpBallSensor(endpoint, sender=sender)
         sensor.open()
     except (ValueError, OSError) as exc:
         return [Check("ball", "FAIL", f"cannot listen on udp {endpoint}: {exc}", "a free loopback port")]
