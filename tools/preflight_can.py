@@ -286,6 +286,8 @@ class CanProbe:
             value = f"firmware {text} (hardware {v['Hw_Version_Major']}.{v['Hw_Version_Minor']}): {fw} error bits"
         else:
             fw, value = "0.5", "no answer to Get_Version (0.5.x has none): 0.5.x error bits"
+            if self.link.failed:
+                value += f" (but sending failed: {self.link.failed})"
         if fw != want:
             return Check("firmware", "FAIL", f"{value}; [motor] firmware = \"{want}\"",
                          f"set [motor] firmware = \"{fw}\" (or --firmware {fw}): the error bits "
