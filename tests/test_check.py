@@ -137,12 +137,14 @@ def _work(tmp, robots, out, errors, name):
 
 @pytest.fixture(scope="module")
 def results(tmp_path_factory):
-    """The good drive first, alone (its passing run is the acceptance: no other simulated
-    drive loads the host meanwhile), then the four failing ones side by side."""
+    """The good drive first, alone (its passing run is the acceptance), then the failing
+    ones two at a time: on a host loaded far beyond its two cores, more simulated drives in
+    real time at once starve each other's slcan servers (requests go unanswered)."""
     tmp = tmp_path_factory.mktemp("check")
     out, errors, procs = {}, [], []
     try:
-        for group in (["good"], [n for n in ROBOTS if n != "good"]):
+        for group in (["good"], ["odrive_defaults", "silent"],
+                      ["no_watchdog_125k", "fw05_slow_heartbeat"]):
             robots, started = _start(group)
             procs += started
             threads = [threading.Thread(target=_work, args=(tmp, robots, out, errors, n))
