@@ -86,3 +86,23 @@ def test_sim_series_stay_bounded_over_a_long_run():
     gaps = np.diff(t)
     assert np.allclose(gaps[1:], gaps[1])              # uniform after the first sample
     assert all(v.size == t.size for v in r.series.values())
+
+
+def test_run_ground_truth_log_stays_bounded():
+    """Bug 11 (bfly run --backend sim): the ground-truth log kept a sample every 10 ms for
+    the whole run; now at most max_samples, uniform over the run, max |xi| exact."""
+    from firmware_py.truth import TruthLog
+    from gains.table import GainTable
+    table = GainTable.default()
+
+    class Plant:                   # a state vector moving along the orbit's first turn
+        x = [0.0, 0.0, 0.0, 0.0]
+    plant = Plant()
+    log = TruthLog(plant, table, every_s=0.01, max_samples=64)
+    for k in range(1, 2001):                           # 20 s of clock in 10 ms steps
+        plant.x = [0.01 * np.sin(k / 50), k * 1e-3, 0.0, 0.0]
+        log(0.0, k * 0.01)
+    assert 32 <= len(log.t) <= 64 and log.t[-1] > 15.0
+    assert len(log.xi) == len(log.t)
+    m = log.metrics(0.0)
+    assert np.all(np.isfinite(m["max_abs_xi_true"]))

@@ -91,6 +91,10 @@ BOUNDS: dict[str, dict[str, Bound]] = {
                 "--jobs": JOBS, "--k-sweep": Bound(0, 1e3, "s/rad", kind="list"),
                 "--rate-exponent": Bound(0, 4)},
     "report": {"--jobs": JOBS},
+    "check": {"--rate": RATE, "--encoder-stale-periods": Bound(1, 1000, dest="stale_periods"),
+              "--measure-s": Bound(0.2, 30, "s"), "--watchdog-wait-s": Bound(0.1, 30, "s")},
+    "monitor": {"--keep-min": Bound(0, 1440, "min", lo_open=True),
+                "--stale-s": Bound(0, 3600, "s", lo_open=True)},
     "demo": {"--h0": H0, "--duration": Bound(0, 1e4, "s", lo_open=True)},
 }
 

@@ -1,8 +1,9 @@
 """The `bfly` command line: one entry point, one sub-command per job.
 
 `--config FILE` (see `tools.config`; options override the file) is read by gains, sim,
-run, fleet, demo and sim-robot; compare, report, bench, track and calibrate run the
-shipped table, plant and laws and refuse it (`NO_CONFIG`) rather than ignore it.
+run, fleet, demo, check and sim-robot; compare, report, bench, track and calibrate run
+the shipped table, plant and laws, and monitor only displays: they refuse it
+(`NO_CONFIG`) rather than ignore it.
 Before a command starts, every numeric option is checked against its range
 (`tools.bounds`) and every path option against the output rules (`tools.paths`,
 `gains.files`). Errors in input (bad config, impossible designs, bad tables, options
@@ -36,7 +37,7 @@ COMMANDS = {
 
 
 #: commands that take no config file: `--config` is refused, not ignored
-NO_CONFIG = ("compare", "report", "bench", "track", "calibrate")
+NO_CONFIG = ("compare", "report", "bench", "track", "calibrate", "monitor")
 
 
 def _parser() -> argparse.ArgumentParser:
@@ -77,8 +78,9 @@ def check_options(args) -> None:
     from tools.bounds import check_bounds
     from tools.paths import check_paths
     if args.config and args.command in NO_CONFIG:
-        raise UserError(f"--config: bfly {args.command} does not read a config file (it runs "
-                        f"the shipped gain table, plant and laws); drop --config")
+        raise UserError(f"--config: bfly {args.command} does not read a config file "
+                        f"({'it only displays' if args.command == 'monitor' else 'it runs the shipped gain table, plant and laws'}); "
+                        f"drop --config")
     check_bounds(args.command, args)
     check_paths(args.command, args, args._defaults)
 

@@ -26,6 +26,8 @@ PATHS: dict[str, tuple[tuple[str, ...], tuple[str, ...], tuple[str, ...]]] = {
     "bench": (("--config",), ("--json",), ()),
     "demo": (("--config",), (), ("--out",)),
     "sim-robot": (("--config",), (), ()),
+    "check": (("--config",), ("--json",), ()),
+    "monitor": (("--config", "--file"), (), ()),
 }
 
 #: outputs whose value may be '-' (stdout)
