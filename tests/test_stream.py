@@ -258,3 +258,18 @@ def test_monitor_survives_a_robot_coming_back_and_trims_its_window():
     clock[0] += 10.0
     assert st.on_message(key, msg(2, 18.5, 1))
     assert len(st.snapshot()["robots"][0]["rows"]) <= 1 + 1     # older than keep_s: trimmed
+
+
+def test_paced_sim_clock_runs_the_simulation_at_wall_speed():
+    from sim_hal.paced_clock import PacedSimClock
+    seen = []
+    c = PacedSimClock(speed=10.0)
+    c.add_listener(lambda a, b: seen.append(b))
+    t0 = time.monotonic()
+    for k in range(1, 11):
+        c.sleep_until(0.05 * k)                    # 0.5 s simulated = 0.05 s of wall time
+    wall = time.monotonic() - t0
+    assert seen == pytest.approx([0.05 * k for k in range(1, 11)])
+    assert wall >= 0.045 - 0.005                   # never ahead of the wall clock
+    with pytest.raises(ValueError):
+        PacedSimClock(speed=0.0)
