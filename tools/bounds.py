@@ -62,13 +62,17 @@ _SIM = {
     "--sync-off-at": Bound(0, 1e6, "s"), "--seed": SEED,
 }
 
+#: the lab options (`tools.lab_config.add_lab_arguments`: run, check, zero); the
+#: [motor]/[can]/[camera]/[realtime] sections check the same keys from a config file
+_LAB = {"--can-bitrate": Bound(10_000, 1_000_000, "bit/s"), "--node-id": Bound(0, 63),
+        "--gear-ratio": Bound(-1e3, 1e3), "--zero-offset-rad": Bound(-1e3, 1e3, "rad"),
+        "--camera-fps": Bound(0, 1000, "Hz", lo_open=True), "--rt-priority": Bound(1, 99)}
+
 BOUNDS: dict[str, dict[str, Bound]] = {
     "sim": _SIM,
-    "run": {**_SIM,
+    "run": {**_SIM, **_LAB,
             "--camera-rate": Bound(0, 1000, "Hz", lo_open=True),
             "--dropout": Bound(0, 1e6, "s", kind="interval"),
-            "--can-bitrate": Bound(10_000, 1_000_000, "bit/s"),
-            "--node-id": Bound(0, 63),
             "--encoder-stale-periods": Bound(1, 1000, dest="stale_periods"),
             "--can-drop": Bound(0, 1), "--can-delay": Bound(0, 1, "s"),
             "--can-silence-at": Bound(0, 1e6, "s")},
@@ -91,7 +95,8 @@ BOUNDS: dict[str, dict[str, Bound]] = {
                 "--jobs": JOBS, "--k-sweep": Bound(0, 1e3, "s/rad", kind="list"),
                 "--rate-exponent": Bound(0, 4)},
     "report": {"--jobs": JOBS},
-    "check": {"--rate": RATE, "--encoder-stale-periods": Bound(1, 1000, dest="stale_periods"),
+    "zero": {**_LAB, "--at-angle-rad": Bound(-10, 10, "rad"), "--listen-s": Bound(0.05, 30, "s")},
+    "check": {**_LAB, "--rate": RATE, "--encoder-stale-periods": Bound(1, 1000, dest="stale_periods"),
               "--measure-s": Bound(0.2, 30, "s"), "--watchdog-wait-s": Bound(0.1, 30, "s")},
     "monitor": {"--keep-min": Bound(0, 1440, "min", lo_open=True),
                 "--stale-s": Bound(0, 3600, "s", lo_open=True)},

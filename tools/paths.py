@@ -26,7 +26,8 @@ PATHS: dict[str, tuple[tuple[str, ...], tuple[str, ...], tuple[str, ...]]] = {
     "bench": (("--config",), ("--json",), ()),
     "demo": (("--config",), (), ("--out",)),
     "sim-robot": (("--config",), (), ()),
-    "check": (("--config",), ("--json",), ()),
+    "check": (("--config", "--calib"), ("--json", "--can-record"), ()),
+    "zero": (("--config", "--calib"), ("--json", "--can-record"), ()),
     "monitor": (("--config", "--file"), (), ()),
 }
 
