@@ -10,7 +10,8 @@ This module is transport-agnostic and free of I/O: a transport (`fleet_zenoh.py`
 sends what `FleetExchange.publish` gives its `send` hook. It never reads the clock: every
 call carries the caller's time `now` (monotonic s, the loop's `Clock`).
 
-Wire format (version 1), little endian, 40 bytes + the fleet name (1..32 ASCII bytes):
+Wire format (version 1), little endian, 40 bytes + the fleet name (1..32 ASCII bytes)
+(+ a 32-byte tag in an authenticated fleet):
 
 ====== ===== ======= ================================================================
 offset size  type    field
@@ -20,21 +21,28 @@ offset size  type    field
 4      1     u8      robot id (0..255; the id order the ring scheme uses)
 5      1     u8      status (`PeerStatus`)
 6      1     u8      fleet name length L (1..32)
-7      1     u8      flags: bit 0 = dtau_dt present; other bits must be 0
+7      1     u8      flags: bit 0 = dtau_dt present, bit 1 = tag present; others 0
 8      4     u32     sequence number (starts at 0, +1 per message of this boot)
 12     4     u32     boot id (random per process start; tells restarts and id clashes)
 16     8     f64     sender's clock at publication, s (its monotonic clock)
 24     8     f64     tau, s
 32     8     f64     dtau/dt reported by the sender (0.0 when the flag is clear)
 40     L     ascii   fleet name, [A-Za-z0-9_-]
+40+L   32    bytes   tag (flag bit 1 only): HMAC-SHA256 of bytes 0..40+L under the fleet key
 ====== ===== ======= ================================================================
 
-The length must be exactly 40 + L. There is no authentication: the checks below limit what
-a faulty or hostile peer can do to a reference time (Zenoh's TLS / access control is the
-place for authentication). Validation, in order, each failure dropped and counted by reason:
+The length must be exactly 40 + L (+ 32 with a tag). Authentication
+(`firmware_py.fleet_auth`): a robot given the fleet key tags what it sends and refuses any
+message without a valid tag, before it touches any per-robot state - a process without
+the key can neither forge nor alter a message, only re-send captured ones, which the
+stream checks refuse as replays. Without a key (the default) the fleet trusts every
+process that can reach its sessions - on one host, every local process: the checks below
+only limit what a faulty or hostile peer can do to a reference time. Validation, in
+order, each failure dropped and counted by reason:
 
 1. schema (`decode`): length, magic, version, flags, status, fleet-name charset, finite
    and in-range numbers (|tau| <= 1e9 s, |sender time| <= 1e12 s, 0 <= dtau_dt <= 100);
+   with a key: the tag (`unauthenticated` without one, `bad_mac` if it does not verify);
 2. flood (`on_message`, before decoding): token buckets per claimed robot id (rate
    `flood_factor * publish_rate_hz`) and for the whole fleet, so a 10 kHz flood costs one
    bucket update per message;
@@ -42,7 +50,13 @@ place for authentication). Validation, in order, each failure dropped and counte
 4. own id: an echo of our own messages (same boot id) is ignored; another boot id claiming
    our id is a conflict (`self_id_conflict`);
 5. stream consistency, against that robot's stream: sequence numbers must increase
-   (repeats/backwards = `replay`, forward jumps > `max_seq_gap` = `seq_jump`); the sender's
+   (a sequence number received before, older than the last `max_seq_gap`, or a late one
+   (reordered: sent before the newest) = `replay`; one below the newest, never received
+   and sent after it = `same_boot_id`: a second sender using this boot id, e.g. copied
+   from the messages; forward jumps > `max_seq_gap` =
+   `seq_jump`); with a key, a message of another boot id whose sender time is not later
+   than the stream's (a replay of an earlier boot: a restarted robot on the same host
+   reads the same monotonic clock, later) is `stale_boot` while the stream is live; the sender's
    clock must advance like ours (`sender_clock`): the stream keeps the *offset floor*, the
    least (receive time - sender time) seen, i.e. the sender's clock mapped onto ours through
    its fastest delivery (it follows a slow sender clock up at `clock_drift_max` s/s). A
@@ -58,7 +72,8 @@ place for authentication). Validation, in order, each failure dropped and counte
    deliberate jump of tau (a re-chosen period count): the stream restarts from them
    (`rebases`);
 6. untrusted ids: two boot ids interleaving under one id (two robots configured with the
-   same id: `duplicate_id`), or `inconsistency_limit` stream-consistency rejections within
+   same id), or `same_boot_limit` `same_boot_id` messages within `duplicate_window_s` (two
+   senders with one boot id) flag `duplicate_id`; `inconsistency_limit` stream-consistency rejections within
    `duplicate_window_s` (`inconsistent_stream`; replays do not count: a reordered or
    repeated message is harmless once dropped), flag the id untrusted for
    `duplicate_hold_s`: its messages are dropped (`untrusted`) and it is not active.
@@ -69,11 +84,16 @@ contributing, and its stream is *verified*: its tau has advanced at a plausible 
 at least `rate_baseline_s` (so a new, restarted or rebased stream counts after 0.25 s).
 
 A robot that restarts (a new boot id while the old stream stops) is accepted at once (a
-fresh stream). A stream silent for `resync_after_s`, or whose liveliness token went away,
+fresh stream; with a key, if its sender time is later than the old stream's). A stream silent for `resync_after_s`, or whose liveliness token went away,
 starts afresh too (no consistency check against its old messages). Without authentication
 a peer that forges messages under another robot's id can at worst get that id dropped
 (flagged untrusted) or have single messages ignored; it cannot move the id's tau
-arbitrarily without passing the rate checks.
+arbitrarily without passing the rate checks. (Measured, issue 16: reusing a robot's boot id
+with a sequence number 590 ahead made the others take its real messages for replays; a
+few messages with random boot ids took every robot off sync for ~2 s; with a key, all of
+that is refused.) Liveliness tokens are not authenticated (Zenoh's): a process can still
+declare a robot's token; with `require_liveliness` that cannot make a silent robot count,
+since its messages must still verify.
 """
 from __future__ import annotations
 
@@ -87,17 +107,19 @@ from collections import deque
 from dataclasses import dataclass, field
 from typing import Callable
 
+from firmware_py.fleet_auth import TAG_SIZE, tag, verify
 from gains.strict import require_positive
 
 # --------------------------------------------------------------------------- wire format
 MAGIC = b"BFT"
 VERSION = 1
 FLAG_DTAU_DT = 0x01
-KNOWN_FLAGS = FLAG_DTAU_DT
+FLAG_AUTH = 0x02
+KNOWN_FLAGS = FLAG_DTAU_DT | FLAG_AUTH
 HEADER = struct.Struct("<3sBBBBBIIddd")
 HEADER_SIZE = HEADER.size                     # 40
 FLEET_NAME_MAX = 32
-MESSAGE_MAX = HEADER_SIZE + FLEET_NAME_MAX    # 72
+MESSAGE_MAX = HEADER_SIZE + FLEET_NAME_MAX + TAG_SIZE    # 104 (with a tag)
 ROBOT_ID_OFFSET = 4
 ROBOT_ID_MAX = 255
 U32_MAX = 0xFFFF_FFFF
@@ -181,22 +203,25 @@ def _check_fields(fleet, robot_id, seq, boot_id, sender_time_s, tau_s, status, d
         raise MessageRejected("out_of_range", f"dtau_dt={dtau_dt!r}")
 
 
-def encode(msg: SelfTimeMessage) -> bytes:
-    """The wire bytes of `msg`. Raises MessageRejected (a ValueError) for a bad field."""
+def encode(msg: SelfTimeMessage, key: bytes | None = None) -> bytes:
+    """The wire bytes of `msg`, tagged under `key` if one is given (see the module doc).
+    Raises MessageRejected (a ValueError) for a bad field."""
     _check_fields(msg.fleet, msg.robot_id, msg.seq, msg.boot_id, msg.sender_time_s,
                   msg.tau_s, msg.status, msg.dtau_dt)
     name = msg.fleet.encode("ascii")
-    flags = FLAG_DTAU_DT if msg.dtau_dt is not None else 0
+    flags = (FLAG_DTAU_DT if msg.dtau_dt is not None else 0) | (FLAG_AUTH if key else 0)
     head = HEADER.pack(MAGIC, VERSION, msg.robot_id, int(msg.status), len(name), flags,
                        msg.seq, msg.boot_id, float(msg.sender_time_s), float(msg.tau_s),
                        float(msg.dtau_dt) if msg.dtau_dt is not None else 0.0)
-    return head + name
+    return head + name + tag(key, head + name) if key else head + name
 
 
-def decode(data: bytes) -> SelfTimeMessage:
-    """Parse and schema-check wire bytes. Raises MessageRejected(reason); nothing else.
+def decode(data: bytes, key: bytes | None = None) -> SelfTimeMessage:
+    """Parse and schema-check wire bytes; with `key`, require a tag that verifies.
+    Raises MessageRejected(reason); nothing else.
 
-    A returned message has finite, in-range numbers (see the module docstring).
+    A returned message has finite, in-range numbers (see the module docstring). Without
+    a key a message's tag, if any, is not checked.
     """
     if not isinstance(data, (bytes, bytearray, memoryview)):
         raise MessageRejected("bad_type", type(data).__name__)
@@ -211,16 +236,23 @@ def decode(data: bytes) -> SelfTimeMessage:
         raise MessageRejected("bad_magic", repr(magic))
     if version != VERSION:
         raise MessageRejected("bad_version", str(version))
-    if not 1 <= name_len <= FLEET_NAME_MAX or len(data) != HEADER_SIZE + name_len:
+    body = HEADER_SIZE + name_len
+    tagged = bool(flags & FLAG_AUTH)
+    if not 1 <= name_len <= FLEET_NAME_MAX or len(data) != body + (TAG_SIZE if tagged else 0):
         raise MessageRejected("bad_length", f"{len(data)} bytes, name length {name_len}")
     if flags & ~KNOWN_FLAGS:
         raise MessageRejected("bad_flags", hex(flags))
+    if key:
+        if not tagged:
+            raise MessageRejected("unauthenticated", "no tag")
+        if not verify(key, data[:body], data[body:]):
+            raise MessageRejected("bad_mac", f"robot id {robot_id}")
     if not flags & FLAG_DTAU_DT:
         if dtau_dt != 0.0:
             raise MessageRejected("bad_flags", "dtau_dt set without its flag")
         dtau_dt = None
     try:
-        fleet = data[HEADER_SIZE:].decode("ascii")
+        fleet = data[HEADER_SIZE:body].decode("ascii")
     except UnicodeDecodeError:
         raise MessageRejected("bad_fleet_name", "not ASCII") from None
     _check_fields(fleet, robot_id, seq, boot_id, sender_t, tau, status, dtau_dt)
@@ -267,7 +299,7 @@ class FleetConfig:
     (per-peer token bucket at flood_factor x publish_rate_hz), max_peers (fleet bucket
     size), tau_rate_min / tau_rate_max (s/s), tau_tolerance_s and jitter_tolerance_s
     (consistency checks), max_seq_gap, duplicate_window_s / inconsistency_limit /
-    duplicate_hold_s (duplicate-id detection), require_liveliness (a peer counts only while
+    duplicate_hold_s / same_boot_limit (duplicate-id detection), require_liveliness (a peer counts only while
     its liveliness token is alive), latency_compensation_s (added to each peer's age when
     extrapolating its tau), clock_drift_max (s/s: how fast a sender's clock may fall behind
     ours before its messages count as late; crystals are ~1e-4).
@@ -295,6 +327,7 @@ class FleetConfig:
     max_seq_gap: int = 600
     duplicate_window_s: float = 1.0
     inconsistency_limit: int = 5
+    same_boot_limit: int = 3
     duplicate_hold_s: float = 2.0
     require_liveliness: bool = True
     latency_compensation_s: float = 0.0
@@ -319,7 +352,7 @@ class FleetConfig:
                      "clock_drift_max"):
             require_positive(name, getattr(self, name), allow_zero=True)
         for name in ("keep_alive_per_lease", "flood_burst", "max_peers", "max_seq_gap",
-                     "inconsistency_limit"):
+                     "inconsistency_limit", "same_boot_limit"):
             v = getattr(self, name)
             if isinstance(v, bool) or not isinstance(v, int) or v < 1:
                 raise ValueError(f"{name} must be an integer >= 1, got {v!r}")
@@ -346,7 +379,7 @@ REJECT_REASONS = (
     "bad_status", "bad_fleet_name", "non_finite", "out_of_range", "flood", "wrong_fleet",
     "key_mismatch", "own_id_conflict", "replay", "seq_jump", "sender_clock",
     "implausible_rate", "duplicate_id", "inconsistent_stream", "untrusted", "bad_key",
-    "bad_time", "internal_error")
+    "bad_time", "internal_error", "unauthenticated", "bad_mac", "same_boot_id", "stale_boot")
 
 
 @dataclass(frozen=True, slots=True)
@@ -431,6 +464,9 @@ class _Robot:
     floor: tuple[float, float] | None = None  # (least receive - sender offset, its sender time)
     verified: bool = False               # a plausible rate over >= rate_baseline_s
     seq_high: int = -1
+    seen: set = field(default_factory=set)       # sequence numbers received in this stream
+    seen_order: deque = field(default_factory=deque)
+    same_boot: deque = field(default_factory=deque)   # times of same_boot_id messages
     last_boot_id: int | None = None
     switches: deque = field(default_factory=deque)
     inconsistencies: deque = field(default_factory=deque)
@@ -444,6 +480,8 @@ class _Robot:
         self.floor = None
         self.verified = False
         self.seq_high = -1
+        self.seen.clear()
+        self.seen_order.clear()
 
 
 def _pending_msg(pending: _Last, like: SelfTimeMessage) -> SelfTimeMessage:
@@ -461,12 +499,17 @@ class FleetExchange:
     input: rejected messages are counted by reason (`counters()`).
 
     config: FleetConfig. send: the transport's `send(payload, now)` (None: publish only
-    counts). boot_id: u32 identifying this process start (random if None).
+    counts). boot_id: u32 identifying this process start (random if None). key: the
+    fleet key (`firmware_py.fleet_auth.load_fleet_key`): messages are tagged and only
+    messages with a valid tag are accepted; None: no authentication.
     """
 
     def __init__(self, config: FleetConfig, send: Sender | None = None,
-                 boot_id: int | None = None) -> None:
+                 boot_id: int | None = None, key: bytes | None = None) -> None:
         self.config = config
+        if key is not None and (not isinstance(key, bytes) or len(key) < 16):
+            raise ValueError("the fleet key must be at least 16 bytes")
+        self.key = key or None
         self._send = send
         self.boot_id = random.getrandbits(32) if boot_id is None else int(boot_id)
         if not 0 <= self.boot_id <= U32_MAX:
@@ -481,6 +524,7 @@ class FleetExchange:
                                      per_peer * config.max_peers,
                                      config.flood_burst * config.max_peers)
         self._self_conflict_until_s = -math.inf
+        self._first_publish_s: float | None = None
         self.last_internal_error: str | None = None
 
     # ------------------------------------------------------------------ publishing
@@ -513,11 +557,13 @@ class FleetExchange:
         msg = SelfTimeMessage(self.config.fleet, self.config.robot_id, self._seq,
                               self.boot_id, now, tau_s, status, dtau_dt)
         try:
-            payload = encode(msg)
+            payload = encode(msg, self.key)
         except (MessageRejected, TypeError, ValueError):
             self._count("publish_refused")
             return False
         self._seq = (self._seq + 1) & U32_MAX
+        if self._first_publish_s is None:
+            self._first_publish_s = now
         self._count("published")
         if self._send is not None:
             try:
@@ -583,6 +629,8 @@ class FleetExchange:
         cfg = self.config
         if not math.isfinite(now):
             return self._reject("bad_time")
+        if self.key:
+            return self._on_keyed_message(data, now, key_robot_id)
         rid = peek_robot_id(data) if isinstance(data, (bytes, bytearray, memoryview)) else None
         if rid is not None and len(data) <= MESSAGE_MAX:
             if not self._fleet_bucket.take(now):
@@ -593,20 +641,54 @@ class FleetExchange:
             msg = decode(data)
         except MessageRejected as exc:
             return self._reject(exc.reason)
+        reason = self._claim_check(msg, now, key_robot_id)
+        if reason is not None:
+            return self._reject(reason) if reason != "own_echo" else False
+        return self._stream_check(self._robot(msg.robot_id), msg, now)
+
+    def _on_keyed_message(self, data, now: float, key_robot_id) -> bool:
+        """An authenticated fleet: the tag first (a forgery touches nothing, not even the
+        flood buckets it could otherwise use up for a genuine robot), then replays of
+        genuine messages (dropped before they count against that robot's bucket), then
+        the buckets and the stream checks."""
+        try:
+            msg = decode(data, self.key)
+        except MessageRejected as exc:
+            return self._reject(exc.reason)
+        reason = self._claim_check(msg, now, key_robot_id)
+        if reason is not None:
+            return self._reject(reason) if reason != "own_echo" else False
+        rec = self._robot(msg.robot_id)
+        if rec.last is not None and msg.boot_id == rec.last.boot_id \
+                and self._sequence_check(rec, msg) in ("replay", "same_boot_id"):
+            return self._reject("replay")
+        if not self._fleet_bucket.take(now) or not rec.bucket.take(now):
+            return self._reject("flood")
+        return self._stream_check(rec, msg, now)
+
+    def _claim_check(self, msg: SelfTimeMessage, now: float, key_robot_id) -> str | None:
+        """Why `msg` is refused for what it claims (fleet, transport key, our own id), or
+        None; "own_echo" for our own message coming back (counted, not a rejection)."""
+        cfg = self.config
         if msg.fleet != cfg.fleet:
-            return self._reject("wrong_fleet")
+            return "wrong_fleet"
         if key_robot_id is not None and key_robot_id != msg.robot_id:
-            return self._reject("key_mismatch")
+            return "key_mismatch"
         if msg.robot_id == cfg.robot_id:
             if msg.boot_id == self.boot_id:
                 self._count_locked("own_echo")
-                return False
+                return "own_echo"
+            if self.key and (self._first_publish_s is None
+                             or msg.sender_time_s <= self._first_publish_s):
+                return "stale_boot"            # a replay of an earlier boot of ours
             self._self_conflict_until_s = now + cfg.duplicate_hold_s
-            return self._reject("own_id_conflict")
-        return self._stream_check(self._robot(msg.robot_id), msg, now)
+            return "own_id_conflict"
+        return None
 
     def _stream_check(self, rec: _Robot, msg: SelfTimeMessage, now: float) -> bool:
         cfg = self.config
+        if self.key and self._stale_boot(rec, msg, now):
+            return self._reject("stale_boot")
         switched = rec.last_boot_id is not None and rec.last_boot_id != msg.boot_id
         rec.last_boot_id = msg.boot_id
         if switched:
@@ -627,6 +709,14 @@ class FleetExchange:
         reason = self._sequence_check(rec, msg)
         if reason == "replay":                # late (reordered), repeated or replayed
             return self._reject(reason)
+        if reason == "same_boot_id" and self.key:
+            return self._reject("replay")     # keyed: a late (reordered) genuine message
+        if reason == "same_boot_id":          # this boot's, never seen, older: a 2nd sender
+            self._window(rec.same_boot, now).append(now)
+            if len(rec.same_boot) >= self.config.same_boot_limit:
+                return self._flag(rec, now, "duplicate_id")
+            return self._reject(reason)
+        self._saw(rec, msg.seq)
         if reason is not None:                # keep the stream we have
             return self._inconsistent(rec, now, reason)
         reason = (self._pair_check(rec.last, msg, now, paired=False)
@@ -656,9 +746,31 @@ class FleetExchange:
             return self._flag(rec, now, "inconsistent_stream")
         return self._reject(reason)
 
+    def _stale_boot(self, rec: _Robot, msg: SelfTimeMessage, now: float) -> bool:
+        """Keyed fleets: a message of another boot id than the live stream's, not sent
+        later than the stream's last message (sender clocks: one host, one monotonic
+        clock per robot), is a replay of an earlier boot."""
+        last = rec.last
+        return (last is not None and msg.boot_id != last.boot_id
+                and now - last.receive_time_s <= self.config.resync_after_s
+                and msg.sender_time_s <= last.sender_time_s)
+
+    def _saw(self, rec: _Robot, seq: int) -> None:
+        """Remember a sequence number of the stream (the last max_seq_gap of them)."""
+        if seq in rec.seen:
+            return
+        rec.seen.add(seq)
+        rec.seen_order.append(seq)
+        while len(rec.seen_order) > self.config.max_seq_gap:
+            rec.seen.discard(rec.seen_order.popleft())
+
     def _sequence_check(self, rec: _Robot, msg: SelfTimeMessage) -> str | None:
         if msg.seq <= rec.seq_high:
-            return "replay"
+            if msg.seq in rec.seen or msg.seq <= rec.seq_high - self.config.max_seq_gap:
+                return "replay"
+            if rec.last is not None and msg.sender_time_s > rec.last.sender_time_s:
+                return "same_boot_id"         # sequence back, sender clock forward
+            return "replay"                   # late: reordered on the way
         if msg.seq - rec.seq_high > self.config.max_seq_gap:
             return "seq_jump"
         return None
@@ -741,6 +853,7 @@ class FleetExchange:
         rec.last = _Last(msg.boot_id, msg.seq, msg.tau_s, msg.sender_time_s, now, msg.status)
         rec.pending = None
         rec.seq_high = msg.seq
+        self._saw(rec, msg.seq)
         rec.accepted = _Accepted(msg, now, rate, min(now, msg.sender_time_s + floor))
         if count:
             self._count_locked("accepted")

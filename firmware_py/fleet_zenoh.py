@@ -33,6 +33,7 @@ import sys
 import threading
 
 from firmware_py.fleet import FleetConfig, FleetExchange, PeerStatus, ROBOT_ID_MAX
+from firmware_py.fleet_auth import load_fleet_key
 from hal.interfaces import BackendUnavailable, Clock, MonotonicClock
 
 KEY_ROOT = "bfly"
@@ -94,17 +95,18 @@ class ZenohFleet:
     """One robot's fleet node over Zenoh (a context manager; `close` is idempotent).
 
     config: FleetConfig (endpoints checked there). clock: stamps arrivals (default
-    `MonotonicClock`, the loop's clock in production). boot_id: see `FleetExchange`.
+    `MonotonicClock`, the loop's clock in production). boot_id, key (the fleet key: an
+    authenticated fleet, `firmware_py.fleet_auth`): see `FleetExchange`.
 
     open(); publish(now, tau_s, status, dtau_dt=None, force=False) -> bool;
     active_peers(now); peer_taus(now); peers(now); counters(); close().
     """
 
     def __init__(self, config: FleetConfig, clock: Clock | None = None,
-                 boot_id: int | None = None) -> None:
+                 boot_id: int | None = None, key: bytes | None = None) -> None:
         self.config = config
         self.clock = clock if clock is not None else MonotonicClock()
-        self.exchange = FleetExchange(config, send=None, boot_id=boot_id)
+        self.exchange = FleetExchange(config, send=None, boot_id=boot_id, key=key)
         self._session = None
         self._entities: list = []
         self._publisher = None
@@ -323,6 +325,8 @@ def _parse_args(argv):
     p.add_argument("--tau-offset-s", type=float, default=0.0)
     p.add_argument("--duration-s", type=float, default=float("inf"))
     p.add_argument("--print-every-s", type=float, default=1.0)
+    p.add_argument("--fleet-key", metavar="FILE", dest="fleet_key",
+                   help="the fleet key (mode 0600): tag and authenticate every message")
     return p.parse_args(argv)
 
 
@@ -337,11 +341,12 @@ def main(argv=None) -> int:
         cfg = FleetConfig(fleet=args.fleet, robot_id=args.robot_id,
                           publish_rate_hz=args.rate_hz, listen_endpoint=args.listen,
                           connect_endpoints=tuple(args.connect))
-    except ValueError as exc:
+        key = load_fleet_key(args.fleet_key) if args.fleet_key else None
+    except ValueError as exc:                # FleetKeyError is one
         print(f"error: {exc}", file=sys.stderr)
         return 2
     clock = MonotonicClock()
-    with ZenohFleet(cfg, clock) as node:
+    with ZenohFleet(cfg, clock, key=key) as node:
         print("ready", flush=True)
         t0 = clock.now()
         tick, next_print = t0, t0

@@ -88,7 +88,8 @@ def _f64(x: float) -> bytes:
     (_with(REF_BYTES, 0, b"XFT"), "bad_magic"),
     (_with(REF_BYTES, 3, b"\x02"), "bad_version"),
     (_with(REF_BYTES, 6, b"\x00")[:HEADER_SIZE], "bad_length"),   # empty fleet name
-    (_with(REF_BYTES, 7, b"\x03"), "bad_flags"),    # unknown flag bit
+    (_with(REF_BYTES, 7, b"\x05"), "bad_flags"),    # unknown flag bit
+    (_with(REF_BYTES, 7, b"\x03"), "bad_length"),   # tag flag, no tag
     (_with(_with(REF_BYTES, 7, b"\x00"), 32, _f64(1.0)), "bad_flags"),  # value w/o flag
     (_with(REF_BYTES, 5, b"\x00"), "bad_status"),
     (_with(REF_BYTES, 5, b"\x63"), "bad_status"),

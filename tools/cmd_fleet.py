@@ -16,6 +16,7 @@ import json
 import math
 import os
 import sys
+from pathlib import Path
 
 from gains.strict import ConfigError
 from tools.cmd_run import stream_config
@@ -85,6 +86,10 @@ def add_arguments(p):
                    help="inject malformed/forged/flood traffic from t (lock-step: 5 s; "
                         "processes: two bursts 1 s apart)")
     p.add_argument("--workdir", help="processes: directory for the robots' CSV/JSON")
+    p.add_argument("--fleet-key", metavar="FILE", dest="fleet_key",
+                   help="processes: the fleet key file (mode 0600): every self-time is "
+                        "tagged (HMAC-SHA256) and untagged or forged ones are refused; "
+                        "without it the fleet trusts every local process")
     p.add_argument("--json", metavar="FILE", help="write the metrics JSON here ('-' = stdout)")
     p.add_argument("--plot", metavar="FILE.png", help="write the Fig. 5/6/7 style plot")
     p.add_argument("--series", metavar="FILE.npz", help="write the recorded series (t, tau, h, "
@@ -132,6 +137,7 @@ def run(args) -> int:
         raise ConfigError(str(exc)) from None
     table = load_table(args, cfg)
     fc = fleet_sim_config(args)
+    _check_fleet_key(args)
     prog = Progress(quiet=args.quiet)
     mode = "lock-step" if args.lockstep else "real-time processes"
     prog(f"fleet: {fc.robots} robots, scheme {fc.scheme}, {fc.duration_s:g} s at "
@@ -183,10 +189,27 @@ def _run_fleet(args, fc, lc, table, cfg, prog):
         try:
             res = run_fleet_procs(fc, lc, workdir=args.workdir, hostile_at_s=args.hostile_at,
                                   camera_rate_hz=fc.camera_rate_hz, progress=prog,
-                                  fleet=args.fleet_name, stream=scfg)
+                                  fleet=args.fleet_name, stream=scfg,
+                                  fleet_key=args.fleet_key and str(Path(args.fleet_key).resolve()))
         finally:
             stop.set()
     return res
+
+
+def _check_fleet_key(args) -> None:
+    """--fleet-key: refused with the lock-step fleet (one process, nobody else on its
+    network) and checked before anything starts (mode 0600, size)."""
+    if not getattr(args, "fleet_key", None):
+        return
+    if args.lockstep:
+        raise ConfigError("--fleet-key: the lock-step fleet runs in one process (no other "
+                          "process can speak on its emulated network); the key is for the "
+                          "process fleet")
+    from firmware_py.fleet_auth import FleetKeyError, load_fleet_key
+    try:
+        load_fleet_key(args.fleet_key)
+    except FleetKeyError as exc:
+        raise ConfigError(f"--fleet-key: {exc}") from None
 
 
 def _wall_progress(bar):

@@ -41,6 +41,7 @@ import gc
 import json
 import math
 import os
+import select
 import signal
 import subprocess
 import sys
@@ -53,6 +54,7 @@ import numpy as np
 
 from firmware_py.fleet import FleetConfig, PeerStatus, SelfTimeMessage, encode
 from tools.common import Terminated, ignore_sigterm
+from firmware_py.fleet_auth import load_fleet_key
 from firmware_py.laws import LawConfig
 from firmware_py.fleet_agent import FleetAgent, FleetController, fleet_config
 from sim_hal.orbit import initial_state
@@ -130,6 +132,8 @@ def _robot_args(argv):
     p.add_argument("--stream-connect", nargs="+", default=[], dest="stream_connect",
                    help="publish the live telemetry stream to these endpoints (bfly monitor)")
     p.add_argument("--stream-rate", type=float, default=50.0, dest="stream_rate")
+    p.add_argument("--fleet-key", metavar="FILE", dest="fleet_key",
+                   help="the fleet key (mode 0600): authenticated self-times")
     return p.parse_args(argv)
 
 
@@ -164,6 +168,7 @@ def robot_main(argv=None) -> int:
     try:
         law_cfg = LawConfig(**json.loads(a.law_json))
         fcfg = fleet_config(a.fleet, a.robot_id, a.publish_rate, a.listen, tuple(a.connect))
+        key = load_fleet_key(a.fleet_key) if a.fleet_key else None
         if (a.tau0 is None) == (a.h0 is None):
             raise ValueError("give exactly one of --tau0 (ring/average) or --h0 (clock)")
     except (ValueError, TypeError) as exc:
@@ -174,7 +179,7 @@ def robot_main(argv=None) -> int:
     params = ButterflyParams()
     rec = _Recorder(a.csv, a.record_dt)
     summary: dict = {"robot_id": a.robot_id, "pid": os.getpid(), "t_process_start_s": clock.now()}
-    node = ZenohFleet(fcfg, clock)
+    node = ZenohFleet(fcfg, clock, key=key)
     try:
         with node:
             print("ready", flush=True)
@@ -315,7 +320,7 @@ class _Proc:
 
 def _robot_command(cfg: FleetSimConfig, plan, fleet: str, listen: str, connect: list[str],
                    origin: float, t_end_abs: float, law_cfg: LawConfig, workdir: Path,
-                   camera_rate_hz: float, stream=None) -> list[str]:
+                   camera_rate_hz: float, stream=None, fleet_key: str | None = None) -> list[str]:
     cmd = [sys.executable, "-m", "tools.fleet_proc", "robot", "--fleet", fleet,
            "--id", str(plan.robot_id), "--scheme", cfg.scheme, "--listen", listen,
            "--rate", repr(cfg.rate_hz), "--camera-rate", repr(camera_rate_hz),
@@ -335,6 +340,8 @@ def _robot_command(cfg: FleetSimConfig, plan, fleet: str, listen: str, connect: 
         cmd.append("--friction")
     if stream is not None and stream.enabled:
         cmd += ["--stream-rate", repr(stream.rate_hz), "--stream-connect", *stream.connect_endpoints]
+    if fleet_key:
+        cmd += ["--fleet-key", str(fleet_key)]
     return cmd
 
 
@@ -342,7 +349,8 @@ def run_fleet_procs(cfg: FleetSimConfig, law_cfg: LawConfig = LawConfig(),
                     workdir: str | None = None, hostile_at_s: float | None = None,
                     camera_rate_hz: float = 100.0, progress=None,
                     fleet: str | None = None, hostile_forged: int = 30,
-                    hostile_flood: int = 2000, stream=None) -> FleetResult:
+                    hostile_flood: int = 2000, stream=None, fleet_key: str | None = None,
+                    attack: tuple | None = None) -> FleetResult:
     """Run the fleet as real-time robot processes; returns the merged FleetResult.
 
     Times in `cfg` are seconds after the start. hostile_at_s: a `ZenohHostile` bursts bad
@@ -350,7 +358,13 @@ def run_fleet_procs(cfg: FleetSimConfig, law_cfg: LawConfig = LawConfig(),
     id per burst: the others distrust that id for 2 s, FleetConfig.duplicate_hold_s;
     `hostile_flood` flood messages per burst - see the module docstring on what a large
     burst does to the robots' loops). stream: a `firmware_py.stream.StreamConfig`: every
-    robot publishes its live telemetry stream there (None: no stream). workdir: where the robots write (default: a fresh
+    robot publishes its live telemetry stream there (None: no stream). fleet_key: the
+    fleet key file (authenticated self-times, `firmware_py.fleet_auth`). attack:
+    (t, d[, rate[, (spread, timeout)]]): a process without the key (`tools.fleet_attack`)
+    forges, replays and impersonates from t for d s (rate rounds/s, default 20; with
+    (spread, timeout): from when the robots' taus agree within spread s for 1 s, waiting
+    at most timeout s after t); its counts and window (t_start_s, t_end_s after the
+    origin) are in metrics["attack"]. workdir: where the robots write (default: a fresh
     temporary directory, kept; its path is in metrics["workdir"]). Every child is reaped
     (SIGTERM, then SIGKILL after 10 s) even if this raises.
     """
@@ -377,8 +391,13 @@ def run_fleet_procs(cfg: FleetSimConfig, law_cfg: LawConfig = LawConfig(),
     procs: dict[int, _Proc] = {}
     ev = {"launches": {}, "stops": {}, "kills": {}, "sync_off_s": None}
     launched_order: list[int] = []
-    hostile = None
+    hostile = attacker = None
+    if attack is not None:           # before the robots: its start-up is not the attack
+        attacker = _start_attack(fleet, list(ep.values()), attack, wd)
     origin = time.monotonic() + 0.2
+    if attacker is not None:
+        attacker.start_at = origin + attack[0]
+        _tell(attacker, f"{attacker.start_at!r}\n")
     t_end = origin + cfg.duration_s
     terminated_at = None
     try:
@@ -388,7 +407,7 @@ def run_fleet_procs(cfg: FleetSimConfig, law_cfg: LawConfig = LawConfig(),
             if kind == "launch":
                 connect = [ep[j] for j in launched_order if procs[j].popen.poll() is None]
                 cmd = _robot_command(cfg, p, fleet, ep[p.robot_id], connect, origin, t_end,
-                                     law_cfg, wd, camera_rate_hz, stream)
+                                     law_cfg, wd, camera_rate_hz, stream, fleet_key)
                 out = open(wd / f"robot_{p.robot_id}.out", "w")
                 err = open(wd / f"robot_{p.robot_id}.err", "w")
                 try:
@@ -435,8 +454,11 @@ def run_fleet_procs(cfg: FleetSimConfig, law_cfg: LawConfig = LawConfig(),
     finally:
         if hostile is not None:
             hostile.close()
+        attack_counts = _end_attack(attacker, wd, origin)
         _reap(procs)
     result = merge_robot_records(cfg, procs, origin, ev, table, law_cfg)
+    if attack is not None:
+        result.metrics["attack"] = attack_counts
     result.metrics["workdir"] = str(wd)
     result.metrics["fleet"] = fleet
     result.metrics["terminated_at_s"] = terminated_at
@@ -459,6 +481,57 @@ def failed_robots(m: dict, events: dict) -> dict:
         elif (m.get("diverged") or {}).get(rid):
             out[rid] = f"diverged: {m['diverged'][rid]}"
     return out
+
+
+def _start_attack(fleet: str, connect: list[str], attack: tuple, wd: Path):
+    """`python -m tools.fleet_attack` (no fleet key), connecting to every robot's listen
+    endpoint before they exist (Zenoh retries); it runs attack[1] s at attack[2] rounds
+    per second (default 20) from the start time written to its stdin (`_tell`). Waits
+    (up to 20 s) until its session is open, so that its start-up does not load the
+    robots' start. Output in wd."""
+    rate = attack[2] if len(attack) > 2 and attack[2] else 20.0
+    cmd = [sys.executable, "-m", "tools.fleet_attack", "--fleet", fleet, "--duration",
+           repr(attack[1]), "--start-at", "stdin", "--rate-hz", repr(rate),
+           "--robots", str(len(connect))]
+    if len(attack) > 3 and attack[3] is not None:
+        cmd += ["--when-synced", repr(attack[3][0]), "--sync-timeout", repr(attack[3][1])]
+    for e in connect:
+        cmd += ["--connect", e]
+    with open(wd / "attack.err", "w") as err:
+        p = subprocess.Popen(cmd, cwd=REPO, stdout=subprocess.PIPE, stderr=err,
+                             stdin=subprocess.PIPE, text=True)
+    ready, _, _ = select.select([p.stdout], [], [], 20.0)
+    if not ready or p.stdout.readline().strip() != "ready":
+        p.kill()
+        raise RuntimeError(f"the attacker did not start: {(wd / 'attack.err').read_text()[-500:]}")
+    return p
+
+
+def _tell(p, text: str) -> None:
+    try:
+        p.stdin.write(text)
+        p.stdin.flush()
+    except OSError:
+        pass
+
+
+def _end_attack(p, wd: Path, origin: float) -> dict | None:
+    """Wait for the attacker (killed if still running 5 s later); its JSON counts."""
+    if p is None:
+        return None
+    try:
+        out, _ = p.communicate(timeout=5.0)
+    except subprocess.TimeoutExpired:
+        p.kill()
+        out, _ = p.communicate(timeout=5)
+    (wd / "attack.out").write_text(out or "")
+    try:
+        res = json.loads(out.strip().splitlines()[-1])
+        res["t_start_s"] = res["t_start_mono_s"] - origin
+        res["t_end_s"] = res["t_end_mono_s"] - origin
+        return res
+    except (ValueError, IndexError, AttributeError, KeyError):
+        return {"error": (wd / "attack.err").read_text()[-2000:]}
 
 
 def _sleep_until(t_abs: float) -> None:
