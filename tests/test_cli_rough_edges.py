@@ -175,6 +175,8 @@ CASES = [
     ("compare --jobs 0", ["compare", "--jobs", "0"], "--jobs"),
     ("fleet --robots 0", ["fleet", "--lockstep", "--robots", "0"], "--robots"),
     ("fleet --duration 1e308", ["fleet", "--lockstep", "--duration", "1e308"], "--duration"),
+    ("fleet 256 robots x 1e4 s", ["fleet", "--lockstep", "--robots", "256", "--duration", "1e4"],
+     "--robots x --duration"),
     ("demo --duration 1e308", ["demo", "--duration", "1e308"], "--duration"),
     ("check --rate 1e9", ["check", "--rate", "1e9"], "--rate"),
     ("check --json DIR", ["check", "--json", "outdir"], "--json outdir"),

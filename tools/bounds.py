@@ -134,6 +134,23 @@ def _check_one(flag: str, b: Bound, value) -> None:
             raise ConfigError(f"{flag}: must be in {b.describe()}, got {value!r}")
 
 
+#: a fleet records every robot every 50 ms into preallocated arrays (~0.6 KB per robot and
+#: simulated second): robots x duration is bounded too (5e5 robot-s ~ 0.3 GB)
+FLEET_ROBOT_SECONDS = 5e5
+
+
+def _fleet_size(args) -> None:
+    robots, duration = getattr(args, "robots", None), getattr(args, "duration", None)
+    if robots is not None and duration is not None and robots * duration > FLEET_ROBOT_SECONDS:
+        raise ConfigError(f"--robots x --duration: {robots} x {duration:g} s = {robots * duration:g} "
+                          f"robot-s is more than the {FLEET_ROBOT_SECONDS:g} a fleet run records in "
+                          f"bounded memory; run fewer robots or a shorter fleet")
+
+
+#: checks over several options of one command
+CROSS = {"fleet": _fleet_size}
+
+
 def check_bounds(command: str, args) -> None:
     """Raise ConfigError (one line naming the option) for the first value out of range."""
     for flag, b in BOUNDS.get(command, {}).items():
@@ -141,3 +158,5 @@ def check_bounds(command: str, args) -> None:
         if value is None or (isinstance(value, (list, tuple)) and not value):
             continue
         _check_one(flag, b, value)
+    if command in CROSS:
+        CROSS[command](args)
