@@ -145,6 +145,8 @@ def test_monitor_page_shows_a_fleet_live(tmp_path):
         h_start = [final["robots"][f"lab/{i}"]["h"][0] for i in range(2)]
         h_end = [final["robots"][f"lab/{i}"]["h"][-1] for i in range(2)]
         assert abs(h_end[0] - h_end[1]) < 0.25 * abs(h_start[0] - h_start[1])
+        _stop(mon)
+        assert mon.returncode == 143                       # SIGTERM: stopped cleanly
     finally:
         if fleet is not None:
             _stop(fleet)

@@ -92,11 +92,12 @@ def run(args) -> int:
             raise ConfigError(f"cannot open the Zenoh session ({st.source}): "
                               f"{type(exc).__name__}: {exc}") from None
     try:
-        serve(st, host, port, on_ready=ready)
+        sig = serve(st, host, port, on_ready=ready)
     except OSError as exc:
         raise ConfigError(f"cannot serve on {host}:{port}: {exc}") from None
     finally:
         if node is not None:
             node.close()
-    print("bfly monitor: stopped", file=sys.stderr)
-    return 0
+    import signal
+    print(f"bfly monitor: stopped ({signal.Signals(sig).name})", file=sys.stderr)
+    return 128 + sig              # the shell's convention, as every bfly command: 130 / 143

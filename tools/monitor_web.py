@@ -68,8 +68,8 @@ def make_app(state):
     ], compress_response=True)
 
 
-def serve(state, host: str, port: int, on_ready=None) -> None:
-    """Serve until the IOLoop stops (SIGINT / SIGTERM: see `tools.cmd_monitor`)."""
+def serve(state, host: str, port: int, on_ready=None) -> int:
+    """Serve until SIGINT or SIGTERM; returns that signal's number."""
     import asyncio
     import signal
 
@@ -77,12 +77,14 @@ def serve(state, host: str, port: int, on_ready=None) -> None:
         app = make_app(state)
         server = app.listen(port, address=host)
         stop = asyncio.Event()
+        got: list[int] = []
         loop = asyncio.get_running_loop()
         for sig in (signal.SIGINT, signal.SIGTERM):
-            loop.add_signal_handler(sig, stop.set)
+            loop.add_signal_handler(sig, lambda s=sig: (got.append(int(s)), stop.set()))
         if on_ready is not None:
             on_ready()
         await stop.wait()
         server.stop()
+        return got[0]
 
-    asyncio.run(main())
+    return asyncio.run(main())
