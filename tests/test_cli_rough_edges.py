@@ -128,6 +128,8 @@ CASES = [
     ("run --telemetry = --plot", ["run", "--backend", "sim", "--telemetry", "x.csv", "--plot", "x.csv"],
      "same file"),
     ("gains --params = --out", ["gains", "--params", "g.toml", "--out", "g.toml"], "is the input --params"),
+    ("fleet --fleet-key = --json", ["fleet", "--fleet-key", "x.csv", "--json", "x.csv"],
+     "is the input --fleet-key"),
     ("track VIDEO = --csv", ["track", "v.avi", "--ball-radius-px", "5", "--csv", "v.avi"],
      "--csv v.avi is the input VIDEO"),
     ("calibrate IMAGE = --out", ["calibrate", "img.png", "--out", "img.png"], "--out img.png is the input"),

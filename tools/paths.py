@@ -20,7 +20,7 @@ PATHS: dict[str, tuple[tuple[str, ...], tuple[str, ...], tuple[str, ...]]] = {
     "gains": (("--config", "--params"), ("--out",), ()),
     "sim": (("--config", "--table"), ("--json", "--plot"), ()),
     "run": (("--config", "--table", "--calib"), ("--telemetry", "--json", "--plot", "--can-record"), ()),
-    "fleet": (("--config", "--table"), ("--json", "--plot", "--series"), ("--workdir",)),
+    "fleet": (("--config", "--table", "--fleet-key"), ("--json", "--plot", "--series"), ("--workdir",)),
     "compare": (("--config",), ("--json",), ("--out",)),
     "report": (("--config",), (), ("--out",)),
     "bench": (("--config",), ("--json",), ()),
