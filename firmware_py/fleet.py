@@ -269,18 +269,22 @@ def peek_robot_id(data: bytes) -> int | None:
 
 
 # --------------------------------------------------------------------------- config
-_LOOPBACK_ENDPOINT_RE = re.compile(r"tcp/(127\.0\.0\.1|localhost):(\d{1,5})")
+_LOOPBACK_ENDPOINT_RE = re.compile(r"tcp/(127\.\d{1,3}\.\d{1,3}\.\d{1,3}|localhost):(\d{1,5})")
 _ANY_ENDPOINT_RE = re.compile(r"(tcp|udp|tls|quic)/[^\s#]+:(\d{1,5})")
 
 
 def check_endpoint(endpoint: str, allow_non_loopback: bool = False) -> str:
-    """Return `endpoint` if it is `tcp/127.0.0.1:PORT` or `tcp/localhost:PORT` (or, with
-    `allow_non_loopback`, any `proto/host:port`); raise ValueError otherwise."""
+    """Return `endpoint` if it is `tcp/127.x.y.z:PORT` (loopback, 127.0.0.0/8) or
+    `tcp/localhost:PORT` (or, with `allow_non_loopback`, any `proto/host:port`); raise
+    ValueError otherwise."""
     rx = _ANY_ENDPOINT_RE if allow_non_loopback else _LOOPBACK_ENDPOINT_RE
     m = rx.fullmatch(endpoint) if isinstance(endpoint, str) else None
+    if m is not None and not allow_non_loopback and m.group(1) != "localhost" \
+            and any(int(o) > 255 for o in m.group(1).split(".")):
+        m = None
     if m is None or not 0 <= int(m.group(2)) <= 65535:
         hint = "" if allow_non_loopback else (
-            " (loopback only: tcp/127.0.0.1:PORT or tcp/localhost:PORT; set "
+            " (loopback only: tcp/127.x.y.z:PORT or tcp/localhost:PORT; set "
             "allow_non_loopback = true to use another address)")
         raise ValueError(f"endpoint {endpoint!r} refused{hint}")
     return endpoint

@@ -120,7 +120,7 @@ class ZenohFleet:
                 return
             zenoh = _zenoh()
             cfg = self.config
-            session = zenoh.open(zenoh_config(cfg))
+            session = zenoh.open(self._zenoh_config())
             try:
                 live_sub = session.liveliness().declare_subscriber(
                     key_alive(cfg.fleet, "*"), self._on_liveliness, history=True)
@@ -166,6 +166,10 @@ class ZenohFleet:
 
     def __exit__(self, *exc) -> None:
         self.close()
+
+    def _zenoh_config(self):
+        """The session's `zenoh.Config` (a subclass may build its own, e.g. from a file)."""
+        return zenoh_config(self.config)
 
     # ------------------------------------------------------------------ callbacks
     def _send(self, payload: bytes, now: float) -> None:

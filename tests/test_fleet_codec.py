@@ -172,8 +172,9 @@ def test_exchange_never_raises_on_wild_input_and_counts_every_message(blobs):
 def test_loopback_only_endpoints():
     assert check_endpoint("tcp/127.0.0.1:7447")
     assert check_endpoint("tcp/localhost:1")
+    assert check_endpoint("tcp/127.0.0.2:1") and check_endpoint("tcp/127.1.2.3:7447")
     for ep in ["tcp/0.0.0.0:7447", "tcp/192.168.1.2:7447", "udp/127.0.0.1:7447",
-               "tcp/[::]:7447", "tcp/127.0.0.1:70000", "tcp/127.0.0.1", "tcp/127.0.0.2:1",
+               "tcp/[::]:7447", "tcp/127.0.0.1:70000", "tcp/127.0.0.1", "tcp/127.0.0.256:1",
                "tcp/127.0.0.1:7447#iface=eth0", "tcp/localhost.evil.com:1"]:
         with pytest.raises(ValueError, match="refused"):
             check_endpoint(ep)

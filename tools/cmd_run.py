@@ -54,6 +54,8 @@ def add_arguments(p):
     p.add_argument("--clock", choices=["sim", "wall"],
                    help="sim: lock-step as fast as it goes (default); wall: paced to real time")
     add_stream_arguments(p)
+    from tools.run_fleet import add_fleet_arguments
+    add_fleet_arguments(p)
 
 
 #: options only the simulated robot uses (an error with --backend can)
@@ -85,7 +87,8 @@ def add_stream_arguments(p, fleet: bool = False):
                    help="key space bfly/<fleet>/<robot id>/telemetry (default "
                         f"{'lab (lock-step), random (processes)' if fleet else DEFAULT_FLEET})")
     if not fleet:
-        g.add_argument("--robot-id", type=int, default=0, dest="robot_id", help="robot id (default 0)")
+        g.add_argument("--robot-id", type=int, default=None, dest="robot_id",
+                       help="robot id, in the stream and the fleet (default 0)")
     g.add_argument("--allow-non-loopback", action="store_true", dest="allow_non_loopback",
                    help="permit stream endpoints off 127.0.0.0/8")
 
@@ -107,6 +110,8 @@ def open_stream(args, columns, torque_limit_nm: float, rate_hz: float):
     if not args.stream:
         return None, None
     scfg = stream_config(args)
+    if args.robot_id is None:
+        args.robot_id = 0
     if not 0 <= args.robot_id <= 255:
         raise ConfigError(f"--robot-id: must be 0..255, got {args.robot_id}")
     hub = StreamHub(scfg)
@@ -120,12 +125,14 @@ def _law_and_table(args, cfg):
     return law_config(args, cfg), load_table(args, cfg)
 
 
-def _controller(args, cfg, table, lc):
+def _controller(args, cfg, table, lc, member=None, nu0: int = 0):
+    """The robot's Controller: its reference stage is the fleet agent in a fleet, else its
+    own clock schedule h0 late."""
     from firmware_py.controller import ClockSchedule, Controller
-    from firmware_py.estimate import EstimatorConfig
     import dataclasses
     est = dataclasses.replace(cfg.estimator, mode=args.estimator)
-    return Controller(table, lc, est, cfg.plant, reference=ClockSchedule(args.h0))
+    ref = member.agent() if member is not None else ClockSchedule(args.h0)
+    return Controller(table, lc, est, cfg.plant, reference=ref, nu0=nu0)
 
 
 def _loop_config(args, lc):
@@ -292,43 +299,82 @@ def _plot(args, table, m: dict, max_points: int = 20000) -> None:
     plot_sim(series, tracking_error(table, series), m, args.plot)
 
 
-def run(args) -> int:
-    from firmware_py.loop import ControlLoop, open_loop_telemetry, telemetry_columns
-    from firmware_py.telemetry import read_columns
+def _clock(args, in_fleet: bool = False):
+    """The loop's clock: monotonic on the rig and for a simulated robot in a fleet (real
+    time: see `build_realtime_sim`); on the sim backend the lock-step clock, or (--clock
+    wall) the simulated clock paced to the wall clock."""
     from hal.interfaces import MonotonicClock, SimClock
-    from tools.config import load_config
-    from tools.simulate import metrics_from_telemetry
-    _check_options(args)
-    cfg = load_config(args.config)
-    lc, table = _law_and_table(args, cfg)
-    prog = Progress(quiet=args.quiet)
-    ctl = _controller(args, cfg, table, lc)
-    lcfg = _loop_config(args, lc)
-    from tools.lab_config import CAN_ONLY, lab_setup, refuse_ignored
-    refuse_ignored(args, args.backend, CAN_ONLY + CAN_ONLY_EXTRA if args.backend == "sim" else SIM_ONLY)
-    args.camera = args.camera or "render"
-    lab = lab_setup(args, cfg)
-    truth = None
-    if args.backend == "sim":
-        if args.clock == "wall":
-            from sim_hal.paced_clock import PacedSimClock
-            clock = PacedSimClock()
+    if args.backend != "sim" or in_fleet:
+        return MonotonicClock()
+    if args.clock == "wall":
+        from sim_hal.paced_clock import PacedSimClock
+        return PacedSimClock()
+    return SimClock()
+
+
+def build_realtime_sim(args, cfg, table, clock, tau0_s: float):
+    """The simulated robot of a fleet member on the sim backend: (driver, ball, plant).
+
+    Real time, as its peers run: the plant is held on its orbit from the phase of self-time
+    tau0_s (`sim_hal.plant.HeldOnOrbit`: the lab's launch onto the orbit) until the
+    controller's first torque, and stepped by elapsed monotonic time by a `DirectDrive`
+    (substeps <= 2 ms: a host stall is integrated with the torque held, as on a rig); its
+    ball is reported by a `DirectBallSensor` at --camera-rate, --delay late (the ideal ball
+    channel: rendering costs ~0.85 of a core per robot at 500 Hz, and several simulated
+    robots share one PC). --xi0 does not apply (the robot is launched on its orbit)."""
+    from sim_hal.direct_drive import DirectBallSensor, DirectDrive
+    from sim_hal.orbit import initial_state
+    from sim_hal.plant import ButterflyPlant, HeldOnOrbit
+    from tools.cmd_sim import plant_config
+    theta0, nu0, x0 = initial_state(table, tau0_s)
+    s0 = tau0_s - nu0 * table.period_s            # the orbit's time of that phase
+    plant = HeldOnOrbit(ButterflyPlant(cfg.plant, x0, plant_config(args), t0=s0), table)
+    drive = DirectDrive(plant, clock, max_substep_s=2e-3, record_max=16,
+                        velocity_noise_rad_s=0.005 if args.noise else 0.0, seed=args.seed)
+    drive.open()
+    ball = DirectBallSensor(drive, args.camera_rate, args.delay,
+                            noise_rad=0.0035 if args.noise else 0.0, seed=args.seed + 1)
+    return drive, ball, plant
+
+
+def _build(args, cfg, table, lc, lab):
+    """(clock, driver, ball, truth, ctl, loop controller, member): the robot, in a fleet if
+    --fleet / [fleet] says so (then the loop runs its FleetController)."""
+    from tools.run_fleet import fleet_controller, open_member, sim_tau0
+    in_fleet = bool(args.fleet or cfg.fleet.fleet)
+    clock = _clock(args, in_fleet)
+    if args.backend == "sim" and args.clock != "wall" and in_fleet:
+        raise ConfigError("a fleet runs in real time: use --backend sim --clock wall (the "
+                          "lock-step simulated clock runs faster than its peers)")
+    member = open_member(args, cfg, clock)
+    try:
+        truth = None
+        if args.backend == "sim" and member is not None:
+            # the self-time is read just before the plant starts, the controller built right
+            # after with its count (held on the orbit, the plant keeps that schedule)
+            from sim_hal.orbit import initial_state
+            tau0 = sim_tau0(member, args.h0)
+            driver, ball, plant = build_realtime_sim(args, cfg, table, clock, tau0)
+            ctl = _controller(args, cfg, table, lc, member, initial_state(table, tau0)[1])
+        elif args.backend == "sim":
+            ctl = _controller(args, cfg, table, lc)
+            driver, ball, plant = build_sim(args, cfg, table, ctl, clock, lab)
+            truth = TruthLog(plant, table)
+            clock.add_listener(truth)
         else:
-            clock = SimClock()
-        driver, ball, plant = build_sim(args, cfg, table, ctl, clock, lab)
-        truth = TruthLog(plant, table)
-        clock.add_listener(truth)
-    else:
-        clock = MonotonicClock()
-        driver, ball = build_can(args, ctl, clock, lab)
-        sys.setswitchinterval(2e-4)     # hand the GIL to the CAN receive thread promptly
-    Path(args.telemetry).parent.mkdir(parents=True, exist_ok=True)
-    prog(f"run: backend {args.backend}, law {lc.law}, h0 = {args.h0:g} s, {args.rate:g} Hz, "
-         f"{args.duration:g} s; telemetry {args.telemetry}")
-    hub, sink = open_stream(args, telemetry_columns(ctl), lcfg.torque_limit_nm, lcfg.rate_hz)
-    if sink is not None:
-        prog(f"live stream bfly/{sink.fleet}/{sink.robot_id}/telemetry at {args.stream_rate:g} Hz "
-             f"-> {' '.join(args.stream_connect)} (watch: bfly monitor; off: --no-stream)")
+            ctl = _controller(args, cfg, table, lc, member)
+            driver, ball = build_can(args, ctl, clock, lab)
+            sys.setswitchinterval(2e-4)     # hand the GIL to the CAN receive thread promptly
+    except BaseException:
+        if member is not None:
+            member.close()
+        raise
+    loop_ctl = ctl if member is None else fleet_controller(member, ctl)
+    return clock, driver, ball, truth, ctl, loop_ctl, member
+
+
+def _run_loop(args, lc, lcfg, lab, prog, clock, driver, ball, loop_ctl, sink):
+    from firmware_py.loop import ControlLoop, open_loop_telemetry
     try:
         with driver:
             ball.open()
@@ -337,19 +383,73 @@ def run(args) -> int:
                     print(f"bfly run: warning: {w}", file=sys.stderr)
                 rt = _realtime(args, lab, prog)
                 try:
-                    tel = open_loop_telemetry(args.telemetry, ctl, lcfg, metadata={
+                    tel = open_loop_telemetry(args.telemetry, loop_ctl, lcfg, metadata={
                         "backend": args.backend, "law": lc.law, "h0_s": args.h0,
                         "realtime": rt.as_dict(), "config": _lab_dict(lab)})
-                    result = ControlLoop(driver, ball, clock, ctl, lcfg, tel, sink=sink).run()
+                    return ControlLoop(driver, ball, clock, loop_ctl, lcfg, tel, sink=sink).run()
                 finally:
                     rt.restore()
             finally:
                 ball.close()
     except Exception as exc:                  # opening the device failed: nothing ran
         raise ConfigError(f"cannot start the {args.backend} backend: {type(exc).__name__}: {exc}") from None
+
+
+def _leave_fleet(member, clock, result) -> dict:
+    """Say goodbye (status STOPPING), then the `fleet` report for the JSON."""
+    from firmware_py.fleet import PeerStatus
+    agent = member.agent()
+    tau = agent.current()[0] if agent.ctl is not None else None
+    now = clock.now()
+    if tau is not None:
+        member.node.publish(now, tau, PeerStatus.STOPPING, force=True)
+    rep = member.report(now)
+    if hasattr(clock, "monotonic_at"):
+        rep["loop_clock_to_monotonic_s"] = clock.monotonic_at(0.0)
+    else:
+        rep["loop_clock_to_monotonic_s"] = 0.0
+    return rep
+
+
+def run(args) -> int:
+    from firmware_py.loop import telemetry_columns
+    from firmware_py.telemetry import read_columns
+    from tools.config import load_config
+    from tools.simulate import metrics_from_telemetry
+    _check_options(args)
+    cfg = load_config(args.config)
+    lc, table = _law_and_table(args, cfg)
+    prog = Progress(quiet=args.quiet)
+    lcfg = _loop_config(args, lc)
+    from tools.lab_config import CAN_ONLY, lab_setup, refuse_ignored
+    refuse_ignored(args, args.backend, CAN_ONLY + CAN_ONLY_EXTRA if args.backend == "sim" else SIM_ONLY)
+    in_fleet = bool(args.fleet or cfg.fleet.fleet)
+    if in_fleet and args.backend == "sim" and args.camera == "render":
+        raise ConfigError("a simulated fleet robot has the ideal ball channel (build_realtime_sim)")
+    args.camera = args.camera or ("ideal" if in_fleet and args.backend == "sim" else "render")
+    lab = lab_setup(args, cfg)
+    clock, driver, ball, truth, ctl, loop_ctl, member = _build(args, cfg, table, lc, lab)
+    Path(args.telemetry).parent.mkdir(parents=True, exist_ok=True)
+    prog(f"run: backend {args.backend}, law {lc.law}, h0 = {args.h0:g} s, {args.rate:g} Hz, "
+         f"{args.duration:g} s; telemetry {args.telemetry}"
+         + (f"; fleet {member.cfg.fleet} robot {member.cfg.robot_id} ({member.cfg.scheme})"
+            if member is not None else ""))
+    hub = fleet_rep = None
+    try:
+        if member is not None and args.fleet_name is None:
+            args.fleet_name = member.cfg.fleet
+        hub, sink = open_stream(args, telemetry_columns(loop_ctl), lcfg.torque_limit_nm, lcfg.rate_hz)
+        if sink is not None:
+            prog(f"live stream bfly/{sink.fleet}/{sink.robot_id}/telemetry at {args.stream_rate:g} Hz "
+                 f"-> {' '.join(args.stream_connect)} (watch: bfly monitor; off: --no-stream)")
+        result = _run_loop(args, lc, lcfg, lab, prog, clock, driver, ball, loop_ctl, sink)
+        if member is not None:
+            fleet_rep = _leave_fleet(member, clock, result)
     finally:
         if hub is not None:
             hub.close()
+        if member is not None:
+            member.close()
     tel_data = read_columns(args.telemetry, ("state", "t_start_s", "h", "xi1", "xi2", "xi3",
                                              "torque_cmd_nm", "clipped", "nu"))
     m = metrics_from_telemetry(tel_data, lc.law, args.h0, args.rate)
@@ -361,6 +461,8 @@ def run(args) -> int:
              diverged=result.exit_code != 0, backend=args.backend,
              timing_ms=result.timing.as_ms().__dict__ if hasattr(result.timing.as_ms(), "__dict__") else result.timing.as_ms(),
              telemetry=args.telemetry)
+    if fleet_rep is not None:
+        m["fleet"] = fleet_rep
     if args.plot:
         _plot(args, table, m)
         prog(f"plot written to {args.plot}")
@@ -369,6 +471,11 @@ def run(args) -> int:
         from tools.cmd_sim import format_metrics
         m2 = dict(m, speed_x_realtime=None, divergence_reason=m["stop_reason"] if m["diverged"] else None)
         print(format_metrics(m2))
+        if fleet_rep is not None:
+            print(f"fleet: {fleet_rep['fleet']} robot {fleet_rep['robot_id']} "
+                  f"({fleet_rep['scheme']}), active peers {fleet_rep['active_peers']}, "
+                  f"reference {(fleet_rep['reference'] or {}).get('detail')}, "
+                  f"rejected {fleet_rep['rejected'] or 0}")
         print(f"stopped: {result.stop_reason} (exit code {int(result.exit_code)})")
     if result.exit_code != 0:
         print(f"bfly run: stopped: {result.stop_reason}", file=sys.stderr)

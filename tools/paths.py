@@ -19,7 +19,9 @@ from gains.files import check_distinct, check_output_dir, check_output_path
 PATHS: dict[str, tuple[tuple[str, ...], tuple[str, ...], tuple[str, ...]]] = {
     "gains": (("--config", "--params"), ("--out",), ()),
     "sim": (("--config", "--table"), ("--json", "--plot"), ()),
-    "run": (("--config", "--table", "--calib"), ("--telemetry", "--json", "--plot", "--can-record"), ()),
+    "run": (("--config", "--table", "--calib", "--zenoh-config"),
+            ("--telemetry", "--json", "--plot", "--can-record"), ()),
+    "clock": (("--config", "--zenoh-config"), ("--json",), ()),
     "fleet": (("--config", "--table", "--fleet-key"), ("--json", "--plot", "--series"), ("--workdir",)),
     "compare": (("--config",), ("--json",), ("--out",)),
     "report": (("--config",), (), ("--out",)),

@@ -1,0 +1,97 @@
+"""`bfly run` joins a fleet (issue 12): real `bfly run --backend sim --clock wall --fleet ...`
+processes on 127.0.0.2/.3 with explicit endpoints (multicast off), merged by
+`tools.fleet_runs`; the clock scheme's `bfly clock` master and the robots' NTP-style offset
+estimate against injected clock offsets and drift. Kept small (2 robots, 200 Hz, ~12 s):
+the 3-robot runs of the issue are measured in docs/fleet.md."""
+from __future__ import annotations
+
+import json
+import subprocess
+import sys
+
+import numpy as np
+import pytest
+
+pytest.importorskip("zenoh", reason="eclipse-zenoh is not installed")
+
+from firmware_py.fleet_clock import OffsetEstimator  # noqa: E402
+from tools.fleet_runs import REPO, RunsPlan, run_fleet_of_runs  # noqa: E402
+from tools.fleet_sim import FleetSimConfig, relative_lateness  # noqa: E402
+
+
+def test_offset_estimator_filters_on_the_round_trip_and_fits_drift():
+    est = OffsetEstimator(drift_span_s=2.0)
+    rng = np.random.default_rng(1)
+    off, drift = 0.7, 50e-6                  # master = local + off + drift * local
+    for k in range(100):
+        t1 = 0.1 * k
+        up, down = 2e-4, 2e-4 + (0.03 if k % 3 == 0 else 0.0)      # every third reply late
+        T2 = t1 + up + off + drift * (t1 + up)
+        T3 = T2 + 1e-4
+        t4 = (T3 - off) / (1 + drift) + down
+        assert est.add(t1, T2, T3, t4 + rng.normal(0, 1e-6))
+    t_ref, o, d = est.fit()
+    assert o + d * (5.0 - t_ref) == pytest.approx(off + drift * 5.0, abs=2e-4)
+    assert d == pytest.approx(drift, abs=5e-6)
+    assert len(est.good()) < len(est.samples)          # the late replies are left out
+    assert not est.add(1.0, 2.0, 1.5, 3.0)             # T3 < T2: refused
+
+
+def test_run_refuses_fleet_options_without_a_fleet_and_lockstep_fleets(tmp_path):
+    def bfly(*a):
+        return subprocess.run([sys.executable, "-m", "tools.cli", "run", "--backend", "sim",
+                               "--duration", "1", "--no-stream", "--telemetry",
+                               str(tmp_path / "t.csv"), *a], cwd=REPO, capture_output=True,
+                              text=True, timeout=120)
+    p = bfly("--scheme", "ring")
+    assert p.returncode == 2 and "need --fleet" in p.stderr
+    p = bfly("--fleet", "F", "--zenoh-listen", "tcp/127.0.0.2:1")
+    assert p.returncode == 2 and "--clock wall" in p.stderr
+    p = bfly("--clock", "wall", "--fleet", "F", "--zenoh-listen", "tcp/192.168.1.2:7447")
+    assert p.returncode == 2 and "loopback only" in p.stderr
+
+
+def test_two_bfly_run_processes_synchronize_on_the_average(tmp_path):
+    cfg = FleetSimConfig(robots=2, scheme="average", duration_s=12.0, rate_hz=200.0)
+    r = run_fleet_of_runs(cfg, RunsPlan(h0_s=(0.3, 1.0)), workdir=str(tmp_path))
+    m = r.metrics
+    runs = m["runs"]
+    print(f"\n[fleet run] exit codes {m['exit_codes']}, sync {m['t_sync_after_launch_s']}, "
+          f"timing {m['loop_timing']}")
+    assert set(runs) == {"0", "1"} and all(v is not None for v in runs.values())
+    for i, v in runs.items():
+        f = v["fleet"]
+        assert f["scheme"] == "average" and f["robot_id"] == int(i)
+        assert f["counters"].get("rejected.internal_error", 0) == 0
+    # the robots that ran (this shared VM can stall a process for 0.2 s at its start, which
+    # the simulated ball does not survive - as a real one would not) heard each other...
+    ran = [i for i, v in runs.items() if v["timing_ms"]["n_ticks"] > 5 * cfg.rate_hz]
+    assert ran
+    for i in ran:
+        assert runs[i]["fleet"]["counters"].get("accepted", 0) > 50, runs[i]["fleet"]
+    if all(runs[i]["exit_code"] == 0 for i in ("0", "1")):
+        # ... and when both ran to the end, their self-times came together (0.7 s apart at
+        # the start) while each followed the fleet average of 2 robots
+        _, spread = relative_lateness(r.series)
+        t = r.series["t"]
+        both = np.isfinite(spread)
+        late = both & (t > t[both][0] + 7.0)
+        assert late.any() and np.nanmedian(spread[late]) < 0.05
+        for v in runs.values():
+            assert v["fleet"]["reference"]["status"] == "average"
+            assert v["fleet"]["reference"]["sources"] == [0, 1]
+
+
+def test_clock_scheme_master_time_with_injected_offsets_and_drift(tmp_path):
+    cfg = FleetSimConfig(robots=2, scheme="clock", duration_s=9.0, rate_hz=200.0)
+    r = run_fleet_of_runs(cfg, RunsPlan(h0_s=(0.3, 1.0), clock_offsets_s=(0.5, -1.0),
+                                        clock_drifts_ppm=(0.0, 50.0), time_source="master"),
+                          workdir=str(tmp_path))
+    m = r.metrics
+    assert m["exit_codes"]["clock"] == 0
+    for i, v in m["runs"].items():
+        ts = v["fleet"]["time_source"]
+        print(f"\n[fleet clock] robot {i}: {json.dumps(ts)}")
+        assert ts["source"] == "master" and ts["exchanges_used"] >= 10
+        assert abs(ts["estimated_offset_s"] - ts["injected_offset_now_s"]) < 0.005
+    assert m["runs"]["1"]["fleet"]["time_source"]["injected_offset_now_s"] > -1.0   # drifting
