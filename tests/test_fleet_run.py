@@ -77,9 +77,12 @@ def test_two_bfly_run_processes_synchronize_on_the_average(tmp_path):
         both = np.isfinite(spread)
         late = both & (t > t[both][0] + 7.0)
         assert late.any() and np.nanmedian(spread[late]) < 0.05
-        for v in runs.values():
-            assert v["fleet"]["reference"]["status"] == "average"
-            assert v["fleet"]["reference"]["sources"] == [0, 1]
+        from firmware_py.telemetry import read_columns
+        for i in ("0", "1"):
+            d = read_columns(tmp_path / f"telemetry_{i}.csv", ("t_start_s", "fleet_sources"))
+            t_i = d["t_start_s"] - d["t_start_s"][0]
+            mid = (t_i > 5.0) & (t_i < 9.0)
+            assert np.mean(d["fleet_sources"][mid] == 2) > 0.9     # the average of both
 
 
 def test_clock_scheme_master_time_with_injected_offsets_and_drift(tmp_path):
