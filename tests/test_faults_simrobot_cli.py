@@ -73,3 +73,14 @@ def test_a_second_controller_is_told_the_robot_is_taken():
             first.close()
     assert "serves one controller at a time" in str(info.value)
     assert "another controller" in str(info.value)
+
+
+@pytest.mark.parametrize("argv,name", [(["--ball-from", "10.0.0.1:5"], "--ball-from"),
+                                       (["--ball-listen", "127.0.0.1:x"], "--ball-listen")])
+def test_bad_ball_endpoint_of_the_controller_is_refused_in_one_line(argv, name, tmp_path, capsys):
+    tel = tmp_path / "tel.csv"
+    code = main(["run", "--backend", "can", "--can-interface", "slcan", "--can-channel",
+                 "socket://127.0.0.1:1", "--duration", "1", "--telemetry", str(tel), *argv])
+    err = capsys.readouterr().err.strip().splitlines()
+    assert code == 2 and len(err) == 1 and err[0].startswith(f"bfly run: error: {name}: ")
+    assert not tel.exists()

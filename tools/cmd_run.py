@@ -212,12 +212,17 @@ def build_can(args, ctl, clock, lab=None):
     driver = CanMotorDriver(mcfg, bus, clock)
     if (args.ball or "udp") == "udp":
         from sim_hal.ball_sensors import UdpBallSensor, default_ball_source
+        from sim_hal.ball_sensors import parse_endpoint
         listen = args.ball_listen or "127.0.0.1:47001"
         try:
-            ball = UdpBallSensor(listen, sender=args.ball_from or default_ball_source(listen),
-                                 clock=clock)
+            parse_endpoint(listen)
+            sender = args.ball_from or default_ball_source(listen)
         except ValueError as exc:
-            raise ConfigError(str(exc)) from None
+            raise ConfigError(f"--ball-listen: {exc}") from None
+        try:
+            ball = UdpBallSensor(listen, sender=sender, clock=clock)
+        except ValueError as exc:
+            raise ConfigError(f"--ball-from: {exc}") from None
     else:
         from vision.capture import CameraBallSensor
         calib = load_calibration(lab.camera)

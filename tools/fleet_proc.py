@@ -364,7 +364,8 @@ def run_fleet_procs(cfg: FleetSimConfig, law_cfg: LawConfig = LawConfig(),
     forges, replays and impersonates from t for d s (rate rounds/s, default 20; with
     (spread, timeout): from when the robots' taus agree within spread s for 1 s, waiting
     at most timeout s after t); its counts and window (t_start_s, t_end_s after the
-    origin) are in metrics["attack"]. workdir: where the robots write (default: a fresh
+    origin) are in metrics["attack"]; the run ends 0.5 s after the attack (at the latest
+    at cfg.duration_s). workdir: where the robots write (default: a fresh
     temporary directory, kept; its path is in metrics["workdir"]). Every child is reaped
     (SIGTERM, then SIGKILL after 10 s) even if this raises.
     """
@@ -444,6 +445,10 @@ def run_fleet_procs(cfg: FleetSimConfig, law_cfg: LawConfig = LawConfig(),
                     progress(f"t = {now:5.2f} s: hostile burst of {n} messages")
         if math.isfinite(cfg.sync_off_at_s):
             ev["sync_off_s"] = cfg.sync_off_at_s
+        if attacker is not None:            # the run ends 0.5 s after the attack
+            while attacker.poll() is None and time.monotonic() < t_end:
+                time.sleep(0.05)
+            t_end = min(t_end, time.monotonic() + 0.5)
         _sleep_until(t_end)
     except Terminated:
         # SIGTERM to the parent: stop the robots now (below), merge what they measured
