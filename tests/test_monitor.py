@@ -149,3 +149,14 @@ def test_run_fleet_and_monitor_default_to_the_same_loopback_endpoint():
     assert mon.zenoh_listen == DEFAULT_MONITOR_ENDPOINT and mon.http == "127.0.0.1:8050"
     assert StreamConfig().connect_endpoints == (DEFAULT_MONITOR_ENDPOINT,)
     assert p.parse_args(["run", "--backend", "sim", "--no-stream"]).stream is False
+
+
+def test_file_with_a_comment_between_rows_is_read_line_by_line(tmp_path):
+    p = tmp_path / "c.csv"
+    _write(p, 500, spike_at=400)
+    text = p.read_text().split("\n")
+    hdr = next(i for i, ln in enumerate(text) if not ln.startswith("#"))
+    text.insert(hdr + 50, "# a note in the middle")
+    p.write_text("\n".join(text))
+    tr = load_track(p)
+    assert tr.status["rows"] == 500 and max(r[5] for r in tr.rows) == pytest.approx(4e-3)

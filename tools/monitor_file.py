@@ -151,7 +151,7 @@ class _Lines:
 def _layout(data: bytes):
     """(comments, header, body start, body end) of a regular file: comment lines first,
     the header, the rows, comment lines (the trailer) last; a cut last line is left out.
-    None when a comment line sits between rows or there is no header."""
+    None when there is no header (a comment line between rows: see `_scan_rows`)."""
     pos, comments = 0, []
     while data.startswith(b"#", pos):
         e = data.find(b"\n", pos)
@@ -172,8 +172,6 @@ def _layout(data: bytes):
             break
         tail.insert(0, data[k:end - 1])
         end = k
-    if data.find(b"\n#", b0 - 1, end) >= 0:
-        return None
     return comments + tail, header, b0, max(b0, end)
 
 
@@ -191,18 +189,22 @@ def _scan_rows(data: bytes, b0: int, b1: int, header: list[str]):
     if idx[1] != idx[0] + 1 or min(idx) == 0:
         return None
     buf = np.frombuffer(data, dtype=np.uint8)[b0:b1]
-    ends = np.flatnonzero(buf == 10)
     nh = len(header)
-    commas = np.flatnonzero(buf == 44)
-    n = ends.size
-    if n == 0 or commas.size != n * (nh - 1):
+    is_sep = buf == 44
+    is_sep |= buf == 10
+    seps = np.flatnonzero(is_sep)                  # every comma and newline, in order
+    if seps.size == 0 or seps.size % nh:
         return None
-    commas = commas.reshape(n, nh - 1)
+    seps = seps.reshape(-1, nh)                    # a regular row: nh - 1 commas, a newline
+    if np.any(buf[seps[:, -1]] != 10) or np.any(buf[seps[:, :-1]] != 44):
+        return None
+    n = seps.shape[0]
+    commas, ends = seps[:, :-1], seps[:, -1]
     starts = np.empty(n, dtype=np.int64)
     starts[0] = 0
     starts[1:] = ends[:-1] + 1
-    if np.any(commas[:, 0] <= starts) or np.any(commas[:, -1] >= ends):
-        return None                                 # commas spread unevenly over the lines
+    if np.any(buf[starts] == ord("#")):
+        return None                                 # a comment line between the rows
     field = lambda j: (commas[:, j - 1] + 1, commas[:, j] if j < nh - 1 else ends)  # noqa: E731
     fb, _ = field(idx[0])
     _, fe = field(idx[1])
