@@ -92,7 +92,8 @@ def test_any_bus_traffic_gives_finite_samples_and_only_drive_faults(schedule):
             clock.sleep_until((k + 1) * PERIOD_S)
         drv.read()
         st_ = drv.stats
-        assert st_["frames_rx"] == drive.stats["frames_tx"] + injected
+        # every frame is counted: data frames by the driver, error frames by the link
+        assert st_["frames_rx"] + st_["link"]["error_frames"] == drive.stats["frames_tx"] + injected
         assert drive.stats["rx_seen"] == st_["frames_tx"] + injected
     finally:
         drv.close()
