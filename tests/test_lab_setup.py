@@ -218,3 +218,10 @@ def test_realtime_checks_report_kernel_and_privileges():
     assert checks["kernel"].status in ("PASS", "WARN") and checks["kernel"].value
     if os.geteuid() == 0:
         assert checks["rt privileges"].status == "PASS"
+
+
+def test_fleet_clock_line():
+    from tools.preflight_host import fleet_check
+    assert fleet_check("").status == "SKIP"
+    c = fleet_check("lab")
+    assert c.status == "WARN" and "chronyc tracking" in c.fix

@@ -39,6 +39,7 @@ def add_arguments(p):
                    choices=["watchdog", "sign", "camera", "realtime"], help="leave a check out")
     p.add_argument("--non-interactive", action="store_true", dest="non_interactive",
                    help="skip the steps that need a person at the rig (the encoder sign)")
+    p.add_argument("--fleet", metavar="NAME", help="the fleet the rig joins ([fleet] fleet)")
     p.add_argument("--json", metavar="FILE", help="write the results as JSON ('-' = stdout)")
     p.add_argument("--quiet", action="store_true", help="no lines, only the exit code / JSON")
     add_lab_arguments(p)
@@ -59,7 +60,7 @@ def _options(args) -> None:
         raise ConfigError(f"--watchdog-wait-s must be in [0.1, 30] s, got {args.watchdog_wait_s!r}")
 
 
-def collect(args, lab) -> list:
+def collect(args, lab, cfg=None) -> list:
     """Run every check (CAN and ball side by side) and return the Check list in order."""
     from tools import preflight_host as host
     from tools.preflight_can import CanProbe, Check, Needs
@@ -81,7 +82,8 @@ def collect(args, lab) -> list:
     out += ball
     out += [Check("rt privileges", "SKIP", "--skip realtime")] if "realtime" in args.skip \
         else host.realtime_checks(lab)
-    out.append(host.fleet_check())
+    fleet = getattr(getattr(cfg, "fleet", None), "fleet", "") if cfg is not None else ""
+    out.append(host.fleet_check(getattr(args, "fleet", None) or fleet or ""))
     return out
 
 
@@ -92,7 +94,7 @@ def run(args) -> int:
     _options(args)
     cfg = load_config(args.config)
     lab = lab_setup(args, cfg)
-    checks = collect(args, lab)
+    checks = collect(args, lab, cfg)
     fails = [c for c in checks if c.status == "FAIL"]
     summary = {s: sum(c.status == s for c in checks) for s in ("PASS", "WARN", "FAIL", "SKIP")}
     doc = {"ok": not fails, "summary": summary,

@@ -177,6 +177,11 @@ def realtime_checks(lab) -> list[Check]:
     return [priv, kern]
 
 
-def fleet_check() -> Check:
-    return Check("fleet clock", "SKIP", "no fleet in `bfly run` yet (`bfly fleet` runs its robots "
-                 "on one host and one clock); give the rigs chrony or linuxptp before a fleet")
+def fleet_check(fleet_name: str = "") -> Check:
+    """Fleet clocks: not measured here yet; says so, and what to check by hand."""
+    if not fleet_name:
+        return Check("fleet clock", "SKIP", "no fleet configured ([fleet] fleet / --fleet)")
+    return Check("fleet clock", "WARN", f"fleet {fleet_name!r}: bfly check does not measure the "
+                 "clock offset to the peers yet", "check every rig's clock by hand: `chronyc "
+                 "tracking` (offset well under 1 ms), or give the fleet a time master "
+                 "(`bfly clock`, --time-source master)")
