@@ -43,7 +43,9 @@ class FleetMemberConfig:
     127.0.0.0/8. time_source: system | master (clock scheme). schedule_origin_s: tau* =
     shared time - this (NaN = 0 for master, SYSTEM_EPOCH_S for system). publish_rate_hz,
     join_wait_s: see `firmware_py.fleet_agent`. master_rate_hz: time queries per second.
-    max_slew: the applied clock offset changes at most this fast, s/s.
+    max_slew: the applied clock offset changes at most this fast, s/s. key_file: the
+    fleet key (mode 0600, `firmware_py.fleet_auth`): self-times are tagged and only
+    verified ones accepted ("" = none: the fleet trusts every process that can reach it).
     """
 
     fleet: str = ""
@@ -59,6 +61,7 @@ class FleetMemberConfig:
     join_wait_s: float = 1.0
     master_rate_hz: float = 5.0
     max_slew: float = 0.002
+    key_file: str = ""
 
     def __post_init__(self) -> None:
         if self.fleet and FLEET_NAME_RE.fullmatch(self.fleet) is None:

@@ -184,3 +184,19 @@ def test_unkeyed_second_sender_with_a_copied_boot_id_is_flagged():
         rx.ex.on_message(r1.send(t), t + 0.002)
     assert rx.ex.counters().get("flags.duplicate_id") == 1
     assert 1 in rx.ex.untrusted_ids(t)
+
+
+def test_bfly_run_fleet_key_option_and_config_refuse_a_loose_key(tmp_path, capsys):
+    """`bfly run --fleet` (a fleet robot of any backend) takes the key too: --fleet-key or
+    [fleet] key_file; a key file readable by others is refused before anything starts."""
+    from tools.cli import main
+    loose = _key_file(tmp_path / "loose.key", 0o644)
+    base = ["run", "--backend", "sim", "--clock", "wall", "--duration", "1", "--fleet", "f",
+            "--zenoh-listen", "tcp/127.0.0.1:7999", "--telemetry", str(tmp_path / "t.csv")]
+    assert main(base + ["--fleet-key", loose]) == 2
+    assert "group/others" in capsys.readouterr().err
+    cfg = tmp_path / "c.toml"
+    cfg.write_text(f'[fleet]\nkey_file = "{loose}"\n')
+    assert main(base + ["--config", str(cfg)]) == 2
+    assert "group/others" in capsys.readouterr().err
+    assert not (tmp_path / "t.csv").exists()

@@ -21,7 +21,7 @@ from gains.strict import ConfigError
 
 #: options that only make sense in a fleet (an error without --fleet)
 FLEET_ONLY = ("scheme", "zenoh_listen", "zenoh_connect", "zenoh_config", "time_source",
-              "clock_offset", "clock_drift_ppm", "join_wait")
+              "clock_offset", "clock_drift_ppm", "join_wait", "fleet_key")
 
 
 def add_fleet_arguments(p) -> None:
@@ -38,6 +38,9 @@ def add_fleet_arguments(p) -> None:
                    help="a Zenoh JSON5 config passed through (routers, TLS, namespaces)")
     g.add_argument("--time-source", choices=["system", "master"], dest="time_source",
                    help="clock scheme: the OS real-time clock (chrony/PTP) or `bfly clock`")
+    g.add_argument("--fleet-key", metavar="FILE", dest="fleet_key",
+                   help="the fleet key file (mode 0600; [fleet] key_file): tag every "
+                        "self-time, accept only verified ones (docs/fleet.md)")
     g.add_argument("--join-wait", type=float, dest="join_wait",
                    help="s a robot looks for a running fleet before keeping its own count")
     g.add_argument("--clock-offset", type=float, dest="clock_offset", help="TEST ONLY: add "
@@ -56,7 +59,7 @@ def member_config(args, cfg):
     if args.robot_id is not None:
         ch["robot_id"] = args.robot_id
     for a, k in (("scheme", "scheme"), ("time_source", "time_source"), ("join_wait", "join_wait_s"),
-                 ("zenoh_config", "zenoh_config_file")):
+                 ("zenoh_config", "zenoh_config_file"), ("fleet_key", "key_file")):
         if getattr(args, a) is not None:
             ch[k] = getattr(args, a)
     if args.zenoh_listen:
@@ -110,7 +113,7 @@ def open_member(args, cfg, clock):
     try:
         member = FleetMember(m, clock, clock_offset_s=args.clock_offset or 0.0,
                              clock_drift_ppm=args.clock_drift_ppm or 0.0,
-                             key=_fleet_key(args))
+                             key=_fleet_key(m))
         member.open()
     except ValueError as exc:
         raise ConfigError(f"fleet: {exc}") from None
@@ -122,13 +125,13 @@ def open_member(args, cfg, clock):
     return member
 
 
-def _fleet_key(args):
-    """The fleet key (`--fleet-key FILE`, where that option exists), or None."""
-    path = getattr(args, "fleet_key", None)
-    if not path:
+def _fleet_key(m):
+    """The fleet key of the member config (`--fleet-key FILE` / [fleet] key_file), or None
+    (FleetKeyError, a ValueError, for a file readable by others and the like)."""
+    if not m.key_file:
         return None
     from firmware_py.fleet_auth import load_fleet_key
-    return load_fleet_key(path)
+    return load_fleet_key(m.key_file)
 
 
 def fleet_controller(member, ctl):
