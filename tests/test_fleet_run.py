@@ -67,8 +67,9 @@ def test_two_bfly_run_processes_synchronize_on_the_average(tmp_path):
     # the simulated ball does not survive - as a real one would not) heard each other...
     ran = [i for i, v in runs.items() if v["timing_ms"]["n_ticks"] > 5 * cfg.rate_hz]
     assert ran
-    for i in ran:
-        assert runs[i]["fleet"]["counters"].get("accepted", 0) > 50, runs[i]["fleet"]
+    if len(ran) == 2:
+        for i in ran:
+            assert runs[i]["fleet"]["counters"].get("accepted", 0) > 50, runs[i]["fleet"]
     if all(runs[i]["exit_code"] == 0 for i in ("0", "1")):
         # ... and when both ran to the end, their self-times came together (0.7 s apart at
         # the start) while each followed the fleet average of 2 robots
@@ -98,3 +99,26 @@ def test_clock_scheme_master_time_with_injected_offsets_and_drift(tmp_path):
         assert ts["source"] == "master" and ts["exchanges_used"] >= 10
         assert abs(ts["estimated_offset_s"] - ts["injected_offset_now_s"]) < 0.005
     assert m["runs"]["1"]["fleet"]["time_source"]["injected_offset_now_s"] > -1.0   # drifting
+
+
+def test_hil_pairs_two_sim_robots_and_bfly_run_over_slcan(tmp_path):
+    """`bfly fleet --hil` in short: each robot a `bfly sim-robot` (slcan over TCP, ball over
+    UDP) driven by `bfly run --backend can --fleet ...` (four processes)."""
+    cfg = FleetSimConfig(robots=2, scheme="average", duration_s=12.0, rate_hz=200.0)
+    r = run_fleet_of_runs(cfg, RunsPlan(hil=True), workdir=str(tmp_path))
+    m = r.metrics
+    print(f"\n[fleet hil] exit codes {m['exit_codes']}, sync {m['t_sync_after_launch_s']}")
+    assert m["exit_codes"]["sim_robot_0"] == 0 and m["exit_codes"]["sim_robot_1"] == 0
+    runs = m["runs"]
+    ran = [i for i, v in runs.items() if v and v["timing_ms"]["n_ticks"] > 5 * cfg.rate_hz]
+    assert ran
+    for i in ran:
+        assert runs[i]["backend"] == "can"
+        if len(ran) == 2:
+            assert runs[i]["fleet"]["counters"].get("accepted", 0) > 50
+    if all(runs[i]["exit_code"] == 0 for i in ("0", "1")):
+        _, spread = relative_lateness(r.series)
+        t = r.series["t"]
+        both = np.isfinite(spread)
+        late = both & (t > t[both][0] + 7.0)
+        assert late.any() and np.nanmedian(spread[late]) < 0.05

@@ -86,6 +86,15 @@ def add_arguments(p):
                    help="inject malformed/forged/flood traffic from t (lock-step: 5 s; "
                         "processes: two bursts 1 s apart)")
     p.add_argument("--workdir", help="processes: directory for the robots' CSV/JSON")
+    p.add_argument("--bfly-run", action="store_true", dest="bfly_run",
+                   help="processes: one `bfly run --backend sim --clock wall --fleet ...` per "
+                        "robot, each on its own loopback address (127.0.0.2, ...), as a lab runs "
+                        "it (default: the scripted robot processes of tools.fleet_proc)")
+    p.add_argument("--hil", action="store_true", help="processes: each robot a bfly sim-robot "
+                   "+ bfly run --backend can pair over slcan (implies --bfly-run)")
+    p.add_argument("--time-source", choices=["system", "master"], default="master",
+                   dest="time_source", help="processes, clock scheme: the shared clock "
+                   "(master: a bfly clock process; system: the OS clock)")
     p.add_argument("--fleet-key", metavar="FILE", dest="fleet_key",
                    help="processes: the fleet key file (mode 0600): every self-time is "
                         "tagged (HMAC-SHA256) and untagged or forged ones are refused; "
@@ -172,6 +181,12 @@ def _run_fleet(args, fc, lc, table, cfg, prog):
                      f"{' '.join(scfg.connect_endpoints)} (watch: bfly monitor)")
         res = run_fleet_lockstep(fc, table, lc, params=cfg.plant, disturbance=hostile,
                                  progress=prog, fleet=args.fleet_name or "lab", observer=observer)
+    elif args.bfly_run or args.hil:
+        if _scripted(args):
+            raise ConfigError("--bfly-run/--hil run the plain fleet of bfly run processes: no "
+                              "--launch/--stop/--kill/--hostile-at/--sync-off-at/--fleet-key/"
+                              "--stream with them (the scripted process fleet has those)")
+        res = _run_bfly_runs(args, fc, prog)
     else:
         from tools.fleet_proc import run_fleet_procs
         if args.table or args.config:
@@ -193,6 +208,37 @@ def _run_fleet(args, fc, lc, table, cfg, prog):
                                   fleet_key=args.fleet_key and str(Path(args.fleet_key).resolve()))
         finally:
             stop.set()
+    return res
+
+
+def _scripted(args) -> bool:
+    """Options only the scripted process fleet (`tools.fleet_proc` robots) carries out."""
+    return bool(args.launch or args.stop or args.kill or args.hostile_at is not None
+                or args.sync_off_at is not None or args.fleet_key or args.stream)
+
+
+def _run_bfly_runs(args, fc, prog):
+    """The process fleet as a lab runs it: one `bfly run` per robot (sim backend in real
+    time, or --hil: `bfly sim-robot` + `bfly run --backend can` over slcan), each on its
+    own loopback address with explicit endpoints (`tools.fleet_runs`)."""
+    from tools.fleet_runs import RunsPlan, run_fleet_of_runs
+    from tools.fleet_sim import plan_robots
+    from gains.table import GainTable
+    if args.table or args.config:
+        raise ConfigError("the process fleet runs the shipped gain table and default plant; "
+                          "use --lockstep with --table/--config")
+    plans = plan_robots(fc, GainTable.default().period_s)
+    h0 = tuple(p.h0_s if p.h0_s is not None else -p.tau0_s for p in plans)
+    stop = _wall_progress(prog)
+    try:
+        res = run_fleet_of_runs(fc, RunsPlan(h0_s=h0, hil=args.hil, time_source=args.time_source,
+                                             camera_rate_hz=fc.camera_rate_hz),
+                                workdir=args.workdir, fleet=args.fleet_name, progress=prog)
+    finally:
+        stop.set()
+    m = res.metrics
+    m["failed_robots"] = {k.split("_", 1)[1]: f"ended: {(m['runs'].get(k.split('_', 1)[1]) or {}).get('stop_reason')}"
+                          for k, c in m["exit_codes"].items() if k.startswith("robot_") and c != 0}
     return res
 
 

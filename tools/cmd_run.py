@@ -425,6 +425,12 @@ def run(args) -> int:
     cfg = load_config(args.config)
     lc, table = _law_and_table(args, cfg)
     prog = Progress(quiet=args.quiet)
+    from tools.run_fleet import member_config
+    if member_config(args, cfg).scheme == "ring" and (args.fleet or cfg.fleet.fleet):
+        # as `bfly fleet --scheme ring`: a directed ring of followers whose lateness
+        # overshoots (the boundary-layer integrator's) amplifies errors (docs/fleet.md)
+        import dataclasses
+        lc = dataclasses.replace(lc, ki_per_rad=0.0)
     lcfg = _loop_config(args, lc)
     from tools.lab_config import CAN_ONLY, lab_setup, refuse_ignored
     refuse_ignored(args, args.backend, CAN_ONLY + CAN_ONLY_EXTRA if args.backend == "sim" else SIM_ONLY)

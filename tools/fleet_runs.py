@@ -107,18 +107,30 @@ def _popen(cmd, wd: Path, name: str) -> subprocess.Popen:
         err.close()
 
 
-def _hil_pair(i: int, wd: Path, procs: dict, cfg: FleetSimConfig, plan: RunsPlan) -> list[str]:
-    """Start robot i's `bfly sim-robot`; return the `bfly run --backend can` arguments."""
+def _hil_pair(i: int, wd: Path, procs: dict, cfg: FleetSimConfig) -> list[str]:
+    """Start robot i's `bfly sim-robot` (slcan over TCP, ball over UDP, on 127.0.0.1);
+    return the `bfly run --backend can` arguments that drive it."""
     can_port, ball_port, src_port = _free_port(), _free_port(), _free_port()
-    h0 = plan.h0_s[i] if i < len(plan.h0_s) else 0.0
     procs[f"sim_robot_{i}"] = _popen(_bfly(
-        "sim-robot", "--listen", f"127.0.0.1:{can_port}", "--ball-to", f"127.0.0.1:{ball_port}",
-        "--ball-source", f"127.0.0.1:{src_port}", "--duration", cfg.duration_s + 30.0,
-        "--seed", i, *(["--tau0", repr(time.monotonic() - h0)] if False else [])),
-        wd, f"sim_robot_{i}")
+        "sim-robot", "--listen", f"127.0.0.1:{can_port}", "--ball-send", f"127.0.0.1:{ball_port}",
+        "--ball-source", f"127.0.0.1:{src_port}", "--duration", cfg.duration_s + 60.0,
+        "--seed", i), wd, f"sim_robot_{i}")
     return ["--backend", "can", "--can-interface", "slcan", "--can-channel",
             f"socket://127.0.0.1:{can_port}", "--ball", "udp", "--ball-listen",
             f"127.0.0.1:{ball_port}", "--ball-from", f"127.0.0.1:{src_port}"]
+
+
+def _wait_ready(wd: Path, n: int, timeout_s: float = 30.0) -> None:
+    """Until every `bfly sim-robot` printed SIM_ROBOT_READY (it serves its port)."""
+    t_end = time.monotonic() + timeout_s
+    for i in range(n):
+        f = wd / f"sim_robot_{i}.out"
+        while time.monotonic() < t_end:
+            if f.exists() and "SIM_ROBOT_READY" in f.read_text():
+                break
+            time.sleep(0.1)
+        else:
+            raise RuntimeError(f"bfly sim-robot {i} did not start (see {f})")
 
 
 def run_fleet_of_runs(cfg: FleetSimConfig, plan: RunsPlan = RunsPlan(), workdir=None,
@@ -137,10 +149,13 @@ def run_fleet_of_runs(cfg: FleetSimConfig, plan: RunsPlan = RunsPlan(), workdir=
                                           f"tcp/127.0.0.1:{port}"), wd, "clock")
             plan = RunsPlan(**{**plan.__dict__, "extra_args": tuple(plan.extra_args) + (
                 "--zenoh-connect", f"tcp/127.0.0.1:{port}")})
+        hil = {i: _hil_pair(i, wd, procs, cfg) for i in range(cfg.robots)} if plan.hil else {}
+        if hil:
+            _wait_ready(wd, cfg.robots)
         for i in range(cfg.robots):
             if i:
                 time.sleep(plan.stagger_s)
-            backend = _hil_pair(i, wd, procs, cfg, plan) if plan.hil else \
+            backend = hil[i] if plan.hil else \
                 ["--backend", "sim", "--clock", "wall", "--camera-rate", plan.camera_rate_hz,
                  "--delay", plan.camera_delay_s]
             procs[f"robot_{i}"] = _popen(robot_command(cfg, plan, i, fleet, port, wd, backend),
