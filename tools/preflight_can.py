@@ -368,14 +368,20 @@ class CanProbe:
         hb_wait = max(1.0, 3.0 / max(hb_rate_hz, 0.1))
         tr = Traffic()
         self._send("Clear_Errors", {"Identify": 0})
-        self._send("Set_Controller_Mode", {"Control_Mode": ControlMode.TORQUE_CONTROL,
-                                           "Input_Mode": InputMode.PASSTHROUGH})
-        self._send("Set_Input_Torque", {"Input_Torque": 0.0})
         t_cmd = time.monotonic()
-        self._send("Set_Axis_State", {"Axis_Requested_State": AxisState.CLOSED_LOOP_CONTROL})
         try:
-            armed = self._wait_state(tr, lambda hb: hb["Axis_State"] == AxisState.CLOSED_LOOP_CONTROL,
-                                     hb_wait)
+            armed = None
+            t_end = time.monotonic() + hb_wait
+            while armed is None and time.monotonic() < t_end:
+                # a request may be lost on a loaded bus or host: ask again (idempotent)
+                self._send("Set_Controller_Mode", {"Control_Mode": ControlMode.TORQUE_CONTROL,
+                                                   "Input_Mode": InputMode.PASSTHROUGH})
+                self._send("Set_Input_Torque", {"Input_Torque": 0.0})
+                t_cmd = time.monotonic()
+                self._send("Set_Axis_State", {"Axis_Requested_State": AxisState.CLOSED_LOOP_CONTROL})
+                armed = self._wait_state(
+                    tr, lambda hb: hb["Axis_State"] == AxisState.CLOSED_LOOP_CONTROL,
+                    min(0.25, max(t_end - time.monotonic(), 0.0)))
             if armed is None:
                 hb = tr.last.get((self.node, "Heartbeat"), {})
                 return Check("drive watchdog", "WARN", "not probed: the drive did not enter closed "
