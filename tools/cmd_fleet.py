@@ -92,6 +92,12 @@ def add_arguments(p):
                         "it (default: the scripted robot processes of tools.fleet_proc)")
     p.add_argument("--hil", action="store_true", help="processes: each robot a bfly sim-robot "
                    "+ bfly run --backend can pair over slcan (implies --bfly-run)")
+    p.add_argument("--h0", dest="h0_list", metavar="H0,H0,...",
+                   help="--bfly-run: each robot's initial lateness, s (default: from --spread)")
+    p.add_argument("--clock-offsets", dest="clock_offsets", metavar="S,S,...",
+                   help="--bfly-run, TEST ONLY: per-robot clock offsets, s (bfly run --clock-offset)")
+    p.add_argument("--clock-drifts-ppm", dest="clock_drifts", metavar="P,P,...",
+                   help="--bfly-run, TEST ONLY: per-robot clock drifts, ppm")
     p.add_argument("--time-source", choices=["system", "master"], default="master",
                    dest="time_source", help="processes, clock scheme: the shared clock "
                    "(master: a bfly clock process; system: the OS clock)")
@@ -227,12 +233,18 @@ def _run_bfly_runs(args, fc, prog):
     if args.table or args.config:
         raise ConfigError("the process fleet runs the shipped gain table and default plant; "
                           "use --lockstep with --table/--config")
+    from tools.common import floats
     plans = plan_robots(fc, GainTable.default().period_s)
     h0 = tuple(p.h0_s if p.h0_s is not None else -p.tau0_s for p in plans)
+    if args.h0_list:
+        h0 = tuple(floats(args.h0_list, fc.robots, "--h0"))
+    offs = tuple(floats(args.clock_offsets, fc.robots, "--clock-offsets")) if args.clock_offsets else ()
+    drifts = tuple(floats(args.clock_drifts, fc.robots, "--clock-drifts-ppm")) if args.clock_drifts else ()
     stop = _wall_progress(prog)
     try:
         res = run_fleet_of_runs(fc, RunsPlan(h0_s=h0, hil=args.hil, time_source=args.time_source,
-                                             camera_rate_hz=fc.camera_rate_hz),
+                                             camera_rate_hz=fc.camera_rate_hz,
+                                             clock_offsets_s=offs, clock_drifts_ppm=drifts),
                                 workdir=args.workdir, fleet=args.fleet_name, progress=prog)
     finally:
         stop.set()
