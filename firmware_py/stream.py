@@ -358,6 +358,7 @@ class StreamHub:
                     congestion_control=zenoh.CongestionControl.DROP)
                 r._token = session.liveliness().declare_token(
                     key_telemetry_alive(r.fleet, r.robot_id))
+                self._await_match(session, r._pub, 0.5)   # the first samples are kept
             if closing and not r.ended:
                 r.status["final"] = True              # the process is closing its stream
             if closing or r.ended:
@@ -369,9 +370,10 @@ class StreamHub:
 
     @staticmethod
     def _await_match(session, pub, timeout_s: float = 1.0) -> None:
-        """Before a last message: if a peer (a monitor) is connected but its subscription
-        has not reached us yet (a short run), wait for it a little, so that the goodbye
-        is not lost. Without a connected peer, no wait."""
+        """Before a first or last message: if a peer (a monitor) is connected but its
+        subscription has not reached us yet, wait for it a little (the samples wait in the
+        queue), so that neither the first samples nor the goodbye are lost. Without a
+        connected peer, no wait. Runs on the stream thread only."""
         import time
         try:
             if not list(session.info.peers_zid()):
