@@ -23,6 +23,7 @@ from firmware_py.estimate import EstimatorConfig, StateEstimator
 from firmware_py.laws import LawConfig, make_law
 from firmware_py.loop import ControlOutput
 from firmware_py.phase import PhaseTracker
+from firmware_py.safety import StallMonitor
 
 
 @dataclass(frozen=True)
@@ -31,7 +32,11 @@ class ControllerConfig:
     min_dphi_rad_s: the ball slower than this (or rolling back) breaks the phase's
     monotonicity (4), on which theta, xi and tau rest: the robot stops ("ball stalled");
     ready_*: torque is enabled only with |xi| inside these and `ready_ball_samples`
-    ball samples used by the estimator."""
+    ball samples used by the estimator. stall_window_s / stall_rate_rad_s: the robot stops
+    ("ball stalled") when the *measured* ball phase advanced at less than stall_rate over
+    the last stall_window (`firmware_py.safety.StallMonitor`); min_dphi_rad_s: ... or the
+    estimate of dvarphi stayed below it for stall_window (the estimate alone, noisy, never
+    decides faster than the measurement)."""
 
     tube_xi1_rad: float = 1.0
     tube_xi3_rad_s: float = 3.0
@@ -39,9 +44,12 @@ class ControllerConfig:
     ready_xi3_rad_s: float = 0.6
     ready_ball_samples: int = 5
     min_dphi_rad_s: float = 0.02
+    stall_window_s: float = 0.12
+    stall_rate_rad_s: float = 0.05
 
     def __post_init__(self):
-        for k in ("tube_xi1_rad", "tube_xi3_rad_s", "ready_xi1_rad", "ready_xi3_rad_s", "min_dphi_rad_s"):
+        for k in ("tube_xi1_rad", "tube_xi3_rad_s", "ready_xi1_rad", "ready_xi3_rad_s", "min_dphi_rad_s",
+                  "stall_window_s", "stall_rate_rad_s"):
             require_positive(k, getattr(self, k))
 
 
@@ -122,7 +130,10 @@ class Controller:
         table.check_plant(params)
         self.table = table
         self.law = make_law(table, law_cfg)
-        self.estimator = StateEstimator(FastButterfly(Butterfly(params)), est_cfg)
+        self.comp = law_cfg.torque_comp
+        fm = FastButterfly(Butterfly(params), viscous_nms=(est_cfg.frame_viscous_nms, 0.0),
+                           coulomb_nm=(est_cfg.frame_coulomb_nm, 0.0))
+        self.estimator = StateEstimator(fm, est_cfg)
         iv = IDX["x_star_3"]
         self.estimator.dphi_prior = lambda ph: float(table.lookup(ph)[iv])
         self.tracker = PhaseTracker(table, nu0)
@@ -133,6 +144,8 @@ class Controller:
             reference = ref if hasattr(ref, "t_ref") else _CallableReference(ref)
         self.reference = reference
         self.cfg = cfg
+        self.stall = StallMonitor(cfg.stall_window_s, cfg.stall_rate_rad_s)
+        self._slow_since = None
         self.u_prev = 0.0
         self.last = None          # (phase, LawOutput) of the last step
         self._enc_hist: deque = deque(maxlen=512)   # (t, vartheta) for the camera geometry
@@ -162,7 +175,26 @@ class Controller:
 
     def _estimate(self, t, enc, ball):
         self._remember(enc)
-        return self.estimator.update(t, enc, ball, self.u_prev)
+        x = self.estimator.update(t, enc, ball, self.u_prev)
+        m = self.estimator.measured
+        if m is not None:
+            self.stall.add(*m)
+        return x
+
+    def _stalled(self, t: float, x) -> str | None:
+        """Why the ball counts as stalled at t, or None (see ControllerConfig)."""
+        if self.stall.stalled():
+            return (f"ball stalled: its measured phase advanced at {self.stall.rate():.3f} rad/s over the "
+                    f"last {self.cfg.stall_window_s:g} s (< {self.cfg.stall_rate_rad_s:g} rad/s)")
+        if x[3] >= self.cfg.min_dphi_rad_s:
+            self._slow_since = None
+            return None
+        if self._slow_since is None:
+            self._slow_since = t
+        if t - self._slow_since >= self.cfg.stall_window_s:
+            return (f"ball stalled: estimated dvarphi = {x[3]:.3f} rad/s < {self.cfg.min_dphi_rad_s:g} rad/s "
+                    f"for {self.cfg.stall_window_s:g} s (the phase no longer advances)")
+        return None
 
     def ready(self, t, enc, ball) -> tuple[bool, str]:
         x = self._estimate(t, enc, ball)
@@ -188,6 +220,7 @@ class Controller:
         if not sync_active:
             t_ref = ph.tau                      # no schedule: h = 0, sync term silent
         enabled = getattr(law, "sync_enabled", None)
+        law.u_comp = -self.comp * self.estimator.d_hat
         out = law(ph, t_ref, x)
         self.u_prev = out.torque_nm
         self.last = (ph, out)
@@ -195,9 +228,8 @@ class Controller:
         stop = None
         if self.estimator.ball_lost:
             stop = f"ball lost (no valid camera sample for > {self.estimator.cfg.max_ball_gap_s:g} s)"
-        elif x[3] < self.cfg.min_dphi_rad_s:
-            stop = (f"ball stalled: dvarphi = {x[3]:.3f} rad/s < {self.cfg.min_dphi_rad_s:g} rad/s "
-                    f"(the phase no longer advances)")
+        elif (why := self._stalled(t, x)) is not None:
+            stop = why
         elif abs(xi[0]) > self.cfg.tube_xi1_rad or abs(xi[2]) > self.cfg.tube_xi3_rad_s:
             stop = f"left the tube around the orbit (xi1 = {xi[0]:.3f} rad, xi3 = {xi[2]:.3f} rad/s)"
         if not self.record_fields:

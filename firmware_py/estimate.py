@@ -41,6 +41,10 @@ class EstimatorConfig:
     max_ball_gap_s: float = 0.3
     max_step_s: float = 0.0025
     encoder_latency_s: float = 0.0
+    frame_coulomb_nm: float = 0.0
+    frame_viscous_nms: float = 0.0
+    torque_observer_tau_s: float = 0.025
+    torque_observer_max_nm: float = 0.02
 
     def __post_init__(self):
         if self.mode not in ("compensated", "uncompensated"):
@@ -48,6 +52,10 @@ class EstimatorConfig:
         for k in ("observer_bandwidth_rad_s", "gate_rad", "history_s", "max_ball_gap_s", "max_step_s"):
             require_positive(k, getattr(self, k))
         require_positive("encoder_latency_s", self.encoder_latency_s, allow_zero=True)
+        require_positive("frame_coulomb_nm", self.frame_coulomb_nm, allow_zero=True)
+        require_positive("frame_viscous_nms", self.frame_viscous_nms, allow_zero=True)
+        require_positive("torque_observer_tau_s", self.torque_observer_tau_s, allow_zero=True)
+        require_positive("torque_observer_max_nm", self.torque_observer_max_nm)
         if not 1e-5 <= self.max_step_s <= 0.01:
             raise ValueError(f"max_step_s must lie in [1e-5, 0.01] s (a smaller step would stall "
                              f"the loop), got {self.max_step_s!r}")
@@ -76,6 +84,8 @@ class StateEstimator:
         self.ball_used = 0
         self.ball_lost = False
         self.innovation = 0.0
+        self.d_hat = 0.0          # estimated unmodelled frame torque (friction), N*m
+        self.measured = None      # (exposure time, varphi) of the newest valid ball sample
 
     # ------------------------------------------------------------------ helpers
     def _theta_at(self, tc: float, which: int) -> float | None:
@@ -99,6 +109,7 @@ class StateEstimator:
         n = max(1, int(math.ceil(dt / self.cfg.max_step_s - 1e-9)))
         h = dt / n
         x = self.x
+        u = u + self.d_hat
         for _ in range(n):
             x = self.model.heun(x, u, h)
         self.x = x
@@ -127,6 +138,8 @@ class StateEstimator:
         if enc is not None and enc.t != self._enc_t and math.isfinite(enc.angle_rad):
             self._enc_t = enc.t
             age = t - enc.t + cfg.encoder_latency_s
+            if cfg.torque_observer_tau_s and math.isfinite(enc.velocity_rad_s):
+                self._observe_torque(enc.velocity_rad_s - x[2], x[1])
             x[0] = enc.angle_rad + enc.velocity_rad_s * age
             x[2] = enc.velocity_rad_s
         self._hist.append((t, x[0], x[1]))
@@ -138,6 +151,16 @@ class StateEstimator:
         if self._last_ball_t is not None and t - self._last_ball_t > cfg.max_ball_gap_s:
             self.ball_lost = True
         return self.x
+
+    def _observe_torque(self, e_v: float, varphi: float) -> None:
+        """The frame torque the model misses, from the encoder's velocity innovation e_v
+        (rad/s, measured - predicted over the last tick): the residual torque d - d_hat
+        changes the frame velocity by g (d - d_hat) dt, so d_hat += e_v / (g tau) is a
+        first-order filter of time constant tau on it (bounded by torque_observer_max_nm)."""
+        g = self.model.input_gain(varphi)[0]
+        lim = self.cfg.torque_observer_max_nm
+        d = self.d_hat + e_v / (g * self.cfg.torque_observer_tau_s)
+        self.d_hat = lim if d > lim else -lim if d < -lim else d
 
     def _apply_ball(self, t: float, ball) -> None:
         cfg, x = self.cfg, self.x
@@ -155,6 +178,7 @@ class StateEstimator:
         if v is None:
             self.rejected += 1
             return
+        self.measured = (tc, v)       # the time-aligned measured phase, gated or not
         e = v - ref
         if abs(e) > cfg.gate_rad:
             self.rejected += 1

@@ -92,6 +92,9 @@ class LawConfig:
     friction_ff_nm: float = 0.0   # Coulomb feed-forward on the frame joint, by sign of dvartheta
     friction_ff_v0_rad_s: float = 0.05
     rate_exponent: float = 1.5    # time scaling of the sync term, (dvarphi/theta_dot*)^p; 0 = (21)
+    torque_comp: float = 1.0      # fraction of the observed unmodelled frame torque compensated
+    brake_floor: float = 0.0      # governor: braking fades to 0 as rho falls to this (0 = off)
+    brake_margin: float = 0.3     # ... over this much rho above the floor
 
     def __post_init__(self):
         if self.law not in LAWS:
@@ -118,12 +121,15 @@ class OrbitalLaw:
     def __init__(self, table, cfg: LawConfig):
         self.table, self.lim = table, cfg.torque_limit_nm
         self.ff, self.ff_v0 = cfg.friction_ff_nm, cfg.friction_ff_v0_rad_s
+        self.u_comp = 0.0
 
     def _friction(self, x) -> float:
-        """Coulomb feed-forward c tanh(dvartheta / v0) (0 when not configured or x unknown)."""
+        """Coulomb feed-forward c tanh(dvartheta / v0) (0 when not configured or x unknown),
+        plus `u_comp`: the compensation of the frame torque the estimator observes the model
+        to miss (friction, inertia error), set by the controller before each call (N*m)."""
         if not self.ff or x is None:
-            return 0.0
-        return self.ff * math.tanh(x[2] / self.ff_v0)
+            return self.u_comp
+        return self.ff * math.tanh(x[2] / self.ff_v0) + self.u_comp
 
     def __call__(self, phase, t_ref: float, x=None) -> LawOutput:
         r, xi = phase.row, phase.xi
@@ -145,6 +151,7 @@ class SyncLaw(OrbitalLaw):
         self.k0 = cfg.ki_per_rad if cfg.eps_s > 0 else 0.0
         self.sync_enabled = True
         self.p = cfg.rate_exponent
+        self.floor, self.margin = cfg.brake_floor, cfg.brake_margin
         self.sigma = 0.0
         self._theta_prev = None
 
@@ -178,6 +185,10 @@ class SyncLaw(OrbitalLaw):
                 rho = x[3] / r[_DTH]
                 rho = 0.0 if rho <= 0.0 else RHO_MAX if rho > RHO_MAX else rho
                 usy *= rho ** self.p
+            if self.floor and x is not None and usy * r[_B] > 0.0:
+                # braking (early): bounded by the distance of dvarphi from its floor
+                g = (x[3] / r[_DTH] - self.floor) / self.margin
+                usy *= 0.0 if g <= 0.0 else 1.0 if g >= 1.0 else g
         else:
             self.sigma, self._theta_prev = 0.0, None
         req = uff + ust + usy

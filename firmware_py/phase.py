@@ -101,3 +101,41 @@ class PhaseTracker:
 def lateness(t_ref: float, tau: float) -> float:
     """h = t_ref - tau (13): positive when the robot is late."""
     return t_ref - tau
+
+
+#: the narrowest convergence band on the lateness, s (see `convergence`)
+BAND_MIN_S = 0.05
+#: a run converges only if it then stays inside the band for at least this long, s
+HOLD_MIN_S = 10.0
+
+
+def noise_floor(h) -> float:
+    """The sample-to-sample noise of a lateness record h (s): std(diff h)/sqrt 2, the std
+    of white noise on h that a slow trend does not inflate (0 for < 3 samples)."""
+    import numpy as np
+    h = np.asarray(h, dtype=float)
+    h = h[np.isfinite(h)]
+    if h.size < 3:
+        return 0.0
+    return float(np.std(np.diff(h)) / math.sqrt(2.0))
+
+
+def convergence(t, h, band_s: float | None = None, tail_s: float = 20.0,
+                hold_s: float = HOLD_MIN_S) -> dict:
+    """When a lateness record h(t) (arrays (k,), s) has converged: the first time after
+    which |h| stays inside the band to the end of the record, which must then last at least
+    hold_s (else not converged). band_s: given, or max(BAND_MIN_S, 3 x the noise floor of
+    h over the last tail_s). The one definition bfly sim, run, fleet, compare, robust and
+    report use (on the plant's true lateness in simulation, the estimate on hardware).
+    Returns {"t_converge_s": float | None, "band_s": float, "noise_floor_s": float}."""
+    import numpy as np
+    t, h = np.asarray(t, dtype=float), np.asarray(h, dtype=float)
+    floor = noise_floor(h[t >= t[-1] - tail_s]) if t.size and band_s is None else math.nan
+    band = float(band_s) if band_s is not None else max(BAND_MIN_S, 3.0 * floor)
+    t_c = None
+    if t.size:
+        bad = np.nonzero(~(np.abs(h) <= band))[0]      # NaN counts as outside
+        i = 0 if bad.size == 0 else bad[-1] + 1
+        if i < t.size and t[-1] - t[i] >= min(hold_s, t[-1] - t[0]):
+            t_c = float(t[i])
+    return {"t_converge_s": t_c, "band_s": band, "noise_floor_s": floor}

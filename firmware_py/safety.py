@@ -8,10 +8,14 @@ loop on every tick and must stay cheap (a few hundred nanoseconds each).
   non-finite, stale), or None when it is.
 - `drive_error`: the drive's own error report carried in an encoder sample.
 - `check_torque_limit`: the configuration rule `0 <= limit <= hardware max`.
+- `StallMonitor`: the one stateful check (no clock either: it is fed timestamps): has the
+  ball's measured phase stopped advancing?
 """
 from __future__ import annotations
 
 import math
+
+from collections import deque
 
 from gains.strict import ConfigError
 from hal.interfaces import BallSample, DriveStatus, EncoderSample
@@ -114,3 +118,67 @@ def ball_problem(last_valid_t_s: float | None, now_s: float, timeout_s: float) -
     if age > timeout_s + AGE_SLACK_S:
         return f"ball lost (no valid sample for {age * 1e3:.4g} ms > {timeout_s * 1e3:.4g} ms)"
     return None
+
+
+class StallMonitor:
+    """Is the ball really stalled? The rate of its *measured* phase (camera samples, each at
+    its exposure time, varphi time-aligned with the encoder), not of the estimate.
+
+    `add(t_exposure_s, varphi_rad)` per new ball sample; `rate()` is the least-squares slope
+    of varphi over the samples of the last window_s (rad/s), None until they span at least
+    0.75 window_s with >= min_samples; `stalled()`: rate < min_rate_rad_s. A ball held still
+    is caught once the window lies mostly after the stop (~0.75 window_s after it, plus the
+    camera delay); white noise of std sigma on varphi moves the slope by about
+    sigma sqrt(12 / (n window^2)) (0.017 rad/s at 500 Hz, 0.05 at 60 Hz for 3.5 mrad, 0.12 s):
+    noise alone never stopped a ball moving at >= 0.15 rad/s (500 Hz camera) or >= 0.2 rad/s
+    (60-100 Hz) in 120 s (tests/test_robust.py); the orbit's slowest is 0.83 rad/s. Running
+    sums: O(1) per sample.
+    """
+
+    def __init__(self, window_s: float = 0.12, min_rate_rad_s: float = 0.05, min_samples: int = 4):
+        if not (window_s > 0 and math.isfinite(window_s)):
+            raise ConfigError(f"stall window must be > 0 s, got {window_s!r}")
+        self.window, self.min_rate, self.min_n = float(window_s), float(min_rate_rad_s), int(min_samples)
+        self._q: deque = deque()
+        self._t0 = None
+        self._s = [0.0, 0.0, 0.0, 0.0]       # sums of t, v, t*t, t*v (t from _t0)
+
+    def _rebase(self, t0: float) -> None:
+        self._t0, self._s = t0, [0.0, 0.0, 0.0, 0.0]
+        for t, v in self._q:
+            self._acc(t, v, 1.0)
+
+    def _acc(self, t: float, v: float, sign: float) -> None:
+        dt = t - self._t0
+        s = self._s
+        s[0] += sign * dt
+        s[1] += sign * v
+        s[2] += sign * dt * dt
+        s[3] += sign * dt * v
+
+    def add(self, t_s: float, varphi_rad: float) -> None:
+        if not (_isfinite(t_s) and _isfinite(varphi_rad)):
+            return
+        q = self._q
+        if q and t_s <= q[-1][0]:
+            return
+        q.append((t_s, varphi_rad))
+        if self._t0 is None or t_s - self._t0 > 10.0:
+            self._rebase(q[0][0])
+        else:
+            self._acc(t_s, varphi_rad, 1.0)
+        while q[0][0] < t_s - self.window:
+            self._acc(*q.popleft(), -1.0)
+
+    def rate(self) -> float | None:
+        q = self._q
+        n = len(q)
+        if n < self.min_n or q[-1][0] - q[0][0] < 0.75 * self.window:
+            return None
+        st, sv, stt, stv = self._s
+        den = n * stt - st * st
+        return (n * stv - st * sv) / den if den > 0 else None
+
+    def stalled(self) -> bool:
+        r = self.rate()
+        return r is not None and r < self.min_rate

@@ -80,6 +80,7 @@ class ButterflyPlant:
         self.torque_nm = 0.0
         self.normal_force_n = math.nan
         self.hist: deque = deque()
+        self.ball_held_at = None           # varphi at which the ball is held (see hold_ball)
         self._lock = threading.Lock()      # state_at may be called from a camera thread
         self._record()
 
@@ -102,6 +103,8 @@ class ButterflyPlant:
         x = self.x
         for _ in range(n):
             x = self.fm.rk4(x, u, h)
+        if self.ball_held_at is not None:
+            x = [x[0], self.ball_held_at, x[2], 0.0]
         self.x = x
         self._t += dt_s
         if not math.isfinite(x[0] + x[1] + x[2] + x[3]):     # a NaN or inf in any entry
@@ -109,9 +112,15 @@ class ButterflyPlant:
         a, b = self.fm.last_stage_acc      # RK4's last stage: the acceleration at the step's end
         self.normal_force_n = normal_force(self.fm, x[0], x[1], x[2], x[3], a, b)
         self._record()
-        if self.normal_force_n <= 0.0:
+        if self.normal_force_n <= 0.0 and self.ball_held_at is None:
             raise BallOff(f"the ball left the rim at t = {self._t:.3f} s "
                           f"(normal force {self.normal_force_n * 1e3:.2f} mN)")
+
+    def hold_ball(self) -> None:
+        """The ball is held still on the rim from now on (a hand on it): varphi stays, dvarphi
+        = 0, the frame moves on (a test of the stall detection, not physics)."""
+        self.ball_held_at = self.x[1]
+        self.x = [self.x[0], self.x[1], self.x[2], 0.0]
 
     def state_at(self, t: float):
         """The state at a past time t within the history (linear interpolation), list of 4."""

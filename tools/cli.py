@@ -28,6 +28,7 @@ COMMANDS = {
     "zero": ("tools.cmd_zero", "measure [motor] zero_offset_rad with the frame held level"),
     "fleet": ("tools.cmd_fleet", "a fleet of robots keeping one schedule (Figs. 5-7)"),
     "clock": ("tools.cmd_clock", "the fleet's time master (--scheme clock --time-source master)"),
+    "robust": ("tools.cmd_robust", "the robustness matrix on the lab plant (any h0, phase, delay)"),
     "report": ("tools.cmd_report", "reproduce the paper's experiments: figures and a report"),
     "calibrate": ("tools.cmd_calibrate", "camera calibration from checkerboard images"),
     "track": ("tools.cmd_track", "run the ball tracker on a recorded video"),

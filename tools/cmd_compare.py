@@ -46,7 +46,7 @@ def _k_one(job):
     table = GainTable.default()
     extra = {} if p is None else {"rate_exponent": p}
     r = run_sim(table, LawConfig(k_late_s_per_rad=k, k_early_s_per_rad=k, **extra),
-                SimConfig(h0_s=h0, duration_s=240.0, stop_after_converged_s=2.0))
+                SimConfig(h0_s=h0, duration_s=240.0, stop_after_converged_s=12.0))
     s, m = r.series, r.metrics
     big = np.abs(s["s"]) > 1.0
     per_rad = float(np.polyfit(s["theta_unwrapped"][big], s["h"][big], 1)[0]) if big.sum() > 10 else float("nan")
@@ -89,7 +89,7 @@ def _run_one(job):
     lc = LawConfig(law=law, h_max_s=h_max)
     dur = 25.0 if law == "orbital" else duration
     sc = SimConfig(h0_s=h0, xi0=tuple(scale * v for v in xi0), duration_s=dur,
-                   stop_after_converged_s=5.0 if law != "orbital" else math.inf)
+                   stop_after_converged_s=12.0 if law != "orbital" else math.inf)
     m = run_sim(table, lc, sc).metrics
     return {"law": law + ("" if math.isinf(h_max) else f"(h_max={h_max:g})"), "h0": h0, "xi0_scale": scale,
             "diverged": m["diverged"], "t_converge_s": m["t_converge_s"],

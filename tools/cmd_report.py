@@ -193,9 +193,10 @@ def _markdown(R: dict) -> str:
         o = "diverged" if r["diverged"] else ("converged" if r["t_converge_s"] is not None else "held, not synced")
         L.append(f"| {r['law']} | {r['h0']:g} | {o} | {_fmt(r['t_converge_s'], '{:.1f}')} | {r['max_abs_u']:.3f} |")
     L += ["", "## Robustness (sync, h0 = 15 s)", "",
-          "| case | outcome | t_converge [s] | RMS true h, last 20 s [s] | max abs xi | max abs u |", "|---|---|---|---|---|---|"]
+          "| case | outcome | t_converge [s] (true abs h within 0.05 s from then on) | RMS true h, last 20 s [s] | max abs xi | max abs u |", "|---|---|---|---|---|---|"]
     for r in R["robustness"]:
-        L.append(f"| {r['case']} | {'diverged' if r['diverged'] else 'ok'} | {_fmt(r['t_converge_s'], '{:.1f}')} | "
+        outcome = "diverged" if r["diverged"] else "converged" if r["t_converge_s"] is not None else "NOT converged"
+        L.append(f"| {r['case']} | {outcome} | {_fmt(r['t_converge_s'], '{:.1f}')} | "
                  f"{_fmt(r['rms_true_h_last_20s'])} | {_fmt(r['max_abs_xi'])} | {r['max_abs_u']:.3f} |")
     L += ["", "CAN frame loss (the real driver and codec, lock-step, h0 = 2 s):", "",
           "| drop | exit code | final abs h [s] | t_converge [s] |", "|---|---|---|---|"]

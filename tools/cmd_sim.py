@@ -17,6 +17,7 @@ def add_arguments(p, with_law=True):
     p.add_argument("--h0", type=float, default=15.0, help="initial lateness, s (positive = late)")
     p.add_argument("--table", metavar="FILE", help="gain table (default: the shipped one)")
     p.add_argument("--xi0", default="0,0,0", help="initial transverse error xi1,xi2,xi3")
+    p.add_argument("--theta0", type=float, default=0.0, help="start phase theta0 on the orbit, rad")
     p.add_argument("--duration", type=float, default=120.0, help="simulated time, s")
     p.add_argument("--rate", type=float, default=500.0, help="control rate, Hz")
     p.add_argument("--k", type=float, help="sync gain k (s/rad), both sides")
@@ -24,6 +25,10 @@ def add_arguments(p, with_law=True):
     p.add_argument("--eps", type=float, help="boundary layer of sign(s), s (0 = exact sign)")
     p.add_argument("--rate-exponent", type=float, dest="rate_exponent",
                    help="time scaling of the sync term (dvarphi/theta_dot*)^p (default 1.5; 0 = law (21))")
+    p.add_argument("--ki", type=float, help="boundary-layer integrator k0, 1/rad (0 = off; with "
+                                            "--rate-exponent 0: the paper's (21) exactly)")
+    p.add_argument("--torque-comp", type=float, dest="torque_comp",
+                   help="fraction of the observed unmodelled frame torque compensated (default 1; 0 = none)")
     p.add_argument("--h-max", type=float, dest="h_max", help="lateness saturation of law (17), s")
     p.add_argument("--delay", type=float, default=0.0, help="camera delay of the ball channel, s")
     p.add_argument("--camera-rate", type=float, default=0.0, dest="camera_rate",
@@ -35,6 +40,10 @@ def add_arguments(p, with_law=True):
     p.add_argument("--estimator", choices=["compensated", "uncompensated"], default="compensated")
     p.add_argument("--torque-limit", type=float, dest="torque_limit", help="N*m (default 0.1)")
     p.add_argument("--sync-off-at", type=float, dest="sync_off_at", help="switch the sync term off at t, s")
+    p.add_argument("--stop-after-converged", type=float, dest="stop_after_converged",
+                   help="end once the true |h| stayed within 0.05 s this long, s")
+    p.add_argument("--hold-ball-at", type=float, dest="hold_ball_at",
+                   help="hold the plant's ball still from t, s (a true stall)")
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--json", metavar="FILE", help="write the metrics JSON here ('-' = stdout)")
     p.add_argument("--plot", metavar="FILE.png", help="write Figs. 3-4 style plots")
@@ -57,6 +66,10 @@ def law_config(args, cfg):
         ch["eps_s"] = args.eps
     if getattr(args, "rate_exponent", None) is not None:
         ch["rate_exponent"] = args.rate_exponent
+    if getattr(args, "ki", None) is not None:
+        ch["ki_per_rad"] = args.ki
+    if getattr(args, "torque_comp", None) is not None:
+        ch["torque_comp"] = args.torque_comp
     if args.h_max is not None:
         ch["h_max_s"] = args.h_max
     if args.torque_limit is not None:
@@ -79,10 +92,16 @@ def sim_config(args):
     try:
         return SimConfig(h0_s=args.h0, xi0=floats(args.xi0, 3, "--xi0"), duration_s=args.duration,
                          rate_hz=args.rate, delay_s=args.delay, camera_rate_hz=args.camera_rate,
-                         noise=args.noise, seed=args.seed,
-                         sync_off_at_s=args.sync_off_at if args.sync_off_at is not None else math.inf)
+                         noise=args.noise, seed=args.seed, theta0_rad=args.theta0 % (2 * math.pi),
+                         sync_off_at_s=args.sync_off_at if args.sync_off_at is not None else math.inf,
+                         stop_after_converged_s=_opt(args.stop_after_converged),
+                         hold_ball_at_s=_opt(args.hold_ball_at))
     except ValueError as exc:
         raise ConfigError(str(exc)) from None
+
+
+def _opt(v):
+    return math.inf if v is None else v
 
 
 def plant_config(args):
@@ -128,7 +147,10 @@ def format_metrics(m: dict) -> str:
         (f"true h           final |h| {m['true_final_abs_h']:.4g} s, RMS over the last 20 s "
          f"{m['true_rms_h_last_20s']:.4g} s (the plant's state, not the estimate)")
         if m.get("true_rms_h_last_20s") is not None else "",
-        f"converged        {'at %.2f s' % tc if tc is not None else 'no'}",
+        f"converged        {'at %.2f s' % tc if tc is not None else 'no'}"
+        + (f" (|true h| within {m['converge_band_s']:.3g} s from then on)" if m.get("converge_band_s") else ""),
+        (f"true h RMS after converging {m['true_rms_h_after_converge']:.4g} s")
+        if m.get("true_rms_h_after_converge") is not None else "",
         f"max |xi|         {', '.join('-' if v is None else f'{v:.4g}' for v in m['max_abs_xi'])}",
         f"max |u|          {m['max_abs_u'] or 0.0:.4f} N*m   saturated {100 * m['saturated_fraction']:.2f} % of ticks",
         f"diverged         {m['diverged']}" + (f" ({m['divergence_reason']})" if m["divergence_reason"] else ""),

@@ -64,6 +64,7 @@ from firmware_py.lifecycle import LifecycleState
 from firmware_py.lockstep import LockstepExecutor
 from firmware_py.loop import ControlLoop, LoopConfig
 from firmware_py.reference import SCHEMES
+from firmware_py.phase import convergence
 from gains.models.butterfly import ButterflyParams
 from gains.strict import require_finite, require_positive
 from gains.table import GainTable
@@ -527,13 +528,9 @@ def _first_stays_below(t, spread, t_from, t_until, thr) -> float | None:
     idx = np.nonzero((t >= t_from - 1e-9) & (t < t_until - 1e-9))[0]
     if idx.size == 0:
         return None
-    sp = spread[idx]
-    bad = np.nonzero(sp >= thr)[0]
-    if bad.size == 0:
-        return float(t[idx[0]])
-    if bad[-1] + 1 < idx.size:
-        return float(t[idx[bad[-1] + 1]])
-    return None
+    # the one convergence definition (firmware_py.phase.convergence), band = thr, no hold:
+    # the window ends at the next launch/stop
+    return convergence(t[idx], np.where(spread[idx] < thr, 0.0, np.inf), band_s=0.0, hold_s=0.0)["t_converge_s"]
 
 
 def _oscillation(t, rel, ids, t_from, t_until, thr) -> dict:

@@ -100,3 +100,24 @@ def series_from_telemetry(tel: dict) -> dict:
             "xi2": tel["xi2"][act], "xi3": tel["xi3"][act], "dtheta": tel["est_dvarphi"][act],
             "x0": tel["est_vartheta"][act], "x1": tel["est_varphi"][act],
             "x2": tel["est_dvartheta"][act], "x3": tel["est_dvarphi"][act], "t_ref": tel["t_ref"][act]}
+
+
+def plot_robust(rows: list, path) -> None:
+    """`bfly robust`: time to converge against h0 per law and delay (lost cells as x at 0)."""
+    fig, ax = plt.subplots(figsize=(9, 5))
+    keys = sorted({(r["cell"][0], r["cell"][3]) for r in rows})
+    for j, (law, d) in enumerate(keys):
+        g = [r for r in rows if (r["cell"][0], r["cell"][3]) == (law, d)]
+        ok = [r for r in g if r["survived"] and r["converged"]]
+        lost = [r for r in g if not r["survived"]]
+        ax.scatter([r["cell"][1] for r in ok], [r["t_converge_s"] for r in ok], s=10, color=f"C{j}",
+                   label=f"{law}, {1e3 * d:g} ms")
+        if lost:
+            ax.scatter([r["cell"][1] for r in lost], [0.0] * len(lost), marker="x", color=f"C{j}")
+    ax.set_xlabel("initial lateness h0 [s]")
+    ax.set_ylabel("time to converge [s] (x: lost)")
+    ax.legend(fontsize=8)
+    ax.grid(alpha=0.3)
+    fig.tight_layout()
+    fig.savefig(path, dpi=110)
+    plt.close(fig)

@@ -18,6 +18,7 @@ import numpy as np
 from firmware_py.controller import Controller, ControllerConfig
 from firmware_py.estimate import EstimatorConfig
 from firmware_py.laws import LawConfig
+from firmware_py.phase import BAND_MIN_S, PeriodCounter, convergence
 from gains.models.butterfly import ButterflyParams
 from gains.strict import require_finite, require_positive
 from gains.table import IDX, GainTable
@@ -46,7 +47,8 @@ class SimConfig:
     record_every: int = 5
     max_records: int = 1 << 16             # series kept in bounded memory (BoundedSeries)
     sync_off_at_s: float = math.inf
-    stop_after_converged_s: float = math.inf   # end early once |h| < 0.01 s held this long
+    stop_after_converged_s: float = math.inf   # end early once the true |h| <= BAND_MIN_S held this long
+    hold_ball_at_s: float = math.inf           # the ball forced to stop (held by hand) from t, s
 
     def __post_init__(self):
         require_finite("h0_s", self.h0_s)
@@ -150,7 +152,7 @@ def run_sim(table: GainTable, law_cfg: LawConfig, sc: SimConfig,
     sens = _Sensors(plant, sc)
     n = int(round(sc.duration_s * sc.rate_hz))
     rec = BoundedSeries(("t", "h", "s", "xi1", "xi2", "xi3", "dtheta", "u", "theta_unwrapped",
-                         "x0", "x1", "x2", "x3", "t_ref", "u_sync"), sc.max_records)
+                         "x0", "x1", "x2", "x3", "t_ref", "u_sync", "est_x3"), sc.max_records)
     clipped = 0
     active = 0
     u = 0.0
@@ -163,6 +165,10 @@ def run_sim(table: GainTable, law_cfg: LawConfig, sc: SimConfig,
     conv_since = None
     hold = sc.stop_after_converged_s
     bar_set, per_s = getattr(progress, "set", None), max(1, int(sc.rate_hz))
+    true_tau = _TrueSelfTime(table)
+
+    def true_h(t):
+        return t + h0 + tau0 - true_tau(plant.x[1])
     for k in range(n):
         t = k * dt
         enc = sens.encoder(t)
@@ -188,10 +194,11 @@ def run_sim(table: GainTable, law_cfg: LawConfig, sc: SimConfig,
                 rec.add((("t", t), ("h", lo.h), ("s", lo.s), ("xi1", ph.xi[0]), ("xi2", ph.xi[1]),
                          ("xi3", ph.xi[2]), ("dtheta", x[3]), ("u", u),
                          ("theta_unwrapped", x[1]), ("x0", x[0]), ("x1", x[1]), ("x2", x[2]),
-                         ("x3", x[3]), ("t_ref", t + h0 + tau0), ("u_sync", lo.u_sync)))
+                         ("x3", x[3]), ("t_ref", t + h0 + tau0), ("u_sync", lo.u_sync),
+                         ("est_x3", ctl.estimator.x[3])))
             max_abs_u = max(max_abs_u, abs(u))
-            if hold < math.inf:
-                if abs(lo.h) < 0.01:
+            if hold < math.inf and k % sc.record_every == 0:
+                if abs(true_h(t)) <= BAND_MIN_S:
                     conv_since = t if conv_since is None else conv_since
                     if t - conv_since >= hold:
                         break
@@ -201,6 +208,8 @@ def run_sim(table: GainTable, law_cfg: LawConfig, sc: SimConfig,
                 a = abs(ph.xi[i])
                 if a > max_xi[i]:
                     max_xi[i] = a
+        if t >= sc.hold_ball_at_s and plant.ball_held_at is None:
+            plant.hold_ball()
         try:
             plant.step(u, dt)
         except BallOff as exc:
@@ -219,31 +228,55 @@ def run_sim(table: GainTable, law_cfg: LawConfig, sc: SimConfig,
     return SimResult(metrics, series)
 
 
+#: convergence must then hold this long (or half the run, if shorter), s
+HOLD_S = 10.0
+
+
+class _TrueSelfTime:
+    """tau of the plant's true varphi (continuous): t*(theta) + nu T, for the simulator's
+    own bookkeeping (never seen by the controller)."""
+
+    def __init__(self, table: GainTable):
+        self.theta = np.append(table.theta, TWO_PI).tolist()
+        self.ts = np.append(table.column("t_star"), table.period_s).tolist()
+        self.T, self.n = table.period_s, len(self.theta)
+
+    def __call__(self, varphi: float) -> float:
+        nu = math.floor(varphi / TWO_PI)
+        th = varphi - nu * TWO_PI
+        i = min(max(int(th / TWO_PI * (self.n - 1)), 0), self.n - 2)
+        while i > 0 and self.theta[i] > th:
+            i -= 1
+        while i < self.n - 2 and self.theta[i + 1] < th:
+            i += 1
+        t0, t1 = self.theta[i], self.theta[i + 1]
+        return self.ts[i] + (self.ts[i + 1] - self.ts[i]) * (th - t0) / (t1 - t0) + nu * self.T
+
+
 def _metrics(s, law_cfg, sc, diverged, reason, clipped, active, ticks, max_abs_u, max_xi, ctl, wall, dt):
     t, h = s["t"], s["h"]
-    t_conv = None
-    if t.size and not diverged:
-        bad = np.nonzero(~(np.abs(h) < 0.01))[0]
-        if bad.size == 0:
-            t_conv = float(t[0])
-        elif bad[-1] + 1 < t.size:
-            t_conv = float(t[bad[-1] + 1])
-    rms_after = None
+    conv = convergence(t, s["h_true"], hold_s=min(HOLD_S, 0.5 * sc.duration_s))
+    t_conv = None if diverged else conv["t_converge_s"]
+    rms_after = rms_h_after = None
     if t_conv is not None:
         m = t >= t_conv
         xi = np.stack([s["xi1"][m], s["xi2"][m], s["xi3"][m]])
         rms_after = np.sqrt(np.mean(xi ** 2, axis=1)).tolist()
+        rms_h_after = float(np.sqrt(np.mean(s["h_true"][m] ** 2)))
     n_active = max(1, ticks - active + 1) if active else 1
     return {
         "law": law_cfg.law, "h0": sc.h0_s, "duration_s": float(t[-1]) if t.size else 0.0,
         "requested_duration_s": sc.duration_s,
         "final_abs_h": float(abs(h[-1])) if h.size else None,
-        "t_converge_s": t_conv,
+        "t_converge_s": t_conv, "converge_band_s": conv["band_s"], "converged_on": "true lateness",
+        "true_rms_h_after_converge": rms_h_after,
         "max_abs_xi": [float(v) for v in max_xi],
         "rms_xi_after_converge": rms_after,
         "max_abs_u": float(max_abs_u),
+        "min_true_dvarphi": float(np.min(s["x3"])) if s["x3"].size else None,
         "saturated_fraction": clipped / n_active,
         "diverged": bool(diverged), "divergence_reason": reason,
+        "t_stop_s": (ticks - 1) * dt if diverged else None,
         "periods": int(ctl.tracker.counter.nu),
         "rate_hz": sc.rate_hz, "delay_s": sc.delay_s, "noise": sc.noise,
         "k_late": law_cfg.k_late_s_per_rad, "k_early": law_cfg.k_early_s_per_rad,
@@ -297,13 +330,9 @@ def metrics_from_telemetry(tel: dict, law: str, h0: float, rate_hz: float) -> di
     h = tel["h"][act]
     xi = np.stack([tel["xi1"][act], tel["xi2"][act], tel["xi3"][act]]) if t.size else np.zeros((3, 0))
     u = tel["torque_cmd_nm"][act]
-    t_conv = None
-    if t.size:
-        bad = np.nonzero(~(np.abs(h) < 0.01))[0]
-        if bad.size == 0:
-            t_conv = float(t[0])
-        elif bad[-1] + 1 < t.size:
-            t_conv = float(t[bad[-1] + 1])
+    conv = convergence(t, h, hold_s=min(HOLD_S, 0.5 * float(t[-1]))) if t.size else \
+        {"t_converge_s": None, "band_s": None}
+    t_conv = conv["t_converge_s"]
     rms = None
     if t_conv is not None:
         m = t >= t_conv
@@ -311,7 +340,7 @@ def metrics_from_telemetry(tel: dict, law: str, h0: float, rate_hz: float) -> di
     return {
         "law": law, "h0": h0, "duration_s": float(t[-1]) if t.size else 0.0,
         "final_abs_h": float(abs(h[-1])) if h.size else None,
-        "t_converge_s": t_conv,
+        "t_converge_s": t_conv, "converge_band_s": conv["band_s"], "converged_on": "estimated lateness",
         "max_abs_xi": np.max(np.abs(xi), axis=1).tolist() if t.size else [None] * 3,
         "rms_xi_after_converge": rms,
         "max_abs_u": float(np.max(np.abs(u))) if u.size else 0.0,

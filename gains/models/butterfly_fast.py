@@ -98,6 +98,16 @@ class FastButterfly:
         e1 = u - n1
         return (M22 * e1 + M12 * n2) / det, (-M12 * e1 - M11 * n2) / det
 
+    def input_gain(self, ph: float) -> tuple[float, float]:
+        """d(ddvartheta, ddvarphi)/du at ball angle ph: the accelerations per N*m of motor
+        torque (1/(kg*m^2)); the inverse mass matrix's first column, independent of velocity."""
+        r, r1, _ = self.path(ph)
+        s1 = math.sqrt(r * r + r1 * r1)
+        mrr = self.m * r * r
+        M11, M12, M22 = self._J0 + mrr, -mrr - self._Jb_Rb * s1, self.mb * s1 * s1
+        det = M11 * M22 - M12 * M12
+        return M22 / det, -M12 / det
+
     def rk4(self, x, u: float, dt: float):
         """One classical RK4 step of length dt with u held; x a 4-sequence -> list."""
         th, ph, dth, dph = x

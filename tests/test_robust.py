@@ -1,0 +1,121 @@
+"""Issue 11: the early robot on the lab plant - true stalls caught, noise no stall, one
+convergence definition, and the robustness matrix's executors (local and Dask)."""
+import json
+import math
+
+import numpy as np
+import pytest
+
+from firmware_py.laws import LawConfig
+from firmware_py.phase import BAND_MIN_S, convergence, noise_floor
+from firmware_py.safety import StallMonitor
+from sim_hal.plant import PlantConfig
+from tools import robust as R
+from tools.cli import main
+from tools.simulate import SimConfig, run_sim
+
+
+@pytest.mark.parametrize("delay, camera_hz", [(0.015, 0.0), (0.02, 60.0)])
+def test_a_true_stall_is_caught_and_the_robot_stopped_within_0_2_s(default_table, delay, camera_hz):
+    """The plant's ball held still at t = 8 s (a hand on it), lab plant: the robot stops on
+    'ball stalled' (or, at a 60 Hz camera, the estimate's collapse leaves the tube first) within
+    0.2 s of the hold - and not before it."""
+    r = run_sim(default_table, LawConfig(), SimConfig(h0_s=-5.0, duration_s=12.0, delay_s=delay,
+                                                      camera_rate_hz=camera_hz, noise=True, seed=3,
+                                                      hold_ball_at_s=8.0),
+                PlantConfig(friction=True, inertia_error=0.1, seed=3))
+    m = r.metrics
+    assert m["diverged"] and ("ball stalled" in m["divergence_reason"] or (
+        camera_hz and "left the tube" in m["divergence_reason"])), m["divergence_reason"]
+    assert 8.0 < m["t_stop_s"] <= 8.2
+
+
+def test_stall_monitor_noise_alone_does_not_stop_a_slow_ball_but_a_held_one_does():
+    rng = np.random.default_rng(0)
+    for rate_hz, slow in ((500.0, 0.15), (60.0, 0.2)):
+        mon = StallMonitor()
+        dt = 1.0 / rate_hz
+        tripped = 0
+        for k in range(int(60 * rate_hz)):       # 60 s of a slow ball, 3.5 mrad camera noise
+            t = k * dt
+            mon.add(t, slow * t + rng.normal(0, 0.0035))
+            tripped += mon.stalled()
+        assert tripped == 0, rate_hz
+        assert mon.rate() == pytest.approx(slow, abs=0.06)
+        t_hold = t
+        t_caught = None
+        for k in range(1, int(0.3 * rate_hz)):   # now held at 6.0 rad
+            t = t_hold + k * dt
+            mon.add(t, slow * t_hold + rng.normal(0, 0.0035))
+            if mon.stalled():
+                t_caught = t - t_hold
+                break
+        assert t_caught is not None and t_caught <= 0.15, (rate_hz, t_caught)
+
+
+def test_convergence_is_the_first_time_after_which_h_stays_in_the_band():
+    t = np.arange(0.0, 100.0, 0.01)
+    h = np.where(t < 40.0, 5.0 * (1.0 - t / 40.0), 0.0) + 0.002 * np.sin(37.0 * t)
+    c = convergence(t, h)
+    assert c["band_s"] == BAND_MIN_S
+    assert c["t_converge_s"] == pytest.approx(40.0 * (1 - BAND_MIN_S / 5.0), abs=0.02)
+    # a record that only enters the band at its end has not converged (the issue's 399.9 s)
+    h2 = np.where(t < 99.95, 0.2, 0.0)
+    assert convergence(t, h2)["t_converge_s"] is None
+    # noise widens the band to 3x its floor; the floor is sample-to-sample noise, not a trend
+    rng = np.random.default_rng(1)
+    noisy = 0.04 * rng.standard_normal(t.size)
+    assert noise_floor(noisy) == pytest.approx(0.04, rel=0.05)
+    assert convergence(t, noisy)["band_s"] == pytest.approx(0.12, rel=0.05)
+    assert noise_floor(np.linspace(0, 5, 1000)) < 1e-9
+
+
+def test_sim_reports_convergence_on_the_true_lateness(default_table):
+    m = run_sim(default_table, LawConfig(), SimConfig(h0_s=2.0, duration_s=40.0)).metrics
+    assert m["converged_on"] == "true lateness" and m["converge_band_s"] == BAND_MIN_S
+    assert m["t_converge_s"] is not None and m["true_rms_h_after_converge"] < 0.03
+
+
+def _strip(rows):
+    return [{k: v for k, v in r.items() if k != "speed_x_realtime"} for r in rows]
+
+
+def test_robust_cli_and_a_dask_cluster_give_identical_cells(tmp_path, capsys):
+    """Two cells through `bfly robust` (local worker process) and through a Dask LocalCluster
+    on loopback (in-process workers, no multicast): the same results."""
+    j = tmp_path / "r.json"
+    rc = main(["robust", "--h0", "0.5,-0.5", "--theta0", "1.5708", "--delay", "0.008", "--inertia", "0.1",
+               "--duration", "15", "--jobs", "1", "--quiet", "--json", str(j)])
+    assert rc == 0
+    out = capsys.readouterr().out
+    assert "| sync | 8 | 2 |" in out and "bfly sim --law sync --h0 0.5 --theta0 1.5708" in out
+    local = json.loads(j.read_text())["rows"]
+    assert all(r["survived"] for r in local) and all(r["sim_s"] == pytest.approx(15.0, abs=0.01) for r in local)
+    import distributed       # a declared dependency: no skip
+    j2 = tmp_path / "d.json"
+    with distributed.LocalCluster(n_workers=1, threads_per_worker=2, processes=False, protocol="tcp://",
+                                  host="127.0.0.1", dashboard_address=None) as cluster:
+        assert cluster.scheduler_address.startswith("tcp://127.0.0.1:")
+        rc = main(["robust", "--h0", "0.5,-0.5", "--theta0", "1.5708", "--delay", "0.008", "--inertia", "0.1",
+                   "--duration", "15", "--scheduler", cluster.scheduler_address, "--quiet", "--json", str(j2)])
+    assert rc == 0
+    assert _strip(json.loads(j2.read_text())["rows"]) == _strip(local)
+
+
+def test_robust_rejects_bad_input(capsys):
+    assert main(["robust", "--law", "nope", "--quiet"]) == 2
+    assert "unknown variant" in capsys.readouterr().err
+    assert main(["robust", "--seeds", "x", "--quiet"]) == 2
+
+
+def test_reproducing_command_is_a_valid_bfly_sim_command(tmp_path):
+    """The command printed for a cell reproduces it (same outcome and numbers)."""
+    cell = R.Cell("paper21", -2.0, 0.7854, 0.008, -0.1, 2, 12.0)
+    row = R.run_cell(cell)
+    j = tmp_path / "m.json"
+    args = cell.command().split()[1:] + ["--quiet", "--json", str(j)]
+    main(args)
+    m = json.loads(j.read_text())
+    assert m["diverged"] == (not row["survived"])
+    assert m["max_abs_u"] == pytest.approx(row["max_abs_u"], rel=1e-12)
+    assert math.isclose(m["duration_s"], row["sim_s"])

@@ -1,0 +1,161 @@
+"""`bfly robust`: the robustness matrix on the lab plant (friction and sensor noise on).
+
+A grid of initial lateness h0 x start phase theta0 x camera delay x frame-inertia error x
+seeds for one or more law variants (`sync` the default law, `paper21` the paper's (21)
+exactly, `lqr17` the saturated LQR (17)); the full grid or a seeded sample of it. Cells run
+on local worker processes (`--jobs`) or on a Dask distributed cluster (`--scheduler`).
+Prints the table (survived %, converged %, time to converge, true lateness RMS after
+converging, peak torque) and the worst cells with the command that reproduces each.
+`--quick` runs the CI subset and checks the acceptance on it (exit code 1 if it fails).
+"""
+from __future__ import annotations
+
+import json
+import os
+import sys
+from pathlib import Path
+
+from gains.strict import ConfigError
+from tools import robust as R
+from tools.common import Progress, floats
+
+#: acceptance on the 8 and 15 ms cells of the default law (issue 11)
+ACCEPT = {"rms_h_after_converge_max_s": 0.03, "peak_torque_nm": 0.1,
+          "t_converge_from_15_late_s": 45.0, "t_converge_from_40_early_s": 200.0}
+
+
+def add_arguments(p):
+    p.add_argument("--quick", action="store_true", help="the CI subset; checks the acceptance")
+    p.add_argument("--law", default="sync", help=f"law variants, comma-separated: {', '.join(R.VARIANTS)}")
+    p.add_argument("--h0", help="initial lateness values, s (default: the issue's 11)")
+    p.add_argument("--theta0", help="start phases, rad (default: 8, k pi/4)")
+    p.add_argument("--delay", help="camera delays, s (default 0,0.008,0.015,0.02)")
+    p.add_argument("--inertia", help="frame-inertia errors (default -0.1,0,0.1)")
+    p.add_argument("--seeds", default="1", help="noise seeds, comma-separated integers")
+    p.add_argument("--duration", type=float, default=0.0,
+                   help="run length of every cell, s (default: 60 + 4.5 |h0|, enough to converge)")
+    p.add_argument("--sample", type=int, default=0, help="a seeded sample of this many cells per law and delay (0 = all)")
+    p.add_argument("--sample-seed", type=int, default=0, dest="sample_seed")
+    p.add_argument("--jobs", type=int, default=os.cpu_count() or 1, help="local worker processes")
+    p.add_argument("--scheduler", metavar="tcp://HOST:8786", help="run the cells on this Dask cluster")
+    p.add_argument("--json", metavar="FILE", help="write every cell and the table as JSON")
+    p.add_argument("--plot", metavar="FILE.png", help="time to converge against h0, per delay")
+    p.add_argument("--quiet", action="store_true")
+
+
+def _values(text, default, name):
+    return default if text is None else floats(text, None, name)
+
+
+def cells_of(args) -> list:
+    laws = [v for v in args.law.split(",") if v]
+    bad = [v for v in laws if v not in R.VARIANTS]
+    if bad:
+        raise ConfigError(f"--law: unknown variant(s) {bad}; choose from {list(R.VARIANTS)}")
+    try:
+        seeds = [int(s) for s in args.seeds.split(",") if s.strip()]
+    except ValueError:
+        raise ConfigError(f"--seeds: expected comma-separated integers, got {args.seeds!r}") from None
+    if args.jobs < 1:
+        raise ConfigError(f"--jobs must be >= 1, got {args.jobs}")
+    q = args.quick
+    cells = R.grid(laws, _values(args.h0, R.H0_QUICK if q else R.H0_FULL, "--h0"),
+                   _values(args.theta0, R.THETA0_QUICK if q else R.THETA0_FULL, "--theta0"),
+                   _values(args.delay, R.DELAY_QUICK if q else R.DELAY_FULL, "--delay"),
+                   _values(args.inertia, R.INERTIA_QUICK if q else R.INERTIA_FULL, "--inertia"), seeds,
+                   args.duration)
+    if not (0 <= args.duration <= 3600):
+        raise ConfigError(f"--duration must lie in 0..3600 s, got {args.duration!r}")
+    for c in cells:
+        if not (0 <= c.delay_s <= 0.2 and -0.9 < c.inertia_error < 10):
+            raise ConfigError(f"cell out of range: delay {c.delay_s} s, inertia error {c.inertia_error}")
+    return R.sample(cells, args.sample, args.sample_seed)
+
+
+def executor_of(args):
+    if args.scheduler:
+        return R.DaskExecutor(args.scheduler)
+    return R.LocalExecutor(args.jobs)
+
+
+def _f(v, fmt="{:.3g}"):
+    return "-" if v is None else fmt.format(v)
+
+
+def markdown(rows, summ) -> str:
+    L = ["| law | delay [ms] | cells | survived | converged | t_converge median / max [s] | band [s] | "
+         "true h RMS after converging, median / max [s] | peak abs u [N*m] |", "|---|---|---|---|---|---|---|---|---|"]
+    for s in summ:
+        L.append(f"| {s['law']} | {1e3 * s['delay_s']:g} | {s['cells']} | {s['survived_pct']:.1f} % | "
+                 f"{s['converged_pct']:.1f} % | {_f(s['t_converge_median_s'], '{:.1f}')} / "
+                 f"{_f(s['t_converge_max_s'], '{:.1f}')} | {_f(s['band_max_s'])} | "
+                 f"{_f(s['rms_h_after_converge_median_s'])} / {_f(s['rms_h_after_converge_max_s'])} | "
+                 f"{s['peak_torque_nm']:.3f} |")
+    L += ["", "Worst cells (reproduce with the command):", ""]
+    for r in R.worst(rows):
+        what = (f"lost at {r['t_stop_s']:.2f} s: {r['reason']}" if not r["survived"] else
+                "not converged" if not r["converged"] else f"converged at {r['t_converge_s']:.1f} s")
+        L.append(f"- {what}  \n  `{r['command']}`")
+    return "\n".join(L) + "\n"
+
+
+def acceptance(rows) -> list[str]:
+    """The issue's acceptance on the default law's 8 and 15 ms cells (the failures, [] = met)."""
+    sel = [r for r in rows if r["cell"][0] == "sync" and r["cell"][3] in (0.008, 0.015)]
+    fails = []
+    if not sel:
+        return fails
+    for r in sel:
+        if not (r["survived"] and r["converged"]):
+            fails.append(f"not survived/converged: {r['command']}")
+        elif r["true_rms_h_after_converge"] > ACCEPT["rms_h_after_converge_max_s"]:
+            fails.append(f"true h RMS {r['true_rms_h_after_converge']:.3f} s > 0.03 s: {r['command']}")
+        if r["max_abs_u"] > ACCEPT["peak_torque_nm"] + 1e-9:
+            fails.append(f"peak torque {r['max_abs_u']:.3f} N*m: {r['command']}")
+        lim = {15.0: ACCEPT["t_converge_from_15_late_s"], -40.0: ACCEPT["t_converge_from_40_early_s"]}.get(r["cell"][1])
+        if lim and r["converged"] and r["t_converge_s"] > lim:
+            fails.append(f"converged at {r['t_converge_s']:.1f} s > {lim:g} s: {r['command']}")
+    return fails
+
+
+def run(args) -> int:
+    cells = cells_of(args)
+    prog = Progress(quiet=args.quiet)
+    ex = executor_of(args)
+    where = f"the Dask cluster {args.scheduler}" if args.scheduler else f"{ex.jobs} local processes"
+    prog(f"robust: {len(cells)} cells on {where}")
+
+    def progress(done, total, eta, rows):
+        if args.json and (done % 10 == 0 or done == total):      # a long run keeps what it did
+            done_rows = [r for r in rows if r is not None]
+            Path(args.json + ".partial").write_text(json.dumps(
+                {"summary": R.summary(done_rows), "rows": done_rows}, indent=1))
+        if not args.quiet:
+            print(f"\r  {done}/{total} cells  ETA {eta:5.0f} s ", end="", file=sys.stderr, flush=True)
+            if done == total:
+                print(file=sys.stderr)
+    try:
+        rows = R.run_cells(cells, ex, progress)
+    except RuntimeError as exc:
+        raise ConfigError(str(exc)) from None
+    summ = R.summary(rows)
+    md = markdown(rows, summ)
+    print(md)
+    fails = acceptance(rows) if args.quick else []
+    out = {"summary": summ, "by_h0": R.by_h0(rows, "sync", (0.008, 0.015)), "rows": rows,
+           "acceptance_failures": fails}
+    if args.json:
+        Path(args.json).write_text(json.dumps(out, indent=1))
+    if args.plot:
+        from tools.plots import plot_robust
+        plot_robust(rows, args.plot)
+    speeds = [r["speed_x_realtime"] for r in rows if r["speed_x_realtime"]]
+    if speeds:
+        prog(f"one cell: {min(speeds):.0f}x .. {max(speeds):.0f}x real time")
+    if args.quick:
+        if fails:
+            print("acceptance NOT met on the quick subset:\n  " + "\n  ".join(fails), file=sys.stderr)
+            return 1
+        prog("acceptance met on the quick subset (default law, 8 and 15 ms: every cell survived and "
+             "converged, true h RMS <= 0.03 s, peak |u| <= 0.1 N*m, time limits)")
+    return 0
