@@ -189,7 +189,9 @@ def test_cli_clock_two_robots_reach_the_schedule_then_drift_apart(tmp_path):
     """Paper Fig. 5: one robot 2 s late, one 2 s early on a shared clock; both reach the
     schedule; sync off at 25 s: with -3 % / +5 % frame inertia they drift apart."""
     js, png = tmp_path / "c.json", tmp_path / "c.png"
-    rc = _cli(["--lockstep", "--robots", "2", "--scheme", "clock", "--duration", "45",
+    # --torque-comp 0: the default compensates the frame-inertia error the estimator observes,
+    # which removes this drift (0.0006 s/s measured); the paper's Fig. 5 is the uncompensated law
+    rc = _cli(["--lockstep", "--torque-comp", "0", "--robots", "2", "--scheme", "clock", "--duration", "45",
                "--rate", str(RATE_HZ), "--spread", "4", "--sync-off-at", "25",
                "--inertia-errors=-0.03,0.05", "--json", str(js), "--plot", str(png),
                "--quiet"])

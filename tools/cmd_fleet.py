@@ -64,6 +64,10 @@ def add_arguments(p):
     p.add_argument("--ki", type=float, help="boundary-layer integrator k0 (1/rad; default: the "
                                             "config's, 0 for the ring)")
     p.add_argument("--torque-limit", type=float, dest="torque_limit", help="N*m")
+    p.add_argument("--torque-comp", type=float, dest="torque_comp",
+                   help="fraction of the observed unmodelled frame torque compensated (default 1; "
+                        "0: no torque observer nor compensation, the paper's setting, whose robots "
+                        "drift apart with sync off - Fig. 5)")
     p.add_argument("--table", metavar="FILE", help="gain table (default: the shipped one)")
     p.add_argument("--publish-rate", type=float, default=60.0, dest="publish_rate",
                    help="self-time publication rate, Hz")
@@ -185,8 +189,12 @@ def _run_fleet(args, fc, lc, table, cfg, prog):
             if scfg is not None:
                 prog(f"live streams bfly/{args.fleet_name or 'lab'}/<id>/telemetry -> "
                      f"{' '.join(scfg.connect_endpoints)} (watch: bfly monitor)")
+        from firmware_py.estimate import EstimatorConfig
+        # --torque-comp 0: the estimator without its torque observer too (the law as in the paper)
+        est = EstimatorConfig(torque_observer_tau_s=0.0) if lc.torque_comp == 0 else EstimatorConfig()
         res = run_fleet_lockstep(fc, table, lc, params=cfg.plant, disturbance=hostile,
-                                 progress=prog, fleet=args.fleet_name or "lab", observer=observer)
+                                 progress=prog, fleet=args.fleet_name or "lab", observer=observer,
+                                 est_cfg=est)
     elif args.bfly_run or args.hil:
         if _scripted(args):
             raise ConfigError("--bfly-run/--hil run the plain fleet of bfly run processes: no "

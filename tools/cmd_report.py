@@ -108,7 +108,7 @@ def _run(args, R: dict) -> int:
                                                 "rms_xi_after_converge", "max_abs_u", "periods")}
     d = 40.0 if args.quick else 120.0
     prog("Fig. 5: two robots on a shared clock, sync on then off")
-    R["fig5"] = _fleet(["--robots", "2", "--scheme", "clock", "--duration", str(d), "--sync-off-at",
+    R["fig5"] = _fleet(["--torque-comp", "0", "--robots", "2", "--scheme", "clock", "--duration", str(d), "--sync-off-at",
                         str(0.6 * d), "--inertia-errors=-0.05,0.05", "--spread", "6"], out, "fig5_clock")
     launch = "0,5,10,15,20,25" if args.quick else "0,10,20,30,40,50"
     stop = "inf,inf,inf,inf,inf,inf" if args.quick else "inf,inf,inf,150,170,190"
