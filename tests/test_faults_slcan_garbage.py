@@ -204,18 +204,30 @@ def test_garbage_before_arming_leaves_arm_timeout_and_sigterm_prompt(hil, stop):
     inj = _inject_from(proxy, 0.0, pieces + pieces[:2] * 20, 0.03)
     t_sig = None
     timer = None
+    running = threading.Event()
     if stop == "sigterm":
         def kill():
             nonlocal t_sig
-            t_sig = time.monotonic()
-            os.kill(os.getpid(), signal.SIGTERM)
+            if running.is_set():              # never at the test process itself
+                t_sig = time.monotonic()
+                os.kill(os.getpid(), signal.SIGTERM)
         timer = threading.Timer(0.6, kill)
+    # a SIGTERM outside the loop's own handler must not end the test run
+    previous = signal.signal(signal.SIGTERM, lambda *_: None)
     t0 = time.monotonic()
-    with drv:
+    try:
+        with drv:
+            if timer is not None:
+                timer.start()
+            running.set()
+            res = ControlLoop(drv, None, clock, _Torque(ready_after_s=float("inf")), cfg).run()
+            running.clear()
+            link = drv.stats["link"]
+    finally:
+        running.clear()
         if timer is not None:
-            timer.start()
-        res = ControlLoop(drv, None, clock, _Torque(ready_after_s=float("inf")), cfg).run()
-        link = drv.stats["link"]
+            timer.cancel()
+        signal.signal(signal.SIGTERM, previous)
     elapsed = time.monotonic() - t0
     proxy.stop.set()
     inj.join(timeout=10)
