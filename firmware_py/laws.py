@@ -109,6 +109,12 @@ class LawConfig:
         require_positive("ki_per_rad", self.ki_per_rad, allow_zero=True)
         require_positive("friction_ff_v0_rad_s", self.friction_ff_v0_rad_s)
         require_positive("rate_exponent", self.rate_exponent, allow_zero=True)
+        if not (0.0 <= self.brake_floor < 1.0 and 0.0 < self.brake_margin <= 2.0):
+            raise ValueError(f"brake_floor must lie in [0, 1) and brake_margin in (0, 2], got "
+                             f"{self.brake_floor!r}, {self.brake_margin!r}")
+        require_positive("torque_comp", self.torque_comp, allow_zero=True)
+        if self.torque_comp > 1.5:
+            raise ValueError(f"torque_comp must lie in 0..1.5, got {self.torque_comp!r}")
         if self.rate_exponent > 4:
             raise ValueError(f"rate_exponent must be <= 4, got {self.rate_exponent!r}")
 

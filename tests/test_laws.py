@@ -125,3 +125,24 @@ def test_time_scaling_follows_the_speed_and_stays_bounded(default_table):
     bound = sync_torque_bound(default_table, cfg.k_late_s_per_rad, cfg.rate_exponent)
     for t_ref in (1e12, -1e12):
         assert abs(law(ph, t_ref, [x[0], x[1], x[2], 1e9]).u_sync) <= bound + 1e-15
+
+
+def test_braking_governor_fades_the_early_sync_term_towards_its_floor(default_table):
+    """brake_floor / brake_margin: the braking (early) sync term is scaled by
+    (rho - floor) / margin clipped to [0, 1]; the pushing (late) side is untouched."""
+    from firmware_py.phase import PhaseTracker
+    from gains.table import IDX
+    base = LawConfig(rate_exponent=0.0, ki_per_rad=0.0, torque_comp=0.0)
+    gov = LawConfig(rate_exponent=0.0, ki_per_rad=0.0, torque_comp=0.0, brake_floor=0.5, brake_margin=0.4)
+    row = default_table.lookup(1.0)
+    x_star = [row[IDX["x_star_0"]], 1.0, row[IDX["x_star_2"]], row[IDX["x_star_3"]]]
+    for rho, expect in ((1.0, 1.0), (0.7, 0.5), (0.5, 0.0), (0.3, 0.0)):
+        x = list(x_star)
+        x[3] = rho * x_star[3]
+        ph = PhaseTracker(default_table).update(x)
+        for h, want in ((-2.0, expect), (2.0, 1.0)):
+            a = make_law(default_table, base)(ph, ph.tau + h, x).u_sync
+            b = make_law(default_table, gov)(ph, ph.tau + h, x).u_sync
+            assert b == pytest.approx(want * a, abs=1e-12), (rho, h)
+    with pytest.raises(ValueError):
+        LawConfig(brake_floor=1.0)

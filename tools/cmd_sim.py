@@ -29,6 +29,10 @@ def add_arguments(p, with_law=True):
                                             "--rate-exponent 0: the paper's (21) exactly)")
     p.add_argument("--torque-comp", type=float, dest="torque_comp",
                    help="fraction of the observed unmodelled frame torque compensated (default 1; 0 = none)")
+    p.add_argument("--brake-floor", type=float, dest="brake_floor",
+                   help="braking governor: the early sync term fades to 0 as dvarphi/theta_dot* falls to this (0 = off)")
+    p.add_argument("--brake-margin", type=float, dest="brake_margin",
+                   help="braking governor: ... over this much above the floor (default 0.3)")
     p.add_argument("--h-max", type=float, dest="h_max", help="lateness saturation of law (17), s")
     p.add_argument("--delay", type=float, default=0.0, help="camera delay of the ball channel, s")
     p.add_argument("--camera-rate", type=float, default=0.0, dest="camera_rate",
@@ -68,6 +72,9 @@ def law_config(args, cfg):
         ch["rate_exponent"] = args.rate_exponent
     if getattr(args, "ki", None) is not None:
         ch["ki_per_rad"] = args.ki
+    for opt, field in (("brake_floor", "brake_floor"), ("brake_margin", "brake_margin")):
+        if getattr(args, opt, None) is not None:
+            ch[field] = getattr(args, opt)
     if getattr(args, "torque_comp", None) is not None:
         ch["torque_comp"] = args.torque_comp
     if args.h_max is not None:

@@ -19,6 +19,8 @@ VARIANTS = {
     "sync": ({}, ["--law", "sync"]),
     "paper21": ({"rate_exponent": 0.0, "ki_per_rad": 0.0, "torque_comp": 0.0},
                 ["--law", "sync", "--rate-exponent", "0", "--ki", "0", "--torque-comp", "0"]),
+    "sync-governed": ({"brake_floor": 0.5, "brake_margin": 0.4, "k_early_s_per_rad": 0.3},
+                      ["--law", "sync", "--brake-floor", "0.5", "--brake-margin", "0.4", "--k-early", "0.3"]),
     "lqr17": ({"law": "lqr", "h_max_s": 1.0, "torque_comp": 0.0},
               ["--law", "lqr", "--h-max", "1", "--torque-comp", "0"]),
 }
