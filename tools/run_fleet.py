@@ -114,9 +114,14 @@ def open_member(args, cfg, clock):
         member = FleetMember(m, clock, clock_offset_s=args.clock_offset or 0.0,
                              clock_drift_ppm=args.clock_drift_ppm or 0.0,
                              key=_fleet_key(m))
-        member.open()
     except ValueError as exc:
         raise ConfigError(f"fleet: {exc}") from None
+    try:
+        member.open()
+    except Exception as exc:          # e.g. the listen endpoint is taken, a bad JSON5 file
+        member.close()
+        raise ConfigError(f"fleet: cannot open the Zenoh session: {type(exc).__name__}: "
+                          f"{exc}") from None
     try:
         wait_time_source(member)
     except BaseException:
