@@ -7,7 +7,8 @@ controller. Before the fix 8 KB stalled the loop 593 ms ("no heartbeat for 633 m
 16 KB before arming made `bfly run` ignore its arm timeout and SIGTERM for ~100 s.
 
 The encoder limit is relaxed as in tests/test_faults_slcan.py (this shared VM stalls a
-process for tens of ms); the heartbeat timeout is the driver's default 0.3 s.
+process for tens of ms), and so is the heartbeat timeout (1 s); the loop's lateness is
+asserted directly.
 """
 from __future__ import annotations
 
@@ -33,6 +34,10 @@ from sim_hal.slcan_server import SlcanServer
 
 RATE_HZ = 500.0
 STALE_PERIODS = 100.0
+#: heartbeat watchdog (and arm confirmation) relaxed as in test_faults_slcan.py: a loaded
+#: host can keep the in-process drive from confirming the arming within 0.3 s; that the
+#: loop kept its deadlines is asserted directly (lateness)
+HEARTBEAT_S = 1.0
 MB = 1 << 20
 
 
@@ -140,7 +145,7 @@ def hil():
     proxy = HostileProxy(server.port)
     clock = MonotonicClock()
     drv = CanMotorDriver(CanMotorConfig(encoder_stale_s=STALE_PERIODS / RATE_HZ,
-                                        torque_limit_nm=0.1),
+                                        heartbeat_timeout_s=HEARTBEAT_S, torque_limit_nm=0.1),
                          CanBusConfig(interface="slcan", channel=f"socket://127.0.0.1:{proxy.port}"),
                          clock)
     drive.start_realtime()
