@@ -219,9 +219,3 @@ def test_realtime_checks_report_kernel_and_privileges():
     if os.geteuid() == 0:
         assert checks["rt privileges"].status == "PASS"
 
-
-def test_fleet_clock_line():
-    from tools.preflight_host import fleet_check
-    assert fleet_check("").status == "SKIP"
-    c = fleet_check("lab")
-    assert c.status == "WARN" and "chronyc tracking" in c.fix

@@ -8,7 +8,8 @@ the drive answering at its node id, its firmware (Get_Version) and error-bit tab
 heartbeat and encoder rates against what the loop needs, the bus load against the
 bitrate, the drive's watchdog (probed: closed loop at zero torque, then silence), the
 encoder sign (interactive: you turn the frame), the camera (rate, exposure, latency, the
-ball found) and its calibration, real-time privileges and the kernel, fleet clocks.
+ball found) and its calibration, real-time privileges and the kernel, the fleet clock
+(`tools.preflight_fleet`: the same fleet options and [fleet] as `bfly run`).
 What each FAIL means: docs/lab.md. Exit code 0: no FAIL; 1: a FAIL; 2: bad options.
 """
 from __future__ import annotations
@@ -39,7 +40,13 @@ def add_arguments(p):
                    choices=["watchdog", "sign", "camera", "realtime"], help="leave a check out")
     p.add_argument("--non-interactive", action="store_true", dest="non_interactive",
                    help="skip the steps that need a person at the rig (the encoder sign)")
-    p.add_argument("--fleet", metavar="NAME", help="the fleet the rig joins ([fleet] fleet)")
+    from tools.run_fleet import add_fleet_arguments
+    add_fleet_arguments(p)
+    p.add_argument("--allow-non-loopback", action="store_true", dest="allow_non_loopback",
+                   help="permit fleet endpoints off 127.0.0.0/8")
+    p.add_argument("--fleet-window-s", type=float, default=2.0, dest="fleet_window_s",
+                   help="how long to listen to the fleet (self-times or the time master), s")
+    p.set_defaults(robot_id=None)
     p.add_argument("--json", metavar="FILE", help="write the results as JSON ('-' = stdout)")
     p.add_argument("--quiet", action="store_true", help="no lines, only the exit code / JSON")
     add_lab_arguments(p)
@@ -56,6 +63,8 @@ def _options(args) -> None:
         raise ConfigError("--rate and --encoder-stale-periods must be > 0")
     if not (0.2 <= args.measure_s <= 30):
         raise ConfigError(f"--measure-s must be in [0.2, 30] s, got {args.measure_s!r}")
+    if not (0.2 <= args.fleet_window_s <= 30):
+        raise ConfigError(f"--fleet-window-s must be in [0.2, 30] s, got {args.fleet_window_s!r}")
     if not (0.1 <= args.watchdog_wait_s <= 30):
         raise ConfigError(f"--watchdog-wait-s must be in [0.1, 30] s, got {args.watchdog_wait_s!r}")
 
@@ -82,9 +91,26 @@ def collect(args, lab, cfg=None) -> list:
     out += ball
     out += [Check("rt privileges", "SKIP", "--skip realtime")] if "realtime" in args.skip \
         else host.realtime_checks(lab)
-    fleet = getattr(getattr(cfg, "fleet", None), "fleet", "") if cfg is not None else ""
-    out.append(host.fleet_check(getattr(args, "fleet", None) or fleet or ""))
+    out += fleet_checks(args, cfg)
     return out
+
+
+def fleet_checks(args, cfg) -> list:
+    """The fleet clock lines: SKIP without a fleet, else measured (tools.preflight_fleet)."""
+    from tools.preflight_can import Check
+    if cfg is None:
+        from tools.config import load_config
+        cfg = load_config(None)
+    from tools.run_fleet import _fleet_key, member_config
+    m = member_config(args, cfg)
+    if not m.enabled:
+        return [Check("fleet clock", "SKIP", "no fleet configured ([fleet] fleet / --fleet)")]
+    from tools.preflight_fleet import fleet_clock_checks
+    try:
+        key = _fleet_key(m)
+    except ValueError as exc:
+        raise ConfigError(f"fleet key: {exc}") from None
+    return fleet_clock_checks(m, args.fleet_window_s, key)[0]
 
 
 def run(args) -> int:
@@ -94,6 +120,8 @@ def run(args) -> int:
     _options(args)
     cfg = load_config(args.config)
     lab = lab_setup(args, cfg)
+    from tools.run_fleet import member_config
+    member_config(args, cfg)              # a bad fleet option is an error before any probe
     checks = collect(args, lab, cfg)
     fails = [c for c in checks if c.status == "FAIL"]
     summary = {s: sum(c.status == s for c in checks) for s in ("PASS", "WARN", "FAIL", "SKIP")}

@@ -1,5 +1,5 @@
 """`bfly check`, the host part: camera (or the UDP ball of a simulated robot), calibration,
-real-time privileges and kernel, fleet clocks. See `tools.preflight_can.Check`."""
+real-time privileges and kernel (fleet clocks: `tools.preflight_fleet`). See `tools.preflight_can.Check`."""
 from __future__ import annotations
 
 import math
@@ -176,12 +176,3 @@ def realtime_checks(lab) -> list[Check]:
                      "enable realtime-kernel`), disable CPU frequency scaling")
     return [priv, kern]
 
-
-def fleet_check(fleet_name: str = "") -> Check:
-    """Fleet clocks: not measured here yet; says so, and what to check by hand."""
-    if not fleet_name:
-        return Check("fleet clock", "SKIP", "no fleet configured ([fleet] fleet / --fleet)")
-    return Check("fleet clock", "WARN", f"fleet {fleet_name!r}: bfly check does not measure the "
-                 "clock offset to the peers yet", "check every rig's clock by hand: `chronyc "
-                 "tracking` (offset well under 1 ms), or give the fleet a time master "
-                 "(`bfly clock`, --time-source master)")
