@@ -135,10 +135,12 @@ class StallMonitor:
     sums: O(1) per sample.
     """
 
-    def __init__(self, window_s: float = 0.12, min_rate_rad_s: float = 0.05, min_samples: int = 4):
+    def __init__(self, window_s: float = 0.12, min_rate_rad_s: float = 0.05, min_samples: int = 4,
+                 max_scatter_rad: float = 0.03):
         if not (window_s > 0 and math.isfinite(window_s)):
             raise ConfigError(f"stall window must be > 0 s, got {window_s!r}")
         self.window, self.min_rate, self.min_n = float(window_s), float(min_rate_rad_s), int(min_samples)
+        self.max_scatter = float(max_scatter_rad)
         self._q: deque = deque()
         self._t0 = None
         self._s = [0.0, 0.0, 0.0, 0.0]       # sums of t, v, t*t, t*v (t from _t0)
@@ -179,6 +181,18 @@ class StallMonitor:
         den = n * stt - st * st
         return (n * stv - st * sv) / den if den > 0 else None
 
+    def scatter(self, rate: float) -> float:
+        """RMS residual (rad) of the window's samples about the line of slope `rate`."""
+        q = self._q
+        n = len(q)
+        tm = sum(t for t, _ in q) / n
+        vm = sum(v for _, v in q) / n
+        return math.sqrt(sum((v - vm - rate * (t - tm)) ** 2 for t, v in q) / n)
+
     def stalled(self) -> bool:
+        """A slope below min_rate from samples that lie on it (RMS residual <= max_scatter_rad):
+        a held ball is measured consistently, while false detections (the samples the
+        estimator gates out are in the window too) scatter by tenths of a radian and are
+        no stall. O(window) only when the slope is below min_rate."""
         r = self.rate()
-        return r is not None and r < self.min_rate
+        return r is not None and r < self.min_rate and self.scatter(r) <= self.max_scatter
