@@ -150,6 +150,12 @@ class SlcanServer:
     def client_connected(self) -> bool:
         return self._client is not None
 
+    @property
+    def channel_open(self) -> bool:
+        """A client is connected and has opened the channel (`O`/`L`): frames from the bus
+        are forwarded to it only from then on (before, they are counted as discarded)."""
+        return self._open and self._client is not None
+
     def close(self) -> None:
         """Stop serving; close the client, the listening socket, the bus if owned."""
         if self._stop.is_set():

@@ -90,7 +90,9 @@ def test_slcan_server_reports_injected_bus_state():
         link = CanLink.open(CanBusConfig(interface="slcan", channel=srv.url))
         try:
             t0 = time.monotonic()
-            while not srv.client_connected and time.monotonic() - t0 < 5:
+            # frames reach the client only once it has opened the channel (python-can's slcan
+            # sends its `O` after connecting): wait for that, not just for the connection
+            while not srv.channel_open and time.monotonic() - t0 < 5:
                 time.sleep(0.01)
             drive_side.send(error_frame(BusState.PASSIVE, 128, 0))
             t0 = time.monotonic()
