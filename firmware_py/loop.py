@@ -37,299 +37,28 @@ A second SIGINT while stopping raises KeyboardInterrupt (force), still ending at
 """
 from __future__ import annotations
 
-import array
 import contextlib
-import gc
-import json
 import math
 import signal
-import sys
 import threading
 import traceback
-from dataclasses import dataclass, field
-from typing import Literal, Mapping, Protocol, Sequence, runtime_checkable
-
-import numpy as np
+from typing import Mapping
 
 from firmware_py import safety
-from firmware_py.lifecycle import ExitCode, Lifecycle, LifecycleState, Transition
+from firmware_py.lifecycle import ExitCode, Lifecycle, LifecycleState
+from firmware_py.loop_config import LoopConfig, gc_frozen
+from firmware_py.loop_contract import Controller, ControlOutput, TickSink
+from firmware_py.loop_result import DurationHistogram, LoopResult, TimingStats
+from firmware_py.loop_telemetry import (BASE_COLUMNS, controller_fields, open_loop_telemetry,
+                                        telemetry_columns)
 from firmware_py.telemetry import TelemetryWriter
-from gains.strict import ConfigError, to_dict
-from hal.interfaces import BallSample, BallSensor, Clock, EncoderSample, MotorDriver
+from hal.interfaces import BallSensor, Clock, MotorDriver
 
 __all__ = ["Controller", "ControlOutput", "LoopConfig", "ControlLoop", "LoopResult", "TickSink",
-           "TimingStats", "ExitCode", "LifecycleState", "telemetry_columns",
-           "open_loop_telemetry", "measure_timing", "bench_main"]
+           "TimingStats", "ExitCode", "LifecycleState", "BASE_COLUMNS", "telemetry_columns",
+           "open_loop_telemetry"]
 
 _NAN = math.nan
-
-
-# the controller contract --------------------------------------------------------------
-@dataclass(frozen=True, slots=True)
-class ControlOutput:
-    """What a controller returns each ACTIVE tick.
-
-    torque_nm: requested motor torque, N*m (the loop checks and clips it).
-    fields: telemetry values by column name; names must be in the controller's
-      `telemetry_fields` (an unknown name stops the run as a controller error); a
-      declared field that is absent is recorded as NaN.
-    stop_reason: set to ask the loop to stop (e.g. "ball lost", "left the tube").
-    """
-
-    torque_nm: float
-    fields: Mapping[str, float] = field(default_factory=dict)
-    stop_reason: str | None = None
-
-
-@runtime_checkable
-class Controller(Protocol):
-    """Estimator + phase + control law, as the loop sees it. Never sleeps or reads a clock.
-
-    telemetry_fields: names of the values it reports in `ControlOutput.fields` (columns).
-    ready(t, enc, ball) -> (ok, reason): called every ARMED tick once the samples are
-      valid; may update the estimator; ok=True allows torque (robot near the orbit).
-    step(t, enc, ball) -> ControlOutput: called every ACTIVE tick. t is the tick start on
-      the loop clock (s); enc/ball are the newest samples (each with its own timestamp,
-      possibly not new since the last tick; the ball may be None when the loop has no
-      ball sensor). Runs in the control loop: must not block.
-    """
-
-    telemetry_fields: Sequence[str]
-
-    def ready(self, t: float, enc: EncoderSample | None,
-              ball: BallSample | None) -> tuple[bool, str]: ...
-
-    def step(self, t: float, enc: EncoderSample | None,
-             ball: BallSample | None) -> ControlOutput: ...
-
-
-class TickSink(Protocol):
-    """Something that sees every tick's telemetry row (the live stream).
-
-    on_tick(row): called in the loop thread after each tick with the row tuple in
-      `telemetry_columns(controller)` order (whether or not a file is written). Must be
-      O(1) and never block: hand the row on, do the work elsewhere. An exception drops the
-      sink for the rest of the run (recorded in `LoopResult.shutdown_errors`); the robot
-      runs on.
-    on_stop(result): called once with the `LoopResult`, after zero torque and the
-      telemetry file are done.
-    """
-
-    def on_tick(self, row: tuple) -> None: ...
-
-    def on_stop(self, result: "LoopResult") -> None: ...
-
-
-@contextlib.contextmanager
-def _gc_frozen(enabled: bool):
-    """gc.collect() + gc.freeze() for the duration (see LoopConfig.gc_freeze)."""
-    if not enabled:
-        yield
-        return
-    gc.collect()
-    gc.freeze()
-    try:
-        yield
-    finally:
-        gc.unfreeze()
-
-
-# configuration ------------------------------------------------------------------------
-@dataclass(frozen=True)
-class LoopConfig:
-    """Run-time loop settings (SI units in the names). Invalid values raise ConfigError.
-
-    rate_hz: tick rate (> 0). duration_s: total run time from the first tick (inf = until
-    stopped). torque_limit_nm: symmetric clip, must be <= hardware_torque_max_nm.
-    encoder_stale_periods: encoder age limit in tick periods. ball_timeout_s: no valid ball
-    sample for this long -> stop. arm_timeout_s: max wait in ARMED. overrun_policy: "skip".
-    gc_freeze: collect once and `gc.freeze()` everything alive before the first tick
-    (unfrozen when the loop ends), so the cyclic garbage collector's full passes scan only
-    what the run allocates, not the libraries' ~10^5-10^6 objects: unfrozen, one such pass
-    took 13-38 ms in a `bfly run` over slcan (measured with gc.callbacks), 7-19 periods at
-    500 Hz with the interpreter held.
-    """
-
-    rate_hz: float = 500.0
-    duration_s: float = math.inf
-    torque_limit_nm: float = 0.1
-    hardware_torque_max_nm: float = 0.5
-    encoder_stale_periods: float = 3.0
-    ball_timeout_s: float = 0.5
-    arm_timeout_s: float = 5.0
-    overrun_policy: Literal["skip"] = "skip"
-    gc_freeze: bool = True
-
-    def __post_init__(self) -> None:
-        def positive(name: str, allow_inf: bool = False) -> None:
-            v = getattr(self, name)
-            if isinstance(v, bool) or not isinstance(v, (int, float)) or math.isnan(v) \
-                    or v <= 0 or (math.isinf(v) and not allow_inf):
-                raise ConfigError(f"{name} must be {'> 0' if allow_inf else 'finite and > 0'}, got {v!r}")
-        positive("rate_hz")
-        positive("duration_s", allow_inf=True)
-        positive("encoder_stale_periods")
-        positive("ball_timeout_s", allow_inf=True)
-        positive("arm_timeout_s", allow_inf=True)
-        safety.check_torque_limit(self.torque_limit_nm, self.hardware_torque_max_nm)
-        if self.overrun_policy != "skip":
-            raise ConfigError(f"overrun_policy must be 'skip', got {self.overrun_policy!r}")
-
-    @property
-    def period_s(self) -> float:
-        return 1.0 / self.rate_hz
-
-
-# telemetry layout ---------------------------------------------------------------------
-#: (name, format) of the loop's own columns, in order; controller fields follow.
-BASE_COLUMNS: tuple[tuple[str, str], ...] = (
-    ("tick", "%d"), ("state", "%d"),
-    ("t_deadline_s", "%.15g"), ("t_start_s", "%.15g"),
-    ("lateness_s", "%.6g"), ("compute_s", "%.6g"), ("skipped", "%d"),
-    ("enc_t_s", "%.15g"), ("enc_angle_rad", "%.12g"), ("enc_velocity_rad_s", "%.10g"),
-    ("enc_status", "%.10g"),
-    ("ball_t_s", "%.15g"), ("ball_varphi_rad", "%.12g"), ("ball_x_m", "%.10g"),
-    ("ball_y_m", "%.10g"), ("ball_quality", "%.6g"),
-    ("torque_request_nm", "%.10g"), ("torque_cmd_nm", "%.10g"), ("clipped", "%d"),
-)
-FIELD_FORMAT = "%.10g"
-
-
-def _controller_fields(controller) -> tuple[str, ...]:
-    names = tuple(str(n) for n in getattr(controller, "telemetry_fields", ()))
-    base = {n for n, _ in BASE_COLUMNS}
-    clash = sorted(set(names) & base)
-    if clash:
-        raise ValueError(f"controller telemetry fields clash with loop columns: {clash}")
-    if len(set(names)) != len(names):
-        raise ValueError(f"duplicate controller telemetry fields: {names}")
-    return names
-
-
-def telemetry_columns(controller) -> tuple[str, ...]:
-    """The column names a ControlLoop with this controller writes, in order."""
-    return tuple(n for n, _ in BASE_COLUMNS) + _controller_fields(controller)
-
-
-def open_loop_telemetry(path, controller, config: LoopConfig, metadata: dict | None = None,
-                        flush_every_rows: int = 50) -> TelemetryWriter:
-    """A TelemetryWriter with the loop's columns and formats; metadata gets the config."""
-    fields = _controller_fields(controller)
-    meta = {"loop_config": to_dict(config), "controller": type(controller).__name__}
-    meta.update(metadata or {})
-    return TelemetryWriter(path, telemetry_columns(controller),
-                           formats=tuple(f for _, f in BASE_COLUMNS) + (FIELD_FORMAT,) * len(fields),
-                           metadata=meta, flush_every_rows=flush_every_rows)
-
-
-# timing statistics --------------------------------------------------------------------
-class _DurationHistogram:
-    """Streaming distribution of durations: 1 us bins up to 100 ms, exact list beyond.
-
-    Constant memory for any run length; percentiles are lower bin edges (1 us resolution).
-    """
-
-    _BIN_S = 1e-6
-    _N = 100_000
-
-    def __init__(self) -> None:
-        self._h = array.array("q", bytes(8 * self._N))   # not GC-tracked (no pointers)
-        self._big: list[float] = []
-        self.n = 0
-        self.max = -math.inf
-
-    def add(self, x: float) -> None:
-        self.n += 1
-        if x > self.max:
-            self.max = x
-        i = int(x * 1e6) if x > 0 else 0
-        if i < self._N:
-            self._h[i] += 1
-        else:
-            self._big.append(x)
-
-    def percentile(self, q: float) -> float:
-        if self.n == 0:
-            return _NAN
-        rank = max(1, math.ceil(q / 100.0 * self.n))
-        cum = np.cumsum(np.frombuffer(self._h, dtype=np.int64))
-        if rank <= cum[-1]:
-            return float(np.searchsorted(cum, rank)) * self._BIN_S
-        return sorted(self._big)[rank - int(cum[-1]) - 1]
-
-
-@dataclass(frozen=True)
-class TimingStats:
-    """Per-tick timing of a run (seconds).
-
-    lateness: tick start - deadline. compute: tick start -> torque written (the control
-    latency). overruns: ticks that ended after the next deadline; skipped_deadlines: grid
-    points skipped because of them. Percentiles have 1 us resolution (max is exact).
-    lateness_first_s: tick 0's lateness; lateness_max_rest_s: the largest of the others
-    (the first tick pays for whatever ran just before the loop).
-    """
-
-    n_ticks: int
-    lateness_p50_s: float
-    lateness_p99_s: float
-    lateness_max_s: float
-    compute_p50_s: float
-    compute_p99_s: float
-    compute_max_s: float
-    overruns: int
-    skipped_deadlines: int
-    lateness_first_s: float = _NAN
-    lateness_max_rest_s: float = _NAN
-
-    def as_ms(self) -> dict[str, float]:
-        """The same numbers with durations in milliseconds (keys end in _ms)."""
-        out: dict[str, float] = {}
-        for k, v in to_dict(self).items():
-            if k.endswith("_s"):
-                out[k[:-2] + "_ms"] = round(v * 1e3, 6) if math.isfinite(v) else v
-            else:
-                out[k] = v
-        return out
-
-
-@dataclass(frozen=True)
-class LoopResult:
-    """How a run ended.
-
-    exit_code / stop_reason: why it stopped. n_ticks: ticks executed (= telemetry rows).
-    active_ticks: ticks in ACTIVE; clipped_ticks: ticks whose torque was clipped.
-    t_start_s / t_stop_s: first deadline and stop time on the loop clock.
-    error: traceback text of the exception that stopped the run, if any.
-    shutdown_errors: failures while writing zero / disarming / closing telemetry.
-    """
-
-    exit_code: ExitCode
-    stop_reason: str
-    n_ticks: int
-    active_ticks: int
-    clipped_ticks: int
-    t_start_s: float
-    t_stop_s: float
-    timing: TimingStats
-    transitions: tuple[Transition, ...]
-    error: str | None = None
-    shutdown_errors: tuple[str, ...] = ()
-    telemetry_path: str | None = None
-
-    @property
-    def ok(self) -> bool:
-        return self.exit_code == ExitCode.OK and not self.shutdown_errors
-
-    def summary(self) -> dict:
-        """JSON-able summary (also written as the telemetry trailer)."""
-        return {"exit_code": int(self.exit_code), "exit_name": self.exit_code.name,
-                "stop_reason": self.stop_reason, "n_ticks": self.n_ticks,
-                "active_ticks": self.active_ticks, "clipped_ticks": self.clipped_ticks,
-                "t_start_s": self.t_start_s, "t_stop_s": self.t_stop_s,
-                "timing": to_dict(self.timing),
-                "transitions": [[tr.t_s, tr.from_state.name, tr.to_state.name, tr.reason]
-                                for tr in self.transitions],
-                "error": self.error, "shutdown_errors": list(self.shutdown_errors)}
 
 
 # the loop -----------------------------------------------------------------------------
@@ -363,7 +92,7 @@ class ControlLoop:
         self.config = config if config is not None else LoopConfig()
         if not isinstance(self.config, LoopConfig):
             raise TypeError("config must be a LoopConfig")
-        self._fields = _controller_fields(controller)
+        self._fields = controller_fields(controller)
         self._field_set = frozenset(self._fields)
         self._nan_fields = (_NAN,) * len(self._fields)
         if telemetry is not None and tuple(telemetry.columns) != telemetry_columns(controller):
@@ -376,8 +105,8 @@ class ControlLoop:
         self._signal: int | None = None
         self._shutting_down = False
         self._error: str | None = None
-        self._late = _DurationHistogram()
-        self._comp = _DurationHistogram()
+        self._late = DurationHistogram()
+        self._comp = DurationHistogram()
         self._overruns = 0
         self._skipped_total = 0
         self._n_ticks = 0
@@ -402,7 +131,7 @@ class ControlLoop:
         with self._signal_handlers(install_signal_handlers):
             try:
                 if self._start():
-                    with _gc_frozen(self.config.gc_freeze):
+                    with gc_frozen(self.config.gc_freeze):
                         self._ticks()
             except KeyboardInterrupt:
                 lc.stop(self._now(), "KeyboardInterrupt", ExitCode.INTERRUPTED)
@@ -757,98 +486,3 @@ class ControlLoop:
         finally:
             for s, h in previous.items():
                 signal.signal(s, h if h is not None else signal.SIG_DFL)
-
-
-# timing benchmark (`bfly bench`) ------------------------------------------------------
-class _IdleController:
-    """Zero torque, always ready: measures the loop's own timing."""
-
-    telemetry_fields: tuple[str, ...] = ()
-
-    def ready(self, t, enc, ball):
-        return True, "bench"
-
-    def step(self, t, enc, ball):
-        return ControlOutput(0.0)
-
-
-def measure_timing(rate_hz: float = 500.0, duration_s: float = 2.0,
-                   telemetry_path: str | None = None, stream=None, realtime=None) -> dict:
-    """Run the loop in real time (MonotonicClock) with a zero-torque controller on a
-    `sim_hal.direct_drive.DirectDrive` frame, and return its timing.
-
-    stream: a `firmware_py.stream.StreamConfig` to run the live stream too (its thread
-    and Zenoh session), or None. Returns a dict: rate_hz, duration_s, n_ticks,
-    lateness_p50_ms / _p99_ms / _max_ms, compute_p50_ms / _p99_ms / _max_ms, overruns,
-    skipped_deadlines, exit_code, load_avg_1m (the machine's 1-minute load average at the
-    end, for context), lateness_first_ms / lateness_max_rest_ms (tick 0 / the others),
-    and with a stream stream_messages / stream_samples. realtime: a
-    `firmware_py.realtime.RealtimeConfig` applied to this thread for the run (undone after);
-    `realtime` in the result says what was applied and the warnings.
-    Blocks for duration_s. (Imports sim_hal lazily: a bench tool, not run-time code.)
-    """
-    import os
-    from hal.interfaces import MonotonicClock
-    from sim_hal.direct_drive import DirectDrive
-    from sim_hal.plant_protocol import RigidFramePlant
-
-    clock = MonotonicClock()
-    controller = _IdleController()
-    cfg = LoopConfig(rate_hz=rate_hz, duration_s=duration_s)
-    tel = open_loop_telemetry(telemetry_path, controller, cfg) if telemetry_path else None
-    hub = sink = None
-    if stream is not None:
-        from firmware_py.stream import StreamHub
-        hub = StreamHub(stream)
-        sink = hub.robot("bench", 0, telemetry_columns(controller), rate_hz=rate_hz)
-        hub.start()
-    from firmware_py.realtime import RealtimeConfig, apply_realtime
-    try:
-        with DirectDrive(RigidFramePlant(), clock, record_max=16) as drive:
-            rt = apply_realtime(realtime or RealtimeConfig())
-            try:
-                res = ControlLoop(drive, None, clock, controller, cfg, tel, sink=sink).run()
-            finally:
-                rt.restore()
-    finally:
-        if hub is not None:
-            hub.close()
-    out = {"rate_hz": float(rate_hz), "duration_s": float(duration_s)}
-    out.update(res.timing.as_ms())
-    out["realtime"] = rt.as_dict()
-    if hub is not None:
-        out.update(stream_messages=hub.messages_sent, stream_samples=sink.offered,
-                   stream_error=hub.error)
-    out["exit_code"] = int(res.exit_code)
-    try:
-        out["load_avg_1m"] = os.getloadavg()[0]
-    except OSError:  # pragma: no cover
-        out["load_avg_1m"] = _NAN
-    return out
-
-
-def bench_main(argv: Sequence[str] | None = None) -> int:
-    """`bfly bench`: measure loop timing at one or more rates; prints one JSON line each.
-
-    Options: --rate-hz R [R ...] (default 500 1000), --duration-s S (default 2),
-    --telemetry DIR (also write telemetry, to include its cost). Returns 0, or 1 if a run
-    did not end normally.
-    """
-    import argparse
-    import os
-    p = argparse.ArgumentParser(prog="bfly bench", description=bench_main.__doc__)
-    p.add_argument("--rate-hz", type=float, nargs="+", default=[500.0, 1000.0])
-    p.add_argument("--duration-s", type=float, default=2.0)
-    p.add_argument("--telemetry", default=None, help="directory for telemetry files")
-    args = p.parse_args(argv)
-    rc = 0
-    for r in args.rate_hz:
-        path = os.path.join(args.telemetry, f"bench_{r:g}hz.csv") if args.telemetry else None
-        out = measure_timing(r, args.duration_s, path)
-        print(json.dumps(out), flush=True)
-        rc |= int(out["exit_code"] != 0)
-    return rc
-
-
-if __name__ == "__main__":  # pragma: no cover
-    sys.exit(bench_main())

@@ -30,7 +30,7 @@ from sim_hal.camera import FrameRenderer, SimCameraConfig, board_pose_in_plane, 
 from sim_hal.can_drive import SimDriveConfig, SimulatedDrive
 from sim_hal.plant_protocol import RigidFramePlant
 from tools.cli import main
-from vision.bench import OrbitLikeMotion
+from sim_hal.scripted_motion import OrbitLikeMotion
 from vision.capture import write_video
 from vision.geometry import default_sim_calibration
 

@@ -25,7 +25,7 @@ from tools.config import load_config
 from tools.lab_config import CameraSection, LabSetup, MotorSection, CanSection
 from tools.preflight_can import CanProbe, Needs
 from tools.preflight_host import camera_checks, realtime_checks
-from vision.bench import OrbitLikeMotion
+from sim_hal.scripted_motion import OrbitLikeMotion
 from vision.capture import CameraBallSensor, CaptureConfig, write_video
 
 ROOT = Path(__file__).resolve().parents[1]

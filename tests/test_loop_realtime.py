@@ -18,7 +18,8 @@ import numpy as np
 import pytest
 
 from firmware_py.lifecycle import ExitCode, LifecycleState
-from firmware_py.loop import ControlLoop, ControlOutput, LoopConfig, measure_timing, open_loop_telemetry
+from firmware_py.loop import ControlLoop, ControlOutput, LoopConfig, open_loop_telemetry
+from tools.bench_loop import measure_timing
 from firmware_py.telemetry import read_telemetry, read_telemetry_metadata
 from hal.interfaces import MonotonicClock
 from sim_hal.direct_drive import DirectDrive

@@ -127,7 +127,7 @@ def test_the_loop_hands_every_tick_to_its_sink_and_survives_a_broken_one():
     from hal.interfaces import SimClock
     from sim_hal.direct_drive import DirectDrive
     from sim_hal.plant_protocol import RigidFramePlant
-    from firmware_py.loop import _IdleController
+    from tools.bench_loop import IdleController
 
     class Sink:
         def __init__(self, fail_at=None):
@@ -144,7 +144,7 @@ def test_the_loop_hands_every_tick_to_its_sink_and_survives_a_broken_one():
     for fail_at in (None, 3):
         clock = SimClock()
         sink = Sink(fail_at)
-        ctl = _IdleController()
+        ctl = IdleController()
         with DirectDrive(RigidFramePlant(), clock, record_max=4) as d:
             res = ControlLoop(d, None, clock, ctl, LoopConfig(rate_hz=100, duration_s=0.2),
                               sink=sink).run()

@@ -11,7 +11,7 @@ import pytest
 
 from hal.interfaces import BallSensor, HalError, MonotonicClock
 from sim_hal.camera import FrameRenderer, SimCameraConfig
-from vision.bench import OrbitLikeMotion
+from sim_hal.scripted_motion import OrbitLikeMotion
 from vision.capture import CameraBallSensor, CaptureConfig, write_video
 from vision.cli import track_main
 

@@ -8,7 +8,7 @@ import pytest
 from gains.strict import ConfigError, from_dict
 from hal.interfaces import BallSensor, SimClock
 from sim_hal.camera import FrameRenderer, SceneConfig, SimCameraConfig, SimCameraSensor
-from vision.bench import OrbitLikeMotion
+from sim_hal.scripted_motion import OrbitLikeMotion
 from vision.geometry import ball_centre_plane, default_sim_calibration
 
 

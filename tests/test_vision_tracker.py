@@ -6,8 +6,8 @@ import numpy as np
 import pytest
 
 from sim_hal.camera import Distractor, FrameRenderer, Occluder, SceneConfig, SimCameraConfig
-from vision import bench
-from vision.bench import OrbitLikeMotion
+from tools import bench_vision as bench
+from sim_hal.scripted_motion import ORBIT_PERIOD_S, OrbitLikeMotion
 from vision.geometry import ball_centre_plane
 from vision.pipeline import FrameProcessor
 from vision.tracker import BallTracker, TrackerConfig
@@ -131,7 +131,7 @@ def test_partial_occlusion():
 def test_strong_motion_blur():
     """12 ms exposure (8 sub-renders) at twice the orbit's speed."""
     r = FrameRenderer(SimCameraConfig(exposure_s=0.012, blur_subframes=8))
-    m = OrbitLikeMotion(r.path, period_s=bench.ORBIT_PERIOD_S / 2)
+    m = OrbitLikeMotion(r.path, period_s=ORBIT_PERIOD_S / 2)
     fp = FrameProcessor(BallTracker(TrackerConfig.for_camera(r.camera)), r.camera, path=r.path)
     e, pix, n, _ = _run(r, fp, m, 5.0)
     assert e.size >= 0.99 * n
@@ -215,7 +215,7 @@ def test_centre_unbiased_where_the_plate_hides_the_cap():
     interpolated samples added ~0.02 px depending on the sub-pixel phase."""
     r = _sharp()
     m = OrbitLikeMotion(r.path)
-    states = [m(t) for t in np.linspace(0.0, bench.ORBIT_PERIOD_S, 120, endpoint=False)]
+    states = [m(t) for t in np.linspace(0.0, ORBIT_PERIOD_S, 120, endpoint=False)]
     for reset_each in (False, True):                     # ROI tracking and full searches
         rad, tan = _centre_errors(r, states, reset_each)
         assert abs(rad.mean()) < 0.005 and abs(tan.mean()) < 0.005, (rad.mean(), tan.mean())
@@ -253,7 +253,7 @@ def test_varphi_no_systematic_error_over_an_orbit():
     """FrameProcessor on one noise-free orbit at 60 Hz: per-bin (varphi, 16 bins) mean
     error and RMS in degrees (was ~0.017 deg bin means, 0.015 deg RMS)."""
     r, fp, m = _setup(noise_std=0.0, exposure_s=0.0, blur_subframes=1)
-    n = int(bench.ORBIT_PERIOD_S * 60)
+    n = int(ORBIT_PERIOD_S * 60)
     err, ph = [], []
     for k in range(n):
         t = k / 60.0

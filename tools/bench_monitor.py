@@ -30,7 +30,7 @@ CHROMIUM_ARGS = ["--no-sandbox", "--disable-gpu", "--disable-quic", "--no-first-
 
 def stream_cost(ctx: BenchContext) -> list[Figure]:
     from firmware_py.fleet_zenoh import free_loopback_port
-    from firmware_py.loop import measure_timing
+    from tools.bench_loop import measure_timing
     from firmware_py.stream import StreamConfig
     from tools.monitor import MonitorNode, MonitorState
     pairs, d = ctx.pick(2, 6), ctx.pick(2.0, 3.0)

@@ -721,7 +721,7 @@ def _busy_gaps_ms(duration_s: float) -> np.ndarray:
 
 
 def _loop_lateness(ctx) -> list[Figure]:
-    from firmware_py.loop import measure_timing
+    from tools.bench_loop import measure_timing
     d = ctx.pick(2.0, 10.0)
     ctx.say(f"control: host baseline, a bare sleep loop at 500 Hz for {d:g} s")
     b = host_sleep_baseline(500.0, d)
@@ -758,7 +758,7 @@ def _loop_lateness(ctx) -> list[Figure]:
 
 def _realtime_lateness(ctx, d: float) -> list[Figure]:
     """The 500 Hz loop with [realtime] (SCHED_FIFO 50, mlockall) against without."""
-    from firmware_py.loop import measure_timing
+    from tools.bench_loop import measure_timing
     from firmware_py.realtime import RealtimeConfig
     ctx.say(f"control: loop timing at 500 Hz with [realtime] SCHED_FIFO 50 + mlockall for {d:g} s")
     m = measure_timing(500.0, d, realtime=RealtimeConfig(enabled=True, priority=50, lock_memory=True))
@@ -826,7 +826,7 @@ def _fleet_speed(ctx, single_speed: float) -> list[Figure]:
 # -- vision ---------------------------------------------------------------------------------
 def bench_vision(ctx: BenchContext) -> list[Figure]:
     """Tracker speed/latency/accuracy on rendered frames; closed-loop varphi error."""
-    from vision.bench import bench_vision as vb
+    from tools.bench_vision import bench_vision as vb
     ctx.say(f"vision: tracker on rendered frames ({'quick' if ctx.quick else 'full'})")
     v = vb(ctx.quick)
     ctx.details["bench_vision"] = v

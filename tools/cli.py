@@ -57,6 +57,35 @@ def _parser() -> argparse.ArgumentParser:
     return p
 
 
+def command_args(command: str, **options) -> argparse.Namespace:
+    """The options of `bfly COMMAND` as its parser gives them with nothing on the command
+    line, then `options` (by dest name, typed values: h0=2.0, not "2") set on top, checked
+    as `main` checks them (`check_options`). For a command that runs another one in-process
+    (`bfly demo` runs `bfly run`): `module.run(command_args(...))` calls the command's
+    function itself, no argv list is built and re-parsed. An unknown option name is a
+    TypeError (a typo must not pass as a default)."""
+    import importlib
+    module = importlib.import_module(COMMANDS[command][0])
+    sp = argparse.ArgumentParser(prog=f"bfly {command}")
+    sp.add_argument("--config", metavar="FILE")
+    module.add_arguments(sp)
+    values: dict = {}
+    for a in sp._actions:       # as argparse fills a namespace: the first action of a dest wins
+        if a.dest != argparse.SUPPRESS and a.default is not argparse.SUPPRESS \
+                and a.dest not in values:
+            d = a.default
+            values[a.dest] = a.type(d) if isinstance(d, str) and callable(a.type) else d
+    for k, v in sp._defaults.items():
+        values.setdefault(k, v)
+    unknown = sorted(set(options) - set(values))
+    if unknown:
+        raise TypeError(f"bfly {command} has no options {unknown}")
+    args = argparse.Namespace(**dict(values, **options), command=command,
+                              _defaults={a.dest: a.default for a in sp._actions})
+    check_options(args)
+    return args
+
+
 class UserError(Exception):
     """Bad input from the user: printed as one line, exit code 2."""
 

@@ -51,10 +51,13 @@ def _compare_rows(pool, quick):
     return list(pool.imap(_run_one, jobs))
 
 
-def _fleet(args_list, out: Path, name: str) -> dict:
-    from tools.cli import main as bfly
+def _fleet(out: Path, name: str, **options) -> dict:
+    """`bfly fleet --lockstep` with `options` (cmd_fleet's option names), in-process."""
+    from tools import cmd_fleet
+    from tools.cli import command_args
     j, png = out / f"{name}.json", out / f"{name}.png"
-    rc = _check_rc(bfly(["fleet", "--lockstep", "--quiet", "--json", str(j), "--plot", str(png)] + args_list))
+    rc = _check_rc(cmd_fleet.run(command_args("fleet", lockstep=True, quiet=True, json=str(j),
+                                              plot=str(png), **options)))
     m = json.loads(j.read_text()) if j.exists() else {}
     m["_exit_code"] = rc
     return m
@@ -108,15 +111,15 @@ def _run(args, R: dict) -> int:
                                                 "rms_xi_after_converge", "max_abs_u", "periods")}
     d = 40.0 if args.quick else 120.0
     prog("Fig. 5: two robots on a shared clock, sync on then off")
-    R["fig5"] = _fleet(["--torque-comp", "0", "--robots", "2", "--scheme", "clock", "--duration", str(d), "--sync-off-at",
-                        str(0.6 * d), "--inertia-errors=-0.05,0.05", "--spread", "6"], out, "fig5_clock")
+    R["fig5"] = _fleet(out, "fig5_clock", torque_comp=0.0, robots=2, scheme="clock", duration=d,
+                       sync_off_at=0.6 * d, inertia_errors="-0.05,0.05", spread=6.0)
     launch = "0,5,10,15,20,25" if args.quick else "0,10,20,30,40,50"
     stop = "inf,inf,inf,inf,inf,inf" if args.quick else "inf,inf,inf,150,170,190"
     dur6 = 60.0 if args.quick else 220.0
     for scheme, fig in (("ring", "fig6_ring"), ("average", "fig7_average")):
         prog(f"Figs. 6-7: six robots, {scheme}")
-        R[fig] = _fleet(["--robots", "6", "--scheme", scheme, "--launch", launch, "--stop", stop,
-                         "--duration", str(dur6), "--rate", "250" if args.quick else "500"], out, fig)
+        R[fig] = _fleet(out, fig, robots=6, scheme=scheme, launch=launch, stop=stop,
+                        duration=dur6, rate=250.0 if args.quick else 500.0)
     with get_context("spawn").Pool(args.jobs) as pool:
         prog("law comparison")
         R["compare"] = _compare_rows(pool, args.quick)
@@ -132,12 +135,13 @@ def _run(args, R: dict) -> int:
         R["robustness"] = list(pool.imap(_robust_one, [(n, sk, pk, dur) for n, sk, pk in cases]))
     prog("robustness: CAN frame loss through the real driver (bfly run --backend sim)")
     R["can_loss"] = []
-    from tools.cli import main as bfly
+    from tools import cmd_run
+    from tools.cli import command_args
     for p in ((0.05,) if args.quick else (0.01, 0.05, 0.2)):
         j = out / f"can_loss_{p:g}.json"
-        rc = bfly(["run", "--backend", "sim", "--camera", "ideal", "--h0", "2", "--duration",
-                   "20" if args.quick else "40", "--can-drop", str(p), "--quiet", "--json", str(j),
-                   "--telemetry", str(out / f"can_loss_{p:g}.csv")])
+        rc = cmd_run.run(command_args(
+            "run", backend="sim", camera="ideal", h0=2.0, duration=20.0 if args.quick else 40.0,
+            can_drop=p, quiet=True, json=str(j), telemetry=str(out / f"can_loss_{p:g}.csv")))
         _check_rc(rc)
         m = json.loads(j.read_text())
         R["can_loss"].append({"drop": p, "exit_code": rc, "final_abs_h": m["final_abs_h"],

@@ -77,7 +77,7 @@ from sim_hal.plant import ButterflyPlant, PlantConfig
 __all__ = ["FleetAgent", "FleetController", "TAU_RATE_MIN", "fleet_config", "initial_state",
            "FleetSimConfig", "RobotPlan", "plan_robots", "run_fleet_lockstep", "FleetResult",
            "fleet_metrics", "relative_lateness", "HostilePeer", "bench_lockstep",
-           "study_schemes", "compare_schemes", "aggregate_rejections", "active_timeline"]
+           "aggregate_rejections", "active_timeline"]
 
 TWO_PI = 2.0 * math.pi
 NO_STOP = math.inf
@@ -710,61 +710,3 @@ def bench_lockstep(robots: int = 6, sim_seconds: float = 20.0, rate_hz: float = 
             "robot_ticks_per_s": robots * sim_seconds * rate_hz / m["wall_s"],
             "final_spread_s": m["final_spread_s"],
             "diverged": any(v is not None for v in m["diverged"].values())}
-
-
-STAGGERED = {"launch_s": (0.0, 0.0, 0.0, 0.0, 30.0, 55.0),
-             "stop_s": (math.inf, 90.0, math.inf, 100.0), "duration_s": 115.0}
-
-
-def study_schemes(robots: int = 6, rate_hz: float = 500.0, seed: int = 0,
-                  spread_s: float = 4.0, plot_dir: str | None = None,
-                  progress: Callable[[str], None] | None = None,
-                  law_cfg: LawConfig = LawConfig(), **overrides) -> dict:
-    """The paper's six-robot experiment for ring and average (for `bfly report`).
-
-    Staggered launches (4 robots at 0 with `spread_s` of initial lateness, then joiners at
-    30 s and 55 s), robots 1 and 3 switched off at 90 s and 100 s, 115 s in all. Returns
-    {"ring": metrics, "average": metrics, "comparison": {...}} with the settling times of
-    each scheme, their ratio (ring / average) and the oscillation measures; writes
-    fleet_<scheme>.png into plot_dir if given. law_cfg: the law (compare the shipped
-    boundary-layer integrator, ki_per_rad = 0.3, with LawConfig(ki_per_rad=0): with it the
-    ring of 6 keeps a ~0.3 s travelling wave and never synchronizes). Takes ~2 x 115 s / (speed) of wall time
-    (about 40 s per scheme at 500 Hz on this machine).
-    """
-    base = dict(STAGGERED)
-    base.update(overrides)
-    out = {}
-    for scheme in ("ring", "average"):
-        launch = tuple(base["launch_s"][:robots]) + (0.0,) * max(0, robots - len(base["launch_s"]))
-        cfg = FleetSimConfig(robots=robots, scheme=scheme, rate_hz=rate_hz, seed=seed,
-                             spread_s=spread_s, launch_s=launch,
-                             stop_s=tuple(base["stop_s"][:robots]),
-                             duration_s=base["duration_s"])
-        if progress:
-            progress(f"study: {scheme}, {robots} robots, {cfg.duration_s:g} s at {rate_hz:g} Hz")
-        res = run_fleet_lockstep(cfg, law_cfg=law_cfg)
-        out[scheme] = res.metrics
-        if plot_dir:
-            import os
-            from tools.plots_fleet import plot_fleet
-            plot_fleet(res, os.path.join(plot_dir, f"fleet_{scheme}.png"))
-    out["comparison"] = compare_schemes(out["ring"], out["average"])
-    return out
-
-
-def compare_schemes(ring: dict, average: dict) -> dict:
-    """Settling times per launch group of both schemes and their ratios (ring / average)."""
-    rows = []
-    for a, b in zip(ring["t_sync_after_launch_s"], average["t_sync_after_launch_s"]):
-        ra, rb = a["t_sync_s"], b["t_sync_s"]
-        rows.append({"t_launch_s": a["t_launch_s"], "ring_s": ra, "average_s": rb,
-                     "ratio": ra / rb if ra is not None and rb else None,
-                     "ring_zero_crossings": a.get("zero_crossings_max"),
-                     "average_zero_crossings": b.get("zero_crossings_max"),
-                     "ring_overshoot_s": a.get("overshoot_s"),
-                     "average_overshoot_s": b.get("overshoot_s")})
-    return {"settling_time_s": {"ring": ring["settling_time_s"],
-                                "average": average["settling_time_s"]},
-            "per_launch": rows,
-            "spread_after_last_launch_s": {"ring": ring["spread_after_last_launch_s"],
-                                           "average": average["spread_after_last_launch_s"]}}

@@ -31,7 +31,7 @@ Method (per frame, grey uint8 image; a BGR frame is converted):
    candidate is never averaged in; the next one is tried.
 
 Outputs a `Detection` (pixel centre, radius, quality 0..1) or None. Not thread-safe; one
-tracker per camera. Timing: see `vision.bench`.
+tracker per camera. Timing: see `tools.bench_vision`.
 """
 from __future__ import annotations
 

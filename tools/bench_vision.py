@@ -3,6 +3,9 @@
 `bench_vision(quick)` -> dict (for `bfly bench`); `run(duration_s, ...)` -> dict: the
 accuracy run alone (the 60 s orbit-like run of the acceptance test). Speed is measured
 with OpenCV limited to one thread (restored afterwards), on pre-rendered frames.
+
+Lives in tools/ because it drives the vision room's tracker with frames rendered by the
+simulator (`sim_hal.camera`), which the vision room may not import.
 """
 from __future__ import annotations
 
@@ -12,27 +15,8 @@ import time
 import cv2
 import numpy as np
 
-from gains.models.centre_path import CentrePath
-
-#: the reference orbit's period (s): both angles advance 2 pi per period
-ORBIT_PERIOD_S = 4.77
-
-
-class OrbitLikeMotion:
-    """Fake orbit-like motion (not the dynamics): varphi = w t + 0.2 sin 2wt,
-    vartheta = varphi - atan(r'/r) + 0.05 sin 3wt, w = 2 pi / period (rad, s)."""
-
-    def __init__(self, path: CentrePath | None = None, period_s: float = ORBIT_PERIOD_S):
-        self.path = path or CentrePath.default()
-        self.w = 2 * math.pi / period_s
-
-    def __call__(self, t: float) -> tuple[float, float]:
-        w = self.w
-        ph = w * t + 0.2 * math.sin(2 * w * t)
-        r, dr = self.path.derivs(ph, 1)
-        th = ph - math.atan(float(dr) / float(r)) + 0.05 * math.sin(3 * w * t)
-        return float(th), float(ph)
-
+from sim_hal.camera import FrameRenderer, SimCameraConfig
+from sim_hal.scripted_motion import OrbitLikeMotion
 
 class _OneThread:
     def __enter__(self):
@@ -44,7 +28,6 @@ class _OneThread:
 
 
 def _renderer(width: int, height: int, **cfg):
-    from sim_hal.camera import FrameRenderer, SimCameraConfig
     return FrameRenderer(SimCameraConfig(width_px=width, height_px=height, **cfg))
 
 

@@ -1,0 +1,57 @@
+"""The loop's telemetry layout: its own columns (`BASE_COLUMNS`) then the controller's fields.
+
+`telemetry_columns(controller)` names the columns of every row `ControlLoop` writes (file and
+live stream); `open_loop_telemetry(path, controller, config)` opens a `TelemetryWriter` with
+those columns, their formats and the loop config as metadata.
+"""
+from __future__ import annotations
+
+from firmware_py.loop_config import LoopConfig
+from firmware_py.telemetry import TelemetryWriter
+from gains.strict import to_dict
+
+__all__ = ["BASE_COLUMNS", "FIELD_FORMAT", "controller_fields", "telemetry_columns",
+           "open_loop_telemetry"]
+
+
+#: (name, format) of the loop's own columns, in order; controller fields follow.
+BASE_COLUMNS: tuple[tuple[str, str], ...] = (
+    ("tick", "%d"), ("state", "%d"),
+    ("t_deadline_s", "%.15g"), ("t_start_s", "%.15g"),
+    ("lateness_s", "%.6g"), ("compute_s", "%.6g"), ("skipped", "%d"),
+    ("enc_t_s", "%.15g"), ("enc_angle_rad", "%.12g"), ("enc_velocity_rad_s", "%.10g"),
+    ("enc_status", "%.10g"),
+    ("ball_t_s", "%.15g"), ("ball_varphi_rad", "%.12g"), ("ball_x_m", "%.10g"),
+    ("ball_y_m", "%.10g"), ("ball_quality", "%.6g"),
+    ("torque_request_nm", "%.10g"), ("torque_cmd_nm", "%.10g"), ("clipped", "%d"),
+)
+FIELD_FORMAT = "%.10g"
+
+
+def controller_fields(controller) -> tuple[str, ...]:
+    """The controller's `telemetry_fields` as strings; ValueError on a clash with the loop's
+    columns or a duplicate."""
+    names = tuple(str(n) for n in getattr(controller, "telemetry_fields", ()))
+    base = {n for n, _ in BASE_COLUMNS}
+    clash = sorted(set(names) & base)
+    if clash:
+        raise ValueError(f"controller telemetry fields clash with loop columns: {clash}")
+    if len(set(names)) != len(names):
+        raise ValueError(f"duplicate controller telemetry fields: {names}")
+    return names
+
+
+def telemetry_columns(controller) -> tuple[str, ...]:
+    """The column names a ControlLoop with this controller writes, in order."""
+    return tuple(n for n, _ in BASE_COLUMNS) + controller_fields(controller)
+
+
+def open_loop_telemetry(path, controller, config: LoopConfig, metadata: dict | None = None,
+                        flush_every_rows: int = 50) -> TelemetryWriter:
+    """A TelemetryWriter with the loop's columns and formats; metadata gets the config."""
+    fields = controller_fields(controller)
+    meta = {"loop_config": to_dict(config), "controller": type(controller).__name__}
+    meta.update(metadata or {})
+    return TelemetryWriter(path, telemetry_columns(controller),
+                           formats=tuple(f for _, f in BASE_COLUMNS) + (FIELD_FORMAT,) * len(fields),
+                           metadata=meta, flush_every_rows=flush_every_rows)
