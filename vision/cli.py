@@ -216,26 +216,13 @@ def _track(args, BallTracker, TrackerConfig) -> int:
                 ok, frame = cap.read()
                 if not ok:
                     break
-                pos = cap.get(cv2.CAP_PROP_POS_MSEC)
-                t = pos / 1000.0 if math.isfinite(pos) and (pos > 0 or n == 0) else \
-                    (n / fps if fps > 0 else float(n))
+                t = _frame_time(cap, n, fps)
                 if calib and (frame.shape[1], frame.shape[0]) != (calib.width_px, calib.height_px):
                     raise ValueError(f"video is {frame.shape[1]}x{frame.shape[0]}, calibration "
                                      f"is {calib.width_px}x{calib.height_px}")
                 det = tracker.track(frame, t)
-                row = [n, f"{t:.6f}"] + [""] * (len(CSV_COLUMNS) - 2)
-                if det is not None:
-                    n_found += 1
-                    row[2:6] = [f"{det.u_px:.4f}", f"{det.v_px:.4f}", f"{det.radius_px:.3f}",
-                                f"{det.quality:.3f}"]
-                    if model is not None:
-                        x, y = model.pixel_to_plane([[det.u_px, det.v_px]])[0]
-                        row[6:8] = [f"{x:.6f}", f"{y:.6f}"]
-                        if enc is not None and enc[0][0] <= t <= enc[0][-1]:
-                            th = float(np.interp(t, enc[0], enc[1]))
-                            phi = varphi_from_plane(x, y, th, prev_phi)
-                            prev_phi = phi
-                            row[8:10] = [f"{th:.6f}", f"{phi:.6f}"]
+                n_found += det is not None
+                row, prev_phi = _csv_row(n, t, det, model, enc, prev_phi)
                 out.writerow(row)
                 if args.annotate:
                     writer = writer or _open_writer(args.annotate, frame, fps)
@@ -249,6 +236,32 @@ def _track(args, BallTracker, TrackerConfig) -> int:
         raise ValueError(f"{args.video}: no frames could be read")
     print(f"{n} frames, ball found in {n_found} ({100.0 * n_found / n:.1f} %); wrote {args.csv}")
     return 0
+
+
+def _frame_time(cap, n: int, fps: float) -> float:
+    """Frame n's time, s: the video's position if it has one, else n / fps (else n)."""
+    pos = cap.get(cv2.CAP_PROP_POS_MSEC)
+    return pos / 1000.0 if math.isfinite(pos) and (pos > 0 or n == 0) else \
+        (n / fps if fps > 0 else float(n))
+
+
+def _csv_row(n: int, t: float, det, model, enc, prev_phi):
+    """(CSV row of frame n at t s, the varphi to unwrap the next one from): the detection
+    (pixels), its plane position (with a camera model) and theta / varphi (with an encoder
+    log covering t); empty fields where there is none."""
+    row = [n, f"{t:.6f}"] + [""] * (len(CSV_COLUMNS) - 2)
+    if det is None:
+        return row, prev_phi
+    row[2:6] = [f"{det.u_px:.4f}", f"{det.v_px:.4f}", f"{det.radius_px:.3f}",
+                f"{det.quality:.3f}"]
+    if model is not None:
+        x, y = model.pixel_to_plane([[det.u_px, det.v_px]])[0]
+        row[6:8] = [f"{x:.6f}", f"{y:.6f}"]
+        if enc is not None and enc[0][0] <= t <= enc[0][-1]:
+            th = float(np.interp(t, enc[0], enc[1]))
+            prev_phi = varphi_from_plane(x, y, th, prev_phi)
+            row[8:10] = [f"{th:.6f}", f"{prev_phi:.6f}"]
+    return row, prev_phi
 
 
 def _open_writer(path: str, frame, fps: float):
