@@ -13,7 +13,7 @@ from hal.interfaces import BackendUnavailable
 BACKENDS: dict[str, dict[str, tuple[str, str]]] = {
     "motor": {
         "can": ("hal.can_motor", "CanMotorDriver"),
-        "sim": ("sim_hal.can_drive", "SimulatedCanMotor"),
+        "sim": ("sim_hal.sim_can_motor", "SimulatedCanMotor"),
         "direct": ("sim_hal.direct_drive", "DirectDrive"),
     },
     "ball": {

@@ -16,7 +16,7 @@ brightness and a real mono machine-vision camera is the likely sensor):
 
 Everything is projected through a `CameraCalibration` (lens distortion included) and
 drawn anti-aliased: the ball and the distractor discs with their exact pixel coverage
-(`draw_discs`: the drawn disc's centroid is its centre to ~1e-3 px at any sub-pixel
+(`sim_hal.raster.draw_discs`: the drawn disc's centroid is its centre to ~1e-3 px at any sub-pixel
 position), polygons (plate, hub, bars) with sub-pixel cv2 fills (whose AA outline puts
 their edges ~0.7 px outside the polygon), then: exposure blur (the average of
 `blur_subframes` renders over the exposure window), lighting drift (global gain/offset),
@@ -25,7 +25,7 @@ middle of its exposure -- is available at t + latency).
 
 `SimCameraSensor` is the `BallSensor` backend: it renders the frames that became available
 up to the clock's now, runs the real tracker on them, and returns the newest BallSample.
-`render_checkerboard` draws calibration targets for `bfly calibrate` tests.
+Calibration targets for `bfly calibrate` tests: `sim_hal.checkerboard`.
 """
 from __future__ import annotations
 
@@ -38,12 +38,9 @@ import numpy as np
 
 from gains.models.centre_path import CentrePath
 from hal.interfaces import BallSample, BallSensor, Clock
+from sim_hal.raster import ONE, SHIFT, draw_discs
 from vision.geometry import CameraCalibration, CameraModel, ball_centre_plane, \
     default_sim_calibration
-
-#: sub-pixel bits for the cv2 polygon fills (coordinates scaled by 2**SHIFT)
-SHIFT = 4
-_ONE = 1 << SHIFT
 
 StateAt = Callable[[float], tuple[float, float]]
 
@@ -159,67 +156,6 @@ class SimCameraConfig:
                 raise ValueError(f"dropout interval {iv!r} must be [t0, t1) with t0 < t1")
 
 
-def disc_coverage(dx: np.ndarray, dy: np.ndarray, radius_px: float) -> np.ndarray:
-    """Area of each pixel (the unit square centred at offset (dx, dy) px from the disc's
-    centre) covered by a disc of radius `radius_px`: values in [0, 1], shape of dx.
-
-    Exact for a straight edge (the pixel box seen along the edge normal n is a trapezoid,
-    the sum of two uniforms of widths |n_x| and |n_y|), plus the mean curvature term
-    1/(24 d) (d = distance to the centre). The drawn disc's intensity centroid sits at
-    its centre to ~1e-3 px and its area is pi r^2, whatever the sub-pixel position.
-    (cv2.circle with LINE_AA draws an inscribed polygon with an AA outline: its centroid
-    wanders by ~0.02 px with the sub-pixel phase and it is ~0.6 px too wide.)
-    """
-    return _coverage(radius_px, *_disc_geometry(dx, dy))
-
-
-def _disc_geometry(dx, dy):
-    """Per pixel: (d + curvature term, a, b) with a >= b the |components| of the normal."""
-    d = np.hypot(dx, dy)
-    inv = 1.0 / np.maximum(d, 1e-9)
-    ax, ay = np.abs(dx) * inv, np.abs(dy) * inv
-    a, b = np.maximum(ax, ay), np.minimum(ax, ay)
-    a[d < 1e-9] = 1.0                                      # the centre pixel: any normal
-    return d + np.minimum(inv, 1.0) / 24.0, a, b
-
-
-def _coverage(radius_px, d_eff, a, b):
-    """Pixel coverage for signed distance radius - d_eff (arrays broadcast): the CDF of
-    the trapezoid on [-(a+b)/2, (a+b)/2] (a rising ramp of width b, a top of width a - b
-    and height 1/a, a falling ramp of width b)."""
-    s = radius_px - d_eff
-    t_up = np.clip(s + 0.5 * (a + b), 0.0, b)
-    t_mid = np.clip(s + 0.5 * (a - b), 0.0, a - b)
-    t_dn = np.clip(s - 0.5 * (a - b), 0.0, b)
-    cov = (t_up * t_up + t_dn * (2.0 * b - t_dn)) / (2.0 * np.maximum(a * b, 1e-12))
-    cov += t_mid / a
-    return np.clip(cov, 0.0, 1.0, out=cov)
-
-
-def draw_discs(img: np.ndarray, u: float, v: float, rings) -> None:
-    """Paint concentric discs centred at pixel (u, v) into uint8 `img` (H, W), in place.
-
-    rings: sequence of (radius_px, level), painted in order (each over the previous), each
-    anti-aliased by its exact pixel coverage (`disc_coverage`) and composited as
-    level * cov + below * (1 - cov).
-    """
-    r_max = max(r for r, _ in rings)
-    H, W = img.shape
-    x0, x1 = max(0, math.floor(u - r_max - 1)), min(W, math.ceil(u + r_max + 2))
-    y0, y1 = max(0, math.floor(v - r_max - 1)), min(H, math.ceil(v + r_max + 2))
-    if x1 <= x0 or y1 <= y0:
-        return
-    dx = (np.arange(x0, x1, dtype=float) - u)[None, :].repeat(y1 - y0, 0)
-    dy = (np.arange(y0, y1, dtype=float) - v)[:, None].repeat(x1 - x0, 1)
-    d_eff, a, b = _disc_geometry(dx, dy)
-    radii = np.array([float(r) for r, _ in rings])[:, None, None]
-    covs = _coverage(radii, d_eff[None], a[None], b[None])       # all rings at once
-    win = img[y0:y1, x0:x1].astype(float)
-    for cov, (_, level) in zip(covs, rings):
-        win += cov * (float(level) - win)
-    img[y0:y1, x0:x1] = np.clip(np.rint(win), 0, 255).astype(np.uint8)
-
-
 def rim_in_frame(path: CentrePath, rolling_radius_m: float, n: int) -> np.ndarray:
     """The rim curve in frame coordinates, shape (2, n), m: the centre path moved inward
     by R_b along its normal."""
@@ -294,7 +230,7 @@ class FrameRenderer:
         R = np.array([[c, -sn], [sn, c]])
         outline = R @ self._rim_and_hub                      # rim then hub, one projection
         z = np.full((1, outline.shape[1]), s.plate_half_gap_m)
-        px = np.rint(self.model.plane_to_pixel(np.vstack([outline, z]).T) * _ONE).astype(np.int32)
+        px = np.rint(self.model.plane_to_pixel(np.vstack([outline, z]).T) * ONE).astype(np.int32)
         n = self._rim.shape[1]
         cv2.fillPoly(img, [px[:n]], int(s.plate_level), cv2.LINE_AA, SHIFT)
         cv2.fillPoly(img, [px[n:]], int(s.hub_level), cv2.LINE_AA, SHIFT)
@@ -333,7 +269,7 @@ class FrameRenderer:
         z = self.config.scene.plate_half_gap_m + 0.05           # in front of the robot
         P = np.hstack([np.array(pts), np.full((len(pts), 1), z)])
         px = self.model.plane_to_pixel(P)
-        cv2.fillPoly(img, [np.rint(px * _ONE).astype(np.int32)], int(o.level),
+        cv2.fillPoly(img, [np.rint(px * ONE).astype(np.int32)], int(o.level),
                      cv2.LINE_AA, SHIFT)
 
     # -- full frame --------------------------------------------------------------------
@@ -490,71 +426,3 @@ class SimCameraSensor(BallSensor):
 
     def close(self) -> None:
         self._closed = True
-
-
-# -- calibration targets -----------------------------------------------------------------
-def board_pose_in_plane(plane_calib: CameraCalibration, origin_xy_m, z_m: float = 0.0):
-    """(rvec, tvec) board -> camera of a board lying in the robot plane.
-
-    The board's first inner corner sits at plane point (origin_xy_m, z_m); its x axis along
-    the plane's +x, its y axis along the plane's -y (down), so it reads upright.
-    """
-    Rp, _ = cv2.Rodrigues(np.asarray(plane_calib.rvec_rad, float))
-    tp = np.asarray(plane_calib.tvec_m, float)
-    M = np.diag([1.0, -1.0, -1.0])
-    o = np.array([origin_xy_m[0], origin_xy_m[1], z_m], float)
-    rvec, _ = cv2.Rodrigues(Rp @ M)
-    return rvec.ravel(), Rp @ o + tp
-
-
-def render_checkerboard(camera: CameraCalibration, cols: int, rows: int, square_m: float,
-                        rvec, tvec, *, noise_std: float = 2.0, seed: int = 0,
-                        blur_sigma_px: float = 0.6, background_level: int = 60,
-                        white_level: int = 220, black_level: int = 30) -> np.ndarray:
-    """A checkerboard target (cols x rows inner corners) at pose (rvec, tvec) board->camera.
-
-    Board coordinates: inner corner (i, j) at (i * square_m, j * square_m, 0); one square of
-    white margin around the pattern. Returns (H, W) uint8.
-    """
-    model = CameraModel(camera)
-    H, W = camera.height_px, camera.width_px
-    img = np.full((H, W), background_level, np.uint8)
-    rvec = np.asarray(rvec, float).reshape(3, 1)
-    tvec = np.asarray(tvec, float).reshape(3, 1)
-
-    def quad(x0, y0, x1, y1, n=8):
-        f = np.linspace(0, 1, n, endpoint=False)
-        edges = [np.stack([x0 + (x1 - x0) * f, np.full(n, y0)], 1),
-                 np.stack([np.full(n, x1), y0 + (y1 - y0) * f], 1),
-                 np.stack([x1 - (x1 - x0) * f, np.full(n, y1)], 1),
-                 np.stack([np.full(n, x0), y1 - (y1 - y0) * f], 1)]
-        P = np.vstack(edges)
-        P = np.hstack([P, np.zeros((P.shape[0], 1))])
-        px, _ = cv2.projectPoints(P.reshape(-1, 1, 3), rvec, tvec, model.K, model.dist)
-        return np.rint(px.reshape(-1, 2) * _ONE).astype(np.int32)
-
-    s = square_m
-    cv2.fillPoly(img, [quad(-2 * s, -2 * s, (cols + 1) * s, (rows + 1) * s, 32)],
-                 white_level, cv2.LINE_AA, SHIFT)
-    for a in range(-1, cols):
-        for b in range(-1, rows):
-            if (a + b) % 2 == 0:
-                cv2.fillPoly(img, [quad(a * s, b * s, (a + 1) * s, (b + 1) * s)],
-                             black_level, cv2.LINE_AA, SHIFT)
-    if blur_sigma_px > 0:
-        img = cv2.GaussianBlur(img, (0, 0), blur_sigma_px)
-    if noise_std > 0:
-        rng = np.random.default_rng(seed)
-        img = np.clip(img + rng.normal(0, noise_std, img.shape), 0, 255).astype(np.uint8)
-    return img
-
-
-def board_corners_true(camera: CameraCalibration, cols: int, rows: int, square_m: float,
-                       rvec, tvec) -> np.ndarray:
-    """True pixel positions (cols*rows, 2) of the inner corners, row by row."""
-    model = CameraModel(camera)
-    j, i = np.mgrid[0:rows, 0:cols]
-    P = np.stack([i.ravel() * square_m, j.ravel() * square_m, np.zeros(i.size)], 1)
-    px, _ = cv2.projectPoints(P.reshape(-1, 1, 3), np.asarray(rvec, float).reshape(3, 1),
-                              np.asarray(tvec, float).reshape(3, 1), model.K, model.dist)
-    return px.reshape(-1, 2)

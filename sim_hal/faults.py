@@ -48,7 +48,8 @@ from typing import Callable, Iterable, Sequence
 
 from hal.can_codec import CMD_ID_BITS, CanSimpleCodec, default_codec
 from hal.interfaces import BallSample, BallSensor, Clock, SimClock
-from sim_hal.can_drive import SimDriveConfig, SimulatedCanMotor
+from sim_hal.can_drive_config import SimDriveConfig
+from sim_hal.sim_can_motor import SimulatedCanMotor
 
 _CMD_MASK = (1 << CMD_ID_BITS) - 1
 

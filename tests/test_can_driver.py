@@ -35,7 +35,9 @@ from leaks import leaked_fds, new_threads, open_fds
 from hal.can_codec import AxisState, ControlMode, InputMode, default_codec
 from hal.can_motor import CanMotorConfig, CanMotorDriver
 from hal.interfaces import (DriveFault, DriveStatus, HalError, MonotonicClock, SimClock)
-from sim_hal.can_drive import SimDriveConfig, SimulatedCanMotor, SimulatedDrive
+from sim_hal.can_drive import SimulatedDrive
+from sim_hal.can_drive_config import SimDriveConfig
+from sim_hal.sim_can_motor import SimulatedCanMotor
 from sim_hal.plant_protocol import RigidFramePlant
 from sim_hal.slcan_server import SlcanServer
 

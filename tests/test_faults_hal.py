@@ -31,7 +31,7 @@ from firmware_py.telemetry import read_telemetry, read_telemetry_metadata
 from gains.models.butterfly import ButterflyParams
 from gains.table import IDX, GainTable
 from hal.can_motor import CanMotorConfig
-from sim_hal.can_drive import SimDriveConfig
+from sim_hal.can_drive_config import SimDriveConfig
 from sim_hal.faults import (BusWindow, CanFaultSchedule, Corruption, FaultyBallSensor,
                             FaultyCanMotor, FaultyLaw, PayloadCorruptor, StallClock,
                             hide_ball_at)

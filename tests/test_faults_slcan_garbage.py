@@ -28,7 +28,8 @@ from firmware_py.loop import ControlLoop, ControlOutput, LoopConfig
 from hal.can_bus import CanBusConfig
 from hal.can_motor import CanMotorConfig, CanMotorDriver
 from hal.interfaces import MonotonicClock
-from sim_hal.can_drive import SimDriveConfig, SimulatedDrive
+from sim_hal.can_drive import SimulatedDrive
+from sim_hal.can_drive_config import SimDriveConfig
 from sim_hal.plant_protocol import RigidFramePlant
 from sim_hal.slcan_server import SlcanServer
 

@@ -26,8 +26,10 @@ import numpy as np
 import pytest
 
 from hal.can_bus import CanBusConfig
-from sim_hal.camera import FrameRenderer, SimCameraConfig, board_pose_in_plane, render_checkerboard
-from sim_hal.can_drive import SimDriveConfig, SimulatedDrive
+from sim_hal.camera import FrameRenderer, SimCameraConfig
+from sim_hal.checkerboard import board_pose_in_plane, render_checkerboard
+from sim_hal.can_drive import SimulatedDrive
+from sim_hal.can_drive_config import SimDriveConfig
 from sim_hal.plant_protocol import RigidFramePlant
 from tools.cli import main
 from sim_hal.scripted_motion import OrbitLikeMotion

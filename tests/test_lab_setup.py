@@ -18,7 +18,8 @@ from gains.strict import ConfigError
 from hal.can_bus import CanBusConfig
 from hal.interfaces import HalError
 from sim_hal.camera import FrameRenderer, SimCameraConfig
-from sim_hal.can_drive import SimDriveConfig, SimulatedDrive
+from sim_hal.can_drive import SimulatedDrive
+from sim_hal.can_drive_config import SimDriveConfig
 from sim_hal.plant_protocol import RigidFramePlant
 from tools.cli import main
 from tools.config import load_config

@@ -28,7 +28,8 @@ from hal.can_bus import CanBusConfig
 from hal.can_codec import CMD_ID_BITS, default_codec
 from hal.can_motor import CanMotorConfig, CanMotorDriver
 from hal.interfaces import BallSample, DriveFault, DriveStatus, EncoderSample, SimClock
-from sim_hal.can_drive import SimDriveConfig, SimulatedDrive
+from sim_hal.can_drive import SimulatedDrive
+from sim_hal.can_drive_config import SimDriveConfig
 from sim_hal.faults import float_payload
 from sim_hal.plant_protocol import RigidFramePlant
 

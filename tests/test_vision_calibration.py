@@ -3,7 +3,7 @@ import cv2
 import numpy as np
 import pytest
 
-from sim_hal.camera import board_corners_true, board_pose_in_plane, render_checkerboard
+from sim_hal.checkerboard import board_corners_true, board_pose_in_plane, render_checkerboard
 from vision.calibration import BoardSpec, calibrate, find_board, plane_pose
 from vision.cli import calibrate_main
 from vision.geometry import CalibrationError, CameraCalibration, CameraModel, \

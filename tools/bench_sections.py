@@ -557,7 +557,7 @@ def _can_motor_config():
 
 def realtime_virtual(duration_s: float) -> dict:
     """The trivial loop over a virtual bus to SimulatedDrive in a real-time thread."""
-    from sim_hal.can_drive import SimulatedCanMotor
+    from sim_hal.sim_can_motor import SimulatedCanMotor
     from sim_hal.plant_protocol import RigidFramePlant
     timer = TickTimer()
     clock = TimedMonotonicClock(timer)

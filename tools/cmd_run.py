@@ -152,7 +152,8 @@ def build_sim(args, cfg, table, ctl, clock, lab=None):
     (--can-record) records the simulated bus."""
     from gains.table import IDX
     from hal.can_motor import CanMotorConfig
-    from sim_hal.can_drive import SimDriveConfig, SimulatedCanMotor
+    from sim_hal.can_drive_config import SimDriveConfig
+    from sim_hal.sim_can_motor import SimulatedCanMotor
     from sim_hal.plant import ButterflyPlant
     from tools.cmd_sim import plant_config
     xi0 = floats(args.xi0, 3, "--xi0")

@@ -152,7 +152,8 @@ def run(args) -> int:
     import numpy as np
     from gains.table import GainTable, IDX
     from sim_hal.ball_sensors import UdpBallSender, parse_endpoint
-    from sim_hal.can_drive import SimDriveConfig, SimulatedDrive
+    from sim_hal.can_drive import SimulatedDrive
+    from sim_hal.can_drive_config import SimDriveConfig
     from sim_hal.plant import ButterflyPlant, HeldOnOrbit, PlantConfig
     from tools.config import load_config
     _check_options(args)
