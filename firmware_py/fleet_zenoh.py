@@ -262,7 +262,6 @@ def measure_age(n_messages: int = 300, publish_rate_hz: float = 60.0,
     transport: list[float] = []
     use: list[float] = []
     extrap: list[float] = []
-    sent = 0
     with ZenohFleet(c0, clock) as a, ZenohFleet(c1, clock) as b:
         orig = a.exchange.on_message
 
@@ -277,43 +276,58 @@ def measure_age(n_messages: int = 300, publish_rate_hz: float = 60.0,
         a.exchange.on_message = spy
         tau0 = 1000.0
         t_start = clock.now()
-        deadline = t_start + connect_timeout_s
-        while 1 not in a.active_peers(clock.now()):       # wait for the link
-            now = clock.now()
-            if now > deadline:
-                raise TimeoutError("Zenoh sessions on loopback did not connect")
-            b.publish(now, tau0 + (now - t_start), PeerStatus.ACTIVE, 1.0)
-            clock.sleep_until(now + 1.0 / loop_rate_hz)
+        _wait_for_link(a, b, clock, t_start, tau0, loop_rate_hz, connect_timeout_s)
         transport.clear()
-        seen_seq = a.peers(clock.now())[1].seq
-        period = 1.0 / loop_rate_hz
-        tick = clock.now()
-        # publish n_messages (a loaded host may take longer than n / rate: give it 3x),
-        # then keep reading for 0.25 s
-        t_cap = tick + 3.0 * n_messages / publish_rate_hz
-        t_end = t_cap + 0.25
-        first_bench_seq = None
-        while tick < t_end:
-            now = clock.now()
-            if sent < n_messages and now < t_cap and b.publish(
-                    now, tau0 + (now - t_start), PeerStatus.ACTIVE, 1.0):
-                sent += 1
-                if sent == n_messages:
-                    t_end = min(t_end, now + 0.25)
-            v = a.peers(now).get(1)
-            if v is not None and v.seq != seen_seq:
-                seen_seq = v.seq
-                if first_bench_seq is None:
-                    first_bench_seq = v.seq
-                use.append(now - v.sender_time_s)
-                extrap.append(abs(v.tau_now_s - (tau0 + (now - t_start))))
-            tick += period
-            clock.sleep_until(tick)
+        sent = _publish_and_use(a, b, clock, t_start, tau0, n_messages, publish_rate_hz,
+                                loop_rate_hz, use, extrap)
         counters = a.counters()
     return {"transport": _stats(transport), "use": _stats(use),
             "extrapolation_error": _stats(extrap), "sent": sent, "used": len(use),
             "publish_rate_hz": publish_rate_hz, "loop_rate_hz": loop_rate_hz,
             "receiver_counters": counters}
+
+
+def _wait_for_link(a, b, clock, t_start: float, tau0: float, loop_rate_hz: float,
+                   timeout_s: float) -> None:
+    """Publish from b every loop tick until a counts it as an active peer (TimeoutError
+    after timeout_s)."""
+    deadline = t_start + timeout_s
+    while 1 not in a.active_peers(clock.now()):       # wait for the link
+        now = clock.now()
+        if now > deadline:
+            raise TimeoutError("Zenoh sessions on loopback did not connect")
+        b.publish(now, tau0 + (now - t_start), PeerStatus.ACTIVE, 1.0)
+        clock.sleep_until(now + 1.0 / loop_rate_hz)
+
+
+def _publish_and_use(a, b, clock, t_start: float, tau0: float, n_messages: int,
+                     publish_rate_hz: float, loop_rate_hz: float, use: list,
+                     extrap: list) -> int:
+    """The measured loop: b publishes n_messages, a reads b's view every tick; appends
+    each new message's use age and extrapolation error (s); returns the number sent."""
+    sent = 0
+    seen_seq = a.peers(clock.now())[1].seq
+    period = 1.0 / loop_rate_hz
+    tick = clock.now()
+    # publish n_messages (a loaded host may take longer than n / rate: give it 3x),
+    # then keep reading for 0.25 s
+    t_cap = tick + 3.0 * n_messages / publish_rate_hz
+    t_end = t_cap + 0.25
+    while tick < t_end:
+        now = clock.now()
+        if sent < n_messages and now < t_cap and b.publish(
+                now, tau0 + (now - t_start), PeerStatus.ACTIVE, 1.0):
+            sent += 1
+            if sent == n_messages:
+                t_end = min(t_end, now + 0.25)
+        v = a.peers(now).get(1)
+        if v is not None and v.seq != seen_seq:
+            seen_seq = v.seq
+            use.append(now - v.sender_time_s)
+            extrap.append(abs(v.tau_now_s - (tau0 + (now - t_start))))
+        tick += period
+        clock.sleep_until(tick)
+    return sent
 
 
 def _parse_args(argv):

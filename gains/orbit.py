@@ -160,15 +160,49 @@ def _solve_Y(p: np.ndarray, q: np.ndarray):
     return P, Qi
 
 
-def build_orbit(model: Butterfly, spec: OrbitSpec = OrbitSpec()) -> Orbit:
-    """Find the one-directional rolling orbit of the requested period.
+class _Family:
+    """The periodic family of the reduced dynamics alpha phi'' + beta phi'^2 + gamma = 0 on
+    the grid phi (n,): Y = dphi^2 = e^P (Y0 + Qi), one orbit per Y0 > `Y0_floor`."""
 
-    Raises OrbitError for a singular constraint (alpha changes sign or vanishes), a
-    constraint that admits no family of periodic orbits, or an unreachable period (the
-    message gives the reachable range).
-    """
-    n = spec.grid
-    phi = uniform_grid(n)
+    def __init__(self, model: Butterfly, phi, alpha, beta, gamma, th, th1, th2) -> None:
+        self.model, self.phi = model, phi
+        self.alpha, self.beta, self.gamma = alpha, beta, gamma
+        self.th, self.th1, self.th2 = th, th1, th2
+        p, q = -2 * beta / alpha, -2 * gamma / alpha
+        P, self.Qi = _solve_Y(p, q)
+        # periodic family: Y(2pi) = Y(0) for every Y0 requires int p = 0 and int e^-P q = 0
+        Pend = float(np.mean(p) * TWO_PI)
+        Qend = float(np.mean(np.exp(-P) * q) * TWO_PI)
+        if abs(Pend) > 1e-8 or abs(Qend) > 1e-8 * float(np.max(np.abs(self.Qi)) + 1e-300):
+            raise OrbitError(f"constraint admits no family of rotating orbits (int p = {Pend:.2e}, "
+                             f"int e^-P q = {Qend:.2e})")
+        self.eP = np.exp(P)
+        self.Y0_floor = float(np.max(-self.Qi))       # Y >= 0 everywhere iff Y0 > this
+
+    def Y_of(self, Y0):
+        return self.eP * (Y0 + self.Qi)
+
+    def period(self, Y0) -> float:
+        Y = self.Y_of(Y0)
+        return float(np.mean(1.0 / np.sqrt(Y)) * TWO_PI)   # trapezoid: spectral on periodic
+
+    def min_dphi(self, Y0) -> float:
+        return float(np.sqrt(np.min(self.Y_of(Y0))))
+
+    def normal_min(self, Y0) -> float:
+        """The least normal force of the rim on the ball along the orbit Y0, N."""
+        Y = self.Y_of(Y0)
+        dphi = np.sqrt(Y)
+        ddphi = -(self.beta * Y + self.gamma) / self.alpha
+        dth = self.th1 * dphi
+        ddth = self.th1 * ddphi + self.th2 * Y
+        return float(np.min(self.model.normal_force_vec(self.th, self.phi, dth, dphi, ddth,
+                                                        ddphi)))
+
+
+def _reduced_family(model: Butterfly, spec: OrbitSpec, phi) -> _Family:
+    """The reduced dynamics of the constraint (c1, c2) on the grid phi, checked: OrbitError
+    for a singular constraint or one without a family of periodic orbits."""
     con = Constraint(model, spec.c1, spec.c2)
     alpha, beta, gamma, (th, th1, th2), mt = reduced_coefficients(model, con, phi)
     if not (np.all(np.isfinite(alpha)) and np.all(np.isfinite(beta)) and np.all(np.isfinite(gamma))):
@@ -178,65 +212,56 @@ def build_orbit(model: Butterfly, spec: OrbitSpec = OrbitSpec()) -> Orbit:
         raise OrbitError(f"singular constraint: alpha(varphi) = M12 Theta' + M22 changes sign or "
                          f"vanishes (range {amin:.3e} .. {amax:.3e}); the reduced dynamics are "
                          f"not defined there")
-    p, q = -2 * beta / alpha, -2 * gamma / alpha
-    P, Qi = _solve_Y(p, q)
-    # periodic family: Y(2pi) = Y(0) for every Y0 requires int p = 0 and int e^-P q = 0
-    Pend = float(np.mean(p) * TWO_PI)
-    Qend = float(np.mean(np.exp(-P) * q) * TWO_PI)
-    if abs(Pend) > 1e-8 or abs(Qend) > 1e-8 * float(np.max(np.abs(Qi)) + 1e-300):
-        raise OrbitError(f"constraint admits no family of rotating orbits (int p = {Pend:.2e}, "
-                         f"int e^-P q = {Qend:.2e})")
-    eP = np.exp(P)
+    return _Family(model, phi, alpha, beta, gamma, th, th1, th2)
 
-    def Y_of(Y0):
-        return eP * (Y0 + Qi)
 
-    Y0_floor = float(np.max(-Qi))                     # Y >= 0 everywhere iff Y0 > this
-
-    def period(Y0):
-        Y = Y_of(Y0)
-        return float(np.mean(1.0 / np.sqrt(Y)) * TWO_PI)   # trapezoid: spectral on periodic
-
-    def min_dphi(Y0):
-        return float(np.sqrt(np.min(Y_of(Y0))))
-
-    def normal_min(Y0):
-        Y = Y_of(Y0)
-        dphi = np.sqrt(Y)
-        ddphi = -(beta * Y + gamma) / alpha
-        dth = th1 * dphi
-        ddth = th1 * ddphi + th2 * Y
-        return float(np.min(model.normal_force_vec(th, phi, dth, dphi, ddth, ddphi)))
-
+def _reachable(fam: _Family, spec: OrbitSpec) -> tuple[float, float, float, float]:
+    """(Y0_slow, hi, T_min, T_max): the slowest acceptable orbit (min dvarphi =
+    dphi_min_rad_s), an upper bracket of Y0, and the reachable period range, s."""
     # slowest acceptable orbit: min dvarphi = dphi_min
-    Y0_slow = brentq(lambda y: min_dphi(y) - spec.dphi_min_rad_s,
-                     Y0_floor + 1e-15, Y0_floor + 1e4 * (1 + abs(Y0_floor)), xtol=1e-14)
-    T_max = period(Y0_slow)
+    Y0_slow = brentq(lambda y: fam.min_dphi(y) - spec.dphi_min_rad_s,
+                     fam.Y0_floor + 1e-15, fam.Y0_floor + 1e4 * (1 + abs(fam.Y0_floor)),
+                     xtol=1e-14)
+    T_max = fam.period(Y0_slow)
     # fastest: the ball stays on the rim (normal force > 0)
     hi = Y0_slow + 1.0
-    while normal_min(hi) > 0 and hi < 1e6:
+    while fam.normal_min(hi) > 0 and hi < 1e6:
         hi *= 2
-    if normal_min(hi) > 0:
-        T_min = period(hi)
+    if fam.normal_min(hi) > 0:
+        T_min = fam.period(hi)
     else:
-        Y0_fast = brentq(normal_min, Y0_slow, hi, xtol=1e-12)
-        T_min = period(Y0_fast)
+        Y0_fast = brentq(fam.normal_min, Y0_slow, hi, xtol=1e-12)
+        T_min = fam.period(Y0_fast)
+    return Y0_slow, hi, T_min, T_max
+
+
+def build_orbit(model: Butterfly, spec: OrbitSpec = OrbitSpec()) -> Orbit:
+    """Find the one-directional rolling orbit of the requested period.
+
+    Raises OrbitError for a singular constraint (alpha changes sign or vanishes), a
+    constraint that admits no family of periodic orbits, or an unreachable period (the
+    message gives the reachable range).
+    """
+    n = spec.grid
+    phi = uniform_grid(n)
+    fam = _reduced_family(model, spec, phi)
+    Y0_slow, hi, T_min, T_max = _reachable(fam, spec)
     if not (T_min < spec.period_s < T_max):
         raise OrbitError(
             f"period {spec.period_s:g} s is not reachable on this constraint: reachable range is "
             f"{T_min:.4g} s < T < {T_max:.4g} s (longer periods make dvarphi touch "
             f"{spec.dphi_min_rad_s:g} rad/s - the ball nearly stops; shorter ones lift the ball "
             f"off the rim)")
-    Y0 = brentq(lambda y: period(y) - spec.period_s, Y0_slow, hi, xtol=1e-15, rtol=1e-15)
-    Y = Y_of(Y0)
-    T = period(Y0)
+    Y0 = brentq(lambda y: fam.period(y) - spec.period_s, Y0_slow, hi, xtol=1e-15, rtol=1e-15)
+    Y = fam.Y_of(Y0)
+    T = fam.period(Y0)
     dphi = np.sqrt(Y)
     inv = 1.0 / dphi
     t_star = cumulative_integral(inv)
     t_periodic = t_star - phi * (T / TWO_PI)
     orbit = Orbit(spec=spec, model=model, theta=phi, x_star=np.empty((n, 4)), u_star=np.empty(n),
                   dtheta_dt=dphi, t_star=t_star, period_s=T, dvarphi0=float(dphi[0]),
-                  reachable_period_s=(T_min, T_max), normal_force_min_n=normal_min(Y0),
+                  reachable_period_s=(T_min, T_max), normal_force_min_n=fam.normal_min(Y0),
                   _Y=PeriodicInterpolant(Y), _tp=PeriodicInterpolant(t_periodic))
     ev = orbit.at(phi)
     orbit.x_star = ev["x"]

@@ -58,6 +58,21 @@ def add_arguments(p):
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--sync-off-at", type=float, dest="sync_off_at",
                    help="switch the sync term off on every robot at t, s")
+    _law_arguments(p)
+    _model_arguments(p)
+    _process_arguments(p)
+    p.add_argument("--json", metavar="FILE", help="write the metrics JSON here ('-' = stdout)")
+    p.add_argument("--plot", metavar="FILE.png", help="write the Fig. 5/6/7 style plot")
+    p.add_argument("--series", metavar="FILE.npz", help="write the recorded series (t, tau, h, "
+                                                        "u_sync, status, ... per robot)")
+    p.add_argument("--quiet", action="store_true")
+    p.set_defaults(law=None, h_max=None)
+    from tools.cmd_run import add_stream_arguments
+    add_stream_arguments(p, fleet=True)
+
+
+def _law_arguments(p):
+    """The law's options (sync gains, boundary layer, limits, gain table)."""
     p.add_argument("--k", type=float, help="sync gain k (s/rad), both sides")
     p.add_argument("--k-early", type=float, dest="k_early", help="sync gain when early")
     p.add_argument("--eps", type=float, help="boundary layer of sign(s), s (0 = exact sign)")
@@ -69,6 +84,10 @@ def add_arguments(p):
                         "0: no torque observer nor compensation, the paper's setting, whose robots "
                         "drift apart with sync off - Fig. 5)")
     p.add_argument("--table", metavar="FILE", help="gain table (default: the shipped one)")
+
+
+def _model_arguments(p):
+    """The simulated robots, sensors and network (lock-step link model)."""
     p.add_argument("--publish-rate", type=float, default=60.0, dest="publish_rate",
                    help="self-time publication rate, Hz")
     p.add_argument("--delay", type=float, default=0.002, help="lock-step link delay, s")
@@ -89,6 +108,10 @@ def add_arguments(p):
     p.add_argument("--hostile-at", type=float, dest="hostile_at",
                    help="inject malformed/forged/flood traffic from t (lock-step: 5 s; "
                         "processes: two bursts 1 s apart)")
+
+
+def _process_arguments(p):
+    """Options of the real-time process fleet."""
     p.add_argument("--workdir", help="processes: directory for the robots' CSV/JSON")
     p.add_argument("--bfly-run", action="store_true", dest="bfly_run",
                    help="processes: one `bfly run --backend sim --clock wall --fleet ...` per "
@@ -109,14 +132,6 @@ def add_arguments(p):
                    help="processes: the fleet key file (mode 0600): every self-time is "
                         "tagged (HMAC-SHA256) and untagged or forged ones are refused; "
                         "without it the fleet trusts every local process")
-    p.add_argument("--json", metavar="FILE", help="write the metrics JSON here ('-' = stdout)")
-    p.add_argument("--plot", metavar="FILE.png", help="write the Fig. 5/6/7 style plot")
-    p.add_argument("--series", metavar="FILE.npz", help="write the recorded series (t, tau, h, "
-                                                        "u_sync, status, ... per robot)")
-    p.add_argument("--quiet", action="store_true")
-    p.set_defaults(law=None, h_max=None)
-    from tools.cmd_run import add_stream_arguments
-    add_stream_arguments(p, fleet=True)
 
 
 def fleet_sim_config(args):

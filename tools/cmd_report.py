@@ -87,11 +87,7 @@ def _check_rc(rc: int) -> int:
 
 
 def _run(args, R: dict) -> int:
-    import numpy as np
-    from firmware_py.laws import LawConfig
     from gains.table import GainTable
-    from tools.plots import plot_orbit, plot_sim
-    from tools.simulate import SimConfig, run_sim, tracking_error
     t_start = time.perf_counter()
     from tools.progress import StepProgress
     prog = StepProgress(8, "report")
@@ -102,6 +98,31 @@ def _run(args, R: dict) -> int:
     R.update({"quick": args.quick, "design": {k: s[k] for k in ("period_s", "dvarphi0", "max_abs_u_ff",
                                                                "floquet_abs_max", "floquet_abs_max_extended",
                                                                "min_abs_b", "sup_inv_b")}})
+    _figures(args, R, out, table, prog)
+    with get_context("spawn").Pool(args.jobs) as pool:
+        prog("law comparison")
+        R["compare"] = _compare_rows(pool, args.quick)
+        prog("robustness")
+        R["robustness"] = _robustness(pool, args.quick)
+    prog("robustness: CAN frame loss through the real driver (bfly run --backend sim)")
+    R["can_loss"] = []
+    _can_loss(args, out, R["can_loss"])
+    R["wall_s"] = time.perf_counter() - t_start
+    (out / "report.json").write_text(json.dumps(R, indent=1, default=str))
+    md = _markdown(R)
+    (out / "report.md").write_text(md)
+    (out / "report.html").write_text(_html(md, out))
+    prog(f"report written: {out / 'report.md'}, {out / 'report.html'} ({R['wall_s']:.0f} s)")
+    prog.close()
+    return 0
+
+
+def _figures(args, R: dict, out: Path, table, prog) -> None:
+    """Figs. 2-7: the orbit, one late robot, the two-robot clock fleet, the six-robot ring
+    and average fleets; their numbers into R."""
+    from firmware_py.laws import LawConfig
+    from tools.plots import plot_orbit, plot_sim
+    from tools.simulate import SimConfig, run_sim, tracking_error
     prog("Fig. 2: the reference orbit")
     plot_orbit(table, out / "fig2_orbit.png")
     prog("Figs. 3-4: one robot, 15 s late")
@@ -120,21 +141,24 @@ def _run(args, R: dict) -> int:
         prog(f"Figs. 6-7: six robots, {scheme}")
         R[fig] = _fleet(out, fig, robots=6, scheme=scheme, launch=launch, stop=stop,
                         duration=dur6, rate=250.0 if args.quick else 500.0)
-    with get_context("spawn").Pool(args.jobs) as pool:
-        prog("law comparison")
-        R["compare"] = _compare_rows(pool, args.quick)
-        prog("robustness")
-        dur = 100.0 if args.quick else 150.0
-        cases = [("ideal", {}, {}), ("delay 15 ms, 60 Hz camera", dict(delay_s=0.015, camera_rate_hz=60.0), {}),
-                 ("sensor noise", dict(noise=True), {}), ("friction", {}, dict(friction=True)),
-                 ("+10 % frame inertia", {}, dict(inertia_error=0.1)),
-                 ("all of the above", dict(delay_s=0.015, camera_rate_hz=60.0, noise=True),
-                  dict(friction=True, inertia_error=0.1))]
-        if args.quick:
-            cases = [cases[0], cases[-1]]
-        R["robustness"] = list(pool.imap(_robust_one, [(n, sk, pk, dur) for n, sk, pk in cases]))
-    prog("robustness: CAN frame loss through the real driver (bfly run --backend sim)")
-    R["can_loss"] = []
+
+
+def _robustness(pool, quick: bool) -> list:
+    """One robot on the lab plant's imperfections, one at a time and all together."""
+    dur = 100.0 if quick else 150.0
+    cases = [("ideal", {}, {}), ("delay 15 ms, 60 Hz camera", dict(delay_s=0.015, camera_rate_hz=60.0), {}),
+             ("sensor noise", dict(noise=True), {}), ("friction", {}, dict(friction=True)),
+             ("+10 % frame inertia", {}, dict(inertia_error=0.1)),
+             ("all of the above", dict(delay_s=0.015, camera_rate_hz=60.0, noise=True),
+              dict(friction=True, inertia_error=0.1))]
+    if quick:
+        cases = [cases[0], cases[-1]]
+    return list(pool.imap(_robust_one, [(n, sk, pk, dur) for n, sk, pk in cases]))
+
+
+def _can_loss(args, out: Path, rows: list) -> None:
+    """`bfly run --backend sim` (the real CAN driver) with CAN frames dropped: a row per
+    drop rate appended to `rows` as it is measured (kept on SIGTERM)."""
     from tools import cmd_run
     from tools.cli import command_args
     for p in ((0.05,) if args.quick else (0.01, 0.05, 0.2)):
@@ -144,16 +168,8 @@ def _run(args, R: dict) -> int:
             can_drop=p, quiet=True, json=str(j), telemetry=str(out / f"can_loss_{p:g}.csv")))
         _check_rc(rc)
         m = json.loads(j.read_text())
-        R["can_loss"].append({"drop": p, "exit_code": rc, "final_abs_h": m["final_abs_h"],
-                              "t_converge_s": m["t_converge_s"], "stop_reason": m["stop_reason"]})
-    R["wall_s"] = time.perf_counter() - t_start
-    (out / "report.json").write_text(json.dumps(R, indent=1, default=str))
-    md = _markdown(R)
-    (out / "report.md").write_text(md)
-    (out / "report.html").write_text(_html(md, out))
-    prog(f"report written: {out / 'report.md'}, {out / 'report.html'} ({R['wall_s']:.0f} s)")
-    prog.close()
-    return 0
+        rows.append({"drop": p, "exit_code": rc, "final_abs_h": m["final_abs_h"],
+                     "t_converge_s": m["t_converge_s"], "stop_reason": m["stop_reason"]})
 
 
 def _fmt(v, f="{:.3g}"):
