@@ -19,8 +19,14 @@ venv: $(STAMP)
 demo: $(STAMP)
 	$(BIN)/bfly demo
 
+# The simulated-clock tests on two workers, then the wall-clock ones (marked `realtime` in
+# tests/conftest.py) one at a time; both halves always run, the target fails if either did.
+PYTEST := $(BIN)/python -m pytest -q -p no:cacheprovider
 test: $(STAMP)
-	$(BIN)/python -m pytest -q -p no:cacheprovider tests
+	@$(PYTEST) -m "not realtime" -n 2 --dist loadfile tests; a=$$?; \
+	$(PYTEST) -m realtime tests; b=$$?; \
+	echo "make test: simulated-clock half exit $$a, real-time half exit $$b"; \
+	test $$a -eq 0 -a $$b -eq 0
 
 clean:
 	rm -rf $(VENV) build *.egg-info

@@ -146,8 +146,16 @@ class StateEstimator:
         while self._hist and self._hist[0][0] < t - cfg.history_s:
             self._hist.popleft()
         if ball is not None and ball.t != self._ball_t:
-            self._ball_t = ball.t
-            self._apply_ball(t, ball)
+            if ball.t <= t + 1e-9:
+                self._ball_t = ball.t
+                self._apply_ball(t, ball)
+            elif ball.t > t + cfg.history_s:      # stamped from the future: refused, counted
+                self._ball_t = ball.t
+                self.rejected += 1
+            # else: exposed after this tick's time t (the loop reads the camera after it
+            # stamps the tick): kept for the next tick, which is later than its exposure.
+            # Consuming it here dropped every such sample - all of them when the camera's
+            # exposures fall just after the tick deadlines, and the robot lost its ball.
         if self._last_ball_t is not None and t - self._last_ball_t > cfg.max_ball_gap_s:
             self.ball_lost = True
         return self.x
@@ -165,8 +173,6 @@ class StateEstimator:
     def _apply_ball(self, t: float, ball) -> None:
         cfg, x = self.cfg, self.x
         tc = ball.t
-        if tc > t + 1e-9:
-            return
         comp = cfg.mode == "compensated"
         ref = self._theta_at(tc, 1) if comp else x[1]
         if ref is None:

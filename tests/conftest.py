@@ -25,3 +25,42 @@ def default_table(default_design):
 def model():
     from gains.models.butterfly import Butterfly
     return Butterfly()
+
+
+# -- the two halves of `make test` ---------------------------------------------------------
+# Modules whose tests run on the wall clock (processes, sockets, Zenoh sessions, threads that
+# sleep, a browser, measured rates). `make test` runs them alone, one at a time, after the
+# simulated-clock tests, which it runs on two workers (pytest-xdist): the VM's 20-50 ms stalls
+# are what these tests must survive, not a neighbour test taking the other core. Named by file
+# so that a module moved to another directory keeps its group; test_architecture-style guard:
+# a name here that matches no collected module is an error (pytest_collection_modifyitems).
+REALTIME_MODULES = frozenset({
+    "test_ball_udp.py", "test_bench.py", "test_bus_faults.py", "test_can_driver.py",
+    "test_check.py", "test_check_fleet.py", "test_cli_gains.py", "test_cli_rough_edges.py",
+    "test_cli_signals.py", "test_faults_fleet.py", "test_faults_hal.py", "test_faults_process.py",
+    "test_faults_simrobot_cli.py", "test_faults_slcan.py", "test_faults_slcan_garbage.py",
+    "test_fleet_auth.py", "test_fleet_auth_zenoh.py", "test_fleet_procs.py", "test_fleet_run.py",
+    "test_fleet_zenoh.py", "test_lab_doc.py", "test_lab_setup.py", "test_loop.py",
+    "test_loop_direct_drive.py", "test_loop_realtime.py", "test_monitor.py",
+    "test_monitor_browser.py", "test_sim_robot.py", "test_slcan_bulk.py", "test_stream.py",
+    "test_telemetry.py", "test_vision_capture.py",
+})
+
+
+def pytest_configure(config):
+    config.addinivalue_line("markers", "realtime: runs on the wall clock; `make test` runs these "
+                                       "serially, after the simulated-clock tests")
+
+
+@pytest.hookimpl(tryfirst=True)       # before `-m` deselects by the marks added here
+def pytest_collection_modifyitems(config, items):
+    seen = set()
+    for item in items:
+        seen.add(item.path.name)
+        if item.path.name in REALTIME_MODULES:
+            item.add_marker(pytest.mark.realtime)
+    if len(seen) > 20:                  # the whole suite was collected: a renamed real-time
+        missing = REALTIME_MODULES - seen   # module must not silently join the parallel half
+        if missing:
+            raise pytest.UsageError(f"tests/conftest.py REALTIME_MODULES names modules that "
+                                    f"do not exist: {sorted(missing)}")

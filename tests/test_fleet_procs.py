@@ -31,9 +31,6 @@ def test_robot_process_refuses_bad_arguments(tmp_path):
     assert p.returncode == 2 and "loopback only" in p.stderr
 
 
-@pytest.mark.xfail(strict=False, reason="known regression of this stop, not fixed: in the full suite a "
-                   "robot process sometimes loses its ball right after its start (robot_1.json: "
-                   "'BallOff: the ball left the rim at t = 0.435 s'; exit 3 or 4); passes alone")
 def test_three_processes_sync_survive_hostile_traffic_and_drop_a_killed_robot(tmp_path):
     """Robots 0-2 (average, 0.3 s of initial spread) start 0.25 s apart (the start-up of
     three processes at once is the most CPU-starved moment); a raw Zenoh session

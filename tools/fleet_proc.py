@@ -162,7 +162,7 @@ def robot_main(argv=None) -> int:
     from gains.table import GainTable
     from hal.interfaces import MonotonicClock
     from sim_hal.direct_drive import DirectBallSensor, DirectDrive
-    from sim_hal.plant import ButterflyPlant, PlantConfig
+    from sim_hal.plant import ButterflyPlant, HeldOnOrbit, PlantConfig
 
     a = _robot_args(sys.argv[1:] if argv is None else argv)
     try:
@@ -186,8 +186,12 @@ def robot_main(argv=None) -> int:
             t_start = clock.now()
             tau0 = a.tau0 if a.tau0 is not None else (t_start - a.origin) - a.h0
             theta0, nu0, x0 = initial_state(table, tau0)
-            plant = ButterflyPlant(params, x0, PlantConfig(friction=a.friction,
-                                                           inertia_error=a.inertia_error))
+            # held on its orbit (the lab's launch) until the controller's first torque, as
+            # `bfly run` does: the set-up below (the stream's session, gc) takes 10-300 ms on
+            # a loaded host, and a free plant would fall off its unstable orbit meanwhile
+            s0 = tau0 - nu0 * table.period_s
+            plant = HeldOnOrbit(ButterflyPlant(params, x0, PlantConfig(
+                friction=a.friction, inertia_error=a.inertia_error), t0=s0), table)
             agent = FleetAgent(a.scheme, a.robot_id, node, schedule_origin_s=a.origin,
                                join_wait_s=a.join_wait)
             ctl = Controller(table, law_cfg, params=params, nu0=nu0, reference=agent)
