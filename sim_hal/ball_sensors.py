@@ -26,6 +26,12 @@ import numpy as np
 
 from hal.interfaces import BallSample, BallSensor, Clock, MonotonicClock
 
+#: the lab plant's sensor noise, 1 sigma (every simulated robot's --noise / `noise=True`):
+#: the ball's varphi as the camera pipeline reports it, rad (~0.2 deg)
+BALL_NOISE_RAD = 0.0035
+#: the frame's measured angular velocity, rad/s
+VELOCITY_NOISE_RAD_S = 0.005
+
 BALL_MAGIC = b"BFB1"
 BALL_FORMAT = "<4sIddd"          # magic, seq (u32), t_exposure_s, varphi_rad, quality
 BALL_SIZE = struct.calcsize(BALL_FORMAT)

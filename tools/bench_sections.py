@@ -16,7 +16,6 @@ why the tick time is measured here instead.
 """
 from __future__ import annotations
 
-import argparse
 import math
 import os
 import select
@@ -417,16 +416,13 @@ class TimedMonotonicClock(_TimedSleep, MonotonicClock):
 
 
 def _run_args(camera: str, duration_s: float, telemetry: str):
-    from tools.cmd_run import add_arguments
-    p = argparse.ArgumentParser()
-    p.add_argument("--config")
-    add_arguments(p)
-    return p.parse_args(["--backend", "sim", "--camera", camera, "--duration", f"{duration_s:g}",
-                         "--h0", "0.5", "--telemetry", telemetry, "--quiet"])
+    from tools.cli import command_args
+    return command_args("run", backend="sim", camera=camera, duration=duration_s, h0=0.5,
+                        telemetry=telemetry, quiet=True)
 
 
 def lockstep_run(camera: str, duration_s: float) -> dict:
-    """`bfly run --backend sim` built from tools.cmd_run's parts on a TimedSimClock: the
+    """`bfly run --backend sim` wired by tools.wiring on a TimedSimClock: the
     real ControlLoop, Controller and CanMotorDriver over a virtual bus to the simulated
     drive; the ball through rendered images + tracker ("render") or ideal ("ideal").
 
@@ -436,17 +432,20 @@ def lockstep_run(camera: str, duration_s: float) -> dict:
     """
     from firmware_py.loop import ControlLoop, open_loop_telemetry
     from firmware_py.telemetry import read_telemetry
-    from tools import cmd_run
+    from tools import wiring
+    from tools.lab_config import lab_setup
     with tempfile.TemporaryDirectory(prefix="bfly-bench-") as tmp:
         path = os.path.join(tmp, "telemetry.csv")
         args = _run_args(camera, duration_s, path)
         cfg = _default_config()
-        lc, table = cmd_run._law_and_table(args, cfg)
-        ctl = cmd_run._controller(args, cfg, table, lc)
-        lcfg = cmd_run._loop_config(args, lc)
+        lc, table = wiring.law_and_table(args, cfg)
+        ctl = wiring.controller(args, cfg, table, lc)
+        lcfg = wiring.loop_config(args, lc)
         timer = TickTimer()
         clock = TimedSimClock(timer)
-        driver, ball, plant = cmd_run.build_sim(args, cfg, table, ctl, clock)
+        robot = wiring.build_robot(wiring.Parts("sim", camera), args, cfg, lab_setup(args, cfg),
+                                   table, ctl, clock)
+        driver, ball, plant = robot.driver, robot.ball, robot.plant
         tel = open_loop_telemetry(path, ctl, lcfg, metadata={"backend": "sim", "bench": True})
         hist = []                      # (t, varphi, dvarphi) of the plant after each advance
         with driver:

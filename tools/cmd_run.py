@@ -12,15 +12,12 @@ The exit code says why the run ended (0: duration reached; see firmware_py.lifec
 """
 from __future__ import annotations
 
-import json
 import math
 import sys
 from pathlib import Path
 
-TWO_PI = 2.0 * math.pi
-
 from gains.strict import ConfigError
-from tools.common import Progress, emit_json, floats
+from tools.common import Progress, emit_json
 
 
 def add_arguments(p):
@@ -120,143 +117,6 @@ def open_stream(args, columns, torque_limit_nm: float, rate_hz: float):
     return hub.start(), sink
 
 
-def _law_and_table(args, cfg):
-    from tools.cmd_sim import law_config, load_table
-    return law_config(args, cfg), load_table(args, cfg)
-
-
-def _controller(args, cfg, table, lc, member=None, nu0: int = 0):
-    """The robot's Controller: its reference stage is the fleet agent in a fleet, else its
-    own clock schedule h0 late."""
-    from firmware_py.controller import ClockSchedule, Controller
-    import dataclasses
-    est = dataclasses.replace(cfg.estimator, mode=args.estimator)
-    ref = member.agent() if member is not None else ClockSchedule(args.h0)
-    return Controller(table, lc, est, cfg.plant, reference=ref, nu0=nu0)
-
-
-def _loop_config(args, lc):
-    from firmware_py.loop import LoopConfig
-    try:
-        return LoopConfig(rate_hz=args.rate, duration_s=args.duration, torque_limit_nm=lc.torque_limit_nm,
-                          encoder_stale_periods=args.stale_periods)
-    except ValueError as exc:
-        raise ConfigError(str(exc)) from None
-
-
-def build_sim(args, cfg, table, ctl, clock, lab=None):
-    """The simulated robot behind the HAL: (driver, ball sensor, plant).
-
-    The simulated drive mirrors [motor] (node id, gear ratio, sign, zero offset, torque
-    constant, firmware), so the driver's conversions run as on the rig; [can] record_file
-    (--can-record) records the simulated bus."""
-    from gains.table import IDX
-    from hal.can_motor import CanMotorConfig
-    from sim_hal.can_drive_config import SimDriveConfig
-    from sim_hal.sim_can_motor import SimulatedCanMotor
-    from sim_hal.plant import ButterflyPlant
-    from tools.cmd_sim import plant_config
-    xi0 = floats(args.xi0, 3, "--xi0")
-    row = table.lookup(0.0)
-    x0 = [row[IDX["x_star_0"]] + xi0[0], 0.0, row[IDX["x_star_2"]] + xi0[1], row[IDX["x_star_3"]] + xi0[2]]
-    plant = ButterflyPlant(cfg.plant, x0, plant_config(args))
-    if lab is None:
-        from tools.config import load_config
-        from tools.lab_config import lab_setup
-        lab = lab_setup(args, load_config(None))
-    m = lab.motor
-    try:
-        dcfg = SimDriveConfig(can_drop=args.can_drop or 0.0, can_delay_s=args.can_delay or 0.0,
-                              can_silence_at_s=args.can_silence_at, seed=args.seed,
-                              bus_off_at_s=getattr(args, "can_bus_off_at", None),
-                              error_passive_at_s=getattr(args, "can_error_passive_at", None),
-                              node_id=m.node_id, gear_ratio=m.gear_ratio, sign=m.sign,
-                              encoder_offset_turns=m.sign * m.gear_ratio * m.zero_offset_rad / TWO_PI,
-                              torque_constant_nm_per_a=m.torque_constant_nm_per_a,
-                              firmware=m.firmware, bitrate_bit_s=lab.can.bitrate_bit_s)
-        mcfg = m.motor_config(encoder_stale_s=args.stale_periods / args.rate, torque_limit_nm=ctl.law.lim)
-    except ValueError as exc:
-        raise ConfigError(str(exc)) from None
-    driver = SimulatedCanMotor(plant, clock, dcfg, mcfg, record_path=lab.can.record_file)
-    dropouts = tuple(tuple(floats(d, 2, "--dropout")) for d in args.dropout)
-    if args.camera == "ideal":
-        from sim_hal.ball_sensors import PlantBallSensor
-        ball = PlantBallSensor(plant, clock, args.camera_rate, args.delay,
-                               0.0035 if args.noise else 0.0, dropouts, args.seed)
-    else:
-        from sim_hal.camera import SimCameraConfig, SimCameraSensor
-        from vision.geometry import default_sim_calibration
-        try:
-            ccfg = SimCameraConfig(fps_hz=args.camera_rate, latency_s=args.delay,
-                                   dropout_intervals_s=dropouts, seed=args.seed,
-                                   exposure_s=min(0.004, 2 * args.delay, 1.0 / args.camera_rate))
-        except ValueError as exc:
-            raise ConfigError(f"camera: {exc}") from None
-        ball = SimCameraSensor(ccfg, default_sim_calibration(), clock,
-                               lambda t: tuple(plant.state_at(t)[:2]), vartheta_at=ctl.vartheta_at)
-    return driver, ball, plant
-
-
-def build_can(args, ctl, clock, lab=None):
-    """The rig: (CAN driver, ball sensor) from the [motor], [can], [camera] sections."""
-    from hal.can_motor import CanMotorDriver
-    if lab is None:
-        from tools.config import load_config
-        from tools.lab_config import lab_setup
-        lab = lab_setup(args, load_config(None))
-    try:
-        mcfg = lab.motor.motor_config(encoder_stale_s=args.stale_periods / args.rate,
-                                      torque_limit_nm=ctl.law.lim)
-        bus = lab.can.bus_config()
-    except ValueError as exc:
-        raise ConfigError(str(exc)) from None
-    driver = CanMotorDriver(mcfg, bus, clock)
-    if (args.ball or "udp") == "udp":
-        from sim_hal.ball_sensors import UdpBallSensor, default_ball_source
-        from sim_hal.ball_sensors import parse_endpoint
-        listen = args.ball_listen or "127.0.0.1:47001"
-        try:
-            parse_endpoint(listen)
-            sender = args.ball_from or default_ball_source(listen)
-        except ValueError as exc:
-            raise ConfigError(f"--ball-listen: {exc}") from None
-        try:
-            ball = UdpBallSensor(listen, sender=sender, clock=clock)
-        except ValueError as exc:
-            raise ConfigError(f"--ball-from: {exc}") from None
-    else:
-        from vision.capture import CameraBallSensor
-        calib = load_calibration(lab.camera)
-        ball = CameraBallSensor(lab.camera.capture_config(), calib, clock,
-                                vartheta_at=ctl.vartheta_at)
-    return driver, ball
-
-
-def load_calibration(camera):
-    """The [camera] calibration_file, checked against the configured image size
-    (ConfigError if missing, unreadable or of another size)."""
-    from vision.geometry import CalibrationError, CameraCalibration
-    if not camera.calibration_file:
-        raise ConfigError("--ball camera needs the camera's calibration: set [camera] "
-                          "calibration_file or --calib FILE (made by `bfly calibrate`); the "
-                          "simulator's calibration would give a wrong varphi on a rig")
-    try:
-        calib = CameraCalibration.load(camera.calibration_file)
-    except (OSError, ValueError, CalibrationError) as exc:
-        raise ConfigError(f"calibration {camera.calibration_file}: {exc}") from None
-    for key in ("width_px", "height_px"):
-        want = getattr(camera, key)
-        if want and want != getattr(calib, key):
-            raise ConfigError(f"calibration {camera.calibration_file} is for "
-                              f"{calib.width_px}x{calib.height_px} px, the camera is set to "
-                              f"{camera.width_px or '?'}x{camera.height_px or '?'} px: "
-                              "calibrate at the size you run")
-    return calib
-
-
-from firmware_py.truth import TruthLog  # noqa: E402  (the sim backend's ground truth)
-
-
 def _realtime(args, lab, prog):
     """[realtime] for the loop thread (this one), after the helper threads started; the
     simulated clock runs in lock-step, so there it is recorded as not applied."""
@@ -305,78 +165,41 @@ def _plot(args, table, m: dict, max_points: int = 20000) -> None:
     plot_sim(series, tracking_error(table, series), m, args.plot)
 
 
-def _clock(args, in_fleet: bool = False):
-    """The loop's clock: monotonic on the rig and for a simulated robot in a fleet (real
-    time: see `build_realtime_sim`); on the sim backend the lock-step clock, or (--clock
-    wall) the simulated clock paced to the wall clock."""
-    from hal.interfaces import MonotonicClock, SimClock
-    if args.backend != "sim" or in_fleet:
-        return MonotonicClock()
-    if args.clock == "wall":
-        from sim_hal.paced_clock import PacedSimClock
-        return PacedSimClock()
-    return SimClock()
-
-
-def build_realtime_sim(args, cfg, table, clock, tau0_s: float):
-    """The simulated robot of a fleet member on the sim backend: (driver, ball, plant).
-
-    Real time, as its peers run: the plant is held on its orbit from the phase of self-time
-    tau0_s (`sim_hal.plant.HeldOnOrbit`: the lab's launch onto the orbit) until the
-    controller's first torque, and stepped by elapsed monotonic time by a `DirectDrive`
-    (substeps <= 2 ms: a host stall is integrated with the torque held, as on a rig); its
-    ball is reported by a `DirectBallSensor` at --camera-rate, --delay late (the ideal ball
-    channel: rendering costs ~0.85 of a core per robot at 500 Hz, and several simulated
-    robots share one PC). --xi0 does not apply (the robot is launched on its orbit)."""
-    from sim_hal.direct_drive import DirectBallSensor, DirectDrive
-    from sim_hal.orbit import initial_state
-    from sim_hal.plant import ButterflyPlant, HeldOnOrbit
-    from tools.cmd_sim import plant_config
-    theta0, nu0, x0 = initial_state(table, tau0_s)
-    s0 = tau0_s - nu0 * table.period_s            # the orbit's time of that phase
-    plant = HeldOnOrbit(ButterflyPlant(cfg.plant, x0, plant_config(args), t0=s0), table)
-    drive = DirectDrive(plant, clock, max_substep_s=2e-3, record_max=16,
-                        velocity_noise_rad_s=0.005 if args.noise else 0.0, seed=args.seed)
-    drive.open()
-    ball = DirectBallSensor(drive, args.camera_rate, args.delay,
-                            noise_rad=0.0035 if args.noise else 0.0, seed=args.seed + 1)
-    return drive, ball, plant
-
-
 def _build(args, cfg, table, lc, lab):
-    """(clock, driver, ball, truth, ctl, loop controller, member): the robot, in a fleet if
-    --fleet / [fleet] says so (then the loop runs its FleetController)."""
+    """(clock, driver, ball, truth, ctl, loop controller, member): the robot `tools.wiring`
+    wires from the options and config, in a fleet if --fleet / [fleet] says so (then the
+    loop runs its FleetController)."""
+    from tools import wiring
     from tools.run_fleet import fleet_controller, open_member, sim_tau0
     in_fleet = bool(args.fleet or cfg.fleet.fleet)
-    clock = _clock(args, in_fleet)
     if args.backend == "sim" and args.clock != "wall" and in_fleet:
         raise ConfigError("a fleet runs in real time: use --backend sim --clock wall (the "
                           "lock-step simulated clock runs faster than its peers)")
+    parts = wiring.choose_parts(args, in_fleet)
+    clock = wiring.make_clock(parts)
     member = open_member(args, cfg, clock)
     try:
-        truth = None
-        if args.backend == "sim" and member is not None:
-            # the self-time is read just before the plant starts, the controller built right
-            # after with its count (held on the orbit, the plant keeps that schedule)
+        tau0 = nu0 = None
+        if parts.motor == "direct":
+            # a simulated fleet member starts on its orbit: the self-time is read just before
+            # the plant starts, the controller built right after with its count (held on the
+            # orbit, the plant keeps that schedule); --xi0 does not apply
             from sim_hal.orbit import initial_state
             tau0 = sim_tau0(member, args.h0)
-            driver, ball, plant = build_realtime_sim(args, cfg, table, clock, tau0)
-            ctl = _controller(args, cfg, table, lc, member, initial_state(table, tau0)[1])
-        elif args.backend == "sim":
-            ctl = _controller(args, cfg, table, lc)
-            driver, ball, plant = build_sim(args, cfg, table, ctl, clock, lab)
-            truth = TruthLog(plant, table)
+            nu0 = initial_state(table, tau0)[1]
+        ctl = wiring.controller(args, cfg, table, lc, member, nu0 or 0)
+        robot = wiring.build_robot(parts, args, cfg, lab, table, ctl, clock, tau0)
+        truth = None
+        if parts.truth:
+            from firmware_py.truth import TruthLog
+            truth = TruthLog(robot.plant, table)
             clock.add_listener(truth)
-        else:
-            ctl = _controller(args, cfg, table, lc, member)
-            driver, ball = build_can(args, ctl, clock, lab)
-            sys.setswitchinterval(2e-4)     # hand the GIL to the CAN receive thread promptly
     except BaseException:
         if member is not None:
             member.close()
         raise
     loop_ctl = ctl if member is None else fleet_controller(member, ctl)
-    return clock, driver, ball, truth, ctl, loop_ctl, member
+    return clock, robot.driver, robot.ball, truth, ctl, loop_ctl, member
 
 
 def _run_loop(args, lc, lcfg, lab, prog, clock, driver, ball, loop_ctl, sink):
@@ -422,9 +245,10 @@ def run(args) -> int:
     from firmware_py.telemetry import read_columns
     from tools.config import load_config
     from tools.simulate import metrics_from_telemetry
+    from tools.wiring import law_and_table, loop_config
     _check_options(args)
     cfg = load_config(args.config)
-    lc, table = _law_and_table(args, cfg)
+    lc, table = law_and_table(args, cfg)
     prog = Progress(quiet=args.quiet)
     from tools.run_fleet import member_config
     if member_config(args, cfg).scheme == "ring" and (args.fleet or cfg.fleet.fleet):
@@ -432,12 +256,12 @@ def run(args) -> int:
         # overshoots (the boundary-layer integrator's) amplifies errors (docs/fleet.md)
         import dataclasses
         lc = dataclasses.replace(lc, ki_per_rad=0.0)
-    lcfg = _loop_config(args, lc)
+    lcfg = loop_config(args, lc)
     from tools.lab_config import CAN_ONLY, lab_setup, refuse_ignored
     refuse_ignored(args, args.backend, CAN_ONLY + CAN_ONLY_EXTRA if args.backend == "sim" else SIM_ONLY)
     in_fleet = bool(args.fleet or cfg.fleet.fleet)
     if in_fleet and args.backend == "sim" and args.camera == "render":
-        raise ConfigError("a simulated fleet robot has the ideal ball channel (build_realtime_sim)")
+        raise ConfigError("a simulated fleet robot has the ideal ball channel (tools.wiring: 'direct' parts)")
     args.camera = args.camera or ("ideal" if in_fleet and args.backend == "sim" else "render")
     lab = lab_setup(args, cfg)
     clock, driver, ball, truth, ctl, loop_ctl, member = _build(args, cfg, table, lc, lab)
@@ -471,7 +295,7 @@ def run(args) -> int:
         m.update(truth.metrics(t_first + m["t_converge_s"]))
     m.update(exit_code=int(result.exit_code), stop_reason=result.stop_reason,
              diverged=result.exit_code != 0, backend=args.backend,
-             timing_ms=result.timing.as_ms().__dict__ if hasattr(result.timing.as_ms(), "__dict__") else result.timing.as_ms(),
+             timing_ms=result.timing.as_ms(),
              telemetry=args.telemetry)
     if fleet_rep is not None:
         m["fleet"] = fleet_rep

@@ -128,6 +128,7 @@ def _ball_loop(plant, sender, rate, latency, noise, stop, rng):
     descheduled); its origin on the monotonic clock is the smallest (now - plant time) seen,
     so a sample's exposure time is that of the plant state it shows, lag or not.
     """
+    from sim_hal.ball_sensors import BALL_NOISE_RAD
     dt = 1.0 / rate
     t_next = time.monotonic()
     origin = math.inf
@@ -144,18 +145,19 @@ def _ball_loop(plant, sender, rate, latency, noise, stop, rng):
         t_exp = t_plant - latency
         ph = plant.state_at(t_exp)[1]
         if noise:
-            ph += float(rng.normal(0.0, 0.0035))
+            ph += float(rng.normal(0.0, BALL_NOISE_RAD))
         sender.send(origin + t_exp, ph)
 
 
 def run(args) -> int:
     import numpy as np
-    from gains.table import GainTable, IDX
+    from gains.table import GainTable
     from sim_hal.ball_sensors import UdpBallSender, parse_endpoint
     from sim_hal.can_drive import SimulatedDrive
     from sim_hal.can_drive_config import SimDriveConfig
     from sim_hal.plant import ButterflyPlant, HeldOnOrbit, PlantConfig
     from tools.config import load_config
+    from tools.wiring import start_state
     _check_options(args)
     cfg = load_config(args.config)
     try:
@@ -175,9 +177,7 @@ def run(args) -> int:
     except OSError as exc:
         raise ConfigError(f"--ball-source {args.ball_source}: cannot send from it: {exc}") from None
     table = GainTable.default()
-    xi0 = floats(args.xi0, 3, "--xi0")
-    row = table.lookup(0.0)
-    x0 = [row[IDX["x_star_0"]] + xi0[0], 0.0, row[IDX["x_star_2"]] + xi0[1], row[IDX["x_star_3"]] + xi0[2]]
+    x0 = start_state(table, floats(args.xi0, 3, "--xi0"))
     plant = HeldOnOrbit(ButterflyPlant(cfg.plant, x0, pcfg), table, rest_after_s=REST_AFTER_S,
                         on_event=lambda text: print(f"bfly sim-robot: {text}", file=sys.stderr,
                                                     flush=True))

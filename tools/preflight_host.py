@@ -46,11 +46,11 @@ def camera_checks(lab, measure_s: float, ball_seen_of=None) -> list[Check]:
     """Camera delivers the configured rate, exposure read back, latency, ball found; the
     calibration matches the frames."""
     from hal.interfaces import HalError
-    from vision.capture import CameraBallSensor
+    from tools.wiring import load_backend
     from vision.geometry import default_sim_calibration
     cam = lab.camera
     calib, cal_check = _calibration(cam)
-    sensor = CameraBallSensor(cam.capture_config(), calib or default_sim_calibration())
+    sensor = load_backend("ball", "camera")(cam.capture_config(), calib or default_sim_calibration())
     try:
         sensor.open()
     except HalError as exc:
@@ -115,9 +115,9 @@ def _ball_check(found: int, of: int, what: str) -> Check:
 
 def udp_ball_checks(endpoint: str, measure_s: float, sender: str | None = None) -> list[Check]:
     """The ball of a simulated robot over loopback UDP: rate, age at arrival."""
-    from sim_hal.ball_sensors import UdpBallSensor
+    from tools.wiring import load_backend
     try:
-        sensor = UdpBallSensor(endpoint, sender=sender)
+        sensor = load_backend("ball", "udp")(endpoint, sender=sender)
         sensor.open()
     except (ValueError, OSError) as exc:
         return [Check("ball", "FAIL", f"cannot listen on udp {endpoint}: {exc}", "a free loopback port")]
