@@ -219,7 +219,6 @@ class Controller:
         law = self.law
         if not sync_active:
             t_ref = ph.tau                      # no schedule: h = 0, sync term silent
-        enabled = getattr(law, "sync_enabled", None)
         law.u_comp = -self.comp * self.estimator.d_hat
         out = law(ph, t_ref, x)
         self.u_prev = out.torque_nm
@@ -240,7 +239,7 @@ class Controller:
             "tau": ph.tau, "t_ref": t_ref if sync_active else math.nan,
             "h": out.h if sync_active else math.nan, "s": out.s, "u_ff": out.u_ff,
             "u_stab": out.u_stab, "u_sync": out.u_sync,
-            "sync_active": 1.0 if (sync_active and enabled is not False) else 0.0,
+            "sync_active": 1.0 if (sync_active and law.sync_enabled) else 0.0,
             "ball_innovation": self.estimator.innovation,
         }
         return ControlOutput(out.torque_nm, fields, stop)

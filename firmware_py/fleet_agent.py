@@ -48,7 +48,6 @@ from firmware_py.reference import (Reference, choose_period_count, message_statu
 from gains.table import IDX
 
 _IX3 = IDX["x_star_3"]
-_ITS = IDX["t_star"]
 
 #: The fleet layer's plausible tau rate, s/s. A robot correcting a lateness slows its tau to
 #: ~0.39 s/s over 1 s windows with the shipped gains (k_early = 0.2 s/rad; measured in the
@@ -124,9 +123,7 @@ class FleetAgent:
     def set_sync(self, enabled: bool) -> None:
         """Switch the sync term on/off (orbital stabilization stays on)."""
         self.sync_enabled = bool(enabled)
-        law = self.ctl.law
-        if hasattr(law, "sync_enabled"):
-            law.sync_enabled = self.sync_enabled
+        self.ctl.law.sync_enabled = self.sync_enabled
 
     @property
     def on_orbit(self) -> bool:
@@ -136,9 +133,7 @@ class FleetAgent:
         """The self-time for the tracker's latest phase and current count, s (or None)."""
         tr = self.ctl.tracker
         th = tr.counter.theta
-        if th is None:
-            return None
-        return float(tr.table.lookup(th)[_ITS]) + tr.counter.nu * self.T
+        return None if th is None else tr.self_time(th, tr.counter.nu)
 
     # ------------------------------------------------------------------ per tick
     def t_ref_of(self, t: float) -> float | None:
@@ -167,8 +162,8 @@ class FleetAgent:
         self.result = res
         if not self.sync_enabled:
             self.status = PeerStatus.SYNC_OFF
-            if not hasattr(self.ctl.law, "sync_enabled"):
-                return None
+            if not self.ctl.law.has_sync_term:
+                return None                  # no sync term to switch off: no schedule
         else:
             self.status = message_status(res)
         if res.tau_star is None:

@@ -77,8 +77,7 @@ class LawConfig:
 
     law: sync | lqr | orbital | tvlqr. k_late_s_per_rad / k_early_s_per_rad: sync gains
     for s > 0 / s < 0 (s/rad); eps_s: boundary layer of sign(s) (s; 0 = exact sign);
-    h_max_s: saturation of h in law (17) (inf = none); torque_limit_nm: output clamp;
-    sync_enabled: the sync term can be switched off at run time (orbital only).
+    h_max_s: saturation of h in law (17) (inf = none); torque_limit_nm: output clamp.
     rate_exponent: time scaling of the sync term (see the module doc; 0 = the paper's (21)).
     """
 
@@ -120,9 +119,16 @@ class LawConfig:
 
 
 class OrbitalLaw:
-    """(11): u = u*(theta) + K(theta) xi."""
+    """(11): u = u*(theta) + K(theta) xi.
+
+    Every law has `has_sync_term` (class: whether it has the sync term of (21)) and
+    `sync_enabled` (switched at run time by the fleet's sync-off; a law without the term
+    keeps it and ignores it).
+    """
 
     name = "orbital"
+    has_sync_term = False
+    sync_enabled = True
 
     def __init__(self, table, cfg: LawConfig):
         self.table, self.lim = table, cfg.torque_limit_nm
@@ -150,6 +156,7 @@ class SyncLaw(OrbitalLaw):
     """(21) with asymmetric gains and a boundary layer; `sync_enabled` may be toggled."""
 
     name = "sync"
+    has_sync_term = True
 
     def __init__(self, table, cfg: LawConfig):
         super().__init__(table, cfg)

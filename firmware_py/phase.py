@@ -94,8 +94,8 @@ class PhaseTracker:
         return Phase(theta, xi, nu, row[it] + nu * self.T, row)
 
     def self_time(self, theta: float, nu: int) -> float:
-        from gains.table import IDX
-        return float(self.table.lookup(theta)[IDX["t_star"]]) + nu * self.T
+        """tau = t*(theta) + nu T (s): the self-time of phase theta (rad) in period nu."""
+        return float(self.table.lookup(theta)[self._i[3]]) + nu * self.T
 
 
 def lateness(t_ref: float, tau: float) -> float:

@@ -25,7 +25,6 @@ from pathlib import Path
 from types import MappingProxyType
 from typing import Mapping
 
-import cantools
 
 from hal.interfaces import HalError
 
@@ -190,6 +189,7 @@ class CanSimpleCodec:
     """Encoder/decoder for the messages of one DBC file (the bfly CAN Simple subset)."""
 
     def __init__(self, dbc_path: str | Path = DEFAULT_DBC) -> None:
+        import cantools               # here: importing the codec's types stays cheap
         self.dbc_path = Path(dbc_path)
         self._db = cantools.database.load_file(str(self.dbc_path), database_format="dbc",
                                                strict=True)

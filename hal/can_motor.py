@@ -122,17 +122,6 @@ class CanMotorDriver(MotorDriver):
         self._rtt: list[float] = []
         self._reset_state(0.0)
 
-    @classmethod
-    def from_config(cls, motor: dict | CanMotorConfig, bus: dict | CanBusConfig,
-                    clock: Clock | None = None) -> "CanMotorDriver":
-        """Build from strict config tables (unknown keys are ConfigError)."""
-        from gains.strict import from_dict
-        if isinstance(motor, dict):
-            motor = from_dict(CanMotorConfig, motor, "motor")
-        if isinstance(bus, dict):
-            bus = from_dict(CanBusConfig, bus, "can")
-        return cls(motor, bus, clock)
-
     def _reset_state(self, now: float) -> None:
         self._t_open = now
         self._hb: _Heartbeat | None = None

@@ -116,6 +116,15 @@ class ButterflyPlant:
             raise BallOff(f"the ball left the rim at t = {self._t:.3f} s "
                           f"(normal force {self.normal_force_n * 1e3:.2f} mN)")
 
+    def hold(self, dt_s: float, x=None) -> None:
+        """Advance the time by dt_s (s) without integrating: the state becomes x (4 values:
+        vartheta, varphi, dvartheta, dvarphi; None keeps it), recorded at the new time. The
+        robot held by a hand or a start procedure (`HeldOnOrbit`)."""
+        if x is not None:
+            self.x = [float(v) for v in x]
+        self._t += dt_s
+        self._record()
+
     def hold_ball(self) -> None:
         """The ball is held still on the rim from now on (a hand on it): varphi stays, dvarphi
         = 0, the frame moves on (a test of the stall detection, not physics)."""
@@ -206,12 +215,9 @@ class HeldOnOrbit:
         if self.held and torque_nm != 0.0:
             self.held = False
         if self.held:
-            p._t += dt_s
-            p.x = self._orbit_state(p._t)
-            p._record()
+            p.hold(dt_s, self._orbit_state(p.t_s + dt_s))
         elif not self.ball_on:             # fallen: the frame lies still until the rest
-            p._t += dt_s
-            p._record()
+            p.hold(dt_s)
         else:
             try:
                 p.step(torque_nm, dt_s)
@@ -222,8 +228,8 @@ class HeldOnOrbit:
 
     def _fall(self, exc: BallOff) -> None:
         p = self.plant
-        p.x = [p.x[0], p.x[1], 0.0, 0.0] if math.isfinite(sum(p.x)) else self._orbit_state(p._t)
-        p._record()
+        p.hold(0.0, [p.x[0], p.x[1], 0.0, 0.0] if math.isfinite(sum(p.x))
+               else self._orbit_state(p.t_s))
         self.ball_on = False
         self.falls += 1
         self._tell(f"the ball fell ({exc}); holding the robot at rest on its orbit once "

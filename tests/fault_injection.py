@@ -1,5 +1,8 @@
 """Fault injection for the simulated robot: the hooks the fault matrix and the soak use.
 
+Test support, not product code (it patches `time.time`): it lives with the tests and is
+imported by them as `fault_injection` (tests/ is on the path through its conftest.py).
+
 Everything here sits *outside* the controller, at the places a real fault enters: the
 CAN bus (lost, late or corrupted frames, a drive that goes silent, an adapter that goes
 away), the camera (dropouts, latency spikes, false detections, a ball that is gone), the

@@ -1,12 +1,12 @@
 """Fault matrix, HAL level: the whole `bfly run --backend sim` stack in lock-step with
-faults injected where they enter (sim_hal/faults.py), detection and reaction times
+faults injected where they enter (tests/fault_injection.py), detection and reaction times
 measured from the telemetry.
 
-The stack (`run_stack`) is the one `tools/cmd_run.build_sim` composes - the real loop
+The stack (`run_stack`) is the one `tools/wiring.build_robot` composes for `bfly run --backend sim` - the real loop
 (firmware_py.loop), controller (estimator, phase, law (21)), CAN driver and codec over a
 python-can virtual bus to the simulated ODrive turning the simulated plant, the ball
 through the ideal delayed channel or rendered images + the real tracker - with the fault
-hooks of `sim_hal.faults` in between. Everything runs on one SimClock at 500 Hz.
+hooks of `fault_injection` (tests/fault_injection.py) in between. Everything runs on one SimClock at 500 Hz.
 
 `python -m tests.test_faults_hal` prints the measured numbers of docs/faults.md as JSON
 (the same functions the tests assert on).
@@ -32,7 +32,7 @@ from gains.models.butterfly import ButterflyParams
 from gains.table import IDX, GainTable
 from hal.can_motor import CanMotorConfig
 from sim_hal.can_drive_config import SimDriveConfig
-from sim_hal.faults import (BusWindow, CanFaultSchedule, Corruption, FaultyBallSensor,
+from fault_injection import (BusWindow, CanFaultSchedule, Corruption, FaultyBallSensor,
                             FaultyCanMotor, FaultyLaw, PayloadCorruptor, StallClock,
                             hide_ball_at)
 from sim_hal.plant import ButterflyPlant, PlantConfig
@@ -443,7 +443,7 @@ def test_a_50ms_stall_is_counted_skipped_and_ridden_through(tmp_path, where):
 def test_wall_clock_steps_change_nothing(tmp_path):
     """The loop runs on its (monotonic / simulated) clock: a run with the wall clock
     stepped by -1 h and +2 h is identical, tick for tick, to one without."""
-    from sim_hal.faults import WallClock
+    from fault_injection import WallClock
     base = run_stack(tmp_path / "a.csv", duration_s=2.5, drive={"can_drop": 0.02})
     with WallClock() as wall:
         stepped = run_stack(tmp_path / "b.csv", duration_s=2.5, drive={"can_drop": 0.02},

@@ -26,7 +26,7 @@ sys.path.insert(0, str(Path(__file__).resolve().parent))
 from test_faults_hal import ACTIVE, PERIOD_S, final_abs_h, run_stack  # noqa: E402
 
 from firmware_py.lifecycle import ExitCode  # noqa: E402
-from sim_hal.faults import BusWindow  # noqa: E402
+from fault_injection import BusWindow  # noqa: E402
 
 H0_S = 0.5
 

@@ -30,7 +30,7 @@ from hal.can_motor import CanMotorConfig, CanMotorDriver
 from hal.interfaces import MonotonicClock
 from sim_hal.can_drive import SimulatedDrive
 from sim_hal.can_drive_config import SimDriveConfig
-from sim_hal.faults import WallClock
+from fault_injection import WallClock
 from sim_hal.plant_protocol import RigidFramePlant
 from sim_hal.slcan_server import SlcanServer
 

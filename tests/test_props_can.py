@@ -30,7 +30,7 @@ from hal.can_motor import CanMotorConfig, CanMotorDriver
 from hal.interfaces import BallSample, DriveFault, DriveStatus, EncoderSample, SimClock
 from sim_hal.can_drive import SimulatedDrive
 from sim_hal.can_drive_config import SimDriveConfig
-from sim_hal.faults import float_payload
+from fault_injection import float_payload
 from sim_hal.plant_protocol import RigidFramePlant
 
 CODEC = default_codec()

@@ -40,7 +40,7 @@ sys.path.insert(0, str(Path(__file__).resolve().parent))
 from test_faults_hal import RATE_HZ, run_stack  # noqa: E402
 
 from firmware_py.lifecycle import ExitCode, LifecycleState  # noqa: E402
-from sim_hal.faults import BusWindow, Corruption, WallClock  # noqa: E402
+from fault_injection import BusWindow, Corruption, WallClock  # noqa: E402
 
 TWO_PI = 2.0 * math.pi
 LIMIT_NM = 0.1

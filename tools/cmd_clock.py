@@ -18,12 +18,9 @@ from gains.strict import ConfigError
 
 def add_arguments(p):
     p.add_argument("--fleet", required=True, metavar="NAME", help="the fleet name")
-    p.add_argument("--zenoh-listen", metavar="ENDPOINT", action="append", dest="zenoh_listen",
-                   help="listen here, e.g. tcp/192.168.1.10:7447 (repeatable)")
-    p.add_argument("--zenoh-connect", metavar="ENDPOINT", action="append", dest="zenoh_connect",
-                   help="connect to a robot's endpoint (repeatable)")
-    p.add_argument("--zenoh-config", metavar="FILE", dest="zenoh_config",
-                   help="a Zenoh JSON5 config passed through (routers, TLS, namespaces)")
+    from tools.run_fleet import add_endpoint_arguments
+    add_endpoint_arguments(p, "listen here, e.g. tcp/192.168.1.10:7447",
+                           "connect to a robot's endpoint")
     p.add_argument("--allow-non-loopback", action="store_true", dest="allow_non_loopback",
                    help="permit endpoints off 127.0.0.0/8")
     p.add_argument("--duration", type=float, default=None, help="stop after this many s")

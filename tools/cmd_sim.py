@@ -12,7 +12,7 @@ from tools.common import Progress, emit_json, floats
 LONG_S = 60.0    #: `bfly sim` shows a progress bar from this simulated duration on
 
 
-def add_arguments(p, with_law=True):
+def add_arguments(p):
     p.add_argument("--law", choices=["sync", "lqr", "orbital", "tvlqr"], help="control law (default sync)")
     p.add_argument("--h0", type=float, default=15.0, help="initial lateness, s (positive = late)")
     p.add_argument("--table", metavar="FILE", help="gain table (default: the shipped one)")

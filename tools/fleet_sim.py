@@ -69,6 +69,7 @@ from gains.models.butterfly import ButterflyParams
 from gains.strict import require_finite, require_positive
 from gains.table import GainTable
 from hal.interfaces import SimClock
+from sim_hal.ball_sensors import BALL_NOISE_RAD, VELOCITY_NOISE_RAD_S
 from sim_hal.direct_drive import DirectBallSensor, DirectDrive
 from sim_hal.orbit import initial_state
 from sim_hal.plant import ButterflyPlant, PlantConfig
@@ -298,10 +299,10 @@ class _SimRobot:
             friction=cfg.friction, inertia_error=plan.inertia_error, seed=seed), t0=t)
         self.drive = DirectDrive(self.plant, clock, counts_per_rev=32768 if cfg.noise else None,
                                  max_substep_s=1.0 / cfg.rate_hz, record_max=1,
-                                 velocity_noise_rad_s=0.005 if cfg.noise else 0.0, seed=seed + 1)
+                                 velocity_noise_rad_s=VELOCITY_NOISE_RAD_S if cfg.noise else 0.0, seed=seed + 1)
         self.drive.open()
         self.ball = DirectBallSensor(self.drive, cfg.camera_rate_hz or cfg.rate_hz,
-                                     cfg.camera_delay_s, noise_rad=0.0035 if cfg.noise else 0.0,
+                                     cfg.camera_delay_s, noise_rad=BALL_NOISE_RAD if cfg.noise else 0.0,
                                      seed=seed + 2)
         self.ball.open()
         self.ex = net.add(fleet_config(fleet, self.id, cfg.publish_rate_hz), t)

@@ -14,6 +14,10 @@ from typing import Literal
 
 from firmware_py.realtime import RealtimeConfig
 from gains.strict import ConfigError
+from hal.can_motor import CanMotorConfig
+
+#: the driver's defaults (hal.can_motor.CanMotorConfig): [motor] takes them, never copies them
+_DRIVER = {f.name: f.default for f in dataclasses.fields(CanMotorConfig)}
 
 
 @dataclass(frozen=True)
@@ -28,22 +32,21 @@ class MotorSection:
     heartbeat_timeout_s: longest accepted heartbeat gap. firmware: "0.5" / "0.6" error bits.
     """
 
-    node_id: int = 0
-    gear_ratio: float = 1.0
-    sign: int = 1
-    zero_offset_rad: float = 0.0
-    torque_constant_nm_per_a: float = 0.0
-    max_velocity_rad_s: float = 200.0
-    max_angle_rad: float = 1.0e6
-    heartbeat_timeout_s: float = 0.3
-    firmware: Literal["0.5", "0.6"] = "0.6"
+    node_id: int = _DRIVER["node_id"]
+    gear_ratio: float = _DRIVER["gear_ratio"]
+    sign: int = _DRIVER["sign"]
+    zero_offset_rad: float = _DRIVER["zero_offset_rad"]
+    torque_constant_nm_per_a: float = _DRIVER["torque_constant_nm_per_a"]
+    max_velocity_rad_s: float = _DRIVER["max_velocity_rad_s"]
+    max_angle_rad: float = _DRIVER["max_angle_rad"]
+    heartbeat_timeout_s: float = _DRIVER["heartbeat_timeout_s"]
+    firmware: Literal["0.5", "0.6"] = _DRIVER["firmware"]
 
     def __post_init__(self) -> None:
         self.motor_config()          # the driver's own validation
 
     def motor_config(self, **extra):
         """The hal.can_motor.CanMotorConfig of this section (+ loop-derived fields)."""
-        from hal.can_motor import CanMotorConfig
         return CanMotorConfig(**dataclasses.asdict(self), **extra)
 
 

@@ -24,18 +24,25 @@ FLEET_ONLY = ("scheme", "zenoh_listen", "zenoh_connect", "zenoh_config", "time_s
               "clock_offset", "clock_drift_ppm", "join_wait", "fleet_key")
 
 
+def add_endpoint_arguments(g, listen_help: str, connect_help: str) -> None:
+    """--zenoh-listen / --zenoh-connect (repeatable) and --zenoh-config: the endpoints of a
+    fleet's Zenoh session (`bfly run`, `bfly check`, `bfly clock`)."""
+    g.add_argument("--zenoh-listen", metavar="ENDPOINT", action="append", dest="zenoh_listen",
+                   help=f"{listen_help} (repeatable)")
+    g.add_argument("--zenoh-connect", metavar="ENDPOINT", action="append", dest="zenoh_connect",
+                   help=f"{connect_help} (repeatable)")
+    g.add_argument("--zenoh-config", metavar="FILE", dest="zenoh_config",
+                   help="a Zenoh JSON5 config passed through (routers, TLS, namespaces)")
+
+
 def add_fleet_arguments(p) -> None:
     g = p.add_argument_group("fleet (self-times over Zenoh; see docs/fleet.md)")
     g.add_argument("--fleet", metavar="NAME", help="join this fleet ([fleet] fleet)")
     g.add_argument("--scheme", choices=["clock", "ring", "average"],
                    help="reference time: shared clock, ring neighbour or fleet average "
                         "(default average)")
-    g.add_argument("--zenoh-listen", metavar="ENDPOINT", action="append", dest="zenoh_listen",
-                   help="listen on this Zenoh endpoint, e.g. tcp/192.168.1.11:7447 (repeatable)")
-    g.add_argument("--zenoh-connect", metavar="ENDPOINT", action="append", dest="zenoh_connect",
-                   help="connect to this peer's endpoint (repeatable)")
-    g.add_argument("--zenoh-config", metavar="FILE", dest="zenoh_config",
-                   help="a Zenoh JSON5 config passed through (routers, TLS, namespaces)")
+    add_endpoint_arguments(g, "listen on this Zenoh endpoint, e.g. tcp/192.168.1.11:7447",
+                           "connect to this peer's endpoint")
     g.add_argument("--time-source", choices=["system", "master"], dest="time_source",
                    help="clock scheme: the OS real-time clock (chrony/PTP) or `bfly clock`")
     g.add_argument("--fleet-key", metavar="FILE", dest="fleet_key",

@@ -23,6 +23,7 @@ from gains.models.butterfly import ButterflyParams
 from gains.strict import require_finite, require_positive
 from gains.table import IDX, GainTable
 from hal.interfaces import BallSample, DriveStatus, EncoderSample
+from sim_hal.ball_sensors import BALL_NOISE_RAD, VELOCITY_NOISE_RAD_S
 from sim_hal.plant import BallOff, ButterflyPlant, PlantConfig
 
 TWO_PI = 2 * math.pi
@@ -41,8 +42,8 @@ class SimConfig:
     camera_rate_hz: float = 0.0            # 0: the ball channel at the control rate
     noise: bool = False
     encoder_counts_per_rev: int = 32768
-    encoder_velocity_noise_rad_s: float = 0.005
-    ball_noise_rad: float = 0.0035
+    encoder_velocity_noise_rad_s: float = VELOCITY_NOISE_RAD_S
+    ball_noise_rad: float = BALL_NOISE_RAD
     seed: int = 0
     record_every: int = 5
     max_records: int = 1 << 16             # series kept in bounded memory (BoundedSeries)
@@ -173,7 +174,7 @@ def run_sim(table: GainTable, law_cfg: LawConfig, sc: SimConfig,
         t = k * dt
         enc = sens.encoder(t)
         ball = sens.ball_sample(t)
-        if k and t >= sync_off and getattr(law, "sync_enabled", False):
+        if k and t >= sync_off and law.has_sync_term and law.sync_enabled:
             law.sync_enabled = False
         if not active:
             ok, why = ctl.ready(t, enc, ball)
@@ -232,6 +233,20 @@ def run_sim(table: GainTable, law_cfg: LawConfig, sc: SimConfig,
 HOLD_S = 10.0
 
 
+def after_convergence(t, h, xi, duration_s: float, diverged: bool = False):
+    """The one convergence measure of a run: (t_converge_s or None, band_s, RMS of each
+    row of xi (3, k) after convergence or None, mask of the samples after it or None).
+
+    t (k,) s, h (k,) lateness s: `firmware_py.phase.convergence` with the hold HOLD_S, or
+    half of duration_s if shorter; a diverged run has not converged."""
+    conv = convergence(t, h, hold_s=min(HOLD_S, 0.5 * duration_s))
+    t_conv = None if diverged else conv["t_converge_s"]
+    if t_conv is None:
+        return None, conv["band_s"], None, None
+    m = t >= t_conv
+    return t_conv, conv["band_s"], np.sqrt(np.mean(xi[:, m] ** 2, axis=1)).tolist(), m
+
+
 class _TrueSelfTime:
     """tau of the plant's true varphi (continuous): t*(theta) + nu T, for the simulator's
     own bookkeeping (never seen by the controller)."""
@@ -255,20 +270,15 @@ class _TrueSelfTime:
 
 def _metrics(s, law_cfg, sc, diverged, reason, clipped, active, ticks, max_abs_u, max_xi, ctl, wall, dt):
     t, h = s["t"], s["h"]
-    conv = convergence(t, s["h_true"], hold_s=min(HOLD_S, 0.5 * sc.duration_s))
-    t_conv = None if diverged else conv["t_converge_s"]
-    rms_after = rms_h_after = None
-    if t_conv is not None:
-        m = t >= t_conv
-        xi = np.stack([s["xi1"][m], s["xi2"][m], s["xi3"][m]])
-        rms_after = np.sqrt(np.mean(xi ** 2, axis=1)).tolist()
-        rms_h_after = float(np.sqrt(np.mean(s["h_true"][m] ** 2)))
+    xi = np.stack([s["xi1"], s["xi2"], s["xi3"]])
+    t_conv, band, rms_after, m = after_convergence(t, s["h_true"], xi, sc.duration_s, diverged)
+    rms_h_after = None if m is None else float(np.sqrt(np.mean(s["h_true"][m] ** 2)))
     n_active = max(1, ticks - active + 1) if active else 1
     return {
         "law": law_cfg.law, "h0": sc.h0_s, "duration_s": float(t[-1]) if t.size else 0.0,
         "requested_duration_s": sc.duration_s,
         "final_abs_h": float(abs(h[-1])) if h.size else None,
-        "t_converge_s": t_conv, "converge_band_s": conv["band_s"], "converged_on": "true lateness",
+        "t_converge_s": t_conv, "converge_band_s": band, "converged_on": "true lateness",
         "true_rms_h_after_converge": rms_h_after,
         "max_abs_xi": [float(v) for v in max_xi],
         "rms_xi_after_converge": rms_after,
@@ -330,17 +340,12 @@ def metrics_from_telemetry(tel: dict, law: str, h0: float, rate_hz: float) -> di
     h = tel["h"][act]
     xi = np.stack([tel["xi1"][act], tel["xi2"][act], tel["xi3"][act]]) if t.size else np.zeros((3, 0))
     u = tel["torque_cmd_nm"][act]
-    conv = convergence(t, h, hold_s=min(HOLD_S, 0.5 * float(t[-1]))) if t.size else \
-        {"t_converge_s": None, "band_s": None}
-    t_conv = conv["t_converge_s"]
-    rms = None
-    if t_conv is not None:
-        m = t >= t_conv
-        rms = np.sqrt(np.mean(xi[:, m] ** 2, axis=1)).tolist()
+    t_conv, band, rms, _ = after_convergence(t, h, xi, float(t[-1])) if t.size else \
+        (None, None, None, None)
     return {
         "law": law, "h0": h0, "duration_s": float(t[-1]) if t.size else 0.0,
         "final_abs_h": float(abs(h[-1])) if h.size else None,
-        "t_converge_s": t_conv, "converge_band_s": conv["band_s"], "converged_on": "estimated lateness",
+        "t_converge_s": t_conv, "converge_band_s": band, "converged_on": "estimated lateness",
         "max_abs_xi": np.max(np.abs(xi), axis=1).tolist() if t.size else [None] * 3,
         "rms_xi_after_converge": rms,
         "max_abs_u": float(np.max(np.abs(u))) if u.size else 0.0,
