@@ -17,7 +17,7 @@ from typing import Protocol
 
 from gains.models.butterfly import Butterfly, ButterflyParams
 from gains.models.butterfly_fast import FastButterfly
-from gains.strict import require_positive
+from gains.config_validation import require_positive
 from gains.table import IDX
 from firmware_py.estimate import EstimatorConfig, StateEstimator
 from firmware_py.laws import LawConfig, make_law

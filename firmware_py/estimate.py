@@ -21,7 +21,7 @@ import math
 from collections import deque
 from dataclasses import dataclass
 
-from gains.strict import require_positive
+from gains.config_validation import require_positive
 
 TWO_PI = 2.0 * math.pi
 

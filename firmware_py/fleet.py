@@ -108,7 +108,7 @@ from dataclasses import dataclass, field
 from typing import Callable
 
 from firmware_py.fleet_auth import TAG_SIZE, tag, verify
-from gains.strict import require_positive
+from gains.config_validation import require_positive
 
 # --------------------------------------------------------------------------- wire format
 MAGIC = b"BFT"

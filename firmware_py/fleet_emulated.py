@@ -27,7 +27,7 @@ import random
 from dataclasses import dataclass
 
 from firmware_py.fleet import FleetConfig, FleetExchange
-from gains.strict import require_positive
+from gains.config_validation import require_positive
 
 
 @dataclass(frozen=True)

@@ -35,7 +35,7 @@ import math
 from dataclasses import dataclass
 from typing import NamedTuple
 
-from gains.strict import require_finite, require_positive
+from gains.config_validation import require_finite, require_positive
 from gains.table import IDX
 
 TWO_PI = 2.0 * math.pi

@@ -9,7 +9,7 @@ from dataclasses import dataclass
 from typing import Literal
 
 from firmware_py import safety
-from gains.strict import ConfigError
+from gains.config_validation import ConfigError
 
 __all__ = ["LoopConfig", "gc_frozen"]
 

@@ -9,7 +9,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from firmware_py.lifecycle import ExitCode, Transition
-from gains.strict import to_dict
+from gains.config_validation import to_dict
 
 __all__ = ["DurationHistogram", "TimingStats", "LoopResult"]
 

@@ -8,7 +8,7 @@ from __future__ import annotations
 
 from firmware_py.loop_config import LoopConfig
 from firmware_py.telemetry import TelemetryWriter
-from gains.strict import to_dict
+from gains.config_validation import to_dict
 
 __all__ = ["BASE_COLUMNS", "FIELD_FORMAT", "controller_fields", "telemetry_columns",
            "open_loop_telemetry"]

@@ -17,7 +17,7 @@ import math
 
 from collections import deque
 
-from gains.strict import ConfigError
+from gains.config_validation import ConfigError
 from hal.interfaces import BallSample, DriveStatus, EncoderSample
 
 _isfinite = math.isfinite

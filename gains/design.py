@@ -17,7 +17,7 @@ from gains.models.butterfly import Butterfly, ButterflyParams
 from gains.orbit import Orbit, OrbitSpec, build_orbit
 from gains.riccati import (HamiltonianFlow, PeriodicLQRResult, RiccatiError,
                            controllability_gramian, periodic_lqr)
-from gains.strict import require_finite, require_positive, require_range
+from gains.config_validation import require_finite, require_positive, require_range
 from gains.sync import SyncTerms, hermite_gain, riccati_derivative, solve_n, sync_terms
 from gains.transverse import TransverseModel
 

@@ -19,7 +19,7 @@ import stat
 import tempfile
 from pathlib import Path
 
-from gains.strict import ConfigError
+from gains.config_validation import ConfigError
 
 
 class OutputPathError(ConfigError):

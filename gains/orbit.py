@@ -19,7 +19,7 @@ from scipy.optimize import brentq
 
 from gains.models.butterfly import Butterfly
 from gains.spectral import PeriodicInterpolant, cumulative_integral, uniform_grid
-from gains.strict import require_finite, require_positive
+from gains.config_validation import require_finite, require_positive
 
 TWO_PI = 2.0 * math.pi
 

@@ -30,7 +30,7 @@ import urllib.parse
 from dataclasses import dataclass
 from typing import Literal
 
-from gains.strict import require_positive
+from gains.config_validation import require_positive
 from hal.can_state import BusEvent, BusState, decode_error_frame, recovery_hint
 from hal.interfaces import BackendUnavailable, HalError
 

@@ -27,7 +27,7 @@ import time
 from dataclasses import dataclass
 from typing import Literal
 
-from gains.strict import require_finite, require_positive
+from gains.config_validation import require_finite, require_positive
 from hal.can_bus import CanBusConfig, CanLink, CanLinkError
 from hal.can_codec import (ERROR_TABLES, MAX_NODE_ID, AxisState, CanDecodeError, CanSimpleCodec,
                            ControlMode, InputMode, default_codec, error_names)

@@ -4,7 +4,7 @@ from __future__ import annotations
 from dataclasses import dataclass
 from typing import Literal
 
-from gains.strict import require_finite, require_positive
+from gains.config_validation import require_finite, require_positive
 from hal.can_codec import MAX_NODE_ID, AxisError
 
 #: the axis watchdog of a drive run in real time waits at least this long, s

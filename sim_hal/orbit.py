@@ -11,7 +11,7 @@ import math
 
 import numpy as np
 
-from gains.strict import require_finite
+from gains.config_validation import require_finite
 from gains.table import IDX, GainTable
 
 TWO_PI = 2.0 * math.pi

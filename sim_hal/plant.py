@@ -21,7 +21,7 @@ import numpy as np
 
 from gains.models.butterfly import Butterfly, ButterflyParams
 from gains.models.butterfly_fast import FastButterfly, normal_force
-from gains.strict import require_finite, require_positive
+from gains.config_validation import require_finite, require_positive
 
 
 class BallOff(RuntimeError):

@@ -391,7 +391,7 @@ def main(argv: list[str] | None = None) -> int:
 
     Prints 'SLCAN_PORT=<port>' on stdout once listening; runs until SIGINT/SIGTERM.
     """
-    from gains.strict import ConfigError, from_dict
+    from gains.config_validation import ConfigError, from_dict
     from sim_hal.can_drive_config import SimDriveConfig
     from sim_hal.plant_protocol import RigidFramePlant
     ap = argparse.ArgumentParser(prog="python -m sim_hal.slcan_server", description=main.__doc__)

@@ -15,7 +15,7 @@ import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from gains.strict import ConfigError, from_dict
+from gains.config_validation import ConfigError, from_dict
 from hal.can_bus import CanBusConfig
 from hal.can_codec import (DEFAULT_DBC, AxisError, AxisState, CanDecodeError,
                            CanEncodeError, CanSimpleCodec, ControlMode, InputMode,

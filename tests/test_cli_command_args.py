@@ -3,7 +3,7 @@ from __future__ import annotations
 
 import pytest
 
-from gains.strict import ConfigError
+from gains.config_validation import ConfigError
 from tools.cli import _parser, command_args
 
 

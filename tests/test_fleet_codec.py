@@ -186,7 +186,7 @@ def test_loopback_only_endpoints():
 
 
 def test_fleet_config_is_strict():
-    from gains.strict import ConfigError, from_dict
+    from gains.config_validation import ConfigError, from_dict
     cfg = from_dict(FleetConfig, {"fleet": "six", "robot_id": 5,
                                   "connect_endpoints": ["tcp/127.0.0.1:7001"]})
     assert cfg.connect_endpoints == ("tcp/127.0.0.1:7001",) and cfg.robot_id == 5

@@ -14,7 +14,7 @@ import numpy as np
 import pytest
 
 from firmware_py.realtime import RealtimeConfig, apply_realtime
-from gains.strict import ConfigError
+from gains.config_validation import ConfigError
 from hal.can_bus import CanBusConfig
 from hal.interfaces import HalError
 from sim_hal.camera import FrameRenderer, SimCameraConfig

@@ -17,7 +17,7 @@ from firmware_py.lifecycle import ExitCode, LifecycleState
 from firmware_py.loop import (ControlLoop, ControlOutput, LoopConfig, open_loop_telemetry,
                               telemetry_columns)
 from firmware_py.telemetry import TelemetryWriter, read_telemetry, read_telemetry_metadata
-from gains.strict import ConfigError, from_dict
+from gains.config_validation import ConfigError, from_dict
 from hal.interfaces import DriveStatus, SimClock
 from sim_hal.direct_drive import DirectBallSensor, DirectDrive
 from sim_hal.plant_protocol import RigidFramePlant

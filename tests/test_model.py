@@ -8,7 +8,7 @@ from scipy.integrate import solve_ivp
 from gains.models.base import ControlAffinePlant
 from gains.models.butterfly import Butterfly, ButterflyParams
 from gains.models.centre_path import CentrePath
-from gains.strict import ConfigError
+from gains.config_validation import ConfigError
 
 RNG = np.random.default_rng(1)
 STATES = [np.array([RNG.uniform(-3, 3), RNG.uniform(-3, 3), RNG.uniform(-2, 2), RNG.uniform(-2, 2)])

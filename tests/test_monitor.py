@@ -13,7 +13,7 @@ import pytest
 from firmware_py.controller import FIELDS
 from firmware_py.fleet_zenoh import free_loopback_port
 from firmware_py.loop import LoopConfig, open_loop_telemetry
-from gains.strict import ConfigError
+from gains.config_validation import ConfigError
 from tools.cmd_monitor import parse_http
 from tools.monitor import MonitorState
 from tools.monitor_file import load_track

@@ -21,7 +21,7 @@ from hypothesis import strategies as st
 
 from firmware_py.laws import make_law
 from firmware_py.phase import Phase
-from gains.strict import ConfigError
+from gains.config_validation import ConfigError
 from gains.table import GainTable
 from tools.config import SECTIONS, load_config
 
@@ -156,7 +156,7 @@ def test_any_control_section_that_loads_gives_bounded_commands(tmp_path, k_late,
 
 def test_the_writer_round_trips_the_defaults(tmp_path):
     """The TOML writer is sound: the defaults written out load back equal."""
-    from gains.strict import to_dict
+    from gains.config_validation import to_dict
     doc = {name: to_dict(getattr(load_config(None), name)) for name in SECTIONS}
     doc["control"]["h_max_s"] = 1e300          # TOML has inf, but keep a plain number too
     cfg = _load(tmp_path, doc)

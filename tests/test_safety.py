@@ -7,7 +7,7 @@ import pytest
 from hypothesis import given, strategies as st
 
 from firmware_py import safety
-from gains.strict import ConfigError
+from gains.config_validation import ConfigError
 from hal.interfaces import BallSample, DriveStatus, EncoderSample
 
 

@@ -5,7 +5,7 @@ import time
 import numpy as np
 import pytest
 
-from gains.strict import ConfigError, from_dict
+from gains.config_validation import ConfigError, from_dict
 from hal.interfaces import BallSensor, SimClock
 from sim_hal.camera import FrameRenderer, SceneConfig, SimCameraConfig, SimCameraSensor
 from sim_hal.scripted_motion import OrbitLikeMotion

@@ -5,7 +5,7 @@ One table (`BOUNDS`: command -> option -> `Bound`) and one check (`check_bounds`
 (NaN, inf, 1e308, a negative seed, a zero job count, ...) is one line naming the option
 and exit code 2, and nothing has been created, armed or computed. The ranges are what
 the code can do in bounded time and memory, not what is sensible for the robot (that is
-the config schema's job, `gains.strict` / the dataclasses, which also check
+the config schema's job, `gains.config_validation` / the dataclasses, which also check
 --torque-limit against the hardware maximum): e.g. a camera faster than
 1 kHz makes the simulated ball channel queue millions of exposures per tick, a duration
 beyond 1e6 s (11.6 days) overflows nothing but is certainly a typo.
@@ -15,7 +15,7 @@ from __future__ import annotations
 import math
 from dataclasses import dataclass
 
-from gains.strict import ConfigError
+from gains.config_validation import ConfigError
 
 
 def _fmt(v: float) -> str:

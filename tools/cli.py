@@ -16,7 +16,7 @@ from __future__ import annotations
 import argparse
 import sys
 
-from gains.strict import ConfigError
+from gains.config_validation import ConfigError
 
 COMMANDS = {
     "gains": ("tools.cmd_gains", "design a gain table (orbit, LQR, sync terms)"),

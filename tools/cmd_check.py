@@ -17,7 +17,7 @@ from __future__ import annotations
 import sys
 import threading
 
-from gains.strict import ConfigError
+from gains.config_validation import ConfigError
 from tools.common import emit_json
 
 
@@ -114,7 +114,7 @@ def fleet_checks(args, cfg) -> list:
 
 
 def run(args) -> int:
-    from gains.strict import to_dict
+    from gains.config_validation import to_dict
     from tools.config import load_config
     from tools.lab_config import lab_setup
     _options(args)

@@ -13,7 +13,7 @@ import signal
 import threading
 import time
 
-from gains.strict import ConfigError
+from gains.config_validation import ConfigError
 
 
 def add_arguments(p):

@@ -18,7 +18,7 @@ import os
 import sys
 from pathlib import Path
 
-from gains.strict import ConfigError
+from gains.config_validation import ConfigError
 from tools.cmd_run import stream_config
 from tools.common import Progress, emit_json
 

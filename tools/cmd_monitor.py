@@ -11,7 +11,7 @@ from __future__ import annotations
 import re
 import sys
 
-from gains.strict import ConfigError
+from gains.config_validation import ConfigError
 
 _HTTP_RE = re.compile(r"^(?P<host>[A-Za-z0-9.\-]+|\[[0-9a-fA-F:]+\]):(?P<port>\d{1,5})$")
 _LOOPBACK_HOSTS = re.compile(r"^(127\.\d{1,3}\.\d{1,3}\.\d{1,3}|localhost|\[::1\])$")

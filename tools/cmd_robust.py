@@ -15,7 +15,7 @@ import os
 import sys
 from pathlib import Path
 
-from gains.strict import ConfigError
+from gains.config_validation import ConfigError
 from tools import robust as R
 from tools.common import Progress, floats
 

@@ -16,7 +16,7 @@ import math
 import sys
 from pathlib import Path
 
-from gains.strict import ConfigError
+from gains.config_validation import ConfigError
 from tools.common import Progress, emit_json
 
 
@@ -135,7 +135,7 @@ def _realtime(args, lab, prog):
 
 
 def _lab_dict(lab) -> dict:
-    from gains.strict import to_dict
+    from gains.config_validation import to_dict
     return {name: to_dict(getattr(lab, name)) for name in ("motor", "can", "camera", "realtime")}
 
 

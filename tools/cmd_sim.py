@@ -5,7 +5,7 @@ import json
 import math
 import sys
 
-from gains.strict import ConfigError
+from gains.config_validation import ConfigError
 from tools.common import Progress, emit_json, floats
 
 

@@ -25,7 +25,7 @@ import sys
 import threading
 import time
 
-from gains.strict import ConfigError
+from gains.config_validation import ConfigError
 from tools.common import floats
 
 

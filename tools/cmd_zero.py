@@ -18,7 +18,7 @@ import statistics
 import sys
 import time
 
-from gains.strict import ConfigError
+from gains.config_validation import ConfigError
 from tools.common import emit_json
 
 TWO_PI = 2.0 * math.pi

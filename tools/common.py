@@ -9,7 +9,7 @@ import sys
 import threading
 import time
 
-from gains.strict import ConfigError
+from gains.config_validation import ConfigError
 
 
 def floats(text: str, n: int | None = None, name: str = "value") -> tuple[float, ...]:

@@ -12,7 +12,7 @@ from dataclasses import dataclass, field
 from gains.design import DesignConfig
 from gains.models.butterfly import ButterflyParams
 from gains.orbit import OrbitSpec
-from gains.strict import ConfigError, from_dict, load_toml
+from gains.config_validation import ConfigError, from_dict, load_toml
 
 SECTIONS: dict[str, type] = {}
 
@@ -61,7 +61,7 @@ class Config:
         return Config(s)
 
     def as_dict(self) -> dict:
-        from gains.strict import to_dict
+        from gains.config_validation import to_dict
         return {k: to_dict(v) for k, v in self._s.items()}
 
 

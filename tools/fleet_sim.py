@@ -66,7 +66,7 @@ from firmware_py.loop import ControlLoop, LoopConfig
 from firmware_py.reference import SCHEMES
 from firmware_py.phase import convergence
 from gains.models.butterfly import ButterflyParams
-from gains.strict import require_finite, require_positive
+from gains.config_validation import require_finite, require_positive
 from gains.table import GainTable
 from hal.interfaces import SimClock
 from sim_hal.ball_sensors import BALL_NOISE_RAD, VELOCITY_NOISE_RAD_S

@@ -13,7 +13,7 @@ from dataclasses import dataclass
 from typing import Literal
 
 from firmware_py.realtime import RealtimeConfig
-from gains.strict import ConfigError
+from gains.config_validation import ConfigError
 from hal.can_motor import CanMotorConfig
 
 #: the driver's defaults (hal.can_motor.CanMotorConfig): [motor] takes them, never copies them

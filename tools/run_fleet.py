@@ -17,7 +17,7 @@ from __future__ import annotations
 import sys
 import time
 
-from gains.strict import ConfigError
+from gains.config_validation import ConfigError
 
 #: options that only make sense in a fleet (an error without --fleet)
 FLEET_ONLY = ("scheme", "zenoh_listen", "zenoh_connect", "zenoh_config", "time_source",

@@ -20,7 +20,7 @@ from firmware_py.estimate import EstimatorConfig
 from firmware_py.laws import LawConfig
 from firmware_py.phase import BAND_MIN_S, PeriodCounter, convergence
 from gains.models.butterfly import ButterflyParams
-from gains.strict import require_finite, require_positive
+from gains.config_validation import require_finite, require_positive
 from gains.table import IDX, GainTable
 from hal.interfaces import BallSample, DriveStatus, EncoderSample
 from sim_hal.ball_sensors import BALL_NOISE_RAD, VELOCITY_NOISE_RAD_S

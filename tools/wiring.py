@@ -20,7 +20,7 @@ import math
 import sys
 from dataclasses import dataclass
 
-from gains.strict import ConfigError
+from gains.config_validation import ConfigError
 from hal.interfaces import BackendUnavailable
 from tools.common import floats
 

@@ -16,7 +16,7 @@ import cv2
 import numpy as np
 
 from gains.files import check_distinct, check_output_path
-from gains.strict import ConfigError
+from gains.config_validation import ConfigError
 from vision.geometry import CalibrationError, CameraCalibration, CameraModel, varphi_from_plane
 
 

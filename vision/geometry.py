@@ -22,7 +22,7 @@ from pathlib import Path
 import cv2
 import numpy as np
 
-from gains.strict import ConfigError, from_dict, to_dict
+from gains.config_validation import ConfigError, from_dict, to_dict
 
 #: file-format tag and version of a saved calibration
 CALIBRATION_FORMAT = "bfly.camera_calibration"

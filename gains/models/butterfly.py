@@ -18,7 +18,7 @@ from pathlib import Path
 import numpy as np
 
 from gains.models.centre_path import CentrePath
-from gains.strict import ConfigError, from_dict, load_toml, require_finite, require_positive
+from gains.config_validation import ConfigError, from_dict, load_toml, require_finite, require_positive
 
 
 #: upper plausibility limits of the physical parameters (a robot on a desk on Earth-like

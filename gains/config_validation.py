@@ -1,4 +1,11 @@
-"""Strict, typed loading of nested dataclasses from TOML-like dicts.
+"""Config validation for the whole product: strict, typed loading of nested dataclasses
+from TOML-like dicts (`from_dict`, `to_dict`, `load_toml`), `ConfigError`, and the value
+checks (`require_finite`, `require_positive`) every room's config dataclasses use.
+
+It lives in gains/ because that is the one room every other room may import and gains
+itself may import none of them: gains' own configs (`DesignConfig`, `OrbitSpec`, the
+model parameters) are validated by it, so it cannot sit above gains. The schema of the
+config file (which sections, which dataclasses) is `tools/config.py`.
 
 Every config section is a frozen dataclass whose field names carry their units
 (`torque_limit_nm`, `period_s`). `from_dict` refuses unknown keys and wrong types,
