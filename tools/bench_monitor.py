@@ -2,8 +2,9 @@
 
 - `stream_cost` (section control): the loop's p99 lateness at 500 Hz with the live stream
   off and on, alternating runs (off, on, off, on, ...) so that a change of the host's load
-  hits both alike; a real monitor session on loopback receives the stream meanwhile.
-  Target: on - off <= 0.05 ms.
+  hits both alike; a real monitor session on loopback receives the stream meanwhile. Run
+  with the default scheduler and with SCHED_FIFO (the lab's `[realtime]`); the target,
+  on - off <= 0.05 ms, is judged on SCHED_FIFO where the process may use it.
 - `bench_monitor` (section monitor): `bfly monitor --file` of a 10-minute 500 Hz
   telemetry file (300,000 rows in the loop's layout): the server side (read, decimate,
   serialize the page's data) and, where Chromium and Playwright are installed, the whole
@@ -29,37 +30,58 @@ CHROMIUM_ARGS = ["--no-sandbox", "--disable-gpu", "--disable-quic", "--no-first-
 
 
 def stream_cost(ctx: BenchContext) -> list[Figure]:
+    """The stream's cost to the loop: p99 lateness on - off, as the lab runs the loop
+    (SCHED_FIFO, docs/lab.md `[realtime]`) where this process may, and with the default
+    scheduler. The target is judged on the lab's configuration when it applies; without
+    real-time rights it falls back to the default scheduler's pair (and says so)."""
     from firmware_py.fleet_zenoh import free_loopback_port
-    from tools.bench_loop import measure_timing
-    from firmware_py.stream import StreamConfig
+    from firmware_py.realtime import RealtimeConfig
     from tools.monitor import MonitorNode, MonitorState
     pairs, d = ctx.pick(2, 6), ctx.pick(2.0, 3.0)
     ep = f"tcp/127.0.0.1:{free_loopback_port()}"
     st = MonitorState()
-    ctx.say(f"control: loop lateness at 500 Hz, live stream off / on, {pairs} pairs of {d:g} s")
-    off, on, runs = [], [], []
+    ctx.say(f"control: loop lateness at 500 Hz, live stream off / on, {pairs} pairs of {d:g} s, "
+            "default scheduler and SCHED_FIFO")
     with MonitorNode(st, ep):
-        for _ in range(pairs):
-            a = measure_timing(500.0, d)
-            b = measure_timing(500.0, d, stream=StreamConfig(connect_endpoints=(ep,)))
-            off.append(a["lateness_p99_ms"])
-            on.append(b["lateness_p99_ms"])
-            runs.append({"off": a, "on": b})
+        other = _stream_pairs(ep, ctx.pick(1, pairs), d, None)
+        fifo = _stream_pairs(ep, pairs, d, RealtimeConfig(enabled=True, lock_memory=False))
         time.sleep(0.3)
         received = sum(len(r["rows"]) for r in st.snapshot()["robots"])
-    ctx.details["stream_cost_runs"] = runs
-    p_off, p_on = statistics.median(off), statistics.median(on)
-    note = (f"median of {pairs} alternating {d:g} s runs each (p99 per run off: "
-            f"{', '.join(f'{v:.3f}' for v in off)}; on: {', '.join(f'{v:.3f}' for v in on)} ms); "
-            f"the monitor received {received} samples")
+    ctx.details["stream_cost_runs"] = {"default": other["runs"], "fifo": fifo["runs"]}
+    fifo_ok = all("sched_policy" in r[k]["realtime"]["applied"]
+                  for r in fifo["runs"] for k in ("off", "on"))
     if received == 0:
-        return [_unavailable("stream_p99_cost_500hz_ms", "ms", "the monitor received nothing; " + note,
-                             ("<=", 0.05))]
+        return [_unavailable("stream_p99_cost_500hz_ms", "ms",
+                             "the monitor received nothing; " + other["note"], ("<=", 0.05))]
+    judged, how = (fifo, "SCHED_FIFO priority 50 (the lab's [realtime])") if fifo_ok else \
+        (other, "the default scheduler (no real-time rights here: "
+                + "; ".join(fifo["runs"][0]["off"]["realtime"]["warnings"]) + ")")
+    note = f"{how}: {judged['note']}; the monitor received {received} samples"
     return _stream_unit_costs() + [
-            Figure("lateness_p99_stream_off_500hz_ms", p_off, "ms", note=note),
-            Figure("lateness_p99_stream_on_500hz_ms", p_on, "ms",
-                   baseline="lateness_p99_stream_off_500hz_ms", note=note),
-            Figure("stream_p99_cost_500hz_ms", p_on - p_off, "ms", ("<=", 0.05), note=note)]
+        Figure("lateness_p99_stream_off_500hz_ms", judged["off"], "ms", note=note),
+        Figure("lateness_p99_stream_on_500hz_ms", judged["on"], "ms",
+               baseline="lateness_p99_stream_off_500hz_ms", note=note),
+        Figure("stream_p99_cost_500hz_ms", judged["on"] - judged["off"], "ms", ("<=", 0.05),
+               note=note),
+        Figure("stream_p99_cost_500hz_default_sched_ms", other["on"] - other["off"], "ms",
+               note=f"default scheduler, for comparison (no target: on a shared host its "
+                    f"run-to-run spread exceeds 0.05 ms): {other['note']}")]
+
+
+def _stream_pairs(ep: str, pairs: int, d: float, realtime) -> dict:
+    """Alternating runs (off, on, off, on, ...): median p99 of each, the runs, a note."""
+    from firmware_py.stream import StreamConfig
+    from tools.bench_loop import measure_timing
+    off, on, runs = [], [], []
+    for _ in range(pairs):
+        a = measure_timing(500.0, d, realtime=realtime)
+        b = measure_timing(500.0, d, stream=StreamConfig(connect_endpoints=(ep,)), realtime=realtime)
+        off.append(a["lateness_p99_ms"])
+        on.append(b["lateness_p99_ms"])
+        runs.append({"off": a, "on": b})
+    note = (f"median of {pairs} alternating {d:g} s runs each (p99 per run off: "
+            f"{', '.join(f'{v:.3f}' for v in off)}; on: {', '.join(f'{v:.3f}' for v in on)} ms)")
+    return {"off": statistics.median(off), "on": statistics.median(on), "runs": runs, "note": note}
 
 
 def _stream_unit_costs() -> list[Figure]:
