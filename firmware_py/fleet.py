@@ -84,7 +84,8 @@ contributing, and its stream is *verified*: its tau has advanced at a plausible 
 at least `rate_baseline_s` (so a new, restarted or rebased stream counts after 0.25 s).
 
 A robot that restarts (a new boot id while the old stream stops) is accepted at once (a
-fresh stream; with a key, if its sender time is later than the old stream's). A stream silent for `resync_after_s`, or whose liveliness token went away,
+fresh stream; with a key, if its sender time is later than the old stream's). A stream silent for
+`resync_after_s`, or whose liveliness token went away,
 starts afresh too (no consistency check against its old messages). Without authentication
 a peer that forges messages under another robot's id can at worst get that id dropped
 (flagged untrusted) or have single messages ignored; it cannot move the id's tau

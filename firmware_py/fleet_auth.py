@@ -13,8 +13,8 @@ sequence number and boot id are under the tag).
 Without a key a fleet trusts every process that can reach its Zenoh sessions (on one
 host: every local process) - the checks in `firmware_py.fleet` only limit the damage.
 
-Make a key (32 random bytes, readable by its owner only):
-``python -c "import os, secrets; fd = os.open('fleet.key', os.O_WRONLY | os.O_CREAT | os.O_EXCL, 0o600); os.write(fd, secrets.token_bytes(32))"``
+Make a key (32 random bytes, readable by its owner only) with the command in docs/fleet.md
+(`os.open('fleet.key', O_WRONLY | O_CREAT | O_EXCL, 0o600)`, then 32 bytes of `secrets.token_bytes`)
 and copy it to every robot's machine with the same permissions.
 """
 from __future__ import annotations

@@ -8,7 +8,8 @@
   +-eps/k0 (no wind-up during the catch-up), the sync term keeps its bound k/|b|, and inside
   the layer sigma integrates s - n^T xi = h:
   a persistent disturbance (friction) no longer leaves a lateness bias (eps * drift / k
-  from the boundary layer, and -n^T xi_bias from the transverse offset it causes). sigma is the law's only state; it advances with theta, never
+  from the boundary layer, and -n^T xi_bias from the transverse offset it causes). sigma is the law's only
+  state; it advances with theta, never
   with time, and is reset when the sync term is switched off.
   Time scaling (`rate_exponent` = p > 0): the sync term is multiplied by
   rho^p, rho = dvarphi / theta_dot*(theta) (clipped to [0, RHO_MAX = 2.5]; needs the
@@ -35,7 +36,7 @@ import math
 from dataclasses import dataclass
 from typing import NamedTuple
 
-from gains.config_validation import require_finite, require_positive
+from gains.config_validation import require_positive
 from gains.table import IDX
 
 TWO_PI = 2.0 * math.pi

@@ -197,7 +197,8 @@ class GainTable:
         except (UnicodeDecodeError, ValueError) as exc:
             raise GainTableError(f"{name}: metadata is not valid JSON ({exc})") from None
         if not isinstance(meta, dict) or meta.get("format") != FORMAT:
-            raise GainTableError(f"{name}: not a bfly gain table (format {meta.get('format') if isinstance(meta, dict) else meta!r})")
+            fmt = meta.get("format") if isinstance(meta, dict) else meta
+            raise GainTableError(f"{name}: not a bfly gain table (format {fmt!r})")
         if meta.get("version") != VERSION:
             raise GainTableError(f"{name}: gain table format version {meta.get('version')!r} is not "
                                  f"supported (this bfly reads version {VERSION}); redesign with `bfly gains`")

@@ -23,7 +23,8 @@ these lines are passed on: well-formed classic frames (``tIIIL..``, ``TIIIIIIIIL
 ``rIIIL``, ``RIIIIIIIIL``; data length = 2 x DLC hex digits, an optional 4-digit
 timestamp) and the adapter's replies and reports (``V1013``, ``v1013``, ``NA1B2``, status
 flags ``F00``, error reports ``E00000000``: `hal.slcan_status`). Everything else is
-garbage, dropped and counted in `garbage_lines`: a malformed frame (which python-can's own parser would raise on, killing the reader), any
+garbage, dropped and counted in `garbage_lines`: a malformed frame (which python-can's own parser would raise
+on, killing the reader), any
 line longer than `MAX_LINE` bytes (longer than any slcan frame: its bytes are discarded as
 they arrive, never buffered), non-ASCII lines. Empty lines (the adapter's OK, a bare CR or
 BEL) carry nothing and are dropped uncounted. `garbage_bytes` counts the bytes dropped.

@@ -10,7 +10,8 @@ tick). What remains is the host: a bare Python sleep loop at 500 Hz with nothing
 running is up to 18-47 ms late (p99 4-35 ms; `bfly bench control`, figures
 host_sleep_lateness_* and host_busy_gap_max_ms: even a loop that never sleeps is not run for
 > 5 ms several times a second), the hypervisor descheduling the VM's CPUs. The timing of a
-run: `scripts/telemetry_timing.py TELEMETRY.csv`; GC pauses: `scripts/gc_pauses.py run ...`. Both processes of the pair stall that way, the torque is held
+run: `scripts/telemetry_timing.py TELEMETRY.csv`; GC pauses: `scripts/gc_pauses.py run ...`. Both processes of
+the pair stall that way, the torque is held
 through each stall, and from h0 = 15 s (the sync law pushing xi to ~2.7 rad/s) the ball is
 usually lost within 5-30 s; held on the orbit (h0 = 0) it survives 30 s.
 
@@ -18,7 +19,6 @@ The encoder staleness limit is 100 control periods (0.2 s) for these runs; the 3
 limit itself is tested in lock-step (tests/test_run.py, tests/test_can_driver.py).
 """
 import json
-import os
 import signal
 import socket
 import subprocess
@@ -27,7 +27,6 @@ import time
 from pathlib import Path
 
 import numpy as np
-import pytest
 
 from firmware_py.lifecycle import LifecycleState
 from firmware_py.telemetry import read_telemetry

@@ -20,7 +20,8 @@ from tools.bench_sections import Figure
 from tools.cli import main
 from tools.cmd_bench import figure_records, format_table, resolve_sections
 
-GAINS_KEYS = ("synthesis_s", "synthesis_cpu_s", "synthesis_blas1_s", "hamiltonian_flow_s", "riccati_schur_s", "riccati_sweep_s",
+GAINS_KEYS = ("synthesis_s", "synthesis_cpu_s", "synthesis_blas1_s", "hamiltonian_flow_s", "riccati_schur_s",
+              "riccati_sweep_s",
               "riccati_rel_diff", "riccati_schur_ext_s", "riccati_sweep_ext_s",
               "riccati_rel_diff_ext", "lookup_median_us", "lookup_p99_us")
 CONTROL_KEYS = ("law_tick_median_us", "law_tick_p99_us", "controller_step_median_us",
@@ -110,9 +111,9 @@ def test_targets_marks_and_ratios_are_consistent(quick_run):
         expect = fig["value"] <= float(x) if op == "<=" else fig["value"] >= float(x)
         assert fig["pass"] is expect
     n_ratios = 0
-    for sec, body in res["sections"].items():
+    for body in res["sections"].values():
         figs = body["figures"]
-        for name, fig in figs.items():
+        for fig in figs.values():
             if fig["target"] is None:
                 assert fig["pass"] is None
             if fig["ratio"] is not None:

@@ -2,7 +2,6 @@
 status reports, and a bus-off injected on the simulated bus stopping `bfly run`."""
 import errno
 import json
-import socket
 import time
 
 import can
@@ -15,9 +14,6 @@ from hal.can_motor import CanMotorConfig, CanMotorDriver
 from hal.can_state import BusState, decode_error_frame, error_frame
 from hal.interfaces import DriveFault, SimClock
 from hal.slcan_status import status_frame
-from sim_hal.can_drive_config import SimDriveConfig
-from sim_hal.sim_can_motor import SimulatedCanMotor
-from sim_hal.plant_protocol import RigidFramePlant
 from sim_hal.slcan_server import SlcanServer
 from tools.cli import main
 

@@ -39,7 +39,8 @@ def _check(robot, *extra, config=None):
                   "--json", "-"] + list(extra)
     if config:
         cmd = BFLY + ["check", "--config", str(config), "--ball", "udp", "--ball-listen",
-                      f"127.0.0.1:{robot['udp']}", "--non-interactive", "--measure-s", "0.6", "--watchdog-wait-s", "0.8",
+                      f"127.0.0.1:{robot['udp']}", "--non-interactive", "--measure-s", "0.6",
+                      "--watchdog-wait-s", "0.8",
                       "--json", "-"] + list(extra)
     p = subprocess.run(cmd, cwd=ROOT, capture_output=True, text=True, timeout=120)
     assert p.returncode in (0, 1), p.stderr

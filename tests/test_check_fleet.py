@@ -13,9 +13,9 @@ import pytest
 
 zenoh = pytest.importorskip("zenoh")
 
-from firmware_py.fleet_member import FleetMemberConfig
-from firmware_py.fleet_zenoh import free_loopback_port
-from tools.preflight_fleet import FAIL_S, fleet_clock_checks, session_config
+from firmware_py.fleet_member import FleetMemberConfig  # noqa: E402 (after the importorskip)
+from firmware_py.fleet_zenoh import free_loopback_port  # noqa: E402
+from tools.preflight_fleet import FAIL_S, fleet_clock_checks, session_config  # noqa: E402
 
 INJECTED_S = 0.5
 

@@ -133,9 +133,11 @@ def run_stack(tel_path, *, h0_s: float = 1.0, duration_s: float = 4.0, seed: int
             hide_ball_at(inner, clock, hide_ball_at_s)
     ball = FaultyBallSensor(inner, clock, **(ball_faults or {}))
     if unplug_at_s is not None:
-        def unplug(t_from, t_to, _done=[]):
-            if t_to >= unplug_at_s and not _done:
-                _done.append(t_to)
+        done = []
+
+        def unplug(t_from, t_to):
+            if t_to >= unplug_at_s and not done:
+                done.append(t_to)
                 motor.unplug()
         clock.add_listener(unplug)
     objs = {"clock": clock, "plant": plant, "ctl": ctl, "motor": motor, "ball": ball}

@@ -105,7 +105,7 @@ def test_emulated_liveliness_join_clean_leave_and_crash(clock_net):
     alive = lambda who, t: ex[0].peers(t)[who].alive if who in ex[0].peers(t) else None
 
     def loop(t):
-        for i, e in ex.items():
+        for e in ex.values():
             e.publish(t, 100.0 + t, PeerStatus.ACTIVE, 1.0)
 
     tick_until(clock, 1.0, loop)

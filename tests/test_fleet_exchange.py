@@ -319,7 +319,6 @@ def test_sequence_jump_is_refused():
 
 
 def test_wrong_fleet_and_key_mismatch():
-    clock = SimClock()
     rx = make(0)
     other = FleetExchange(FleetConfig(fleet="other", robot_id=1))
     other.set_sender(Link(rx))
@@ -345,7 +344,6 @@ def test_own_echo_is_ignored_and_an_impostor_of_our_id_is_flagged():
 
 
 def test_flood_is_cut_to_ten_times_the_nominal_rate_cheaply():
-    clock = SimClock()
     rx = make(0)
     rx.on_liveliness(1, True, 0.0)
     rx.on_liveliness(2, True, 0.0)

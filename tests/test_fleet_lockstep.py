@@ -13,7 +13,7 @@ import numpy as np
 import pytest
 
 from firmware_py.fleet import PeerStatus
-from firmware_py.laws import LawConfig, sync_torque_bound
+from firmware_py.laws import LawConfig
 from gains.table import GainTable
 from tools import cmd_fleet
 from tools.fleet_sim import (FleetSimConfig, bench_lockstep, initial_state, plan_robots,

@@ -315,7 +315,7 @@ def test_a_taken_listen_port_fails_to_open_cleanly(nodes, fleet_name):
     p0 = free_loopback_port()
     nodes(FleetConfig(fleet=fleet_name, robot_id=0, listen_endpoint=ep(p0)))
     clash = ZenohFleet(FleetConfig(fleet=fleet_name, robot_id=1, listen_endpoint=ep(p0)))
-    with pytest.raises(Exception):
+    with pytest.raises(Exception):  # noqa: B017 - whatever zenoh raises for a port in use
         clash.open()
     assert not clash.is_open
     clash.close()

@@ -23,7 +23,6 @@ from pathlib import Path
 
 import cv2
 import numpy as np
-import pytest
 
 from hal.can_bus import CanBusConfig
 from sim_hal.camera import FrameRenderer, SimCameraConfig

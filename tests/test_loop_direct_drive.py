@@ -124,7 +124,7 @@ def test_ball_sensor_rate_delay_and_values():
     with DirectDrive(plant, clock) as d:
         with DirectBallSensor(d, rate_hz=60.0, delay_s=0.025, centre_path=path) as cam:
             seen = {}
-            for k in range(300):                 # 0.6 s at 500 Hz
+            for _ in range(300):                 # 0.6 s at 500 Hz
                 clock.advance(0.002)
                 s = cam.latest()
                 now = clock.now()

@@ -99,7 +99,8 @@ def test_realtime_overrun_skips_without_burst(tmp_path):
     # the tick after the stall is the first grid point after its end, not a catch-up
     end = tel["t_start_s"][i] + tel["compute_s"][i]
     assert tel["t_deadline_s"][i + 1] >= end - 1e-9
-    assert tel["t_deadline_s"][i + 1] - end < 1 / 500.0 + 1e-3   # the next grid point (the tick ends a little after compute)
+    # the next grid point (the tick ends a little after compute)
+    assert tel["t_deadline_s"][i + 1] - end < 1 / 500.0 + 1e-3
     assert tel["skipped"][i + 1] >= 24
     _grid_checks(tel, 500.0, 200)
     assert abs(res.n_ticks + res.timing.skipped_deadlines - 200) <= 3

@@ -5,7 +5,6 @@ import numpy as np
 import pytest
 from scipy.integrate import solve_ivp
 
-from gains.models.butterfly import Butterfly
 from gains.orbit import Constraint, OrbitError, OrbitSpec, build_orbit, period_for_dvarphi0
 
 

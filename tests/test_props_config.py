@@ -13,7 +13,6 @@ from __future__ import annotations
 import dataclasses
 import json
 import math
-import time
 
 import pytest
 from hypothesis import HealthCheck, event, given, settings
@@ -107,7 +106,6 @@ def _load(tmp_path, doc):
 def _law_commands_bounded(control) -> None:
     law = make_law(TABLE, control)
     lim = control.torque_limit_nm
-    T = TABLE.period_s
     theta = 0.0
     for k in range(200):                     # a sweep around the orbit, then back
         theta = (theta + (0.05 if k < 150 else -0.2)) % (2 * math.pi)

@@ -1,5 +1,4 @@
 """Periodic Riccati solvers against closed-form answers, and on the Butterfly design."""
-import math
 
 import numpy as np
 import pytest

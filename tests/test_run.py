@@ -3,7 +3,6 @@ virtual bus, rendered camera images and the real tracker, all in lock-step."""
 import json
 
 import numpy as np
-import pytest
 
 from firmware_py.lifecycle import ExitCode, LifecycleState
 from firmware_py.telemetry import read_telemetry

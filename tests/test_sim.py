@@ -128,7 +128,7 @@ def test_plant_zoh_accuracy_against_tight_reference(default_table):
         up = law(tr_p.update(plant.x), 0.0, plant.x).torque_nm
         ur = law(tr_r.update(ref), 0.0, ref).torque_nm
         plant.step(up, dt)
-        ref = solve_ivp(lambda t, x: model.rhs(x, ur), (0, dt), ref, method="DOP853",
+        ref = solve_ivp(lambda t, x, u=ur: model.rhs(x, u), (0, dt), ref, method="DOP853",
                         rtol=1e-12, atol=1e-13).y[:, -1]
         err = max(err, float(np.max(np.abs(np.array(plant.x) - ref))))
     assert err <= 1e-6

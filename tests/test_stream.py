@@ -11,7 +11,7 @@ import pytest
 from firmware_py.fleet_zenoh import free_loopback_port
 from firmware_py.lifecycle import ExitCode
 from firmware_py.loop import BASE_COLUMNS, ControlLoop, LoopConfig, telemetry_columns
-from firmware_py.stream import (STREAM_COLUMNS, RobotStream, StreamConfig, StreamHub,
+from firmware_py.stream import (STREAM_COLUMNS, StreamConfig, StreamHub,
                                 key_telemetry)
 from tools.monitor import MonitorNode, MonitorState
 

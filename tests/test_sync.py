@@ -38,7 +38,6 @@ def test_sliding_variable_obeys_theorem_1(default_design):
     d = default_design
     tm = TransverseModel(d.orbit)
     A1, A2 = _closed_loop_sync(tm, d.lqr, np.diag(d.config.Q), d.config.R)
-    N = d.theta.size
     interp = lambda arr, th: np.array([np.interp(th % (2 * np.pi), np.append(d.theta, 2 * np.pi),
                                                  np.append(arr[:, i], arr[0, i])) for i in range(arr.shape[1])])
     w = lambda th: 0.003 * np.sin(3 * th) + 0.002      # any input

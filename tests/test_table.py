@@ -6,7 +6,7 @@ import numpy as np
 import pytest
 
 from gains.models.butterfly import ButterflyParams
-from gains.table import COLUMNS, IDX, GainTable, GainTableError
+from gains.table import IDX, GainTable, GainTableError
 
 
 @pytest.fixture()

@@ -1,6 +1,5 @@
 """The simulated camera: rendering, timing (latency, jitter, dropouts) and the BallSensor."""
 import math
-import time
 
 import numpy as np
 import pytest

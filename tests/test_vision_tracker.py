@@ -198,7 +198,7 @@ def _centre_errors(r, states, reset_each=False):
     for k, (th, ph) in enumerate(states):
         if reset_each:
             tr.reset()
-        d = tr.track(r.render(0.0, lambda t: (th, ph)), k / 60.0)
+        d = tr.track(r.render(0.0, lambda t, th=th, ph=ph: (th, ph)), k / 60.0)
         assert d is not None
         tp = r.ball_pixel(th, ph)
         e = np.array([d.u_px, d.v_px]) - tp

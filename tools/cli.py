@@ -109,9 +109,9 @@ def check_options(args) -> None:
     from tools.bounds import check_bounds
     from tools.paths import check_paths
     if args.config and args.command in NO_CONFIG:
-        raise UserError(f"--config: bfly {args.command} does not read a config file "
-                        f"({'it only displays' if args.command == 'monitor' else 'it runs the shipped gain table, plant and laws'}); "
-                        f"drop --config")
+        why = ("it only displays" if args.command == "monitor"
+               else "it runs the shipped gain table, plant and laws")
+        raise UserError(f"--config: bfly {args.command} does not read a config file ({why}); drop --config")
     check_bounds(args.command, args)
     check_paths(args.command, args, args._defaults)
 

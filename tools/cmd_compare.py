@@ -64,7 +64,8 @@ def _k_sweep(args, prog) -> int:
     jobs = [(k, h0, args.rate_exponent) for k in ks for h0 in (10.0, -10.0)]
     with get_context("spawn").Pool(args.jobs) as pool:
         rows = list(pool.imap(_k_one, jobs))
-    lines = ["| k [s/rad] | side | outcome | removed per period [s] | linear theory 2 pi k [s] | t_converge [s] | max abs u [N*m] |",
+    lines = ["| k [s/rad] | side | outcome | removed per period [s] | linear theory 2 pi k [s] | t_converge [s] "
+             "| max abs u [N*m] |",
              "|---|---|---|---|---|---|---|"]
     for r in rows:
         out = "diverged" if r["diverged"] else ("converged" if r["t_converge_s"] is not None else "not yet")
@@ -116,9 +117,9 @@ def run(args) -> int:
         return _k_sweep(args, prog)
     h0s = floats(args.h0, None, "--h0")
     xi0 = floats(args.xi0, 3, "--xi0")
-    laws = [l for l in args.laws.split(",") if l]
+    laws = [name for name in args.laws.split(",") if name]
     from tools.cli import UserError
-    bad = [l for l in laws if l not in LAWS]
+    bad = [name for name in laws if name not in LAWS]
     if bad:
         raise UserError(f"unknown law(s) {bad}; choose from {list(LAWS)}")
     if args.quick:
@@ -133,7 +134,7 @@ def run(args) -> int:
     rows = []
     from tools.progress import Progress as Bar
     with get_context("spawn").Pool(args.jobs) as pool, Bar(len(jobs), "compare") as bar:
-        for i, r in enumerate(pool.imap(_run_one, jobs), 1):
+        for r in pool.imap(_run_one, jobs):
             rows.append(r)
             bar.update(1)
         basins = {}
@@ -145,7 +146,8 @@ def run(args) -> int:
         if "tvlqr" in laws:
             prog("bisection: largest time shift TV-LQR survives")
             for sign, name in ((1, "late"), (-1, "early")):
-                basins[f"tvlqr_survives_shift_{name}_s"] = _bisect(pool, "tvlqr", math.inf, 0.01, 2.0, sign, 30.0, steps)
+                basins[f"tvlqr_survives_shift_{name}_s"] = _bisect(pool, "tvlqr", math.inf, 0.01, 2.0, sign,
+                                                                   30.0, steps)
     with open(out / "compare.csv", "w", newline="") as fh:
         w = csv.DictWriter(fh, fieldnames=list(rows[0]))
         w.writeheader()
@@ -168,7 +170,8 @@ def _markdown(rows, basins) -> str:
     lines = ["| law | h0 [s] | xi0 | outcome | t_converge [s] | max abs u [N*m] | saturated |",
              "|---|---|---|---|---|---|---|"]
     for r in sorted(rows, key=lambda r: (r["law"], r["xi0_scale"], r["h0"])):
-        outcome = "diverged" if r["diverged"] else ("converged" if r["t_converge_s"] is not None else "held, not synced")
+        outcome = "diverged" if r["diverged"] else (
+            "converged" if r["t_converge_s"] is not None else "held, not synced")
         tc = f"{r['t_converge_s']:.1f}" if r["t_converge_s"] is not None else "-"
         lines.append(f"| {r['law']} | {r['h0']:g} | {'yes' if r['xi0_scale'] else 'no'} | {outcome} | {tc} | "
                      f"{r['max_abs_u']:.3f} | {100 * r['saturated_fraction']:.1f} % |")

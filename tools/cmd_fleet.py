@@ -12,7 +12,6 @@ stopped at once and what they measured up to then is merged and written, marked
 """
 from __future__ import annotations
 
-import json
 import math
 import os
 import sys
@@ -94,7 +93,8 @@ def _model_arguments(p):
     p.add_argument("--jitter", type=float, default=0.001, help="lock-step link jitter, s")
     p.add_argument("--loss", type=float, default=0.0, help="lock-step link loss, 0..1")
     p.add_argument("--inertia-errors", dest="inertia_errors",
-                   help="per-robot relative frame-inertia errors e0,e1,... (0.05 = +5 %%; write --inertia-errors=-0.03,0.05 when the first is negative)")
+                   help="per-robot relative frame-inertia errors e0,e1,... (0.05 = +5 %%; write "
+                        "--inertia-errors=-0.03,0.05 when the first is negative)")
     p.add_argument("--model-spread", type=float, default=0.02, dest="model_spread",
                    help="without --inertia-errors: seeded uniform errors in +-this")
     p.add_argument("--friction", action="store_true", help="friction on every robot")

@@ -2,7 +2,6 @@
 from __future__ import annotations
 
 import json
-import math
 from pathlib import Path
 
 from tools.common import Progress, floats
@@ -60,16 +59,20 @@ def run(args) -> int:
 def format_summary(s: dict) -> str:
     lines = [
         f"gain table        {s.get('table_path', '')}",
-        f"orbit period      {s['period_s']:.6g} s   (reachable {s['reachable_period_s'][0]:.3g} .. {s['reachable_period_s'][1]:.3g} s)",
-        f"dvarphi(0)        {s['dvarphi0']:.6f} rad/s   (range {s['dvarphi_range'][0]:.3f} .. {s['dvarphi_range'][1]:.3f})",
+        f"orbit period      {s['period_s']:.6g} s   (reachable {s['reachable_period_s'][0]:.3g} .. "
+        f"{s['reachable_period_s'][1]:.3g} s)",
+        f"dvarphi(0)        {s['dvarphi0']:.6f} rad/s   (range {s['dvarphi_range'][0]:.3f} .. "
+        f"{s['dvarphi_range'][1]:.3f})",
         f"max |u*|          {s['max_abs_u_ff'] * 1e3:.2f} mN*m",
         f"min normal force  {s['normal_force_min_n'] * 1e3:.2f} mN",
         f"Floquet |mult|    xi: {', '.join(f'{v:.3g}' for v in s['floquet_abs'])}",
         f"                  (xi,h): {', '.join(f'{v:.3g}' for v in s['floquet_abs_extended'])}",
-        f"b(theta)          {s['min_abs_b']:.4g} .. {s['max_abs_b']:.4g}   sup 1/|b| = {s['sup_inv_b']:.4g} N*m per s/rad of k",
+        f"b(theta)          {s['min_abs_b']:.4g} .. {s['max_abs_b']:.4g}   sup 1/|b| = {s['sup_inv_b']:.4g} "
+        "N*m per s/rad of k",
         f"Gramian min eig   xi: {s['gramian_min_eig']:.4g}   (xi,h): {s['gramian_min_eig_extended']:.4g}",
         f"Riccati methods   agree to {s['riccati_methods_rel_diff']:.2e} (relative, on P)",
-        f"max |K|           {', '.join(f'{v:.4g}' for v in s['K_abs_max'])}   K_h in [{s['K_h_range'][0]:.3g}, {s['K_h_range'][1]:.3g}] N*m/s",
+        f"max |K|           {', '.join(f'{v:.4g}' for v in s['K_abs_max'])}   "
+        f"K_h in [{s['K_h_range'][0]:.3g}, {s['K_h_range'][1]:.3g}] N*m/s",
         f"synthesis         {s['synthesis_s']:.2f} s",
     ]
     return "\n".join(lines)

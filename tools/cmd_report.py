@@ -26,7 +26,6 @@ def add_arguments(p):
 
 
 def _robust_one(job):
-    from firmware_py.estimate import EstimatorConfig
     from firmware_py.laws import LawConfig
     from gains.table import GainTable
     from sim_hal.plant import PlantConfig
@@ -205,7 +204,8 @@ def _markdown(R: dict) -> str:
     L += [f"- {k}: {_fmt(v)}" for k, v in R["one_robot"].items()]
     L += ["", "## Fig. 5: two robots on a shared clock, sync on then off", "", "![fig5](fig5_clock.png)", ""]
     L += _fleet_md(R["fig5"])
-    for fig, title in (("fig6_ring", "Fig. 6: six robots, ring neighbours"), ("fig7_average", "Fig. 7: six robots, fleet average")):
+    for fig, title in (("fig6_ring", "Fig. 6: six robots, ring neighbours"),
+                       ("fig7_average", "Fig. 7: six robots, fleet average")):
         L += ["", f"## {title}", "", f"![{fig}]({fig}.png)", ""] + _fleet_md(R[fig])
     L += ["", "## Law comparison (initial lateness h0, on the orbit)", "",
           "| law | h0 [s] | outcome | t_converge [s] | max abs u [N*m] |", "|---|---|---|---|---|"]
@@ -213,7 +213,8 @@ def _markdown(R: dict) -> str:
         o = "diverged" if r["diverged"] else ("converged" if r["t_converge_s"] is not None else "held, not synced")
         L.append(f"| {r['law']} | {r['h0']:g} | {o} | {_fmt(r['t_converge_s'], '{:.1f}')} | {r['max_abs_u']:.3f} |")
     L += ["", "## Robustness (sync, h0 = 15 s)", "",
-          "| case | outcome | t_converge [s] (true abs h within 0.05 s from then on) | RMS true h, last 20 s [s] | max abs xi | max abs u |", "|---|---|---|---|---|---|"]
+          "| case | outcome | t_converge [s] (true abs h within 0.05 s from then on) | RMS true h, last 20 s [s] "
+          "| max abs xi | max abs u |", "|---|---|---|---|---|---|"]
     for r in R["robustness"]:
         outcome = "diverged" if r["diverged"] else "converged" if r["t_converge_s"] is not None else "NOT converged"
         L.append(f"| {r['case']} | {outcome} | {_fmt(r['t_converge_s'], '{:.1f}')} | "
@@ -221,7 +222,8 @@ def _markdown(R: dict) -> str:
     L += ["", "CAN frame loss (the real driver and codec, lock-step, h0 = 2 s):", "",
           "| drop | exit code | final abs h [s] | t_converge [s] |", "|---|---|---|---|"]
     for r in R["can_loss"]:
-        L.append(f"| {r['drop']:g} | {r['exit_code']} | {_fmt(r['final_abs_h'])} | {_fmt(r['t_converge_s'], '{:.1f}')} |")
+        L.append(f"| {r['drop']:g} | {r['exit_code']} | {_fmt(r['final_abs_h'])} | "
+                 f"{_fmt(r['t_converge_s'], '{:.1f}')} |")
     return "\n".join(L) + "\n"
 
 

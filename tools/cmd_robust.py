@@ -34,7 +34,8 @@ def add_arguments(p):
     p.add_argument("--seeds", default="1", help="noise seeds, comma-separated integers")
     p.add_argument("--duration", type=float, default=0.0,
                    help="run length of every cell, s (default: 60 + 4.5 |h0|, enough to converge)")
-    p.add_argument("--sample", type=int, default=0, help="a seeded sample of this many cells per law and delay (0 = all)")
+    p.add_argument("--sample", type=int, default=0,
+                   help="a seeded sample of this many cells per law and delay (0 = all)")
     p.add_argument("--sample-seed", type=int, default=0, dest="sample_seed")
     p.add_argument("--jobs", type=int, default=os.cpu_count() or 1, help="local worker processes")
     p.add_argument("--scheduler", metavar="tcp://HOST:8786", help="run the cells on this Dask cluster")

@@ -1,9 +1,7 @@
 """`bfly sim`: one simulated robot under one law (paper Figs. 3, 4)."""
 from __future__ import annotations
 
-import json
 import math
-import sys
 
 from gains.config_validation import ConfigError
 from tools.common import Progress, emit_json, floats
@@ -30,7 +28,8 @@ def add_arguments(p):
     p.add_argument("--torque-comp", type=float, dest="torque_comp",
                    help="fraction of the observed unmodelled frame torque compensated (default 1; 0 = none)")
     p.add_argument("--brake-floor", type=float, dest="brake_floor",
-                   help="braking governor: the early sync term fades to 0 as dvarphi/theta_dot* falls to this (0 = off)")
+                   help="braking governor: the early sync term fades to 0 as dvarphi/theta_dot* falls to this "
+                        "(0 = off)")
     p.add_argument("--brake-margin", type=float, dest="brake_margin",
                    help="braking governor: ... over this much above the floor (default 0.3)")
     p.add_argument("--h-max", type=float, dest="h_max", help="lateness saturation of law (17), s")

@@ -7,7 +7,6 @@ wrong types are errors naming the key. Command-line options override the file.
 from __future__ import annotations
 
 import dataclasses
-from dataclasses import dataclass, field
 
 from gains.design import DesignConfig
 from gains.models.butterfly import ButterflyParams

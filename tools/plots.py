@@ -31,8 +31,9 @@ def plot_sim(series: dict, err: np.ndarray, metrics: dict, path) -> None:
     ax[0].plot(t, series["h"], color="C3")
     ax[0].set_ylabel("lateness h [s]")
     ax[0].axhline(0, color="k", lw=0.5)
+    conv = metrics.get("t_converge_s")
     ax[0].set_title(f"law {metrics['law']}, h0 = {metrics['h0']:g} s"
-                    + (f", converged at {metrics['t_converge_s']:.1f} s" if metrics.get("t_converge_s") is not None else ""))
+                    + (f", converged at {conv:.1f} s" if conv is not None else ""))
     for i, c in enumerate(("C0", "C1", "C2")):
         ax[1].plot(t, series[f"xi{i + 1}"], color=c, lw=0.8, label=f"xi{i + 1}")
     ax[1].set_ylabel("xi [rad, rad/s]")

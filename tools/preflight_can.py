@@ -62,7 +62,8 @@ def frame_bits(dlc: int) -> int:
 def odrive_setting(fw: str, what: str, value) -> str:
     """The odrivetool line that sets `what` on firmware line `fw`."""
     names = {"encoder": {"0.5": "axis0.config.can.encoder_rate_ms", "0.6": "axis0.config.can.encoder_msg_rate_ms"},
-             "heartbeat": {"0.5": "axis0.config.can.heartbeat_rate_ms", "0.6": "axis0.config.can.heartbeat_msg_rate_ms"},
+             "heartbeat": {"0.5": "axis0.config.can.heartbeat_rate_ms",
+                           "0.6": "axis0.config.can.heartbeat_msg_rate_ms"},
              "node": {"0.5": "axis0.config.can.node_id", "0.6": "axis0.config.can.node_id"},
              "baud": {"0.5": "can.config.baud_rate", "0.6": "can.config.baud_rate"}}
     return f"odrv0.{names[what][fw]} = {value}"
@@ -274,7 +275,8 @@ class CanProbe:
         return Check("drive node", "FAIL", f"the drive never answered: {heard} frames in "
                      f"{self.measure_s:g} s", "power the drive; check CAN H/L wiring, 120 ohm "
                      f"termination, the bitrate on both sides ([can] bitrate_bit_s = "
-                     f"{self.lab.can.bitrate_bit_s}; on the drive {odrive_setting('0.6', 'baud', self.lab.can.bitrate_bit_s)}) "
+                     f"{self.lab.can.bitrate_bit_s}; on the drive "
+                     f"{odrive_setting('0.6', 'baud', self.lab.can.bitrate_bit_s)}) "
                      "and that CAN Simple is the drive's protocol")
 
     def firmware(self, tr: Traffic) -> tuple[Check, str]:

@@ -2,7 +2,6 @@
 real-time privileges and kernel (fleet clocks: `tools.preflight_fleet`). See `tools.preflight_can.Check`."""
 from __future__ import annotations
 
-import math
 import os
 import threading
 import time
@@ -91,7 +90,7 @@ def _camera_results(lab, sensor, st, samples, calib, cal_check) -> list[Check]:
         out = [Check("camera", "WARN", value + f"; asked {cam.fps_hz:g} fps", fix)]
     else:
         out = [Check("camera", "PASS", value)]
-    src = "driver timestamps" if st["driver_timestamps"] else f"[camera] latency_s (no driver timestamps)"
+    src = "driver timestamps" if st["driver_timestamps"] else "[camera] latency_s (no driver timestamps)"
     out.append(Check("camera latency", "PASS", f"{1e3 * st['latency_mean_s']:.1f} ms mean, "
                      f"{1e3 * st['latency_max_s']:.1f} ms max ({src}); tracking "
                      f"{1e3 * st['processing_mean_s']:.1f} ms per frame"))

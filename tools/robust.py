@@ -104,7 +104,8 @@ def run_cell(cell: Cell) -> dict:
     return {"cell": list(cell), "survived": not m["diverged"], "converged": m["t_converge_s"] is not None,
             "t_converge_s": m["t_converge_s"], "band_s": m["converge_band_s"],
             "true_rms_h_after_converge": m["true_rms_h_after_converge"], "max_abs_u": m["max_abs_u"],
-            "min_true_dvarphi": m["min_true_dvarphi"], "reason": m["divergence_reason"], "t_stop_s": m["t_stop_s"], "sim_s": m["duration_s"],
+            "min_true_dvarphi": m["min_true_dvarphi"], "reason": m["divergence_reason"], "t_stop_s": m["t_stop_s"],
+            "sim_s": m["duration_s"],
             "speed_x_realtime": m["speed_x_realtime"], "command": cell.command()}
 
 

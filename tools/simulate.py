@@ -18,7 +18,7 @@ import numpy as np
 from firmware_py.controller import Controller, ControllerConfig
 from firmware_py.estimate import EstimatorConfig
 from firmware_py.laws import LawConfig
-from firmware_py.phase import BAND_MIN_S, PeriodCounter, convergence
+from firmware_py.phase import BAND_MIN_S, convergence
 from gains.models.butterfly import ButterflyParams
 from gains.config_validation import require_finite, require_positive
 from gains.table import IDX, GainTable
@@ -161,7 +161,6 @@ def run_sim(table: GainTable, law_cfg: LawConfig, sc: SimConfig,
     t_wall = time.perf_counter()
     max_abs_u = 0.0
     max_xi = [0.0, 0.0, 0.0]
-    abs_h = []
     law = ctl.law
     conv_since = None
     hold = sc.stop_after_converged_s

@@ -36,7 +36,7 @@ def _board(text: str) -> tuple[int, int]:
         a, b = text.lower().split("x")
         return int(a), int(b)
     except ValueError:
-        raise argparse.ArgumentTypeError(f"board must be COLSxROWS (inner corners), got {text!r}")
+        raise argparse.ArgumentTypeError(f"board must be COLSxROWS (inner corners), got {text!r}") from None
 
 
 def _pair(text: str) -> tuple[float, float]:
@@ -44,7 +44,7 @@ def _pair(text: str) -> tuple[float, float]:
         a, b = text.split(",")
         x, y = float(a), float(b)
     except ValueError:
-        raise argparse.ArgumentTypeError(f"expected X,Y in metres, got {text!r}")
+        raise argparse.ArgumentTypeError(f"expected X,Y in metres, got {text!r}") from None
     if not (math.isfinite(x) and math.isfinite(y)):
         raise argparse.ArgumentTypeError(f"non-finite offset {text!r}")
     return x, y
