@@ -41,7 +41,8 @@ from __future__ import annotations
 
 import math
 
-from firmware_py.fleet import FleetConfig, PeerStatus
+from firmware_py.fleet_config import FleetConfig
+from firmware_py.fleet_wire import PeerStatus
 from firmware_py.loop import ControlOutput
 from firmware_py.reference import (Reference, choose_period_count, message_status,
                                    ring_reference)

@@ -26,7 +26,8 @@ import math
 import random
 from dataclasses import dataclass
 
-from firmware_py.fleet import FleetConfig, FleetExchange
+from firmware_py.fleet_config import FleetConfig
+from firmware_py.fleet_exchange import FleetExchange
 from gains.config_validation import require_positive
 
 

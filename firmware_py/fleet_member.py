@@ -26,7 +26,8 @@ import json
 import math
 from dataclasses import dataclass
 
-from firmware_py.fleet import FLEET_NAME_RE, ROBOT_ID_MAX, check_endpoint
+from firmware_py.fleet_config import check_endpoint
+from firmware_py.fleet_wire import FLEET_NAME_RE, ROBOT_ID_MAX
 from firmware_py.fleet_agent import FleetAgent, fleet_config
 from firmware_py.fleet_clock import (SYSTEM_EPOCH_S, TIME_SOURCES, InjectedClock, MasterTime,
                                      SystemTime)

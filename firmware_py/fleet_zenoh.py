@@ -32,7 +32,9 @@ import statistics
 import sys
 import threading
 
-from firmware_py.fleet import FleetConfig, FleetExchange, PeerStatus, ROBOT_ID_MAX
+from firmware_py.fleet_config import FleetConfig
+from firmware_py.fleet_exchange import FleetExchange
+from firmware_py.fleet_wire import ROBOT_ID_MAX, PeerStatus
 from firmware_py.fleet_auth import load_fleet_key
 from hal.interfaces import BackendUnavailable, Clock, MonotonicClock
 

@@ -44,7 +44,7 @@ import math
 from dataclasses import dataclass
 from typing import Mapping
 
-from firmware_py.fleet import PeerStatus
+from firmware_py.fleet_wire import PeerStatus
 
 SCHEMES = ("clock", "ring", "average")
 

@@ -96,7 +96,7 @@ class StreamConfig:
     allow_non_loopback: bool = False
 
     def __post_init__(self) -> None:
-        from firmware_py.fleet import check_endpoint
+        from firmware_py.fleet_config import check_endpoint
         for name in ("rate_hz", "batch_s"):
             v = getattr(self, name)
             if isinstance(v, bool) or not isinstance(v, (int, float)) or not math.isfinite(v) or v <= 0:

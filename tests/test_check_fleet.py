@@ -65,7 +65,7 @@ def test_check_measures_an_exact_peer_schedule_to_5_ms():
     """A peer on the clock scheme with no lateness: tau = realtime + offset - origin, sent
     in the fleet's wire format at 60 Hz from its own Zenoh session."""
     import threading
-    from firmware_py.fleet import PeerStatus, SelfTimeMessage, encode
+    from firmware_py.fleet_wire import PeerStatus, SelfTimeMessage, encode
     from firmware_py.fleet_clock import SYSTEM_EPOCH_S
     port, fleet = free_loopback_port(), "ckexact"
     peer = zenoh.open(session_config(FleetMemberConfig(

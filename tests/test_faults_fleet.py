@@ -15,7 +15,8 @@ import warnings
 
 import numpy as np
 
-from firmware_py.fleet import FleetConfig, PeerStatus
+from firmware_py.fleet_config import FleetConfig
+from firmware_py.fleet_wire import PeerStatus
 from firmware_py.fleet_emulated import LinkSpec
 from gains.table import GainTable
 from tools.fleet_sim import FleetSimConfig, relative_lateness, run_fleet_lockstep

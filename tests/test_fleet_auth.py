@@ -12,8 +12,10 @@ import os
 
 import pytest
 
-from firmware_py.fleet import (FLAG_AUTH, HEADER_SIZE, MESSAGE_MAX, FleetConfig, FleetExchange,
-                               MessageRejected, PeerStatus, SelfTimeMessage, decode, encode)
+from firmware_py.fleet_config import FleetConfig
+from firmware_py.fleet_exchange import FleetExchange
+from firmware_py.fleet_wire import (FLAG_AUTH, HEADER_SIZE, MESSAGE_MAX, MessageRejected,
+                                    PeerStatus, SelfTimeMessage, decode, encode)
 from firmware_py.fleet_auth import FleetKeyError, load_fleet_key
 
 KEY = bytes(range(32))

@@ -8,9 +8,10 @@ import struct
 import pytest
 from hypothesis import given, settings, strategies as st
 
-from firmware_py.fleet import (
-    HEADER_SIZE, MESSAGE_MAX, REJECT_REASONS, FleetConfig, FleetExchange, MessageRejected, PeerStatus,
-    SelfTimeMessage, check_endpoint, decode, encode, peek_robot_id)
+from firmware_py.fleet_config import FleetConfig, check_endpoint
+from firmware_py.fleet_exchange import REJECT_REASONS, FleetExchange
+from firmware_py.fleet_wire import (HEADER_SIZE, MESSAGE_MAX, MessageRejected, PeerStatus,
+                                    SelfTimeMessage, decode, encode, peek_robot_id)
 
 # A reference message and its bytes, written out field by field (see fleet.py's table).
 REF = SelfTimeMessage(fleet="lab", robot_id=3, seq=7, boot_id=0xDEADBEEF,

@@ -6,7 +6,8 @@ import math
 
 import pytest
 
-from firmware_py.fleet import FleetConfig, PeerStatus
+from firmware_py.fleet_config import FleetConfig
+from firmware_py.fleet_wire import PeerStatus
 from firmware_py.fleet_emulated import EmulatedNetwork, EmulatedNetworkConfig, LinkSpec
 from firmware_py.reference import Reference, choose_period_count, message_status
 from hal.interfaces import SimClock

@@ -17,7 +17,7 @@ import pytest
 
 pytest.importorskip("zenoh", reason="eclipse-zenoh is not installed")
 
-from firmware_py.fleet import PeerStatus  # noqa: E402
+from firmware_py.fleet_wire import PeerStatus  # noqa: E402
 from tools.fleet_proc import REPO, read_robot_csv, run_fleet_procs  # noqa: E402
 from tools.fleet_sim import FleetSimConfig, relative_lateness  # noqa: E402
 

@@ -17,7 +17,8 @@ import pytest
 
 zenoh = pytest.importorskip("zenoh", reason="eclipse-zenoh is not installed")
 
-from firmware_py.fleet import FleetConfig, PeerStatus, SelfTimeMessage, encode  # noqa: E402
+from firmware_py.fleet_config import FleetConfig  # noqa: E402
+from firmware_py.fleet_wire import PeerStatus, SelfTimeMessage, encode  # noqa: E402
 from firmware_py.fleet_zenoh import (  # noqa: E402
     ZenohFleet, free_loopback_port, key_self_time, measure_age, parse_robot_id,
     zenoh_config)

@@ -16,8 +16,9 @@ from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
 from firmware_py.controller import Controller
-from firmware_py.fleet import (DTAU_DT_MAX, SENDER_TIME_ABS_MAX_S, TAU_ABS_MAX_S, U32_MAX,
-                               FleetExchange, PeerStatus, SelfTimeMessage, encode)
+from firmware_py.fleet_exchange import FleetExchange
+from firmware_py.fleet_wire import (DTAU_DT_MAX, SENDER_TIME_ABS_MAX_S, TAU_ABS_MAX_S, U32_MAX,
+                                    PeerStatus, SelfTimeMessage, encode)
 from gains.table import IDX, GainTable
 from hal.interfaces import BallSample, DriveStatus, EncoderSample
 from firmware_py.fleet_agent import FleetAgent, fleet_config

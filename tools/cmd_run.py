@@ -226,7 +226,7 @@ def _run_loop(args, lc, lcfg, lab, prog, clock, driver, ball, loop_ctl, sink):
 
 def _leave_fleet(member, clock, result) -> dict:
     """Say goodbye (status STOPPING), then the `fleet` report for the JSON."""
-    from firmware_py.fleet import PeerStatus
+    from firmware_py.fleet_wire import PeerStatus
     agent = member.agent()
     tau = agent.current()[0] if agent.ctl is not None else None
     now = clock.now()

@@ -29,8 +29,8 @@ import sys
 import threading
 import time
 
-from firmware_py.fleet import (FLAG_AUTH, HEADER_SIZE, MessageRejected, SelfTimeMessage,
-                               decode, encode)
+from firmware_py.fleet_wire import (FLAG_AUTH, HEADER_SIZE, MessageRejected, SelfTimeMessage,
+                                    decode, encode)
 from firmware_py.fleet_auth import TAG_SIZE
 
 
@@ -39,7 +39,7 @@ class Attacker:
 
     def __init__(self, fleet: str, connect: list[str], victim: int = 1, seed: int = 0) -> None:
         import zenoh
-        from firmware_py.fleet import FleetConfig
+        from firmware_py.fleet_config import FleetConfig
         from firmware_py.fleet_zenoh import free_loopback_port, key_self_time, zenoh_config
         self.fleet, self.victim = fleet, victim
         self._key = key_self_time

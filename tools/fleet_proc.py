@@ -52,7 +52,7 @@ from pathlib import Path
 
 import numpy as np
 
-from firmware_py.fleet import PeerStatus, SelfTimeMessage, encode
+from firmware_py.fleet_wire import PeerStatus, SelfTimeMessage, encode
 from tools.common import Terminated, ignore_sigterm
 from firmware_py.fleet_auth import load_fleet_key
 from firmware_py.laws import LawConfig

@@ -31,7 +31,7 @@ from pathlib import Path
 
 import numpy as np
 
-from firmware_py.fleet import PeerStatus
+from firmware_py.fleet_wire import PeerStatus
 from tools.fleet_sim import FleetResult, FleetSimConfig, fleet_metrics
 
 REPO = Path(__file__).resolve().parents[1]

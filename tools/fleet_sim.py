@@ -56,7 +56,7 @@ import numpy as np
 
 from firmware_py.controller import Controller
 from firmware_py.estimate import EstimatorConfig
-from firmware_py.fleet import PeerStatus, SelfTimeMessage, encode
+from firmware_py.fleet_wire import PeerStatus, SelfTimeMessage, encode
 from firmware_py.fleet_agent import TAU_RATE_MIN, FleetAgent, FleetController, fleet_config
 from firmware_py.fleet_emulated import EmulatedNetwork, EmulatedNetworkConfig, LinkSpec
 from firmware_py.laws import LawConfig, sync_torque_bound

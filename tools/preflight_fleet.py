@@ -104,7 +104,7 @@ class _Listener:
 
     def on_sample(self, sample) -> None:
         t_real, t_mono = time.time(), time.monotonic()
-        from firmware_py.fleet import MessageRejected, decode
+        from firmware_py.fleet_wire import MessageRejected, decode
         try:
             msg = decode(sample.payload.to_bytes(), self.key)
         except (MessageRejected, Exception):
