@@ -19,7 +19,9 @@ from firmware_py.fleet_config import FleetConfig
 from firmware_py.fleet_wire import PeerStatus
 from firmware_py.fleet_emulated import LinkSpec
 from gains.table import GainTable
-from tools.fleet_sim import FleetSimConfig, relative_lateness, run_fleet_lockstep
+from tools.fleet_metrics import relative_lateness
+from tools.fleet_plan import FleetSimConfig
+from tools.fleet_sim import run_fleet_lockstep
 
 RATE_HZ = 200.0            # as tests/test_fleet_lockstep.py (suite time budget)
 THR_S = 0.02

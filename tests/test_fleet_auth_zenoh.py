@@ -21,7 +21,8 @@ import pytest
 pytest.importorskip("zenoh", reason="eclipse-zenoh is not installed")
 
 from tools.fleet_proc import REPO, run_fleet_procs  # noqa: E402
-from tools.fleet_sim import FleetSimConfig, relative_lateness  # noqa: E402
+from tools.fleet_metrics import relative_lateness  # noqa: E402
+from tools.fleet_plan import FleetSimConfig  # noqa: E402
 
 #: from when the three robots agree within 10 ms for 1 s (waiting from 3 s, at most 14 s
 #: more), for 10 s at 20 rounds/s: on this shared VM a robot process may take 5-8 s to
@@ -99,7 +100,7 @@ def test_a_key_file_readable_by_others_is_refused(tmp_path, capsys):
     err = capsys.readouterr().err.strip().splitlines()
     assert len(err) == 1 and "--fleet-key" in err[0] and "group/others" in err[0]
     assert not (tmp_path / "w").exists()
-    p = subprocess.run([sys.executable, "-m", "tools.fleet_proc", "robot", "--fleet", "x",
+    p = subprocess.run([sys.executable, "-m", "tools.fleet_robot", "--fleet", "x",
                         "--id", "0", "--scheme", "average", "--listen", "tcp/127.0.0.1:7447",
                         "--origin", "0", "--tau0", "0", "--csv", str(tmp_path / "a.csv"),
                         "--summary", str(tmp_path / "a.json"), "--fleet-key", loose],

@@ -16,8 +16,10 @@ from firmware_py.fleet_wire import PeerStatus
 from firmware_py.laws import LawConfig
 from gains.table import GainTable
 from tools import cmd_fleet
-from tools.fleet_sim import (FleetSimConfig, bench_lockstep, initial_state, plan_robots,
-                             relative_lateness, run_fleet_lockstep)
+from sim_hal.orbit import initial_state
+from tools.fleet_metrics import relative_lateness
+from tools.fleet_plan import FleetSimConfig, plan_robots
+from tools.fleet_sim import bench_lockstep, run_fleet_lockstep
 
 RATE_HZ = 200.0
 THR = 0.02

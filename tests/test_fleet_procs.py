@@ -18,12 +18,14 @@ import pytest
 pytest.importorskip("zenoh", reason="eclipse-zenoh is not installed")
 
 from firmware_py.fleet_wire import PeerStatus  # noqa: E402
-from tools.fleet_proc import REPO, read_robot_csv, run_fleet_procs  # noqa: E402
-from tools.fleet_sim import FleetSimConfig, relative_lateness  # noqa: E402
+from tools.fleet_proc import REPO, run_fleet_procs  # noqa: E402
+from tools.fleet_records import read_robot_csv  # noqa: E402
+from tools.fleet_metrics import relative_lateness  # noqa: E402
+from tools.fleet_plan import FleetSimConfig  # noqa: E402
 
 
 def test_robot_process_refuses_bad_arguments(tmp_path):
-    p = subprocess.run([sys.executable, "-m", "tools.fleet_proc", "robot", "--fleet", "x",
+    p = subprocess.run([sys.executable, "-m", "tools.fleet_robot", "--fleet", "x",
                         "--id", "0", "--scheme", "average", "--listen", "tcp/10.0.0.1:7447",
                         "--origin", "0", "--tau0", "0", "--csv", str(tmp_path / "a.csv"),
                         "--summary", str(tmp_path / "a.json")],

@@ -189,7 +189,7 @@ def test_process_fleet_robots_stream_with_their_fleet_view(tmp_path):
     """Real-time robot processes (tools.fleet_proc) publish their streams; the status
     carries whom each robot counts and its exchange counters."""
     from tools.fleet_proc import run_fleet_procs
-    from tools.fleet_sim import FleetSimConfig
+    from tools.fleet_plan import FleetSimConfig
     ep = f"tcp/127.0.0.1:{free_loopback_port()}"
     st = MonitorState(stale_s=0.5)
     seen = {}

@@ -136,7 +136,7 @@ def _process_arguments(p):
 
 def fleet_sim_config(args):
     from tools.common import floats
-    from tools.fleet_sim import FleetSimConfig
+    from tools.fleet_plan import FleetSimConfig
     rate = args.rate if args.rate is not None else (500.0 if args.lockstep else 200.0)
     cam = args.camera_rate if args.camera_rate is not None else (0.0 if args.lockstep else 100.0)
     ierr = floats(args.inertia_errors, None, "--inertia-errors") if args.inertia_errors else ()
@@ -190,7 +190,8 @@ def run(args) -> int:
 def _run_fleet(args, fc, lc, table, cfg, prog):
     """The lock-step or process fleet run (with its live streams and progress)."""
     if args.lockstep:
-        from tools.fleet_sim import HostilePeer, run_fleet_lockstep
+        from tools.fleet_hostile import HostilePeer
+        from tools.fleet_sim import run_fleet_lockstep
         hostile = None
         if args.hostile_at is not None:
             hostile = HostilePeer(t_start_s=args.hostile_at, t_end_s=args.hostile_at + 5.0)
@@ -251,7 +252,7 @@ def _run_bfly_runs(args, fc, prog):
     time, or --hil: `bfly sim-robot` + `bfly run --backend can` over slcan), each on its
     own loopback address with explicit endpoints (`tools.fleet_runs`)."""
     from tools.fleet_runs import RunsPlan, run_fleet_of_runs
-    from tools.fleet_sim import plan_robots
+    from tools.fleet_plan import plan_robots
     from gains.table import GainTable
     if args.table or args.config:
         raise ConfigError("the process fleet runs the shipped gain table and default plant; "

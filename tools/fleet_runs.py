@@ -14,7 +14,7 @@ optionally a ``bfly clock --fleet F`` time master (scheme clock, time source mas
 test-only clock offsets/drifts per robot. Each `bfly run` writes its telemetry CSV and its
 `--json` (with the `fleet` report). `merge_runs` maps every robot's loop time onto the host
 monotonic clock (the JSON's `fleet.loop_clock_to_monotonic_s`), resamples on one grid and
-computes the metrics of the lock-step fleet (`tools.fleet_sim.fleet_metrics`): who counts
+computes the metrics of the lock-step fleet (`tools.fleet_metrics.fleet_metrics`): who counts
 (ACTIVE, contributing status), spread = max_i |tau_i - mean tau|, settling. Children are
 reaped (SIGTERM, then SIGKILL) even if this raises.
 """
@@ -32,7 +32,8 @@ from pathlib import Path
 import numpy as np
 
 from firmware_py.fleet_wire import PeerStatus
-from tools.fleet_sim import FleetResult, FleetSimConfig, fleet_metrics
+from tools.fleet_metrics import FleetResult, fleet_metrics
+from tools.fleet_plan import FleetSimConfig
 
 REPO = Path(__file__).resolve().parents[1]
 _CONTRIB = [int(s) for s in PeerStatus if s.contributing]
@@ -247,7 +248,7 @@ def merge_runs(cfg: FleetSimConfig, wd: Path, record_dt_s: float | None = None) 
 
 def spread_after(res: FleetResult, t_from_s: float) -> float | None:
     """max spread (s) over the record times >= t_from_s where >= 2 robots count."""
-    from tools.fleet_sim import relative_lateness
+    from tools.fleet_metrics import relative_lateness
     _, spread = relative_lateness(res.series)
     sel = (res.series["t"] >= t_from_s) & np.isfinite(spread)
     return float(np.max(spread[sel])) if sel.any() else None

@@ -14,7 +14,7 @@ matplotlib.use("Agg")
 import matplotlib.pyplot as plt  # noqa: E402
 import numpy as np  # noqa: E402
 
-from tools.fleet_sim import relative_lateness  # noqa: E402
+from tools.fleet_metrics import relative_lateness  # noqa: E402
 from tools.plots import save_figure  # noqa: E402
 
 
