@@ -16,7 +16,7 @@ import time
 import pytest
 
 from leaks import children, leaked_fds, new_threads, open_fds
-from tools.bench_sections import Figure
+from tools.bench_common import Figure
 from tools.cli import main
 from tools.cmd_bench import figure_records, format_table, resolve_sections
 
@@ -59,7 +59,8 @@ def quick_run(tmp_path_factory):
     with single-threaded BLAS, so that a loaded machine does not make it slow)."""
     import subprocess
     import sys
-    from tools.bench_sections import BLAS1_ENV, REPO
+    from tools.bench_common import REPO
+    from tools.bench_gains import BLAS1_ENV
     path = tmp_path_factory.mktemp("bench") / "bench.json"
     p = subprocess.run([sys.executable, "-m", "tools.cli", "bench", "gains", "control", "--quick",
                         "--json", str(path)], cwd=REPO, env=dict(os.environ, **BLAS1_ENV),
@@ -176,7 +177,8 @@ def test_figure_records_ratio_mark_and_missing_values():
 def test_transport_runs_clean_up_and_measure(no_leaks):
     """The real-time runs over virtual CAN and slcan (drive in a child process) and the
     lock-step run end normally, measure every tick, and leave nothing running."""
-    from tools.bench_sections import lockstep_run, realtime_slcan, realtime_virtual
+    from tools.bench_sections import lockstep_run
+    from tools.bench_transport import realtime_slcan, realtime_virtual
     for run in (realtime_virtual, realtime_slcan):
         r = run(0.4)
         res = r["result"]

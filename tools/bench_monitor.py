@@ -22,7 +22,7 @@ import tempfile
 import time
 from pathlib import Path
 
-from tools.bench_sections import REPO, BenchContext, Figure, _unavailable
+from tools.bench_common import REPO, BenchContext, Figure, unavailable
 
 CHROMIUM_ARGS = ["--no-sandbox", "--disable-gpu", "--disable-quic", "--no-first-run",
                  "--disable-background-networking", "--disable-component-update", "--disable-sync"]
@@ -50,7 +50,7 @@ def stream_cost(ctx: BenchContext) -> list[Figure]:
     fifo_ok = all("sched_policy" in r[k]["realtime"]["applied"]
                   for r in fifo["runs"] for k in ("off", "on"))
     if received == 0:
-        return [_unavailable("stream_p99_cost_500hz_ms", "ms",
+        return [unavailable("stream_p99_cost_500hz_ms", "ms",
                              "the monitor received nothing; " + other["note"], ("<=", 0.05))]
     judged, how = (fifo, "SCHED_FIFO priority 50 (the lab's [realtime])") if fifo_ok else \
         (other, "the default scheduler (no real-time rights here: "
@@ -150,11 +150,11 @@ def _browser_render(ctx: BenchContext, path: Path, n: int) -> Figure:
     name = "monitor_file_10min_500hz_render_s"
     chromium = shutil.which("chromium") or "/usr/bin/chromium"
     if not os.path.exists(chromium):
-        return _unavailable(name, "s", "no Chromium installed", ("<=", 3.0))
+        return unavailable(name, "s", "no Chromium installed", ("<=", 3.0))
     try:
         from playwright.sync_api import sync_playwright
     except ImportError:
-        return _unavailable(name, "s", "playwright is not installed", ("<=", 3.0))
+        return unavailable(name, "s", "playwright is not installed", ("<=", 3.0))
     from firmware_py.fleet_zenoh import free_loopback_port
     reps = ctx.pick(2, 3)
     ctx.say(f"monitor: bfly monitor --file in headless Chromium, start to plots drawn, {reps} runs")
@@ -167,7 +167,7 @@ def _browser_render(ctx: BenchContext, path: Path, n: int) -> Figure:
                 dt, drawn, err = _render_once(page, path, free_loopback_port())
                 page.close()
                 if err:
-                    return _unavailable(name, "s", err, ("<=", 3.0))
+                    return unavailable(name, "s", err, ("<=", 3.0))
                 times.append(dt)
         finally:
             browser.close()

@@ -24,7 +24,8 @@ import sys
 import time
 import traceback
 
-from tools.bench_sections import SECTION_FUNCS, BenchContext, Figure
+from tools.bench_common import BenchContext, Figure
+from tools.bench_sections import SECTION_FUNCS
 
 #: section name -> function(BenchContext) -> list[Figure]
 SECTIONS = dict(SECTION_FUNCS)

@@ -152,23 +152,12 @@ def run_sim(table: GainTable, law_cfg: LawConfig, sc: SimConfig,
     ctl.record_fields = False
     sens = _Sensors(plant, sc)
     n = int(round(sc.duration_s * sc.rate_hz))
-    rec = BoundedSeries(("t", "h", "s", "xi1", "xi2", "xi3", "dtheta", "u", "theta_unwrapped",
-                         "x0", "x1", "x2", "x3", "t_ref", "u_sync", "est_x3"), sc.max_records)
-    clipped = 0
+    run = _RunRecord(table, sc, plant, h0, tau0)
     active = 0
     u = 0.0
     diverged, reason = False, None
     t_wall = time.perf_counter()
-    max_abs_u = 0.0
-    max_xi = [0.0, 0.0, 0.0]
     law = ctl.law
-    conv_since = None
-    hold = sc.stop_after_converged_s
-    bar_set, per_s = getattr(progress, "set", None), max(1, int(sc.rate_hz))
-    true_tau = _TrueSelfTime(table)
-
-    def true_h(t):
-        return t + h0 + tau0 - true_tau(plant.x[1])
     for k in range(n):
         t = k * dt
         enc = sens.encoder(t)
@@ -183,31 +172,10 @@ def run_sim(table: GainTable, law_cfg: LawConfig, sc: SimConfig,
         else:
             out = ctl.step(t, enc, ball)
             u = out.torque_nm
-            ph, lo = ctl.last
-            if lo.clipped:
-                clipped += 1
-            if out.stop_reason:
-                diverged, reason = True, out.stop_reason
+            if run.after_step(k, t, u, ctl, out.stop_reason):
+                if out.stop_reason:
+                    diverged, reason = True, out.stop_reason
                 break
-            if k % sc.record_every == 0:
-                x = plant.x
-                rec.add((("t", t), ("h", lo.h), ("s", lo.s), ("xi1", ph.xi[0]), ("xi2", ph.xi[1]),
-                         ("xi3", ph.xi[2]), ("dtheta", x[3]), ("u", u),
-                         ("theta_unwrapped", x[1]), ("x0", x[0]), ("x1", x[1]), ("x2", x[2]),
-                         ("x3", x[3]), ("t_ref", t + h0 + tau0), ("u_sync", lo.u_sync),
-                         ("est_x3", ctl.estimator.x[3])))
-            max_abs_u = max(max_abs_u, abs(u))
-            if hold < math.inf and k % sc.record_every == 0:
-                if abs(true_h(t)) <= BAND_MIN_S:
-                    conv_since = t if conv_since is None else conv_since
-                    if t - conv_since >= hold:
-                        break
-                else:
-                    conv_since = None
-            for i in range(3):
-                a = abs(ph.xi[i])
-                if a > max_xi[i]:
-                    max_xi[i] = a
         if t >= sc.hold_ball_at_s and plant.ball_held_at is None:
             plant.hold_ball()
         try:
@@ -215,17 +183,72 @@ def run_sim(table: GainTable, law_cfg: LawConfig, sc: SimConfig,
         except BallOff as exc:
             diverged, reason = True, str(exc)
             break
-        if k % per_s == 0 and bar_set is not None:
-            bar_set(t)                           # a tools.progress.Progress bar
-        if progress and k % int(10 * sc.rate_hz) == 0 and k:
-            progress(f"t = {t:6.1f} s / {sc.duration_s:g} s   h = {rec['h'][-1] if rec['h'] else float('nan'):+.3f} s")
+        run.report(k, t, progress)
     wall = time.perf_counter() - t_wall
-    series = {k: np.asarray(v) for k, v in rec.items()}
+    series = {k: np.asarray(v) for k, v in run.rec.items()}
     series["h_true"] = true_lateness(table, series)
-    metrics = _metrics(series, law_cfg, sc, diverged, reason, clipped, active, k + 1, max_abs_u,
-                       max_xi, ctl, wall, dt)
+    metrics = _metrics(series, law_cfg, sc, diverged, reason, run.clipped, active, k + 1,
+                       run.max_abs_u, run.max_xi, ctl, wall, dt)
     metrics.update(_true_lateness_metrics(series))
     return SimResult(metrics, series)
+
+
+class _RunRecord:
+    """What `run_sim` keeps of the active ticks: the bounded series, clipped ticks, max |u|,
+    max |xi_i|, and the early stop once the true lateness stays within BAND_MIN_S for
+    `stop_after_converged_s`. The reference time is t_ref = t + h0 + tau0, s."""
+
+    def __init__(self, table: GainTable, sc: SimConfig, plant: ButterflyPlant, h0: float,
+                 tau0: float) -> None:
+        self.sc, self.plant, self.h0, self.tau0 = sc, plant, h0, tau0
+        self.rec = BoundedSeries(("t", "h", "s", "xi1", "xi2", "xi3", "dtheta", "u",
+                                  "theta_unwrapped", "x0", "x1", "x2", "x3", "t_ref", "u_sync",
+                                  "est_x3"), sc.max_records)
+        self.clipped = 0
+        self.max_abs_u = 0.0
+        self.max_xi = [0.0, 0.0, 0.0]
+        self.conv_since = None
+        self.true_tau = _TrueSelfTime(table)
+        self.bar_set, self.per_s = None, max(1, int(sc.rate_hz))
+
+    def after_step(self, k: int, t: float, u: float, ctl, stop_reason) -> bool:
+        """Book tick k (t s, torque u N*m) after ctl.step; True if the run stops here (a
+        stop reason, or converged for long enough)."""
+        sc = self.sc
+        ph, lo = ctl.last
+        if lo.clipped:
+            self.clipped += 1
+        if stop_reason:
+            return True
+        if k % sc.record_every == 0:
+            x = self.plant.x
+            self.rec.add((("t", t), ("h", lo.h), ("s", lo.s), ("xi1", ph.xi[0]),
+                          ("xi2", ph.xi[1]), ("xi3", ph.xi[2]), ("dtheta", x[3]), ("u", u),
+                          ("theta_unwrapped", x[1]), ("x0", x[0]), ("x1", x[1]), ("x2", x[2]),
+                          ("x3", x[3]), ("t_ref", t + self.h0 + self.tau0), ("u_sync", lo.u_sync),
+                          ("est_x3", ctl.estimator.x[3])))
+        self.max_abs_u = max(self.max_abs_u, abs(u))
+        if sc.stop_after_converged_s < math.inf and k % sc.record_every == 0:
+            if abs(t + self.h0 + self.tau0 - self.true_tau(self.plant.x[1])) <= BAND_MIN_S:
+                self.conv_since = t if self.conv_since is None else self.conv_since
+                if t - self.conv_since >= sc.stop_after_converged_s:
+                    return True
+            else:
+                self.conv_since = None
+        for i in range(3):
+            a = abs(ph.xi[i])
+            if a > self.max_xi[i]:
+                self.max_xi[i] = a
+        return False
+
+    def report(self, k: int, t: float, progress) -> None:
+        """Move a `tools.progress.Progress` bar every simulated second; a line every 10 s."""
+        bar_set = getattr(progress, "set", None)
+        if k % self.per_s == 0 and bar_set is not None:
+            bar_set(t)
+        if progress and k % int(10 * self.sc.rate_hz) == 0 and k:
+            h = self.rec["h"][-1] if self.rec["h"] else float("nan")
+            progress(f"t = {t:6.1f} s / {self.sc.duration_s:g} s   h = {h:+.3f} s")
 
 
 #: convergence must then hold this long (or half the run, if shorter), s
