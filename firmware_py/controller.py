@@ -130,7 +130,8 @@ class Controller:
         table.check_plant(params)
         self.table = table
         self.law = make_law(table, law_cfg)
-        self.comp = law_cfg.torque_comp
+        self.comp, self.comp_ramp = law_cfg.torque_comp, law_cfg.torque_comp_ramp_s
+        self._t_comp = None       # the first active tick (the compensation's ramp starts there)
         fm = FastButterfly(Butterfly(params), viscous_nms=(est_cfg.frame_viscous_nms, 0.0),
                            coulomb_nm=(est_cfg.frame_coulomb_nm, 0.0))
         self.estimator = StateEstimator(fm, est_cfg)
@@ -196,6 +197,19 @@ class Controller:
                     f"for {self.cfg.stall_window_s:g} s (the phase no longer advances)")
         return None
 
+    def _compensated(self, t: float) -> float:
+        """The observed frame torque d_hat (N*m), ramped in linearly over torque_comp_ramp_s
+        from the first active tick: at activation the observer still carries the start's
+        transient (the estimator converging, the ball channel's delay), and compensating it
+        at once kicked the frame hard enough to stall the ball from the slow phases."""
+        d = self.estimator.d_hat
+        if not self.comp_ramp:
+            return d
+        if self._t_comp is None:
+            self._t_comp = t
+        el = t - self._t_comp
+        return d if el >= self.comp_ramp else d * (el / self.comp_ramp)
+
     def ready(self, t, enc, ball) -> tuple[bool, str]:
         x = self._estimate(t, enc, ball)
         self.u_prev = 0.0
@@ -219,7 +233,7 @@ class Controller:
         law = self.law
         if not sync_active:
             t_ref = ph.tau                      # no schedule: h = 0, sync term silent
-        law.u_comp = -self.comp * self.estimator.d_hat
+        law.u_comp = -self.comp * self._compensated(t)
         out = law(ph, t_ref, x)
         self.u_prev = out.torque_nm
         self.last = (ph, out)

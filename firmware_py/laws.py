@@ -93,8 +93,10 @@ class LawConfig:
     friction_ff_v0_rad_s: float = 0.05
     rate_exponent: float = 1.5    # time scaling of the sync term, (dvarphi/theta_dot*)^p; 0 = (21)
     torque_comp: float = 1.0      # fraction of the observed unmodelled frame torque compensated
+    torque_comp_ramp_s: float = 2.0  # ... ramped in over this long after activation, s (controller)
     brake_floor: float = 0.0      # governor: braking fades to 0 as rho falls to this (0 = off)
     brake_margin: float = 0.3     # ... over this much rho above the floor
+    brake_rho_max: float = 1.0    # the time scaling's rho is clipped here while braking (RHO_MAX: not)
 
     def __post_init__(self):
         if self.law not in LAWS:
@@ -113,6 +115,9 @@ class LawConfig:
             raise ValueError(f"brake_floor must lie in [0, 1) and brake_margin in (0, 2], got "
                              f"{self.brake_floor!r}, {self.brake_margin!r}")
         require_positive("torque_comp", self.torque_comp, allow_zero=True)
+        require_positive("torque_comp_ramp_s", self.torque_comp_ramp_s, allow_zero=True)
+        if not (1.0 <= self.brake_rho_max <= RHO_MAX):
+            raise ValueError(f"brake_rho_max must lie in [1, {RHO_MAX}], got {self.brake_rho_max!r}")
         if self.torque_comp > 1.5:
             raise ValueError(f"torque_comp must lie in 0..1.5, got {self.torque_comp!r}")
         if self.rate_exponent > 4:
@@ -168,6 +173,7 @@ class SyncLaw(OrbitalLaw):
         self.floor, self.margin = cfg.brake_floor, cfg.brake_margin
         self.sigma = 0.0
         self._theta_prev = None
+        self.brake_rho_max = cfg.brake_rho_max
 
     def __call__(self, phase, t_ref: float, x=None) -> LawOutput:
         r, xi = phase.row, phase.xi
@@ -197,7 +203,8 @@ class SyncLaw(OrbitalLaw):
             usy = -k * sat / r[_B]
             if self.p and x is not None:
                 rho = x[3] / r[_DTH]
-                rho = 0.0 if rho <= 0.0 else RHO_MAX if rho > RHO_MAX else rho
+                top = self.brake_rho_max if usy * r[_B] > 0.0 else RHO_MAX
+                rho = 0.0 if rho <= 0.0 else top if rho > top else rho
                 usy *= rho ** self.p
             if self.floor and x is not None and usy * r[_B] > 0.0:
                 # braking (early): bounded by the distance of dvarphi from its floor
@@ -255,6 +262,9 @@ class TvLqrLaw(OrbitalLaw):
         u, c = _clip(req, self.lim)
         return LawOutput(u, req, c, uff, ust, 0.0, math.nan, t_ref - phase.tau)
 
+
+#: the LawConfig fields that make the sync law the paper's (21) exactly (with k_early = k_late)
+PAPER21 = {"rate_exponent": 0.0, "ki_per_rad": 0.0, "torque_comp": 0.0, "brake_floor": 0.0}
 
 LAWS = {"sync": SyncLaw, "lqr": LqrLaw, "orbital": OrbitalLaw, "tvlqr": TvLqrLaw}
 

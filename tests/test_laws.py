@@ -122,6 +122,16 @@ def test_time_scaling_follows_the_speed_and_stays_bounded(default_table):
                           (-0.2, 0.0), (10.0, 2.5 ** 1.5)):
         xs = [x[0], x[1], x[2], ratio * v_star]
         assert law(ph, ph.tau + 5.0, xs).u_sync == pytest.approx(base * factor)
+    # braking (early): rho is clipped at brake_rho_max = 1, so a ball running fast (as it
+    # does right after the braking starts) is not braked harder than on the orbit
+    early = SyncLaw(default_table, dataclasses.replace(cfg, brake_floor=0.0))
+    early_plain = SyncLaw(default_table, dataclasses.replace(cfg, brake_floor=0.0, rate_exponent=0.0))
+    base_e = early_plain(ph, ph.tau - 5.0, x).u_sync
+    for ratio, factor in ((1.0, 1.0), (1.5, 1.0), (10.0, 1.0), (0.5, 0.5 ** 1.5)):
+        xs = [x[0], x[1], x[2], ratio * v_star]
+        assert early(ph, ph.tau - 5.0, xs).u_sync == pytest.approx(base_e * factor)
+    wide = SyncLaw(default_table, dataclasses.replace(cfg, brake_floor=0.0, brake_rho_max=2.5))
+    assert wide(ph, ph.tau - 5.0, [x[0], x[1], x[2], 1.5 * v_star]).u_sync == pytest.approx(base_e * 1.5 ** 1.5)
     bound = sync_torque_bound(default_table, cfg.k_late_s_per_rad, cfg.rate_exponent)
     for t_ref in (1e12, -1e12):
         assert abs(law(ph, t_ref, [x[0], x[1], x[2], 1e9]).u_sync) <= bound + 1e-15
@@ -132,7 +142,7 @@ def test_braking_governor_fades_the_early_sync_term_towards_its_floor(default_ta
     (rho - floor) / margin clipped to [0, 1]; the pushing (late) side is untouched."""
     from firmware_py.phase import PhaseTracker
     from gains.table import IDX
-    base = LawConfig(rate_exponent=0.0, ki_per_rad=0.0, torque_comp=0.0)
+    base = LawConfig(rate_exponent=0.0, ki_per_rad=0.0, torque_comp=0.0, brake_floor=0.0)
     gov = LawConfig(rate_exponent=0.0, ki_per_rad=0.0, torque_comp=0.0, brake_floor=0.5, brake_margin=0.4)
     row = default_table.lookup(1.0)
     x_star = [row[IDX["x_star_0"]], 1.0, row[IDX["x_star_2"]], row[IDX["x_star_3"]]]
@@ -146,3 +156,6 @@ def test_braking_governor_fades_the_early_sync_term_towards_its_floor(default_ta
             assert b == pytest.approx(want * a, abs=1e-12), (rho, h)
     with pytest.raises(ValueError):
         LawConfig(brake_floor=1.0)
+    for bad in (0.5, 3.0):
+        with pytest.raises(ValueError):
+            LawConfig(brake_rho_max=bad)

@@ -119,3 +119,47 @@ def test_reproducing_command_is_a_valid_bfly_sim_command(tmp_path):
     assert m["diverged"] == (not row["survived"])
     assert m["max_abs_u"] == pytest.approx(row["max_abs_u"], rel=1e-12)
     assert math.isclose(m["duration_s"], row["sim_s"])
+
+
+def test_ramped_torque_compensation_keeps_an_early_start_at_a_slow_phase(default_table):
+    """An early start at the slow phase pi/2 on the lab plant (15 ms, -10 % inertia, seed 2):
+    compensating the torque observer's estimate at once (and braking harder while the ball
+    runs fast, rho > 1) kicks the frame at activation and the true ball stops within ~1 s;
+    the default ramps the compensation in over 2 s and clips rho at 1 while braking: it keeps
+    the ball (min true dvarphi > 0.2 rad/s)."""
+    cell = dict(h0=-0.5, theta0=1.5708, delay=0.015, inertia=-0.1, seed=2, duration=6.0)
+    rows = {law: R.run_cell(R.Cell(law, cell["h0"], cell["theta0"], cell["delay"], cell["inertia"],
+                                   cell["seed"], cell["duration"])) for law in ("sync", "sync-unramped")}
+    assert rows["sync"]["survived"] and rows["sync"]["min_true_dvarphi"] > 0.2
+    assert not rows["sync-unramped"]["survived"] and "stalled" in rows["sync-unramped"]["reason"]
+    assert rows["sync-unramped"]["min_true_dvarphi"] < 0.05          # the true ball stopped
+
+
+def test_compensation_ramp_is_linear_from_activation(default_table):
+    from firmware_py.controller import Controller
+    from firmware_py.laws import LawConfig
+    ctl = Controller(default_table, LawConfig(torque_comp_ramp_s=2.0))
+    ctl.estimator.d_hat = 0.004
+    got = [ctl._compensated(t) for t in (10.0, 10.5, 11.0, 12.0, 15.0)]
+    assert got == pytest.approx([0.0, 0.001, 0.002, 0.004, 0.004])
+    assert Controller(default_table, LawConfig(torque_comp_ramp_s=0.0))._compensated(0.0) == 0.0
+    off = Controller(default_table, LawConfig(torque_comp_ramp_s=0.0))
+    off.estimator.d_hat = 0.004
+    assert off._compensated(3.0) == 0.004
+    with pytest.raises(ValueError):
+        LawConfig(torque_comp_ramp_s=-1.0)
+
+
+def test_paper21_is_one_option_away():
+    """`--paper21` gives the paper's (21) exactly: no time scaling, integrator, torque
+    compensation or braking governor, one k on both sides; the matrix's paper21 variant is it."""
+    import argparse
+    from tools.cmd_sim import add_arguments, law_config
+    from tools.config import load_config
+    p = argparse.ArgumentParser()
+    add_arguments(p)
+    lc = law_config(p.parse_args(["--paper21"]), load_config(None))
+    assert (lc.law, lc.rate_exponent, lc.ki_per_rad, lc.torque_comp, lc.brake_floor) == ("sync", 0.0, 0.0, 0.0, 0.0)
+    assert lc.k_early_s_per_rad == lc.k_late_s_per_rad
+    assert LawConfig(**R.VARIANTS["paper21"][0]) == lc
+    assert R.VARIANTS["paper21"][1] == ["--paper21"]

@@ -32,6 +32,15 @@ def add_arguments(p):
                         "(0 = off)")
     p.add_argument("--brake-margin", type=float, dest="brake_margin",
                    help="braking governor: ... over this much above the floor (default 0.3)")
+    p.add_argument("--brake-rho-max", type=float, dest="brake_rho_max",
+                   help="braking: the time scaling's dvarphi/theta_dot* is clipped here "
+                        "(default 1; 2.5 = as when pushing)")
+    p.add_argument("--torque-comp-ramp", type=float, dest="torque_comp_ramp",
+                   help="the torque compensation ramps in over this long after activation, s "
+                        "(default 2; 0 = at once)")
+    p.add_argument("--paper21", action="store_true",
+                   help="the paper's law (21) exactly: the sync law without time scaling, integrator, torque "
+                        "compensation and braking governor, one k on both sides")
     p.add_argument("--h-max", type=float, dest="h_max", help="lateness saturation of law (17), s")
     p.add_argument("--delay", type=float, default=0.0, help="camera delay of the ball channel, s")
     p.add_argument("--camera-rate", type=float, default=0.0, dest="camera_rate",
@@ -56,8 +65,13 @@ def add_arguments(p):
 def law_config(args, cfg):
     """LawConfig from the config file's [control] and the options."""
     import dataclasses
+    from firmware_py.laws import PAPER21
     lc = cfg.control
     ch = {}
+    if getattr(args, "paper21", False):
+        if getattr(args, "law", None) not in (None, "sync"):
+            raise ConfigError(f"--paper21 is the sync law (21); it does not go with --law {args.law}")
+        ch.update(PAPER21, law="sync", k_early_s_per_rad=lc.k_late_s_per_rad)
     if getattr(args, "law", None):
         ch["law"] = args.law
     if args.k is not None:
@@ -71,7 +85,8 @@ def law_config(args, cfg):
         ch["rate_exponent"] = args.rate_exponent
     if getattr(args, "ki", None) is not None:
         ch["ki_per_rad"] = args.ki
-    for opt, field in (("brake_floor", "brake_floor"), ("brake_margin", "brake_margin")):
+    for opt, field in (("brake_floor", "brake_floor"), ("brake_margin", "brake_margin"), ("brake_rho_max", "brake_rho_max"),
+                       ("torque_comp_ramp", "torque_comp_ramp_s")):
         if getattr(args, opt, None) is not None:
             ch[field] = getattr(args, opt)
     if getattr(args, "torque_comp", None) is not None:

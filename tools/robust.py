@@ -14,13 +14,16 @@ import statistics
 import time
 from typing import NamedTuple
 
+from firmware_py.laws import PAPER21, RHO_MAX
+
 #: law variants of the matrix: name -> (LawConfig fields, the `bfly sim` options that give it)
 VARIANTS = {
     "sync": ({}, ["--law", "sync"]),
-    "paper21": ({"rate_exponent": 0.0, "ki_per_rad": 0.0, "torque_comp": 0.0},
-                ["--law", "sync", "--rate-exponent", "0", "--ki", "0", "--torque-comp", "0"]),
+    "paper21": ({**PAPER21, "k_early_s_per_rad": 0.25}, ["--paper21"]),
     "sync-governed": ({"brake_floor": 0.5, "brake_margin": 0.4, "k_early_s_per_rad": 0.3},
                       ["--law", "sync", "--brake-floor", "0.5", "--brake-margin", "0.4", "--k-early", "0.3"]),
+    "sync-unramped": ({"brake_rho_max": RHO_MAX, "torque_comp_ramp_s": 0.0},
+                      ["--law", "sync", "--brake-rho-max", f"{RHO_MAX:g}", "--torque-comp-ramp", "0"]),
     "lqr17": ({"law": "lqr", "h_max_s": 1.0, "torque_comp": 0.0},
               ["--law", "lqr", "--h-max", "1", "--torque-comp", "0"]),
 }

@@ -110,13 +110,23 @@ class _Sensors:
         self.next_exposure = 0.0
         self.pending: list = []
         self.ball = None
+        self._z: list = []         # standard normals drawn ahead in blocks (the same sequence)
+        self._zi = 0
+
+    def _normal(self, sigma: float) -> float:
+        """sigma * N(0, 1): float(rng.normal(0, sigma)) bit for bit, without a numpy call per draw."""
+        if self._zi >= len(self._z):
+            self._z, self._zi = self.rng.standard_normal(4096).tolist(), 0
+        z = self._z[self._zi]
+        self._zi += 1
+        return sigma * z
 
     def encoder(self, t: float) -> EncoderSample:
         x = self.plant.x
         th, dth = x[0], x[2]
         if self.sc.noise:
             th = round(th / self.q) * self.q
-            dth += float(self.rng.normal(0, self.sc.encoder_velocity_noise_rad_s))
+            dth += self._normal(self.sc.encoder_velocity_noise_rad_s)
         return EncoderSample(t, th, dth, DriveStatus.ARMED, 0)
 
     def ball_sample(self, t: float):
@@ -129,7 +139,7 @@ class _Sensors:
             te = self.pending.pop(0)
             ph = self.plant.state_at(te)[1]
             if sc.noise:
-                ph += float(self.rng.normal(0, sc.ball_noise_rad))
+                ph += self._normal(sc.ball_noise_rad)
             self.ball = BallSample(te, math.nan, math.nan, 1.0, ph)
         return self.ball
 
