@@ -281,6 +281,8 @@ def bench_sim(ctx: BenchContext) -> list[Figure]:
             f"all: {', '.join(f'{v:.1f}' for v in speeds)})")
     figs = [Figure("sim_speed_x_realtime", speeds[-1], "x", (">=", 50.0), note=note),
             Figure("sim_speed_x_realtime_worst", speeds[0], "x", note=f"slowest of the {reps} runs")]
+    from tools.bench_robust import robust_cell
+    figs += robust_cell(ctx)
     dr = ctx.pick(4.0, 20.0)
     ctx.say(f"sim: bfly run --backend sim (CAN frames + rendered images), {dr:g} s simulated")
     r = cached_lockstep_run(ctx, "render", dr)

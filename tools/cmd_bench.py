@@ -2,8 +2,8 @@
 
 Sections (default: all, in this order): gains (design: synthesis, Riccati methods,
 lookup), control (law per tick, controller step, loop tick over virtual CAN and slcan,
-CAN round trip, loop lateness at 500 Hz / 1 kHz), sim (`bfly sim`, `bfly run --backend
-sim`, the 6-robot lock-step fleet), vision (tracker speed, latency, varphi accuracy,
+CAN round trip, loop lateness at 500 Hz / 1 kHz), sim (`bfly sim`, one `bfly robust` cell,
+`bfly run --backend sim`, the 6-robot lock-step fleet), vision (tracker speed, latency, varphi accuracy,
 closed-loop varphi error), fleet (Zenoh self-time age on loopback). `design` is an alias
 of `gains`. Each figure is printed beside its target from the issues with a pass/fail
 mark, and with value / baseline where a baseline was measured in the same run. A figure

@@ -31,7 +31,8 @@ def add_arguments(p):
     p.add_argument("--theta0", help="start phases, rad (default: 8, k pi/4)")
     p.add_argument("--delay", help="camera delays, s (default 0,0.008,0.015,0.02)")
     p.add_argument("--inertia", help="frame-inertia errors (default -0.1,0,0.1)")
-    p.add_argument("--seeds", default="1", help="noise seeds, comma-separated integers")
+    p.add_argument("--seeds", help="noise seeds, comma-separated integers (default 1; --quick: 2, the seed on "
+                                   "which the earlier default lost the ball from the slow phases)")
     p.add_argument("--duration", type=float, default=0.0,
                    help="run length of every cell, s (default: 60 + 4.5 |h0|, enough to converge)")
     p.add_argument("--sample", type=int, default=0,
@@ -54,7 +55,8 @@ def cells_of(args) -> list:
     if bad:
         raise ConfigError(f"--law: unknown variant(s) {bad}; choose from {list(R.VARIANTS)}")
     try:
-        seeds = [int(s) for s in args.seeds.split(",") if s.strip()]
+        text = args.seeds if args.seeds is not None else ("2" if args.quick else "1")
+        seeds = [int(s) for s in text.split(",") if s.strip()]
     except ValueError:
         raise ConfigError(f"--seeds: expected comma-separated integers, got {args.seeds!r}") from None
     if args.jobs < 1:

@@ -85,8 +85,8 @@ def law_config(args, cfg):
         ch["rate_exponent"] = args.rate_exponent
     if getattr(args, "ki", None) is not None:
         ch["ki_per_rad"] = args.ki
-    for opt, field in (("brake_floor", "brake_floor"), ("brake_margin", "brake_margin"), ("brake_rho_max", "brake_rho_max"),
-                       ("torque_comp_ramp", "torque_comp_ramp_s")):
+    for opt, field in (("brake_floor", "brake_floor"), ("brake_margin", "brake_margin"),
+                       ("brake_rho_max", "brake_rho_max"), ("torque_comp_ramp", "torque_comp_ramp_s")):
         if getattr(args, opt, None) is not None:
             ch[field] = getattr(args, opt)
     if getattr(args, "torque_comp", None) is not None:
