@@ -42,7 +42,6 @@ import math
 import signal
 import threading
 import traceback
-from typing import Mapping
 
 from firmware_py import safety
 from firmware_py.lifecycle import ExitCode, Lifecycle, LifecycleState
@@ -50,7 +49,7 @@ from firmware_py.loop_config import LoopConfig, gc_frozen
 from firmware_py.loop_contract import Controller, ControlOutput, TickSink
 from firmware_py.loop_result import DurationHistogram, LoopResult, TimingStats
 from firmware_py.loop_telemetry import (BASE_COLUMNS, controller_fields, open_loop_telemetry,
-                                        telemetry_columns)
+                                        telemetry_columns, telemetry_row)
 from firmware_py.telemetry import TelemetryWriter
 from hal.interfaces import BallSensor, Clock, MotorDriver
 
@@ -120,6 +119,9 @@ class ControlLoop:
         self._shutdown_errors: tuple[str, ...] = ()
         self._finished: LoopResult | None = None
         self._k = 0                   # next tick index of a stepped run
+        self._stage = "drive"         # the part of the tick running now (for its error)
+        self._t_written = _NAN        # when this tick's torque was written
+        self._row: list = [None] * 6  # this tick's telemetry values (see _tick)
 
     # public -----------------------------------------------------------------------------
     def run(self, install_signal_handlers: bool = True) -> LoopResult:
@@ -293,106 +295,115 @@ class ControlLoop:
         return t_end
 
     def _tick(self, k: int, deadline: float, start: float, skipped: int) -> float:
-        """One tick's work; returns the time the torque was written. Errors -> STOPPED."""
+        """One tick's work; returns the time the torque was written. Errors -> STOPPED
+        (`self._stage` names the part that raised: drive, ball sensor, controller, loop)."""
         lc = self.lifecycle
-        cfg = self.config
-        drv = self.driver
-        enc = b = None
-        req = _NAN
-        cmd = 0.0
-        clipped = 0
-        fields: Mapping[str, float] = {}
-        fvals = self._nan_fields
-        stage = "drive"
-        t_written = start
+        self._stage = "drive"
+        self._t_written = start
+        r = self._row                 # this tick's enc, ball, request, command, clipped, fields
+        r[:] = (None, None, _NAN, 0.0, 0, self._nan_fields)
         try:
-            enc = drv.read()
-            if self.ball is not None:
-                stage = "ball sensor"
-                b = self.ball.latest()
-                if b is not None and safety.ball_valid(b) and \
-                        (self._last_ball_t is None or b.t > self._last_ball_t):
-                    self._last_ball_t = b.t
-            stage = "drive"
-            drv.check(start)
-            why = safety.drive_error(enc)
-            if why is not None:
-                lc.stop(start, why, ExitCode.DRIVE_FAULT)
-            max_age = cfg.encoder_stale_periods / cfg.rate_hz
+            self._read(start, r)
             if lc.state is LifecycleState.ARMED:
-                why = safety.encoder_problem(enc, start, max_age) or safety.drive_not_armed(enc)
-                if why is None and self.ball is not None:
-                    why = safety.ball_problem(self._last_ball_t, start, cfg.ball_timeout_s)
-                ok = False
-                if why is None:
-                    stage = "controller"
-                    ok, why = self.controller.ready(start, enc, b)
-                    stage = "drive"
-                if ok:
-                    lc.activate(start, f"ready: {why}" if why else "ready")
-                else:
-                    self._not_ready = why
-                    drv.write(0.0)
-                    t_written = self.clock.now()
-                    if start - lc.transitions[-1].t_s > cfg.arm_timeout_s:
-                        lc.stop(start, f"arm timeout after {cfg.arm_timeout_s:g} s: {why}",
-                                ExitCode.ARM_TIMEOUT)
+                self._armed_tick(start, r)
             if lc.state is LifecycleState.ACTIVE:
-                why = safety.encoder_problem(enc, start, max_age)
-                if why is None and self.ball is not None:
-                    why = safety.ball_problem(self._last_ball_t, start, cfg.ball_timeout_s)
-                if why is not None:
-                    lc.stop(start, why, ExitCode.WATCHDOG)
-                else:
-                    stage = "controller"
-                    out = self.controller.step(start, enc, b)
-                    req = out.torque_nm
-                    fields = out.fields
-                    if not self._field_set.issuperset(fields):
-                        bad = sorted(set(fields) - self._field_set)
-                        raise ValueError(f"unknown telemetry fields {bad}; declare them in telemetry_fields")
-                    fvals = tuple([float(fields.get(n, _NAN)) for n in self._fields])
-                    if out.stop_reason:
-                        lc.stop(start, f"controller: {out.stop_reason}", ExitCode.CONTROLLER_STOP)
-                    else:
-                        stage = "loop"
-                        cmd, clip, nonfinite = safety.limit_torque(req, cfg.torque_limit_nm)
-                        if nonfinite:
-                            lc.stop(start, f"non-finite torque {req!r} from the controller",
-                                    ExitCode.UNSAFE_OUTPUT)
-                        else:
-                            stage = "drive"
-                            drv.write(cmd)
-                            t_written = self.clock.now()
-                            self._active_ticks += 1
-                            if clip:
-                                clipped = 1
-                                self._clipped_ticks += 1
+                self._active_tick(start, r)
         except Exception as exc:
             self._error = traceback.format_exc()
-            lc.stop(start, f"{stage} exception: {type(exc).__name__}: {exc}", _STAGE_CODES[stage])
+            lc.stop(start, f"{self._stage} exception: {type(exc).__name__}: {exc}",
+                    _STAGE_CODES[self._stage])
         except KeyboardInterrupt:
             lc.stop(start, "KeyboardInterrupt", ExitCode.INTERRUPTED)
+        t_written = self._t_written
         if lc.stopped:
-            cmd = 0.0
+            r[3] = 0.0
             t_written = self.clock.now()
         if self.telemetry is not None or self.sink is not None:
-            self._write_row(k, deadline, start, t_written, skipped, enc, b, req, cmd, clipped, fvals)
+            self._write_row(k, deadline, start, t_written, skipped, *r)
         return t_written
+
+    def _read(self, start: float, r: list) -> None:
+        """The samples (r[0] encoder, r[1] ball) and the drive's supervision."""
+        drv = self.driver
+        r[0] = enc = drv.read()
+        if self.ball is not None:
+            self._stage = "ball sensor"
+            r[1] = b = self.ball.latest()
+            if b is not None and safety.ball_valid(b) and \
+                    (self._last_ball_t is None or b.t > self._last_ball_t):
+                self._last_ball_t = b.t
+        self._stage = "drive"
+        drv.check(start)
+        why = safety.drive_error(enc)
+        if why is not None:
+            self.lifecycle.stop(start, why, ExitCode.DRIVE_FAULT)
+
+    def _samples_problem(self, start: float, enc) -> str | None:
+        """Why the samples cannot be used now (stale encoder, no valid ball), or None."""
+        cfg = self.config
+        why = safety.encoder_problem(enc, start, cfg.encoder_stale_periods / cfg.rate_hz)
+        if why is None and self.ball is not None:
+            why = safety.ball_problem(self._last_ball_t, start, cfg.ball_timeout_s)
+        return why
+
+    def _armed_tick(self, start: float, r: list) -> None:
+        """ARMED: zero torque until the samples and the controller are ready (then ACTIVE),
+        or the arm timeout."""
+        cfg, lc, enc = self.config, self.lifecycle, r[0]
+        why = safety.encoder_problem(enc, start, cfg.encoder_stale_periods / cfg.rate_hz) \
+            or safety.drive_not_armed(enc)
+        if why is None and self.ball is not None:
+            why = safety.ball_problem(self._last_ball_t, start, cfg.ball_timeout_s)
+        ok = False
+        if why is None:
+            self._stage = "controller"
+            ok, why = self.controller.ready(start, enc, r[1])
+            self._stage = "drive"
+        if ok:
+            lc.activate(start, f"ready: {why}" if why else "ready")
+            return
+        self._not_ready = why
+        self.driver.write(0.0)
+        self._t_written = self.clock.now()
+        if start - lc.transitions[-1].t_s > cfg.arm_timeout_s:
+            lc.stop(start, f"arm timeout after {cfg.arm_timeout_s:g} s: {why}", ExitCode.ARM_TIMEOUT)
+
+    def _active_tick(self, start: float, r: list) -> None:
+        """ACTIVE: watchdogs, the controller's step, safety (non-finite -> stop, clip), write."""
+        lc = self.lifecycle
+        why = self._samples_problem(start, r[0])
+        if why is not None:
+            lc.stop(start, why, ExitCode.WATCHDOG)
+            return
+        self._stage = "controller"
+        out = self.controller.step(start, r[0], r[1])
+        r[2] = req = out.torque_nm
+        fields = out.fields
+        if not self._field_set.issuperset(fields):
+            bad = sorted(set(fields) - self._field_set)
+            raise ValueError(f"unknown telemetry fields {bad}; declare them in telemetry_fields")
+        r[5] = tuple([float(fields.get(n, _NAN)) for n in self._fields])
+        if out.stop_reason:
+            lc.stop(start, f"controller: {out.stop_reason}", ExitCode.CONTROLLER_STOP)
+            return
+        self._stage = "loop"
+        cmd, clip, nonfinite = safety.limit_torque(req, self.config.torque_limit_nm)
+        r[3] = cmd
+        if nonfinite:
+            lc.stop(start, f"non-finite torque {req!r} from the controller", ExitCode.UNSAFE_OUTPUT)
+            return
+        self._stage = "drive"
+        self.driver.write(cmd)
+        self._t_written = self.clock.now()
+        self._active_ticks += 1
+        if clip:
+            r[4] = 1
+            self._clipped_ticks += 1
 
     def _write_row(self, k, deadline, start, t_written, skipped, enc, b, req, cmd, clipped, fvals) -> None:
         try:
-            if enc is not None:
-                e = (enc.t, enc.angle_rad, enc.velocity_rad_s, int(enc.status))
-            else:
-                e = (_NAN, _NAN, _NAN, _NAN)
-            if b is not None:
-                bv = (b.t, _NAN if b.varphi_rad is None else b.varphi_rad, b.x_m, b.y_m, b.quality)
-            else:
-                bv = (_NAN, _NAN, _NAN, _NAN, _NAN)
-            r = req if isinstance(req, (int, float)) else _NAN
-            row = (k, int(self.lifecycle.state), deadline, start, start - deadline,
-                   t_written - start, skipped) + e + bv + (r, cmd, clipped) + fvals
+            row = telemetry_row(k, int(self.lifecycle.state), deadline, start, t_written, skipped,
+                                enc, b, req, cmd, clipped, fvals)
             if self.telemetry is not None:
                 self.telemetry.write(row)
         except Exception as exc:

@@ -2,16 +2,21 @@
 
 `telemetry_columns(controller)` names the columns of every row `ControlLoop` writes (file and
 live stream); `open_loop_telemetry(path, controller, config)` opens a `TelemetryWriter` with
-those columns, their formats and the loop config as metadata.
+those columns, their formats and the loop config as metadata; `telemetry_row(...)` is one
+tick's row in that order.
 """
 from __future__ import annotations
+
+import math
 
 from firmware_py.loop_config import LoopConfig
 from firmware_py.telemetry import TelemetryWriter
 from gains.config_validation import to_dict
 
 __all__ = ["BASE_COLUMNS", "FIELD_FORMAT", "controller_fields", "telemetry_columns",
-           "open_loop_telemetry"]
+           "open_loop_telemetry", "telemetry_row"]
+
+_NAN = math.nan
 
 
 #: (name, format) of the loop's own columns, in order; controller fields follow.
@@ -55,3 +60,23 @@ def open_loop_telemetry(path, controller, config: LoopConfig, metadata: dict | N
     return TelemetryWriter(path, telemetry_columns(controller),
                            formats=tuple(f for _, f in BASE_COLUMNS) + (FIELD_FORMAT,) * len(fields),
                            metadata=meta, flush_every_rows=flush_every_rows)
+
+
+def telemetry_row(k: int, state: int, deadline: float, start: float, t_written: float,
+                  skipped: int, enc, b, req, cmd: float, clipped: int, fvals: tuple) -> tuple:
+    """One tick's row in BASE_COLUMNS order, then the controller's field values `fvals`.
+
+    enc / b: the tick's EncoderSample / BallSample or None (NaN columns); req: the
+    controller's request (NaN if it is not a number); times in s on the loop clock.
+    """
+    if enc is not None:
+        e = (enc.t, enc.angle_rad, enc.velocity_rad_s, int(enc.status))
+    else:
+        e = (_NAN, _NAN, _NAN, _NAN)
+    if b is not None:
+        bv = (b.t, _NAN if b.varphi_rad is None else b.varphi_rad, b.x_m, b.y_m, b.quality)
+    else:
+        bv = (_NAN, _NAN, _NAN, _NAN, _NAN)
+    r = req if isinstance(req, (int, float)) else _NAN
+    return (k, state, deadline, start, start - deadline, t_written - start, skipped) + e + bv \
+        + (r, cmd, clipped) + fvals
