@@ -3,9 +3,10 @@
 Imports point one way: tools -> firmware_py -> {gains, hal, vision}; sim_hal -> {gains, hal,
 vision}. gains imports none of the others; firmware_py, hal and vision never import sim_hal
 (the loop cannot tell a simulated robot from a real one); nothing but tools (and the tests)
-imports tools. Every import counts: at module level, inside functions and `if` blocks,
-relative ones (resolved against the importing package) and `importlib.import_module("...")`
-/ `__import__("...")` with a literal name.
+imports tools; and no two modules import each other, however indirectly. Every import
+counts: at module level, inside functions and `if` blocks, relative ones (resolved against
+the importing package) and `importlib.import_module("...")` / `__import__("...")` with a
+literal name.
 """
 from __future__ import annotations
 
@@ -91,6 +92,67 @@ def test_room_imports_follow_the_rules(room):
         rel = path.relative_to(ROOT).as_posix()
         bad += violations(room, rel, path.read_text(encoding="utf-8"))
     assert not bad, "forbidden imports:\n" + "\n".join(bad)
+
+
+def _product_modules() -> dict[str, tuple[Path, bool]]:
+    mods = {}
+    for room in ROOMS:
+        for path in _room_files(room):
+            name = ".".join(path.relative_to(ROOT).with_suffix("").parts)
+            is_package = path.name == "__init__.py"
+            mods[name.rsplit(".", 1)[0] if is_package else name] = (path, is_package)
+    return mods
+
+
+def import_cycles(graph: dict[str, set[str]]) -> list[list[str]]:
+    """The strongly connected components of more than one module (Tarjan), sorted."""
+    index: dict[str, int] = {}
+    low: dict[str, int] = {}
+    stack: list[str] = []
+    on_stack: set[str] = set()
+    out: list[list[str]] = []
+
+    def visit(v: str) -> None:
+        index[v] = low[v] = len(index)
+        stack.append(v)
+        on_stack.add(v)
+        for w in graph.get(v, ()):
+            if w not in index:
+                visit(w)
+                low[v] = min(low[v], low[w])
+            elif w in on_stack:
+                low[v] = min(low[v], index[w])
+        if low[v] == index[v]:
+            comp = []
+            while True:
+                w = stack.pop()
+                on_stack.discard(w)
+                comp.append(w)
+                if w == v:
+                    break
+            if len(comp) > 1:
+                out.append(sorted(comp))
+
+    for v in sorted(graph):
+        if v not in index:
+            visit(v)
+    return sorted(out)
+
+
+def test_no_import_cycles_between_modules():
+    """No circle of imports (lazy ones inside functions included) between product modules:
+    a module that needs another's function and is needed by it holds a shared part that
+    belongs in a third."""
+    mods = _product_modules()
+    graph = {m: {n for _, n in imported_modules(p.read_text(encoding="utf-8"), m, pkg)
+                 if n in mods and n != m}
+             for m, (p, pkg) in mods.items()}
+    assert import_cycles(graph) == []
+
+
+def test_the_cycle_finder_finds_cycles():
+    graph = {"a": {"b"}, "b": {"c"}, "c": {"a"}, "d": {"a"}, "e": {"e"}}
+    assert import_cycles(graph) == [["a", "b", "c"]]
 
 
 def test_every_python_package_is_a_known_room():
