@@ -242,9 +242,7 @@ def _leave_fleet(member, clock, result) -> dict:
 
 def run(args) -> int:
     from firmware_py.loop import telemetry_columns
-    from firmware_py.telemetry import read_columns
     from tools.config import load_config
-    from tools.simulate import metrics_from_telemetry
     from tools.wiring import law_and_table, loop_config
     _check_options(args)
     cfg = load_config(args.config)
@@ -286,6 +284,23 @@ def run(args) -> int:
             hub.close()
         if member is not None:
             member.close()
+    m = _run_metrics(args, lc, truth, result, fleet_rep)
+    if args.plot:
+        _plot(args, table, m)
+        prog(f"plot written to {args.plot}")
+    to_stdout = emit_json(m, args.json, default=str)
+    if not args.quiet and not to_stdout:
+        _print_summary(m, fleet_rep, result)
+    if result.exit_code != 0:
+        print(f"bfly run: stopped: {result.stop_reason}", file=sys.stderr)
+    return int(result.exit_code)
+
+
+def _run_metrics(args, lc, truth, result, fleet_rep) -> dict:
+    """The run's metrics (the JSON of `bfly run`) from its telemetry file, the loop's
+    result, the simulated robot's ground truth (if any) and the fleet report."""
+    from firmware_py.telemetry import read_columns
+    from tools.simulate import metrics_from_telemetry
     tel_data = read_columns(args.telemetry, ("state", "t_start_s", "h", "xi1", "xi2", "xi3",
                                              "torque_cmd_nm", "clipped", "nu"))
     m = metrics_from_telemetry(tel_data, lc.law, args.h0, args.rate)
@@ -299,20 +314,17 @@ def run(args) -> int:
              telemetry=args.telemetry)
     if fleet_rep is not None:
         m["fleet"] = fleet_rep
-    if args.plot:
-        _plot(args, table, m)
-        prog(f"plot written to {args.plot}")
-    to_stdout = emit_json(m, args.json, default=str)
-    if not args.quiet and not to_stdout:
-        from tools.cmd_sim import format_metrics
-        m2 = dict(m, speed_x_realtime=None, divergence_reason=m["stop_reason"] if m["diverged"] else None)
-        print(format_metrics(m2))
-        if fleet_rep is not None:
-            print(f"fleet: {fleet_rep['fleet']} robot {fleet_rep['robot_id']} "
-                  f"({fleet_rep['scheme']}), active peers {fleet_rep['active_peers']}, "
-                  f"reference {(fleet_rep['reference'] or {}).get('detail')}, "
-                  f"rejected {fleet_rep['rejected'] or 0}")
-        print(f"stopped: {result.stop_reason} (exit code {int(result.exit_code)})")
-    if result.exit_code != 0:
-        print(f"bfly run: stopped: {result.stop_reason}", file=sys.stderr)
-    return int(result.exit_code)
+    return m
+
+
+def _print_summary(m: dict, fleet_rep, result) -> None:
+    """The human-readable end of `bfly run` on stdout."""
+    from tools.cmd_sim import format_metrics
+    m2 = dict(m, speed_x_realtime=None, divergence_reason=m["stop_reason"] if m["diverged"] else None)
+    print(format_metrics(m2))
+    if fleet_rep is not None:
+        print(f"fleet: {fleet_rep['fleet']} robot {fleet_rep['robot_id']} "
+              f"({fleet_rep['scheme']}), active peers {fleet_rep['active_peers']}, "
+              f"reference {(fleet_rep['reference'] or {}).get('detail')}, "
+              f"rejected {fleet_rep['rejected'] or 0}")
+    print(f"stopped: {result.stop_reason} (exit code {int(result.exit_code)})")

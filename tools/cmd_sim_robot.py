@@ -152,30 +152,12 @@ def _ball_loop(plant, sender, rate, latency, noise, stop, rng):
 def run(args) -> int:
     import numpy as np
     from gains.table import GainTable
-    from sim_hal.ball_sensors import UdpBallSender, parse_endpoint
-    from sim_hal.can_drive import SimulatedDrive
-    from sim_hal.can_drive_config import SimDriveConfig
-    from sim_hal.plant import ButterflyPlant, HeldOnOrbit, PlantConfig
+    from sim_hal.plant import ButterflyPlant, HeldOnOrbit
     from tools.config import load_config
     from tools.wiring import start_state
     _check_options(args)
     cfg = load_config(args.config)
-    try:
-        dcfg = SimDriveConfig(encoder_rate_hz=args.encoder_rate, can_drop=args.can_drop,
-                              can_delay_s=args.can_delay, can_silence_at_s=args.can_silence_at,
-                              seed=args.seed, heartbeat_rate_hz=args.heartbeat_rate,
-                              bitrate_bit_s=args.bitrate, firmware=args.firmware,
-                              watchdog_timeout_s=0.1 if args.watchdog == "on" else 0.0,
-                              node_id=args.node_id, gear_ratio=args.gear_ratio,
-                              encoder_offset_turns=args.encoder_offset_turns,
-                              bus_off_at_s=args.bus_off_at, error_passive_at_s=args.error_passive_at)
-        pcfg = PlantConfig(friction=args.friction, inertia_error=args.param_error, seed=args.seed)
-        sender = UdpBallSender(args.ball_send, args.ball_source)
-        host, port = parse_endpoint(args.listen) if args.can_interface == "slcan" else ("", 0)
-    except ValueError as exc:
-        raise ConfigError(str(exc)) from None
-    except OSError as exc:
-        raise ConfigError(f"--ball-source {args.ball_source}: cannot send from it: {exc}") from None
+    dcfg, pcfg, sender, port = _settings(args)
     table = GainTable.default()
     x0 = start_state(table, floats(args.xi0, 3, "--xi0"))
     plant = HeldOnOrbit(ButterflyPlant(cfg.plant, x0, pcfg), table, rest_after_s=REST_AFTER_S,
@@ -200,25 +182,7 @@ def run(args) -> int:
         timer.daemon = True           # a signal ends the process now, not at --duration
         timer.start()
     try:
-        if args.can_interface == "slcan":
-            from sim_hal.slcan_server import serve_simulated_drive
-
-            def ready(p):
-                print(f"SIM_ROBOT_READY port={p}", flush=True)
-                ball.start()
-            try:
-                serve_simulated_drive(dcfg, plant, port, ready, stop)
-            except OSError as exc:
-                raise ConfigError(f"--listen {args.listen}: cannot serve slcan there: {exc}") from None
-        else:
-            from hal.can_bus import CanBusConfig
-            with SimulatedDrive(dcfg, plant, CanBusConfig(interface=args.can_interface,
-                                                          channel=args.can_channel)) as drive:
-                drive.start_realtime()
-                print(f"SIM_ROBOT_READY channel={args.can_channel}", flush=True)
-                ball.start()
-                while not stop.wait(0.2):
-                    pass
+        _serve(args, dcfg, plant, port, ball, stop)
     finally:
         stop.set()
         if timer is not None:
@@ -229,3 +193,53 @@ def run(args) -> int:
         print(f"bfly sim-robot: the simulation ended: {failed[0]}", file=sys.stderr)
         return 1
     return 0
+
+
+def _settings(args):
+    """(SimDriveConfig, PlantConfig, UdpBallSender, slcan port) from the options; a
+    ConfigError names a bad one."""
+    from sim_hal.ball_sensors import UdpBallSender, parse_endpoint
+    from sim_hal.can_drive_config import SimDriveConfig
+    from sim_hal.plant import PlantConfig
+    try:
+        dcfg = SimDriveConfig(encoder_rate_hz=args.encoder_rate, can_drop=args.can_drop,
+                              can_delay_s=args.can_delay, can_silence_at_s=args.can_silence_at,
+                              seed=args.seed, heartbeat_rate_hz=args.heartbeat_rate,
+                              bitrate_bit_s=args.bitrate, firmware=args.firmware,
+                              watchdog_timeout_s=0.1 if args.watchdog == "on" else 0.0,
+                              node_id=args.node_id, gear_ratio=args.gear_ratio,
+                              encoder_offset_turns=args.encoder_offset_turns,
+                              bus_off_at_s=args.bus_off_at, error_passive_at_s=args.error_passive_at)
+        pcfg = PlantConfig(friction=args.friction, inertia_error=args.param_error, seed=args.seed)
+        sender = UdpBallSender(args.ball_send, args.ball_source)
+        host, port = parse_endpoint(args.listen) if args.can_interface == "slcan" else ("", 0)
+    except ValueError as exc:
+        raise ConfigError(str(exc)) from None
+    except OSError as exc:
+        raise ConfigError(f"--ball-source {args.ball_source}: cannot send from it: {exc}") from None
+    return dcfg, pcfg, sender, port
+
+
+def _serve(args, dcfg, plant, port: int, ball, stop) -> None:
+    """Serve the simulated drive until `stop`: over slcan on TCP, or on a python-can
+    interface; prints SIM_ROBOT_READY and starts the ball thread once it listens."""
+    from sim_hal.can_drive import SimulatedDrive
+    if args.can_interface == "slcan":
+        from sim_hal.slcan_server import serve_simulated_drive
+
+        def ready(p):
+            print(f"SIM_ROBOT_READY port={p}", flush=True)
+            ball.start()
+        try:
+            serve_simulated_drive(dcfg, plant, port, ready, stop)
+        except OSError as exc:
+            raise ConfigError(f"--listen {args.listen}: cannot serve slcan there: {exc}") from None
+    else:
+        from hal.can_bus import CanBusConfig
+        with SimulatedDrive(dcfg, plant, CanBusConfig(interface=args.can_interface,
+                                                      channel=args.can_channel)) as drive:
+            drive.start_realtime()
+            print(f"SIM_ROBOT_READY channel={args.can_channel}", flush=True)
+            ball.start()
+            while not stop.wait(0.2):
+                pass
