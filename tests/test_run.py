@@ -3,6 +3,7 @@ virtual bus, rendered camera images and the real tracker, all in lock-step."""
 import json
 
 import numpy as np
+import pytest
 
 from firmware_py.lifecycle import ExitCode, LifecycleState
 from firmware_py.telemetry import read_telemetry
@@ -17,8 +18,16 @@ def _run(tmp_path, *args):
     return rc, json.loads(out.read_text()), read_telemetry(tel)
 
 
-def test_through_images_converges_from_15s(tmp_path):
-    rc, m, tel = _run(tmp_path, "--h0", "15", "--duration", "50")
+@pytest.fixture(scope="module")
+def through_images(tmp_path_factory):
+    """One run through rendered images and the tracker from 15 s late (~40 s of CPU: the
+    two tests below share it)."""
+    return _run(tmp_path_factory.mktemp("render"), "--h0", "15", "--duration", "58",
+                "--camera", "render")
+
+
+def test_through_images_converges_from_15s(through_images):
+    rc, m, tel = through_images
     assert rc == 0 and m["exit_code"] == 0
     assert m["final_abs_h"] < 0.01 and m["t_converge_s"] is not None
     assert m["max_abs_u"] <= 0.1
@@ -63,10 +72,10 @@ def test_can_frame_loss_tolerated(tmp_path):
     assert rc == 0 and m["final_abs_h"] < 0.05
 
 
-def test_through_images_xi_within_2x_of_ideal_ball_sensor(tmp_path):
+def test_through_images_xi_within_2x_of_ideal_ball_sensor(tmp_path, through_images):
     """The robot's true transverse error after convergence (sim ground truth) with the ball
     through rendered images and the tracker stays within 2x of an ideal ball sensor's."""
-    rc_r, m_r, _ = _run(tmp_path / "r", "--h0", "15", "--duration", "58", "--camera", "render")
+    rc_r, m_r, _ = through_images
     rc_i, m_i, _ = _run(tmp_path / "i", "--h0", "15", "--duration", "58", "--camera", "ideal")
     assert rc_r == 0 and rc_i == 0
     r, i = m_r["rms_xi_true_after_converge"], m_i["rms_xi_true_after_converge"]
