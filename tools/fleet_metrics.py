@@ -60,7 +60,9 @@ def _first_stays_below(t, spread, t_from, t_until, thr) -> float | None:
         return None
     # the one convergence definition (firmware_py.phase.convergence), band = thr, no hold:
     # the window ends at the next launch/stop
-    return convergence(t[idx], np.where(spread[idx] < thr, 0.0, np.inf), band_s=0.0, hold_s=0.0)["t_converge_s"]
+    sp = spread[idx]
+    outside = np.where(np.isnan(sp) | (sp < thr), 0.0, np.inf)  # NaN: fewer than 2 robots count
+    return convergence(t[idx], outside, band_s=0.0, hold_s=0.0)["t_converge_s"]
 
 
 def _oscillation(t, rel, ids, t_from, t_until, thr) -> dict:
