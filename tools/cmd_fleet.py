@@ -266,8 +266,12 @@ def _run_bfly_runs(args, fc, prog):
     drifts = tuple(floats(args.clock_drifts, fc.robots, "--clock-drifts-ppm")) if args.clock_drifts else ()
     stop = _wall_progress(prog)
     try:
+        # the simulated plant's options reach the sim backend's robots (a HIL pair's plant is
+        # the sim-robot's, which takes them from its own config)
+        plant = () if args.hil else (("--noise",) if fc.noise else ()) + (("--friction",) if fc.friction else ())
         res = run_fleet_of_runs(fc, RunsPlan(h0_s=h0, hil=args.hil, time_source=args.time_source,
                                              camera_rate_hz=fc.camera_rate_hz,
+                                             camera_delay_s=fc.camera_delay_s, extra_args=plant,
                                              clock_offsets_s=offs, clock_drifts_ppm=drifts),
                                 workdir=args.workdir, fleet=args.fleet_name, progress=prog)
     finally:
