@@ -2,7 +2,9 @@
 
 A grid of initial lateness h0 x start phase theta0 x camera delay x frame-inertia error x
 seeds for one or more law variants (`sync` the default law, `paper21` the paper's (21)
-exactly, `lqr17` the saturated LQR (17)); the full grid or a seeded sample of it. Cells run
+exactly, `lqr17` the saturated LQR (17), `sync-unramped` the previous default (torque
+compensation at once, braking time-scaled up to rho 2.5), `sync-governed` with the braking
+governor); the full grid or a seeded sample of it. Cells run
 on local worker processes (`--jobs`) or on a Dask distributed cluster (`--scheduler`).
 Prints the table (survived %, converged %, time to converge, true lateness RMS after
 converging, peak torque) and the worst cells with the command that reproduces each.
