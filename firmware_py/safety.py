@@ -131,7 +131,7 @@ class StallMonitor:
     camera delay); white noise of std sigma on varphi moves the slope by about
     sigma sqrt(12 / (n window^2)) (0.017 rad/s at 500 Hz, 0.05 at 60 Hz for 3.5 mrad, 0.12 s):
     noise alone never stopped a ball moving at >= 0.15 rad/s (500 Hz camera) or >= 0.2 rad/s
-    (60-100 Hz) in 120 s (tests/test_robust.py); the orbit's slowest is 0.83 rad/s. Running
+    (60-100 Hz) in 120 s (tests/tools/test_robust.py); the orbit's slowest is 0.83 rad/s. Running
     sums: O(1) per sample.
     """
 

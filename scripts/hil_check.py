@@ -16,7 +16,7 @@ through each stall, and from h0 = 15 s (the sync law pushing xi to ~2.7 rad/s) t
 usually lost within 5-30 s; held on the orbit (h0 = 0) it survives 30 s.
 
 The encoder staleness limit is 100 control periods (0.2 s) for these runs; the 3-period
-limit itself is tested in lock-step (tests/test_run.py, tests/test_can_driver.py).
+limit itself is tested in lock-step (tests/tools/test_run.py, tests/hal/test_can_driver.py).
 """
 import json
 import signal

@@ -15,7 +15,7 @@ fleet key):
 - altered copies: a captured message with one byte of tau flipped (tag kept).
 
 At the end it prints one JSON line: the counts it sent by kind. Used by
-`tools.fleet_proc.run_fleet_procs(attack=...)` and tests/test_fleet_auth_zenoh.py.
+`tools.fleet_proc.run_fleet_procs(attack=...)` and tests/firmware_py/test_fleet_auth_zenoh.py.
 """
 from __future__ import annotations
 

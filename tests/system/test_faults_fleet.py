@@ -3,10 +3,10 @@
 emulated network), and what a partition does to the reference of each side.
 
 Other fleet rows live with the exchange and transport tests (referenced in
-docs/faults.md): flood, duplicate id, tau jump, replay (tests/test_fleet_exchange.py),
-hostile traffic in lock-step and over Zenoh (tests/test_fleet_lockstep.py,
-tests/test_fleet_zenoh.py), a killed peer (tests/test_fleet_lockstep.py,
-tests/test_fleet_zenoh.py::test_sigkilled_robot_drops_out_within_two_seconds).
+docs/faults.md): flood, duplicate id, tau jump, replay (tests/firmware_py/test_fleet_exchange.py),
+hostile traffic in lock-step and over Zenoh (tests/tools/test_fleet_lockstep.py,
+tests/firmware_py/test_fleet_zenoh.py), a killed peer (tests/tools/test_fleet_lockstep.py,
+tests/firmware_py/test_fleet_zenoh.py::test_sigkilled_robot_drops_out_within_two_seconds).
 """
 from __future__ import annotations
 
@@ -23,7 +23,7 @@ from tools.fleet_metrics import relative_lateness
 from tools.fleet_plan import FleetSimConfig
 from tools.fleet_sim import run_fleet_lockstep
 
-RATE_HZ = 200.0            # as tests/test_fleet_lockstep.py (suite time budget)
+RATE_HZ = 200.0            # as tests/tools/test_fleet_lockstep.py (suite time budget)
 THR_S = 0.02
 
 

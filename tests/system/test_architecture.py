@@ -15,7 +15,7 @@ from pathlib import Path
 
 import pytest
 
-ROOT = Path(__file__).resolve().parents[1]
+ROOT = Path(__file__).resolve().parents[2]
 ROOMS = ("gains", "firmware_py", "hal", "vision", "sim_hal", "tools")
 
 #: room -> the rooms it must never import

@@ -7,9 +7,9 @@ drive ended IDLE at zero torque (the child reports the simulated drive's state a
 loop's goodbye), and the telemetry is complete and readable up to the last tick (that
 tick: STOPPED, zero torque; the trailer counts every row).
 
-(The loop-level signal paths with a scripted controller are tests/test_loop.py and
-tests/test_loop_realtime.py; SIGKILL of the controller loses at most the unflushed rows:
-tests/test_telemetry.py; SIGKILL of the robot in HIL: tests/test_hil.py.)
+(The loop-level signal paths with a scripted controller are tests/firmware_py/test_loop.py and
+tests/firmware_py/test_loop_realtime.py; SIGKILL of the controller loses at most the unflushed rows:
+tests/firmware_py/test_telemetry.py; SIGKILL of the robot in HIL: tests/test_hil.py.)
 """
 from __future__ import annotations
 
@@ -26,11 +26,11 @@ import pytest
 from firmware_py.lifecycle import ExitCode, LifecycleState
 from firmware_py.telemetry import read_telemetry, read_telemetry_metadata
 
-ROOT = Path(__file__).resolve().parents[1]
+ROOT = Path(__file__).resolve().parents[2]
 
 CHILD = r"""
 import json, sys
-sys.path.insert(0, "tests")
+sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 from pathlib import Path
 from test_faults_hal import run_stack
 run = run_stack(Path(sys.argv[1]), duration_s=600.0, read_back=False)

@@ -24,7 +24,7 @@ from firmware_py.fleet_zenoh import (  # noqa: E402
     zenoh_config)
 from hal.interfaces import MonotonicClock  # noqa: E402
 
-REPO = Path(__file__).resolve().parents[1]
+REPO = Path(__file__).resolve().parents[2]
 CLOCK = MonotonicClock()
 
 

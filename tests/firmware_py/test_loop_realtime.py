@@ -25,7 +25,7 @@ from hal.interfaces import MonotonicClock
 from sim_hal.direct_drive import DirectDrive
 from sim_hal.plant_protocol import RigidFramePlant
 
-ROOT = Path(__file__).resolve().parents[1]
+ROOT = Path(__file__).resolve().parents[2]
 
 
 @pytest.fixture(autouse=True)

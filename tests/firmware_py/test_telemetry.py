@@ -14,7 +14,7 @@ import pytest
 from firmware_py.telemetry import (TelemetryError, TelemetryWriter, read_telemetry,
                                    read_telemetry_metadata)
 
-ROOT = Path(__file__).resolve().parents[1]
+ROOT = Path(__file__).resolve().parents[2]
 
 
 def test_roundtrip_metadata_trailer_nan_and_precision(tmp_path):

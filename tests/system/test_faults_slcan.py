@@ -9,7 +9,7 @@ gaps of tens of ms (hundreds when other jobs load it), so the encoder and heartb
 watchdogs are relaxed here (200 ms, 1 s; test_hil: 50 ms): what is measured is how fast
 the closed socket itself is noticed (the link failure, not a watchdog).
 (Cross-process: tests/test_hil.py::test_sigkill_of_the_robot_stops_the_controller and
-tests/test_can_driver.py::test_cross_process_slcan_and_sigkill kill the robot process.)
+tests/hal/test_can_driver.py::test_cross_process_slcan_and_sigkill kill the robot process.)
 """
 from __future__ import annotations
 

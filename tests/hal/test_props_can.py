@@ -11,7 +11,7 @@ controller command a non-finite or out-of-limit torque.
 2. The controller fed any finite encoder samples the driver can produce (|angle|,
    |velocity| up to 2 pi * 3.4e38) and any ball samples: each step returns a finite
    torque within the limit, or asks to stop. (Codec-level fuzzing is
-   tests/test_can_codec.py.)
+   tests/hal/test_can_codec.py.)
 """
 from __future__ import annotations
 

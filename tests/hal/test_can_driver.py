@@ -44,7 +44,7 @@ from sim_hal.slcan_server import SlcanServer
 PERIOD_S = 0.002                   # 500 Hz control loop
 LATENCY_S = SimDriveConfig().command_latency_s
 QUANTUM_RAD = 2 * math.pi / SimDriveConfig().encoder_cpr
-REPO = Path(__file__).resolve().parents[1]
+REPO = Path(__file__).resolve().parents[2]
 TRANSPORTS = ["virtual", "slcan"]
 
 

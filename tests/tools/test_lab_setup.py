@@ -28,7 +28,7 @@ from tools.preflight_host import camera_checks, realtime_checks
 from sim_hal.scripted_motion import OrbitLikeMotion
 from vision.capture import CameraBallSensor, CaptureConfig, write_video
 
-ROOT = Path(__file__).resolve().parents[1]
+ROOT = Path(__file__).resolve().parents[2]
 FPS = 60.0
 
 

@@ -3,8 +3,8 @@ tables, broken config files and out-of-range options.
 
 Required for every case: exit code 2, one line `bfly run: error: ...` naming the problem,
 no traceback, and nothing written (the telemetry file is not created: the run never
-started). The table checks themselves are tests/test_table.py; the strict config loader
-for `bfly gains` is tests/test_cli_gains.py; here it is the run command a lab user types.
+started). The table checks themselves are tests/gains/test_table.py; the strict config loader
+for `bfly gains` is tests/tools/test_cli_gains.py; here it is the run command a lab user types.
 """
 from __future__ import annotations
 

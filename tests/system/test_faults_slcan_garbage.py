@@ -6,7 +6,7 @@ proxy between the two that forwards everything and adds its own bytes towards th
 controller. Before the fix 8 KB stalled the loop 593 ms ("no heartbeat for 633 ms") and
 16 KB before arming made `bfly run` ignore its arm timeout and SIGTERM for ~100 s.
 
-The encoder limit is relaxed as in tests/test_faults_slcan.py (this shared VM stalls a
+The encoder limit is relaxed as in tests/system/test_faults_slcan.py (this shared VM stalls a
 process for tens of ms), and so is the heartbeat timeout (1 s); the loop's lateness is
 asserted directly.
 """

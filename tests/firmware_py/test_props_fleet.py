@@ -6,7 +6,7 @@ fleet side crash, or its controller command a non-finite or out-of-limit torque.
 The chain under test is the production one: bytes -> `FleetExchange.on_message` ->
 `peer_taus` -> `firmware_py.fleet_agent.FleetAgent.t_ref` (reference scheme, joiner's period
 count) -> `Controller.step` (law (21)) -> torque. The robot itself runs on its orbit
-(ideal samples). Codec-level fuzzing is tests/test_fleet_codec.py.
+(ideal samples). Codec-level fuzzing is tests/firmware_py/test_fleet_codec.py.
 """
 from __future__ import annotations
 

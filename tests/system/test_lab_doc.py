@@ -35,7 +35,7 @@ from sim_hal.scripted_motion import OrbitLikeMotion
 from vision.capture import write_video
 from vision.geometry import default_sim_calibration
 
-ROOT = Path(__file__).resolve().parents[1]
+ROOT = Path(__file__).resolve().parents[2]
 DOC = ROOT / "docs" / "lab.md"
 BFLY = [sys.executable, "-m", "tools.cli"]
 #: the exit code the page states for a command (by a word it contains), else 0

@@ -102,7 +102,7 @@ def test_bad_law_config(bad):
 def test_torque_budget_of_defaults(default_table):
     """On the orbit (rho = 1) the default sync gains fit the limit: max |u*| + k sup 1/|b|
     < torque limit, on both sides (the time scaling's excursions are covered by the clip
-    and measured in tests/test_sim.py: peak |u| 0.083 N*m from 15 s late)."""
+    and measured in tests/tools/test_sim.py: peak |u| 0.083 N*m from 15 s late)."""
     cfg = LawConfig()
     ff = np.max(np.abs(default_table.column("u_star")))
     for k in (cfg.k_late_s_per_rad, cfg.k_early_s_per_rad):

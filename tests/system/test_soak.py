@@ -23,7 +23,7 @@ simulated plant's ground truth):
 
 Suite default: 60 simulated seconds (seeded). Longer:
     python -m tests.test_soak --hours 1 [--seed N] [--camera render]
-or BFLY_SOAK_S=3600 pytest tests/test_soak.py. The report prints the wall time.
+or BFLY_SOAK_S=3600 pytest tests/system/test_soak.py. The report prints the wall time.
 """
 from __future__ import annotations
 
@@ -36,7 +36,7 @@ import sys
 import time
 from pathlib import Path
 
-sys.path.insert(0, str(Path(__file__).resolve().parent))
+sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 from test_faults_hal import RATE_HZ, run_stack  # noqa: E402
 
 from firmware_py.lifecycle import ExitCode, LifecycleState  # noqa: E402
@@ -73,7 +73,7 @@ def random_faults(duration_s: float, seed: int) -> dict:
         windows.append(BusWindow(t, t + rng.uniform(1.0, 5.0), can_delay_s=0.001))
     t = t_start
     # finite garbage ("huge", "long_dlc") is a known bug: one such frame stops the robot
-    # (tests/test_faults_hal.py::test_absurd_encoder_velocity_is_refused_like_a_non_finite_one)
+    # (tests/system/test_faults_hal.py::test_absurd_encoder_velocity_is_refused_like_a_non_finite_one)
     kinds = ["nan", "inf", "short", "other_node"]
     while t < duration_s:                           # corrupted encoder frames, ~every 4 s
         t += rng.expovariate(1 / 4.0)

@@ -1,7 +1,7 @@
 """Authenticated self-times (`firmware_py.fleet_auth`, bug 16.2): the tagged wire format
 byte by byte, the key file's permission check, and the exchange refusing forged, altered,
 replayed and impersonating messages while counting them (no Zenoh here; the real-session
-acceptance run is tests/test_fleet_auth_zenoh.py). Also the unauthenticated fleet's
+acceptance run is tests/firmware_py/test_fleet_auth_zenoh.py). Also the unauthenticated fleet's
 duplicate-id check catching a second sender that reuses a robot's boot id."""
 from __future__ import annotations
 
