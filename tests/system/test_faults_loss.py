@@ -22,7 +22,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
+sys.path.insert(0, str(Path(__file__).resolve().parent))
 from test_faults_hal import ACTIVE, PERIOD_S, final_abs_h, run_stack  # noqa: E402
 
 from firmware_py.lifecycle import ExitCode  # noqa: E402

@@ -30,7 +30,7 @@ ROOT = Path(__file__).resolve().parents[2]
 
 CHILD = r"""
 import json, sys
-sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
+sys.path[:0] = ["tests/system", "tests"]    # run from the repo: the stack and its helpers
 from pathlib import Path
 from test_faults_hal import run_stack
 run = run_stack(Path(sys.argv[1]), duration_s=600.0, read_back=False)

@@ -36,7 +36,7 @@ import sys
 import time
 from pathlib import Path
 
-sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
+sys.path.insert(0, str(Path(__file__).resolve().parent))
 from test_faults_hal import RATE_HZ, run_stack  # noqa: E402
 
 from firmware_py.lifecycle import ExitCode, LifecycleState  # noqa: E402
