@@ -44,10 +44,10 @@ from firmware_py.loop_telemetry import telemetry_columns
 from gains.models.butterfly import ButterflyParams
 from gains.table import GainTable
 from hal.interfaces import MonotonicClock
-from sim_hal.direct_drive import DirectBallSensor, DirectDrive
 from sim_hal.orbit import initial_state
 from sim_hal.plant import ButterflyPlant, HeldOnOrbit, PlantConfig
 from tools.fleet_records import CSV_COLUMNS
+from tools.wiring import direct_parts
 
 
 class _Recorder:
@@ -206,10 +206,9 @@ def _run_loop(a, plant, clock, wrapped, loop_cfg, node, summary: dict):
     """The production loop against the simulated robot (drive, ball sensor, live stream,
     each closed on every path out); returns its LoopResult. A drive that fails to close
     is reported in summary["drive_close_error"]."""
-    drive = DirectDrive(plant, clock, max_substep_s=2e-3, record_max=16)
+    drive, ball = direct_parts(plant, clock, camera_rate_hz=a.camera_rate)
     drive.open()
     try:
-        ball = DirectBallSensor(drive, rate_hz=a.camera_rate)
         ball.open()
         try:
             hub, sink = _open_stream(a, node, clock, telemetry_columns(wrapped),

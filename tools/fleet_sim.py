@@ -34,12 +34,11 @@ from firmware_py.loop import ControlLoop, LoopConfig
 from gains.models.butterfly import ButterflyParams
 from gains.table import GainTable
 from hal.interfaces import SimClock
-from sim_hal.ball_sensors import BALL_NOISE_RAD, VELOCITY_NOISE_RAD_S
-from sim_hal.direct_drive import DirectBallSensor, DirectDrive
 from sim_hal.orbit import initial_state
 from sim_hal.plant import ButterflyPlant, PlantConfig
 from tools.fleet_metrics import FleetResult, fleet_metrics
 from tools.fleet_plan import FleetSimConfig, RobotPlan, plan_robots
+from tools.wiring import direct_parts
 
 
 # --------------------------------------------------------------------------- one robot
@@ -58,13 +57,12 @@ class _SimRobot:
         seed = cfg.seed * 1000 + self.id
         self.plant = ButterflyPlant(params, x0, PlantConfig(
             friction=cfg.friction, inertia_error=plan.inertia_error, seed=seed), t0=t)
-        self.drive = DirectDrive(self.plant, clock, counts_per_rev=32768 if cfg.noise else None,
-                                 max_substep_s=1.0 / cfg.rate_hz, record_max=1,
-                                 velocity_noise_rad_s=VELOCITY_NOISE_RAD_S if cfg.noise else 0.0, seed=seed + 1)
+        self.drive, self.ball = direct_parts(
+            self.plant, clock, camera_rate_hz=cfg.camera_rate_hz or cfg.rate_hz,
+            camera_delay_s=cfg.camera_delay_s, noise=cfg.noise, drive_seed=seed + 1,
+            ball_seed=seed + 2, max_substep_s=1.0 / cfg.rate_hz, record_max=1,
+            counts_per_rev=32768 if cfg.noise else None)
         self.drive.open()
-        self.ball = DirectBallSensor(self.drive, cfg.camera_rate_hz or cfg.rate_hz,
-                                     cfg.camera_delay_s, noise_rad=BALL_NOISE_RAD if cfg.noise else 0.0,
-                                     seed=seed + 2)
         self.ball.open()
         self.ex = net.add(fleet_config(fleet, self.id, cfg.publish_rate_hz), t)
         self.agent = FleetAgent(cfg.scheme, self.id, self.ex, schedule_origin_s=0.0,

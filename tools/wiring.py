@@ -133,6 +133,7 @@ class _Build:
         self.args, self.cfg, self.lab, self.table = args, cfg, lab, table
         self.ctl, self.clock, self.tau0_s = ctl, clock, tau0_s
         self.driver = None
+        self.direct_ball = None             # made with the "direct" motor (`direct_parts`)
         self.made_plant = None
 
     @property
@@ -198,13 +199,33 @@ def _sim_can_motor(cls, b: _Build):
     return cls(b.plant, b.clock, dcfg, b.motor_config(), record_path=b.lab.can.record_file)
 
 
+def direct_parts(plant, clock, *, camera_rate_hz: float, camera_delay_s: float = 0.0,
+                 noise: bool = False, drive_seed: int = 0, ball_seed: int = 1,
+                 max_substep_s: float = 2e-3, record_max: int = 16,
+                 counts_per_rev: int | None = None):
+    """The simulated robot every in-process simulated robot runs on (`bfly run`'s sim
+    fleet member, the `bfly fleet` lock-step and process robots): `plant` behind a
+    `DirectDrive` stepped by `clock` (substeps <= max_substep_s, s: a host stall is
+    integrated with the torque held, as on a rig) and its ideal ball channel, a
+    `DirectBallSensor` at camera_rate_hz, camera_delay_s late (rendering costs ~0.85 of a
+    core per robot at 500 Hz, and several simulated robots share a PC). noise: the lab's
+    sensor noise (`sim_hal.ball_sensors` constants) on both, seeded. Returns (drive, ball),
+    both not yet opened."""
+    from sim_hal.ball_sensors import BALL_NOISE_RAD, VELOCITY_NOISE_RAD_S
+    drive_cls = load_backend("motor", "direct")
+    ball_cls = load_backend("ball", "direct")
+    drive = drive_cls(plant, clock, counts_per_rev=counts_per_rev, max_substep_s=max_substep_s,
+                      record_max=record_max,
+                      velocity_noise_rad_s=VELOCITY_NOISE_RAD_S if noise else 0.0, seed=drive_seed)
+    ball = ball_cls(drive, camera_rate_hz, camera_delay_s,
+                    noise_rad=BALL_NOISE_RAD if noise else 0.0, seed=ball_seed)
+    return drive, ball
+
+
 def _direct_drive(cls, b: _Build):
-    """Stepped by elapsed monotonic time (substeps <= 2 ms: a host stall is integrated with
-    the torque held, as on a rig)."""
-    from sim_hal.ball_sensors import VELOCITY_NOISE_RAD_S
-    drive = cls(b.plant, b.clock, max_substep_s=2e-3, record_max=16,
-                velocity_noise_rad_s=VELOCITY_NOISE_RAD_S if b.args.noise else 0.0,
-                seed=b.args.seed)
+    drive, b.direct_ball = direct_parts(b.plant, b.clock, camera_rate_hz=b.args.camera_rate,
+                                        camera_delay_s=b.args.delay, noise=b.args.noise,
+                                        drive_seed=b.args.seed, ball_seed=b.args.seed + 1)
     drive.open()
     return drive
 
@@ -256,12 +277,10 @@ def _rendered_ball(cls, b: _Build):
 
 
 def _direct_ball(cls, b: _Build):
-    """The ideal ball channel of a `DirectDrive` at --camera-rate, --delay late (rendering
-    costs ~0.85 of a core per robot at 500 Hz, and several simulated robots share a PC)."""
-    from sim_hal.ball_sensors import BALL_NOISE_RAD
-    a = b.args
-    return cls(b.driver, a.camera_rate, a.delay, noise_rad=BALL_NOISE_RAD if a.noise else 0.0,
-               seed=a.seed + 1)
+    """The ball sensor `direct_parts` made with the "direct" motor."""
+    if b.direct_ball is None:
+        raise ConfigError("the direct ball channel needs the direct motor (a DirectDrive)")
+    return b.direct_ball
 
 
 #: role -> name -> builder(cls, _Build) -> the part (one per BACKENDS entry)

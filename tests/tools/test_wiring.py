@@ -71,3 +71,29 @@ def test_a_simulated_fleet_member_starts_on_its_orbit_at_its_self_time():
         assert robot.plant.x[1] == pytest.approx(theta0)
     finally:
         robot.driver.close()
+
+
+def test_direct_parts_are_the_one_simulated_robot_of_run_and_the_fleets():
+    """`bfly run`'s sim fleet member and both `bfly fleet` robots take their drive and ball
+    channel from `wiring.direct_parts` (the BACKENDS "direct" entries), with the lab's noise
+    constants when asked."""
+    import inspect
+
+    from gains.models.butterfly import ButterflyParams
+    from hal.interfaces import SimClock
+    from sim_hal.ball_sensors import BALL_NOISE_RAD, VELOCITY_NOISE_RAD_S
+    from sim_hal.plant import ButterflyPlant
+    from tools import fleet_robot, fleet_sim, wiring
+
+    plant = ButterflyPlant(ButterflyParams(), [0.0, 0.0, 0.0, 0.0])
+    drive, ball = wiring.direct_parts(plant, SimClock(), camera_rate_hz=100.0, camera_delay_s=0.01,
+                                      noise=True, drive_seed=3, ball_seed=4)
+    assert type(drive) is wiring.load_backend("motor", "direct")
+    assert type(ball) is wiring.load_backend("ball", "direct")
+    assert drive.velocity_noise_rad_s == VELOCITY_NOISE_RAD_S and ball.noise_rad == BALL_NOISE_RAD
+    assert ball.period_s == 0.01 and ball.delay_s == 0.01 and ball.drive is drive
+    quiet = wiring.direct_parts(plant, SimClock(), camera_rate_hz=60.0)
+    assert quiet[0].velocity_noise_rad_s == 0.0 and quiet[1].noise_rad == 0.0
+    for mod in (fleet_sim, fleet_robot):
+        src = inspect.getsource(mod)
+        assert "direct_parts(" in src and "DirectDrive(" not in src, mod.__name__
