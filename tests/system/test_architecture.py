@@ -191,3 +191,32 @@ def test_relative_imports_resolve_against_the_package():
                                                           "firmware_py.sub.mod")
     assert (1, "firmware_py.loop") in imported_modules("from .loop import A\n", "firmware_py",
                                                         is_package=True)
+
+
+MAX_MODULE_LINES = 500
+MAX_FUNCTION_LINES = 60
+
+
+def _sizes():
+    """(module line counts over the limit, function bodies over the limit) in the rooms."""
+    big, long_ = [], []
+    for room in ROOMS:
+        for path in sorted((ROOT / room).rglob("*.py")):
+            src = path.read_text()
+            rel = path.relative_to(ROOT).as_posix()
+            if src.count("\n") > MAX_MODULE_LINES:
+                big.append((rel, src.count("\n")))
+            for node in ast.walk(ast.parse(src)):
+                if isinstance(node, (ast.FunctionDef, ast.AsyncFunctionDef)):
+                    n = node.end_lineno - node.lineno + 1
+                    if n > MAX_FUNCTION_LINES:
+                        long_.append((f"{rel}:{node.lineno} {node.name}", n))
+    return big, long_
+
+
+def test_rooms_stay_split_by_concern():
+    """No module over 500 lines, no function over 60 (issue 15): a room that grows past them
+    is split, not waived."""
+    big, long_ = _sizes()
+    assert not big, f"modules over {MAX_MODULE_LINES} lines: {big}"
+    assert not long_, f"functions over {MAX_FUNCTION_LINES} lines: {long_}"
