@@ -18,11 +18,10 @@ import sys
 import numpy as np
 import pytest
 
-pytest.importorskip("zenoh", reason="eclipse-zenoh is not installed")
 
-from tools.fleet_proc import REPO, run_fleet_procs  # noqa: E402
-from tools.fleet_metrics import relative_lateness  # noqa: E402
-from tools.fleet_plan import FleetSimConfig  # noqa: E402
+from tools.fleet_proc import REPO, run_fleet_procs
+from tools.fleet_metrics import relative_lateness
+from tools.fleet_plan import FleetSimConfig
 
 #: from when the three robots agree within 10 ms for 1 s (waiting from 3 s, at most 14 s
 #: more), for 10 s at 20 rounds/s: on this shared VM a robot process may take 5-8 s to

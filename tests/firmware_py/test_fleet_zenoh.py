@@ -15,14 +15,14 @@ from pathlib import Path
 
 import pytest
 
-zenoh = pytest.importorskip("zenoh", reason="eclipse-zenoh is not installed")
+import zenoh  # a base dependency: missing, these tests fail rather than skip
 
-from firmware_py.fleet_config import FleetConfig  # noqa: E402
-from firmware_py.fleet_wire import PeerStatus, SelfTimeMessage, encode  # noqa: E402
-from firmware_py.fleet_zenoh import (  # noqa: E402
+from firmware_py.fleet_config import FleetConfig
+from firmware_py.fleet_wire import PeerStatus, SelfTimeMessage, encode
+from firmware_py.fleet_zenoh import (
     ZenohFleet, free_loopback_port, key_self_time, measure_age, parse_robot_id,
     zenoh_config)
-from hal.interfaces import MonotonicClock  # noqa: E402
+from hal.interfaces import MonotonicClock
 
 REPO = Path(__file__).resolve().parents[2]
 CLOCK = MonotonicClock()

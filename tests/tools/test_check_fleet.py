@@ -9,13 +9,12 @@ import subprocess
 import sys
 import time
 
-import pytest
 
-zenoh = pytest.importorskip("zenoh")
+import zenoh  # a base dependency: missing, these tests fail rather than skip
 
-from firmware_py.fleet_member import FleetMemberConfig  # noqa: E402 (after the importorskip)
-from firmware_py.fleet_zenoh import free_loopback_port  # noqa: E402
-from tools.preflight_fleet import FAIL_S, fleet_clock_checks, session_config  # noqa: E402
+from firmware_py.fleet_member import FleetMemberConfig
+from firmware_py.fleet_zenoh import free_loopback_port
+from tools.preflight_fleet import FAIL_S, fleet_clock_checks, session_config
 
 INJECTED_S = 0.5
 

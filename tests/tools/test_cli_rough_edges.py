@@ -15,6 +15,9 @@ import os
 import shutil
 import socket
 import stat
+import subprocess
+import sys
+import tempfile
 from pathlib import Path
 
 import pytest
@@ -138,8 +141,6 @@ CASES = [
     ("config UTF-16", ["sim", "--config", "u16.toml"], "u16.toml is not valid TOML"),
     ("config a directory", ["sim", "--config", "cfgdir.toml"], "cfgdir.toml is a directory"),
     ("config missing", ["gains", "--config", "missing.toml"], "missing.toml"),
-    pytest.param(["sim", "--config", "unread.toml"], "unread.toml", id="config unreadable",
-                 marks=pytest.mark.skipif(ROOT, reason="root reads a mode-000 file")),
     ("[plant] path_file missing", ["sim", "--config", "nopath.toml"], "missing_path.json"),
     ("[plant] path_file binary", ["sim", "--config", "binpath.toml"], "binpath.json"),
     ("[plant] path_file without A_m", ["gains", "--config", "noam.toml"], "'A_m'"),
@@ -230,3 +231,29 @@ def test_the_input_survives_a_same_path_attempt(here, capsys):
     assert hashlib.sha256(Path("t.bfg").read_bytes()).hexdigest() == digest
     from gains.table import GainTable
     GainTable.load("t.bfg")
+
+
+def test_unreadable_config_is_refused_in_one_line():
+    """A mode-000 --config file: refused in one line, nothing written. Root reads any file, so
+    as root the command runs in a child that drops to nobody after its imports (as the
+    real-time fallback test does): the case runs everywhere instead of skipping under root."""
+    d = Path(tempfile.mkdtemp(prefix="bfly_unread_"))
+    try:
+        os.chmod(d, 0o755)
+        (d / "unread.toml").write_text("[plant]\n")
+        os.chmod(d / "unread.toml", 0)
+        # the same refusal on a missing file first, quietly, as root: it imports everything
+        # the path needs (the interpreter's own library may be unreadable to nobody)
+        code = ("import contextlib, io, os, sys; import tools.cli as c\n"
+                "with contextlib.redirect_stderr(io.StringIO()):\n"
+                "    assert c.main(['sim', '--config', 'missing.toml']) == 2\n"
+                "os.geteuid() == 0 and (os.setgid(65534), os.setuid(65534))\n"
+                "sys.exit(c.main(['sim', '--config', 'unread.toml']))")
+        p = subprocess.run([sys.executable, "-c", code], cwd=d, capture_output=True, text=True,
+                           timeout=120)
+        assert p.returncode == 2, p.stderr
+        assert p.stderr.count("\n") == 1 and p.stderr.startswith("bfly sim: error: "), p.stderr
+        assert "unread.toml" in p.stderr and "Traceback" not in p.stderr + p.stdout
+        assert sorted(x.name for x in d.iterdir()) == ["unread.toml"]
+    finally:
+        shutil.rmtree(d, ignore_errors=True)

@@ -13,15 +13,13 @@ import subprocess
 import sys
 
 import numpy as np
-import pytest
 
-pytest.importorskip("zenoh", reason="eclipse-zenoh is not installed")
 
-from firmware_py.fleet_wire import PeerStatus  # noqa: E402
-from tools.fleet_proc import REPO, run_fleet_procs  # noqa: E402
-from tools.fleet_records import read_robot_csv  # noqa: E402
-from tools.fleet_metrics import relative_lateness  # noqa: E402
-from tools.fleet_plan import FleetSimConfig  # noqa: E402
+from firmware_py.fleet_wire import PeerStatus
+from tools.fleet_proc import REPO, run_fleet_procs
+from tools.fleet_records import read_robot_csv
+from tools.fleet_metrics import relative_lateness
+from tools.fleet_plan import FleetSimConfig
 
 
 def test_robot_process_refuses_bad_arguments(tmp_path):

@@ -12,12 +12,11 @@ import sys
 import numpy as np
 import pytest
 
-pytest.importorskip("zenoh", reason="eclipse-zenoh is not installed")
 
-from firmware_py.fleet_clock import OffsetEstimator  # noqa: E402
-from tools.fleet_runs import REPO, RunsPlan, run_fleet_of_runs  # noqa: E402
-from tools.fleet_metrics import relative_lateness  # noqa: E402
-from tools.fleet_plan import FleetSimConfig  # noqa: E402
+from firmware_py.fleet_clock import OffsetEstimator
+from tools.fleet_runs import REPO, RunsPlan, run_fleet_of_runs
+from tools.fleet_metrics import relative_lateness
+from tools.fleet_plan import FleetSimConfig
 
 
 def test_offset_estimator_filters_on_the_round_trip_and_fits_drift():

@@ -18,22 +18,16 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+from playwright.sync_api import sync_playwright   # in the test extra: missing is a broken install
 
 REPO = Path(__file__).resolve().parents[2]
 CHROMIUM = shutil.which("chromium") or "/usr/bin/chromium"
 KILL_AT_S = 10.5
 DURATION_S = 15.0
 
-try:
-    from playwright.sync_api import sync_playwright
-except ImportError:                                   # pragma: no cover - environment
-    sync_playwright = None
-
-pytestmark = [
-    pytest.mark.skipif(not os.path.exists(CHROMIUM),
-                       reason="no Chromium browser installed (apt-get install chromium chromium-driver)"),
-    pytest.mark.skipif(sync_playwright is None, reason="playwright is not installed (pip install playwright)"),
-]
+# the one environment skip the issue allows: no system browser (.ci/run installs Debian's)
+pytestmark = pytest.mark.skipif(not os.path.exists(CHROMIUM),
+                                reason="no Chromium browser installed (apt-get install chromium chromium-driver)")
 
 BROWSER_ARGS = ["--no-sandbox", "--disable-gpu", "--disable-quic", "--no-first-run",
                 "--disable-background-networking", "--disable-component-update", "--disable-sync"]
