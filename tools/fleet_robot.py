@@ -44,8 +44,8 @@ from firmware_py.loop_telemetry import telemetry_columns
 from gains.models.butterfly import ButterflyParams
 from gains.table import GainTable
 from hal.interfaces import MonotonicClock
-from sim_hal.orbit import initial_state
-from sim_hal.plant import ButterflyPlant, HeldOnOrbit, PlantConfig
+from sim_hal.orbit import held_on_orbit
+from sim_hal.plant import PlantConfig
 from tools.fleet_records import CSV_COLUMNS
 from tools.wiring import direct_parts
 
@@ -155,13 +155,11 @@ def robot_main(argv=None) -> int:
             print("ready", flush=True)
             t_start = clock.now()
             tau0 = a.tau0 if a.tau0 is not None else (t_start - a.origin) - a.h0
-            theta0, nu0, x0 = initial_state(table, tau0)
             # held on its orbit (the lab's launch) until the controller's first torque, as
             # `bfly run` does: the set-up below (the stream's session, gc) takes 10-300 ms on
             # a loaded host, and a free plant would fall off its unstable orbit meanwhile
-            s0 = tau0 - nu0 * table.period_s
-            plant = HeldOnOrbit(ButterflyPlant(params, x0, PlantConfig(
-                friction=a.friction, inertia_error=a.inertia_error), t0=s0), table)
+            plant, theta0, nu0 = held_on_orbit(table, params, PlantConfig(
+                friction=a.friction, inertia_error=a.inertia_error), tau0)
             agent = FleetAgent(a.scheme, a.robot_id, node, schedule_origin_s=a.origin,
                                join_wait_s=a.join_wait)
             ctl = Controller(table, law_cfg, params=params, nu0=nu0, reference=agent)

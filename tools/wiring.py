@@ -145,16 +145,13 @@ class _Build:
     def _make_plant(self):
         """The simulated plant: on the orbit at tau0_s, held there until the first torque
         (`HeldOnOrbit`: the lab's launch onto the orbit), or at phase 0 off it by --xi0."""
-        from sim_hal.plant import ButterflyPlant, HeldOnOrbit
+        from sim_hal.plant import ButterflyPlant
         from tools.cmd_sim import plant_config
         if self.tau0_s is None:
             x0 = start_state(self.table, floats(self.args.xi0, 3, "--xi0"))
             return ButterflyPlant(self.cfg.plant, x0, plant_config(self.args))
-        from sim_hal.orbit import initial_state
-        _, nu0, x0 = initial_state(self.table, self.tau0_s)
-        s0 = self.tau0_s - nu0 * self.table.period_s        # the orbit's time of that phase
-        return HeldOnOrbit(ButterflyPlant(self.cfg.plant, x0, plant_config(self.args), t0=s0),
-                           self.table)
+        from sim_hal.orbit import held_on_orbit
+        return held_on_orbit(self.table, self.cfg.plant, plant_config(self.args), self.tau0_s)[0]
 
     def motor_config(self):
         try:
