@@ -9,7 +9,8 @@ tick: STOPPED, zero torque; the trailer counts every row).
 
 (The loop-level signal paths with a scripted controller are tests/firmware_py/test_loop.py and
 tests/firmware_py/test_loop_realtime.py; SIGKILL of the controller loses at most the unflushed rows:
-tests/firmware_py/test_telemetry.py; SIGKILL of the robot in HIL: tests/test_hil.py.)
+tests/firmware_py/test_telemetry.py; SIGKILL of the robot in HIL:
+scripts/hil_check.py, and tests/hal/test_can_driver.py::test_cross_process_slcan_and_sigkill.)
 """
 from __future__ import annotations
 

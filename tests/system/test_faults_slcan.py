@@ -6,9 +6,9 @@ Before that the wall clock is stepped by +1 h and -2 h (real time: the loop must
 
 On this shared 2-core machine the slcan client's reader thread sees encoder frames with
 gaps of tens of ms (hundreds when other jobs load it), so the encoder and heartbeat
-watchdogs are relaxed here (200 ms, 1 s; test_hil: 50 ms): what is measured is how fast
+watchdogs are relaxed here (200 ms, 1 s; scripts/hil_check.py: 50 ms): what is measured is how fast
 the closed socket itself is noticed (the link failure, not a watchdog).
-(Cross-process: tests/test_hil.py::test_sigkill_of_the_robot_stops_the_controller and
+(Cross-process: scripts/hil_check.py::test_sigkill_of_the_robot_stops_the_controller and
 tests/hal/test_can_driver.py::test_cross_process_slcan_and_sigkill kill the robot process.)
 """
 from __future__ import annotations
