@@ -147,6 +147,7 @@ class Controller:
         self.cfg = cfg
         self.stall = StallMonitor(cfg.stall_window_s, cfg.stall_rate_rad_s)
         self._slow_since = None
+        self._m_fed = None        # the estimator's last `measured` given to the stall monitor
         self.u_prev = 0.0
         self.last = None          # (phase, LawOutput) of the last step
         self._enc_hist: deque = deque(maxlen=512)   # (t, vartheta) for the camera geometry
@@ -178,7 +179,10 @@ class Controller:
         self._remember(enc)
         x = self.estimator.update(t, enc, ball, self.u_prev)
         m = self.estimator.measured
-        if m is not None:
+        if m is not None and m is not self._m_fed:
+            # each measured sample once (StallMonitor.add ignores a repeat; skipping it is
+            # a call less on the ticks between camera samples)
+            self._m_fed = m
             self.stall.add(*m)
         return x
 

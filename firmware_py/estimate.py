@@ -24,6 +24,7 @@ from dataclasses import dataclass
 from gains.config_validation import require_positive
 
 TWO_PI = 2.0 * math.pi
+_isfinite = math.isfinite
 
 
 @dataclass(frozen=True)
@@ -86,6 +87,10 @@ class StateEstimator:
         self.innovation = 0.0
         self.d_hat = 0.0          # estimated unmodelled frame torque (friction), N*m
         self.measured = None      # (exposure time, varphi) of the newest valid ball sample
+        # the per-tick calls and settings, looked up once (the estimator runs every tick)
+        self._heun, self._input_gain = model.heun, model.input_gain
+        self._max_step, self._history_s = cfg.max_step_s, cfg.history_s
+        self._comp = cfg.mode == "compensated"
 
     # ------------------------------------------------------------------ helpers
     def _theta_at(self, tc: float, which: int) -> float | None:
@@ -106,12 +111,13 @@ class StateEstimator:
         dt = t - self.t
         if dt <= 0:
             return
-        n = max(1, int(math.ceil(dt / self.cfg.max_step_s - 1e-9)))
+        n = max(1, int(math.ceil(dt / self._max_step - 1e-9)))
         h = dt / n
         x = self.x
         u = u + self.d_hat
+        heun = self._heun
         for _ in range(n):
-            x = self.model.heun(x, u, h)
+            x = heun(x, u, h)
         self.x = x
         self.t = t
 
@@ -135,16 +141,19 @@ class StateEstimator:
             return self._initialise(t, enc, ball)
         self._predict(t, u_applied)
         x = self.x
-        if enc is not None and enc.t != self._enc_t and math.isfinite(enc.angle_rad):
-            self._enc_t = enc.t
-            age = t - enc.t + cfg.encoder_latency_s
-            if cfg.torque_observer_tau_s and math.isfinite(enc.velocity_rad_s):
-                self._observe_torque(enc.velocity_rad_s - x[2], x[1])
-            x[0] = enc.angle_rad + enc.velocity_rad_s * age
-            x[2] = enc.velocity_rad_s
-        self._hist.append((t, x[0], x[1]))
-        while self._hist and self._hist[0][0] < t - cfg.history_s:
-            self._hist.popleft()
+        if enc is not None and enc.t != self._enc_t and _isfinite(enc.angle_rad):
+            te, ve = enc.t, enc.velocity_rad_s
+            self._enc_t = te
+            age = t - te + cfg.encoder_latency_s
+            if cfg.torque_observer_tau_s and _isfinite(ve):
+                self._observe_torque(ve - x[2], x[1])
+            x[0] = enc.angle_rad + ve * age
+            x[2] = ve
+        hist = self._hist
+        hist.append((t, x[0], x[1]))
+        t_old = t - self._history_s
+        while hist and hist[0][0] < t_old:
+            hist.popleft()
         if ball is not None and ball.t != self._ball_t:
             if ball.t <= t + 1e-9:
                 self._ball_t = ball.t
@@ -165,7 +174,7 @@ class StateEstimator:
         (rad/s, measured - predicted over the last tick): the residual torque d - d_hat
         changes the frame velocity by g (d - d_hat) dt, so d_hat += e_v / (g tau) is a
         first-order filter of time constant tau on it (bounded by torque_observer_max_nm)."""
-        g = self.model.input_gain(varphi)[0]
+        g = self._input_gain(varphi)[0]
         lim = self.cfg.torque_observer_max_nm
         d = self.d_hat + e_v / (g * self.cfg.torque_observer_tau_s)
         self.d_hat = lim if d > lim else -lim if d < -lim else d
@@ -173,7 +182,7 @@ class StateEstimator:
     def _apply_ball(self, t: float, ball) -> None:
         cfg, x = self.cfg, self.x
         tc = ball.t
-        comp = cfg.mode == "compensated"
+        comp = self._comp
         ref = self._theta_at(tc, 1) if comp else x[1]
         if ref is None:
             if t - tc > cfg.history_s:
@@ -201,11 +210,12 @@ class StateEstimator:
             # the history after the exposure must carry the same correction, or the next
             # late sample would be compared against stale, uncorrected estimates
             h = self._hist
+            ae, be = a * e, b * e
             for i in range(len(h) - 1, -1, -1):
                 ti, thi, phi_ = h[i]
                 if ti < tc:
                     break
-                h[i] = (ti, thi, phi_ + a * e + b * e * (ti - tc))
+                h[i] = (ti, thi, phi_ + ae + be * (ti - tc))
         self.innovation = e
         self.ball_used += 1
         self._last_ball_t = tc

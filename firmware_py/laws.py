@@ -189,7 +189,9 @@ class SyncLaw(OrbitalLaw):
                 sc = s
             else:
                 sc = s + self.k0 * self.sigma
-                sat = max(-1.0, min(1.0, sc / eps))
+                sat = sc / eps          # max(-1, min(1, sc/eps)) as builtins give it, NaN too
+                sat = sat if sat < 1.0 else 1.0
+                sat = sat if sat > -1.0 else -1.0
                 if self.k0:
                     prev, self._theta_prev = self._theta_prev, phase.theta
                     if prev is not None:

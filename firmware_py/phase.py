@@ -62,8 +62,8 @@ class Phase(NamedTuple):
     """Where the robot is on its orbit and its schedule at one instant.
 
     theta: rad in [0, 2 pi); xi: (xi1, xi2, xi3) in (rad, rad/s, rad/s); nu: periods;
-    tau: self-time, s; row: the gain-table row at theta as a list of floats (for the laws;
-    index it with `gains.table.IDX`).
+    tau: self-time, s; row: the gain-table row at theta as a list of floats, the phase-indexed
+    columns `gains.table.PHASE_COLUMNS` (for the laws; index it with `gains.table.IDX`).
     """
 
     theta: float
@@ -82,11 +82,12 @@ class PhaseTracker:
         self.counter = PeriodCounter(nu0)
         self.T = table.period_s
         self._i = (IDX["x_star_0"], IDX["x_star_2"], IDX["x_star_3"], IDX["t_star"])
+        self._row = table.phase_row
 
     def update(self, x) -> Phase:
         """x = (vartheta, varphi, dvartheta, dvarphi) (varphi continuous)."""
         theta, nu = self.counter.update(x[1])
-        row = self.table.lookup(theta).tolist()   # floats: the laws' arithmetic stays scalar
+        row = self._row(theta)        # floats: the laws' arithmetic stays scalar
         i0, i2, i3, it = self._i
         d1 = x[0] - x[1] - (row[i0] - theta)          # vartheta - vartheta*(theta), same turn
         d1 = (d1 + math.pi) % TWO_PI - math.pi

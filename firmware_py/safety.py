@@ -165,11 +165,13 @@ class StallMonitor:
         if q and t_s <= q[-1][0]:
             return
         q.append((t_s, varphi_rad))
-        if self._t0 is None or t_s - self._t0 > 10.0:
+        t0 = self._t0
+        if t0 is None or t_s - t0 > 10.0:
             self._rebase(q[0][0])
         else:
             self._acc(t_s, varphi_rad, 1.0)
-        while q[0][0] < t_s - self.window:
+        t_old = t_s - self.window
+        while q[0][0] < t_old:
             self._acc(*q.popleft(), -1.0)
 
     def rate(self) -> float | None:

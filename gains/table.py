@@ -43,6 +43,8 @@ COLUMNS = (
     "tv_x_0", "tv_x_1", "tv_x_2", "tv_x_3", "tv_u", "tv_K_0", "tv_K_1", "tv_K_2", "tv_K_3",
 )
 TV_COLUMNS = COLUMNS[COLUMNS.index("tv_x_0"):]
+#: the columns indexed by phase (all but the time-indexed baseline's), COLUMNS' first ones
+PHASE_COLUMNS = COLUMNS[:COLUMNS.index("tv_x_0")]
 IDX = {name: i for i, name in enumerate(COLUMNS)}
 
 
@@ -86,6 +88,7 @@ class GainTable:
         self.period_s = float(self.meta["period_s"])
         self._scale = self.N / TWO_PI
         self._rows = self.data  # contiguous
+        self._phase_lists = None  # (rows, row differences) as lists, for phase_row
 
     # --------------------------------------------------------------- construction
     @classmethod
@@ -283,6 +286,25 @@ class GainTable:
         f = s - k
         r = self._rows
         return r[k] + f * (r[k + 1] - r[k])
+
+    def phase_row(self, theta: float) -> list[float]:
+        """The phase-indexed columns (COLUMNS without the tv_* ones, index them with IDX) at
+        theta as a list of floats: exactly `lookup(theta)[:len(PHASE_COLUMNS)].tolist()`
+        (the same subtraction, product and sum per entry), for the control loop's tracker.
+
+        Plain float arithmetic on nested lists (built on the first call): 1.8 us against
+        3 us for the numpy blend and its tolist() at C = 30 (bench: scripts/profile_tick.py).
+        """
+        if self._phase_lists is None:
+            rows = self._rows[:, :len(PHASE_COLUMNS)]
+            self._phase_lists = (rows.tolist(), (rows[1:] - rows[:-1]).tolist())
+        s = (theta % TWO_PI) * self._scale
+        k = int(s)
+        if k >= self.N:
+            k = self.N - 1
+        f = s - k
+        base, diff = self._phase_lists
+        return [a + f * d for a, d in zip(base[k], diff[k])]
 
     def column(self, name: str) -> np.ndarray:
         """One column on the grid, (N,)."""

@@ -17,6 +17,33 @@ import numpy as np
 from gains.models.butterfly import Butterfly
 
 PI = math.pi
+# module-level names for the innermost call (one global load instead of two lookups)
+_sqrt, _sin, _cos, _tanh = math.sqrt, math.sin, math.cos, math.tanh
+
+
+#: (centre-path coefficients, table_points) -> the Hermite table of `_hermite_table`; every
+#: model of one path shares it (the plant and the estimator's model, each run of a matrix
+#: worker: building it took ~20 ms, 3-7 % of a 20-40 s simulated run)
+_TABLES: dict = {}
+
+
+def _hermite_table(path, n: int) -> list:
+    """The cubic Hermite pieces of r, r', r'' on [0, pi) in n intervals, in power form for
+    Horner: n rows of 12 floats, per quantity j in (r, r', r'') coefficients c0..c3 of the
+    offset f in [0, 1) within the interval. Read-only (shared between models)."""
+    key = (tuple(path.coeffs_m), n)
+    table = _TABLES.get(key)
+    if table is None:
+        h = PI / n
+        phi = np.arange(n + 1) * h
+        d = path.derivs(phi, 3)
+        y0, y1 = d[:3, :-1], d[:3, 1:]
+        m0, m1 = d[1:4, :-1] * h, d[1:4, 1:] * h
+        c = np.stack([y0, m0, 3 * (y1 - y0) - 2 * m0 - m1, 2 * (y0 - y1) + m0 + m1], axis=-1)
+        table = _TABLES[key] = np.transpose(c, (1, 0, 2)).reshape(n, 12).tolist()
+        if len(_TABLES) > 8:                  # a few paths at most in one process
+            del _TABLES[next(iter(_TABLES))]
+    return table
 
 
 class FastButterfly:
@@ -33,16 +60,7 @@ class FastButterfly:
         self._n = n
         self._scale = n / PI
         self._h = PI / n
-        phi = np.arange(n + 1) * self._h
-        d = model.path.derivs(phi, 3)
-        self._t = [d[j].tolist() for j in range(4)]
-        # the same cubic Hermite pieces in power form (Horner): per interval k and per
-        # quantity j in (r, r', r''), coefficients c0..c3 of f in [0, 1)
-        h = self._h
-        y0, y1 = d[:3, :-1], d[:3, 1:]
-        m0, m1 = d[1:4, :-1] * h, d[1:4, 1:] * h
-        c = np.stack([y0, m0, 3 * (y1 - y0) - 2 * m0 - m1, 2 * (y0 - y1) + m0 + m1], axis=-1)
-        self._c = np.transpose(c, (1, 0, 2)).reshape(n, 12).tolist()
+        self._c = _hermite_table(model.path, n)
         self.m, self.Jf, self.Jb, self.Rb = model.m, model.Jf, model.Jb, model.Rb
         self.mb, self.mg = model.mb, model.m * model.grav
         self.bv = tuple(float(v) for v in viscous_nms)
@@ -51,6 +69,11 @@ class FastButterfly:
         self.friction = any(self.bv) or any(self.cc)
         self._J0 = self.Jf + self.Jb
         self._Jb_Rb = self.Jb / self.Rb
+        # accel's constants in one tuple: one attribute load and an unpack per call, not
+        # a dozen attribute lookups (the simulator calls accel ~6 times per tick)
+        self._consts = (self._scale, self._n, self._c, self.m, self._Jb_Rb, self.mb, self.mg,
+                        self._J0, self.friction)
+        self._fr = (self.v0, self.bv[0], self.cc[0], self.bv[1], self.cc[1])
 
     def path(self, ph: float):
         """(r, r', r'') at ph (float), cubic Hermite interpolation of the exact table."""
@@ -67,33 +90,33 @@ class FastButterfly:
     def accel(self, th: float, ph: float, dth: float, dph: float, u: float):
         """(ddvartheta, ddvarphi) at the state, torque u (N*m)."""
         # the centre path, inlined (this is the simulator's innermost call)
-        sk = (ph % PI) * self._scale
+        scale, n, table, m, Jb_Rb, mb, mg, J0, friction = self._consts
+        sk = (ph % PI) * scale
         k = int(sk)
-        if k >= self._n:
-            k = self._n - 1
+        if k >= n:
+            k = n - 1
         f = sk - k
-        a0, a1, a2, a3, b0, b1, b2, b3, c0, c1, c2, c3 = self._c[k]
+        a0, a1, a2, a3, b0, b1, b2, b3, c0, c1, c2, c3 = table[k]
         r = a0 + f * (a1 + f * (a2 + f * a3))
         r1 = b0 + f * (b1 + f * (b2 + f * b3))
         r2 = c0 + f * (c1 + f * (c2 + f * c3))
-        m, Jb_Rb, mb, mg = self.m, self._Jb_Rb, self.mb, self.mg
-        s1 = math.sqrt(r * r + r1 * r1)
+        s1 = _sqrt(r * r + r1 * r1)
         s2 = (r * r1 + r1 * r2) / s1
         mrr = m * r * r
-        M11 = self._J0 + mrr
+        M11 = J0 + mrr
         M12 = -mrr - Jb_Rb * s1
         M22 = mb * s1 * s1
         a11 = 2.0 * m * r * r1
         a12 = -a11 - Jb_Rb * s2
         a22 = 2.0 * mb * s1 * s2
         d = ph - th
-        sn, cs = math.sin(d), math.cos(d)
+        sn, cs = _sin(d), _cos(d)
         n1 = a11 * dth * dph + a12 * dph * dph + mg * r * sn
         n2 = -0.5 * a11 * dth * dth + 0.5 * a22 * dph * dph + mg * (r1 * cs - r * sn)
-        if self.friction:
-            v0 = self.v0
-            n1 += self.bv[0] * dth + self.cc[0] * math.tanh(dth / v0)
-            n2 += self.bv[1] * dph + self.cc[1] * math.tanh(dph / v0)
+        if friction:
+            v0, bv0, cc0, bv1, cc1 = self._fr
+            n1 += bv0 * dth + cc0 * _tanh(dth / v0)
+            n2 += bv1 * dph + cc1 * _tanh(dph / v0)
         det = M11 * M22 - M12 * M12
         e1 = u - n1
         return (M22 * e1 + M12 * n2) / det, (-M12 * e1 - M11 * n2) / det
