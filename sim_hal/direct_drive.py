@@ -105,15 +105,24 @@ class DirectDrive(MotorDriver):
         return self._torque
 
     def sync(self, t_s: float) -> None:
-        """Integrate the plant with the held torque up to clock time t_s (no-op if past)."""
+        """Integrate the plant with the held torque up to clock time t_s (no-op if past).
+
+        Substeps of at most max_substep_s (+ _EPS_S: a remainder below _EPS_S joins the
+        substep before it) end at the observers' events; an event within _EPS_S before a
+        substep's end is seen at that end (observe accepts it there). The tick grid, the
+        substeps' sums and the camera's exposure grid coincide up to rounding, and a
+        separate substep for the rounding cost a whole plant step for ~1e-16 s on about
+        one tick in six."""
+        if t_s <= self._t or self._plant_error is not None:
+            return                        # up to date, or the plant failed: nothing to do
         plant = self.plant
-        if self._plant_error is not None:
-            return                        # the plant failed: nothing more to integrate
         while self._t < t_s:
-            t_next = min(t_s, self._t + self.max_substep_s)
+            t_next = self._t + self.max_substep_s
+            if t_next > t_s - _EPS_S:
+                t_next = t_s
             for obs in self._observers:
                 te = obs.next_event_s
-                if self._t < te < t_next:
+                if self._t < te < t_next - _EPS_S:
                     t_next = te
             try:
                 plant.step(self._torque, t_next - self._t)
