@@ -427,7 +427,7 @@ class FleetExchange:
         fresh = -cfg.jitter_tolerance_s <= age <= cfg.peer_timeout_s
         active = (alive and trusted and fresh and rec.verified
                   and acc.msg.status.contributing)
-        tau_now = acc.msg.tau_s + (max(age, 0.0) + cfg.latency_compensation_s) * acc.rate
+        tau_now = self._tau_now(acc, age)
         return PeerView(rec.robot_id, rec.alive, trusted, fresh, rec.verified, active,
                         acc.msg.status,
                         acc.msg.seq, acc.msg.boot_id, acc.msg.tau_s, tau_now, age,
@@ -445,11 +445,29 @@ class FleetExchange:
         old, status contributing. Never includes our own id."""
         return tuple(rid for rid, v in self.peers(now).items() if v.active)
 
+    def _tau_now(self, acc, age: float) -> float:
+        return acc.msg.tau_s + (max(age, 0.0) + self.config.latency_compensation_s) * acc.rate
+
     def peer_taus(self, now: float) -> dict[int, float]:
         """Each active peer's tau (s) extrapolated to `now`: tau + (age + latency
         compensation) * rate, rate = the peer's reported dtau/dt, else our estimate from its
-        stream, else 1 (clipped to tau_rate_min..tau_rate_max)."""
-        return {rid: v.tau_now_s for rid, v in self.peers(now).items() if v.active}
+        stream, else 1 (clipped to tau_rate_min..tau_rate_max). By ascending id: the
+        `tau_now_s` of `peers(now)`'s active views, without building them (every robot asks
+        every tick; the 15-field views were a fifth of a lock-step fleet's time)."""
+        cfg = self.config
+        out = {}
+        with self._lock:
+            for rid in sorted(self._robots):
+                rec = self._robots[rid]
+                acc = rec.accepted
+                if acc is None:
+                    continue
+                age = now - acc.sent_local_s
+                if ((rec.alive or not cfg.require_liveliness) and now >= rec.untrusted_until_s
+                        and -cfg.jitter_tolerance_s <= age <= cfg.peer_timeout_s and rec.verified
+                        and acc.msg.status.contributing):    # PeerView.active, as in _view
+                    out[rid] = self._tau_now(acc, age)
+        return out
 
     def self_id_conflict(self, now: float) -> bool:
         """True if another process claimed our robot id within `duplicate_hold_s`."""

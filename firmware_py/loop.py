@@ -94,6 +94,8 @@ class ControlLoop:
         self._fields = controller_fields(controller)
         self._field_set = frozenset(self._fields)
         self._nan_fields = (_NAN,) * len(self._fields)
+        d = self.config.duration_s           # the ticks of a run: _n_max
+        self._n_max = math.inf if math.isinf(d) else math.ceil(d * self.config.rate_hz - 1e-9)
         if telemetry is not None and tuple(telemetry.columns) != telemetry_columns(controller):
             raise ValueError("telemetry columns do not match the loop's; create the writer with "
                              f"open_loop_telemetry() or columns={telemetry_columns(controller)}")
@@ -172,9 +174,7 @@ class ControlLoop:
             return False
         if lc.state is LifecycleState.CONFIGURED:
             raise RuntimeError("step() before start()")
-        cfg = self.config
-        if self._k >= (math.inf if math.isinf(cfg.duration_s) else
-                       math.ceil(cfg.duration_s * cfg.rate_hz - 1e-9)):
+        if self._k >= self._n_max:
             self._end_of_duration()
             return False
         try:
@@ -235,19 +235,17 @@ class ControlLoop:
         return True
 
     def _ticks(self) -> None:
-        cfg = self.config
         clock = self.clock
         lc = self.lifecycle
-        rate = cfg.rate_hz
+        rate = self.config.rate_hz
         period = 1.0 / rate
         # the first deadline is now, not the arm time: the GC's collect + freeze just before
         # took 7-15 ms that tick 0 would otherwise report as lateness (bfly bench control)
         t0 = self._t0 = clock.now()
-        n_max = math.inf if math.isinf(cfg.duration_s) else math.ceil(cfg.duration_s * rate - 1e-9)
         k = 0
         skipped = 0
         while True:
-            if k >= n_max:
+            if k >= self._n_max:
                 self._end_of_duration()
                 return
             deadline = t0 + k * period
@@ -379,10 +377,13 @@ class ControlLoop:
         out = self.controller.step(start, r[0], r[1])
         r[2] = req = out.torque_nm
         fields = out.fields
-        if not self._field_set.issuperset(fields):
+        if tuple(fields) == self._fields:           # all declared, in order (the common case)
+            r[5] = tuple(map(float, fields.values()))
+        elif not self._field_set.issuperset(fields):
             bad = sorted(set(fields) - self._field_set)
             raise ValueError(f"unknown telemetry fields {bad}; declare them in telemetry_fields")
-        r[5] = tuple([float(fields.get(n, _NAN)) for n in self._fields])
+        else:
+            r[5] = tuple([float(fields.get(n, _NAN)) for n in self._fields])
         if out.stop_reason:
             lc.stop(start, f"controller: {out.stop_reason}", ExitCode.CONTROLLER_STOP)
             return

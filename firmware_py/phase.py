@@ -96,7 +96,7 @@ class PhaseTracker:
 
     def self_time(self, theta: float, nu: int) -> float:
         """tau = t*(theta) + nu T (s): the self-time of phase theta (rad) in period nu."""
-        return float(self.table.lookup(theta)[self._i[3]]) + nu * self.T
+        return self._row(theta)[self._i[3]] + nu * self.T
 
 
 def lateness(t_ref: float, tau: float) -> float:
