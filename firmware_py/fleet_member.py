@@ -31,6 +31,7 @@ from firmware_py.fleet_wire import FLEET_NAME_RE, ROBOT_ID_MAX
 from firmware_py.fleet_agent import FleetAgent, fleet_config
 from firmware_py.fleet_clock import (SYSTEM_EPOCH_S, TIME_SOURCES, InjectedClock, MasterTime,
                                      SystemTime)
+from firmware_py.fleet_watch import FleetWatch
 from firmware_py.fleet_zenoh import ZenohFleet, zenoh_config
 from firmware_py.reference import SCHEMES
 
@@ -144,6 +145,7 @@ class FleetMember:
         self.injected = InjectedClock(clock_offset_s, clock_drift_ppm)
         self.time_source = None
         self._agent: FleetAgent | None = None
+        self._watch: FleetWatch | None = None
 
     def open(self) -> "FleetMember":
         self.node.open()
@@ -166,6 +168,16 @@ class FleetMember:
                                      time_source=self.time_source, clock_count="schedule")
         return self._agent
 
+    def watch(self, warn=None) -> FleetWatch:
+        """The robot's `FleetWatch` (its active-list log; with the clock scheme on the
+        system time source also the schedule offset to each peer, `warn` called once per
+        peer above WARN_S). Pass its `sample` as the FleetController's on_tick."""
+        if self._watch is None:
+            self._watch = FleetWatch(self.node, self.agent(), to_mono=loop_to_mono_of(self.clock),
+                                     schedule=(self.cfg.scheme == "clock"
+                                               and self.cfg.time_source == "system"), warn=warn)
+        return self._watch
+
     def shared_time_now(self) -> float | None:
         """The shared clock now (clock scheme; None otherwise or not synchronized yet)."""
         if self.time_source is None:
@@ -185,6 +197,8 @@ class FleetMember:
                "rejected": node.exchange.rejected(), "counters": node.counters()}
         if self.time_source is not None:
             out["time_source"] = self.time_source.report()
+        if self._watch is not None:
+            out.update(self._watch.report())
         return out
 
     def close(self) -> None:

@@ -13,7 +13,7 @@ import tempfile
 
 from firmware_py.laws import LawConfig
 from tools.fleet_plan import FleetSimConfig
-from tools.fleet_proc import run_fleet_procs
+from tools.fleet_runs import RunsPlan, run_fleet_of_runs
 
 
 def main() -> None:
@@ -23,15 +23,15 @@ def main() -> None:
     a = p.parse_args()
     failed = 0
     for i in range(a.n):
-        cfg = FleetSimConfig(robots=3, scheme="average", duration_s=10.5, rate_hz=200.0,
-                             spread_s=0.3, launch_s=(0.0, 0.25, 0.5), stop_s=(math.inf, 9.5),
-                             kill_s=(math.inf, math.inf, 7.5))
-        r = run_fleet_procs(cfg, LawConfig(torque_comp=a.torque_comp),
-                            workdir=tempfile.mkdtemp(prefix="bfly_fleet_repeat_"), hostile_at_s=1.5,
-                            hostile_forged=0, hostile_flood=300)
+        cfg = FleetSimConfig(robots=3, scheme="average", duration_s=14.0, rate_hz=200.0,
+                             spread_s=0.3, launch_s=(0.0, 0.25, 0.5), stop_s=(math.inf, 12.5),
+                             kill_s=(math.inf, math.inf, 11.0))
+        r = run_fleet_of_runs(cfg, RunsPlan(hostile_at_s=5.0, hostile_forged=0, hostile_flood=300),
+                              workdir=tempfile.mkdtemp(prefix="bfly_fleet_repeat_"),
+                              law_cfg=LawConfig(torque_comp=a.torque_comp))
         m = r.metrics
         bad = {k: v for k, v in m["diverged"].items() if v}
-        failed += bool(bad) or m["exit_codes"] != {"0": 143, "1": 143, "2": -9}
+        failed += bool(bad) or m["exit_codes"] != {"0": 0, "1": 143, "2": -9}
         print(f"run {i}: exit codes {m['exit_codes']} stopped {bad or 'none'}", flush=True)
     print(f"{failed} of {a.n} runs had a robot stop before its planned end")
 

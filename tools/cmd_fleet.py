@@ -1,9 +1,10 @@
 """`bfly fleet`: a fleet of simulated robots synchronizing (paper Figs. 5, 6, 7).
 
 With --lockstep: one process, simulated clock, emulated network (`tools.fleet_sim`), faster
-than real time. Without: one real-time OS process per robot, self-times over Zenoh on
-loopback (`tools.fleet_proc`); keep such runs small (a process per robot, ~13 % of a core
-each at 200 Hz; more robots than CPU cores is warned about).
+than real time. Without: one `bfly run` process per robot (`--backend sim --clock wall`,
+or with --hil a `bfly sim-robot` + `bfly run --backend can` pair), each on its own loopback
+address with explicit Zenoh endpoints (`tools.fleet_runs`); keep such runs small (more
+robots than CPU cores is warned about).
 
 Exit code: 0 when every robot ran as planned; 3 when a robot diverged or failed (crashed,
 no result; named on stderr, the details in the JSON); 143 after SIGTERM (the robots are
@@ -115,16 +116,16 @@ def _process_arguments(p):
     p.add_argument("--workdir", help="processes: directory for the robots' CSV/JSON")
     p.add_argument("--bfly-run", action="store_true", dest="bfly_run",
                    help="processes: one `bfly run --backend sim --clock wall --fleet ...` per "
-                        "robot, each on its own loopback address (127.0.0.2, ...), as a lab runs "
-                        "it (default: the scripted robot processes of tools.fleet_proc)")
+                        "robot on its own loopback address (the default; kept for older "
+                        "command lines)")
     p.add_argument("--hil", action="store_true", help="processes: each robot a bfly sim-robot "
-                   "+ bfly run --backend can pair over slcan (implies --bfly-run)")
+                   "+ bfly run --backend can pair over slcan")
     p.add_argument("--h0", dest="h0_list", metavar="H0,H0,...",
-                   help="--bfly-run: each robot's initial lateness, s (default: from --spread)")
+                   help="processes: each robot's initial lateness, s (default: from --spread)")
     p.add_argument("--clock-offsets", dest="clock_offsets", metavar="S,S,...",
-                   help="--bfly-run, TEST ONLY: per-robot clock offsets, s (bfly run --clock-offset)")
+                   help="processes, TEST ONLY: per-robot clock offsets, s (bfly run --clock-offset)")
     p.add_argument("--clock-drifts-ppm", dest="clock_drifts", metavar="P,P,...",
-                   help="--bfly-run, TEST ONLY: per-robot clock drifts, ppm")
+                   help="processes, TEST ONLY: per-robot clock drifts, ppm")
     p.add_argument("--time-source", choices=["system", "master"], default="master",
                    dest="time_source", help="processes, clock scheme: the shared clock "
                    "(master: a bfly clock process; system: the OS clock)")
@@ -211,75 +212,54 @@ def _run_fleet(args, fc, lc, table, cfg, prog):
         res = run_fleet_lockstep(fc, table, lc, params=cfg.plant, disturbance=hostile,
                                  progress=prog, fleet=args.fleet_name or "lab", observer=observer,
                                  est_cfg=est)
-    elif args.bfly_run or args.hil:
-        if _scripted(args):
-            raise ConfigError("--bfly-run/--hil run the plain fleet of bfly run processes: no "
-                              "--launch/--stop/--kill/--hostile-at/--sync-off-at/--fleet-key/"
-                              "--stream with them (the scripted process fleet has those)")
-        res = _run_bfly_runs(args, fc, prog)
     else:
-        from tools.fleet_proc import run_fleet_procs
-        if args.table or args.config:
-            raise ConfigError("the process fleet runs the shipped gain table and default "
-                              "plant; use --lockstep with --table/--config")
-        if args.realtime:
-            raise ConfigError("--realtime paces the lock-step fleet; the process fleet is real time")
-        cores = os.cpu_count() or 1
-        if fc.robots > cores:
-            print(f"bfly fleet: warning: {fc.robots} robot processes on {cores} CPU cores: "
-                  f"their real-time loops will compete (use --lockstep for large fleets)",
-                  file=sys.stderr)
-        scfg = stream_config(args) if args.stream is not False else None
-        stop = _wall_progress(prog)
-        try:
-            res = run_fleet_procs(fc, lc, workdir=args.workdir, hostile_at_s=args.hostile_at,
-                                  camera_rate_hz=fc.camera_rate_hz, progress=prog,
-                                  fleet=args.fleet_name, stream=scfg,
-                                  fleet_key=args.fleet_key and str(Path(args.fleet_key).resolve()))
-        finally:
-            stop.set()
+        res = _run_processes(args, fc, lc, prog)
     return res
 
 
-def _scripted(args) -> bool:
-    """Options only the scripted process fleet (`tools.fleet_proc` robots) carries out."""
-    return bool(args.launch or args.stop or args.kill or args.hostile_at is not None
-                or args.sync_off_at is not None or args.fleet_key or args.stream)
-
-
-def _run_bfly_runs(args, fc, prog):
+def _run_processes(args, fc, lc, prog):
     """The process fleet as a lab runs it: one `bfly run` per robot (sim backend in real
     time, or --hil: `bfly sim-robot` + `bfly run --backend can` over slcan), each on its
-    own loopback address with explicit endpoints (`tools.fleet_runs`)."""
+    own loopback address with explicit endpoints, and the scripted events (`tools.fleet_runs`)."""
+    from tools.common import floats
     from tools.fleet_runs import RunsPlan, run_fleet_of_runs
-    from tools.fleet_plan import plan_robots
-    from gains.table import GainTable
     if args.table or args.config:
         raise ConfigError("the process fleet runs the shipped gain table and default plant; "
                           "use --lockstep with --table/--config")
-    from tools.common import floats
-    plans = plan_robots(fc, GainTable.default().period_s)
-    h0 = tuple(p.h0_s if p.h0_s is not None else -p.tau0_s for p in plans)
-    if args.h0_list:
-        h0 = tuple(floats(args.h0_list, fc.robots, "--h0"))
+    if args.realtime:
+        raise ConfigError("--realtime paces the lock-step fleet; the process fleet is real time")
+    if args.sync_off_at is not None:
+        raise ConfigError("--sync-off-at: the lock-step fleet switches the sync term off "
+                          "(--lockstep); a `bfly run` robot keeps it on")
+    procs, cores = fc.robots * (2 if args.hil else 1), os.cpu_count() or 1
+    if fc.robots > cores:
+        print(f"bfly fleet: warning: {procs} robot processes on {cores} CPU cores: "
+              f"their real-time loops will compete (use --lockstep for large fleets)",
+              file=sys.stderr)
+    h0 = tuple(floats(args.h0_list, fc.robots, "--h0")) if args.h0_list else ()
     offs = tuple(floats(args.clock_offsets, fc.robots, "--clock-offsets")) if args.clock_offsets else ()
     drifts = tuple(floats(args.clock_drifts, fc.robots, "--clock-drifts-ppm")) if args.clock_drifts else ()
+    # the simulated plant's options reach the sim backend's robots; a HIL pair's plant is
+    # the sim-robot's (its friction option), its sensors are the sim-robot's
+    sim = () if args.hil else (("--noise",) if fc.noise else ()) + (("--friction",) if fc.friction else ())
+    hil = ("--friction",) if args.hil and fc.friction else ()
+    plan = RunsPlan(h0_s=h0, hil=args.hil, hil_args=hil + _hil_rates(args), time_source=args.time_source,
+                    camera_rate_hz=fc.camera_rate_hz, camera_delay_s=fc.camera_delay_s,
+                    extra_args=sim, clock_offsets_s=offs, clock_drifts_ppm=drifts,
+                    fleet_key=args.fleet_key and str(Path(args.fleet_key).resolve()),
+                    stream=stream_config(args) if args.stream is not False else None,
+                    hostile_at_s=args.hostile_at)
     stop = _wall_progress(prog)
     try:
-        # the simulated plant's options reach the sim backend's robots (a HIL pair's plant is
-        # the sim-robot's, which takes them from its own config)
-        plant = () if args.hil else (("--noise",) if fc.noise else ()) + (("--friction",) if fc.friction else ())
-        res = run_fleet_of_runs(fc, RunsPlan(h0_s=h0, hil=args.hil, time_source=args.time_source,
-                                             camera_rate_hz=fc.camera_rate_hz,
-                                             camera_delay_s=fc.camera_delay_s, extra_args=plant,
-                                             clock_offsets_s=offs, clock_drifts_ppm=drifts),
-                                workdir=args.workdir, fleet=args.fleet_name, progress=prog)
+        return run_fleet_of_runs(fc, plan, workdir=args.workdir, fleet=args.fleet_name,
+                                 progress=prog, law_cfg=lc)
     finally:
         stop.set()
-    m = res.metrics
-    m["failed_robots"] = {k.split("_", 1)[1]: f"ended: {(m['runs'].get(k.split('_', 1)[1]) or {}).get('stop_reason')}"
-                          for k, c in m["exit_codes"].items() if k.startswith("robot_") and c != 0}
-    return res
+
+
+def _hil_rates(args) -> tuple[str, ...]:
+    """--hil: the sim-robots' camera rate (--camera-rate, if given)."""
+    return (f"--camera-rate={args.camera_rate!r}",) if args.hil and args.camera_rate else ()
 
 
 def _check_fleet_key(args) -> None:

@@ -101,8 +101,9 @@ def stream_config(args):
         raise ConfigError(f"live stream: {exc}") from None
 
 
-def open_stream(args, columns, torque_limit_nm: float, rate_hz: float):
-    """(hub, sink) for the live stream, or (None, None) with --no-stream. Started."""
+def open_stream(args, columns, torque_limit_nm: float, rate_hz: float, extra=None):
+    """(hub, sink) for the live stream, or (None, None) with --no-stream. Started.
+    extra: t -> dict added to the stream's status (a fleet robot's view), or None."""
     from firmware_py.stream import DEFAULT_FLEET, StreamHub
     if not args.stream:
         return None, None
@@ -113,7 +114,7 @@ def open_stream(args, columns, torque_limit_nm: float, rate_hz: float):
         raise ConfigError(f"--robot-id: must be 0..255, got {args.robot_id}")
     hub = StreamHub(scfg)
     sink = hub.robot(args.fleet_name or DEFAULT_FLEET, args.robot_id, columns,
-                     torque_limit_nm=torque_limit_nm, rate_hz=rate_hz)
+                     torque_limit_nm=torque_limit_nm, rate_hz=rate_hz, extra=extra)
     return hub.start(), sink
 
 
@@ -224,6 +225,12 @@ def _run_loop(args, lc, lcfg, lab, prog, clock, driver, ball, loop_ctl, sink):
         raise ConfigError(f"cannot start the {args.backend} backend: {type(exc).__name__}: {exc}") from None
 
 
+def _fleet_view(member, clock):
+    """The live stream's status of a fleet robot: its active list and exchange counters."""
+    node = member.node
+    return lambda t: {"active": list(node.active_peers(clock.now())), **node.counters()}
+
+
 def _leave_fleet(member, clock, result) -> dict:
     """Say goodbye (status STOPPING), then the `fleet` report for the JSON."""
     from firmware_py.fleet_wire import PeerStatus
@@ -272,7 +279,8 @@ def run(args) -> int:
     try:
         if member is not None and args.fleet_name is None:
             args.fleet_name = member.cfg.fleet
-        hub, sink = open_stream(args, telemetry_columns(loop_ctl), lcfg.torque_limit_nm, lcfg.rate_hz)
+        hub, sink = open_stream(args, telemetry_columns(loop_ctl), lcfg.torque_limit_nm,
+                                lcfg.rate_hz, None if member is None else _fleet_view(member, clock))
         if sink is not None:
             prog(f"live stream bfly/{sink.fleet}/{sink.robot_id}/telemetry at {args.stream_rate:g} Hz "
                  f"-> {' '.join(args.stream_connect)} (watch: bfly monitor; off: --no-stream)")

@@ -14,8 +14,9 @@ fleet key):
   about a second ago, and the last message of one robot under another robot's key;
 - altered copies: a captured message with one byte of tau flipped (tag kept).
 
-At the end it prints one JSON line: the counts it sent by kind. Used by
-`tools.fleet_proc.run_fleet_procs(attack=...)` and tests/firmware_py/test_fleet_auth_zenoh.py.
+At the end it prints one JSON line: the counts it sent by kind. `start_attack` /
+`end_attack` run it beside a fleet of `bfly run` processes (`tools.fleet_runs.
+run_fleet_of_runs(..., RunsPlan(attack=...))`, tests/firmware_py/test_fleet_auth_zenoh.py).
 """
 from __future__ import annotations
 
@@ -25,9 +26,12 @@ import dataclasses
 import json
 import os
 import random
+import select
+import subprocess
 import sys
 import threading
 import time
+from pathlib import Path
 
 from firmware_py.fleet_wire import (FLAG_AUTH, HEADER_SIZE, MessageRejected, SelfTimeMessage,
                                     decode, encode)
@@ -162,6 +166,61 @@ def _with_flag(raw: bytes) -> bytes:
     b = bytearray(raw)
     b[7] |= FLAG_AUTH
     return bytes(b)
+
+
+def start_attack(fleet: str, connect: list[str], attack: tuple, wd: Path, cwd: Path):
+    """`python -m tools.fleet_attack` (no fleet key), connecting to every robot's listen
+    endpoint before they exist (Zenoh retries); attack = (t, d[, rate[, (spread,
+    timeout)]]): it runs d s at `rate` rounds per second (default 20), with (spread,
+    timeout) from when the robots agree within spread s for 1 s; its start time is
+    written to its stdin later (`tell`). Waits (up to 20 s) until its session is open, so
+    that its start-up does not load the robots'. Output in wd (attack.err)."""
+    rate = attack[2] if len(attack) > 2 and attack[2] else 20.0
+    cmd = [sys.executable, "-m", "tools.fleet_attack", "--fleet", fleet, "--duration",
+           repr(attack[1]), "--start-at", "stdin", "--rate-hz", repr(rate),
+           "--robots", str(len(connect))]
+    if len(attack) > 3 and attack[3] is not None:
+        cmd += ["--when-synced", repr(attack[3][0]), "--sync-timeout", repr(attack[3][1])]
+    for e in connect:
+        cmd += ["--connect", e]
+    with open(wd / "attack.err", "w") as err:
+        p = subprocess.Popen(cmd, cwd=cwd, stdout=subprocess.PIPE, stderr=err,
+                             stdin=subprocess.PIPE, text=True)
+    ready, _, _ = select.select([p.stdout], [], [], 20.0)
+    if not ready or p.stdout.readline().strip() != "ready":
+        p.kill()
+        p.wait(timeout=5)
+        raise RuntimeError(f"the attacker did not start: {(wd / 'attack.err').read_text()[-500:]}")
+    return p
+
+
+def tell(p, text: str) -> None:
+    """Write `text` to the attacker's stdin (its start time); a gone attacker is ignored."""
+    try:
+        p.stdin.write(text)
+        p.stdin.flush()
+    except OSError:
+        pass
+
+
+def end_attack(p, wd: Path, origin: float) -> dict | None:
+    """Wait for the attacker (killed if still running 5 s later); its JSON counts with
+    its window as t_start_s / t_end_s after `origin` (monotonic s)."""
+    if p is None:
+        return None
+    try:
+        out, _ = p.communicate(timeout=5.0)
+    except subprocess.TimeoutExpired:
+        p.kill()
+        out, _ = p.communicate(timeout=5)
+    (wd / "attack.out").write_text(out or "")
+    try:
+        res = json.loads(out.strip().splitlines()[-1])
+        res["t_start_s"] = res["t_start_mono_s"] - origin
+        res["t_end_s"] = res["t_end_mono_s"] - origin
+        return res
+    except (ValueError, IndexError, AttributeError, KeyError):
+        return {"error": (wd / "attack.err").read_text()[-2000:]}
 
 
 def main(argv=None) -> int:

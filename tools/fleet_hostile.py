@@ -5,7 +5,7 @@ NaN tau), forgeries (well formed, another robot's id, a foreign boot id 0xBAD, t
 and a flood (plausible tau, boot id 0xF100D, at a flood rate). `HostilePeer` injects them
 into the lock-step fleet's `EmulatedNetwork` every tick of a time window (`bfly fleet
 --lockstep --hostile-at`); `ZenohHostile` puts them on a raw Zenoh session (loopback,
-multicast off) in bursts, for the process fleet (`tools.fleet_proc`). Neither has a fleet
+multicast off) in bursts, for the process fleet (`tools.fleet_runs`). Neither has a fleet
 key or a liveliness token: an outsider.
 """
 from __future__ import annotations

@@ -1,7 +1,7 @@
 """The metrics of a fleet run (`fleet_metrics`, the JSON of `bfly fleet`), from its recorded
 series, events and the robots' exchange counters; `FleetResult` carries them. The same for
-the lock-step fleet (`tools.fleet_sim`), the process fleet (`tools.fleet_proc`) and
-the fleet of `bfly run` processes (`tools.fleet_runs`).
+the lock-step fleet (`tools.fleet_sim`) and the process fleet of `bfly run` processes
+(`tools.fleet_runs`).
 
 Metrics (`fleet_metrics`, the JSON of `bfly fleet`)
 ---------------------------------------------------

@@ -1,6 +1,6 @@
 """The configuration of a fleet run and its seeded plan (who starts when, where, with which
 model error): `FleetSimConfig`, `RobotPlan`, `plan_robots`. Used by the lock-step fleet
-(`tools.fleet_sim`) and the process fleet (`tools.fleet_proc`).
+(`tools.fleet_sim`) and the process fleet (`tools.fleet_runs`).
 
 Initial conditions (`plan_robots`, seeded)
 ------------------------------------------

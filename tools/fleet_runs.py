@@ -1,68 +1,89 @@
-"""A fleet of `bfly run` processes - the very command a lab runs on each robot's PC.
+"""The real-time process fleet (`bfly fleet` without --lockstep): a fleet of `bfly run`
+processes - the very command a lab runs on each robot's PC.
 
-`run_fleet_of_runs(cfg, ...)` starts, for robot i of `cfg.robots`, on loopback address
-127.0.0.(2+i) with explicit endpoints (it listens on its own address, connects to every
-other robot's):
+`run_fleet_of_runs(cfg, plan, ...)` starts, for robot i of `cfg.robots`, on loopback
+address 127.0.0.(2+i) with explicit endpoints (it listens on its own address, connects to
+every other robot's; multicast scouting off):
 
 - sim (default): ``bfly run --backend sim --clock wall --fleet F --robot-id i --scheme S
   --zenoh-listen tcp/127.0.0.(2+i):P --zenoh-connect ...`` - the simulated robot in real
   time in one process;
-- hil: ``bfly sim-robot`` (the simulated drive behind slcan over TCP and its ball over
-  UDP) and ``bfly run --backend can`` against it - two processes per robot;
+- hil: ``bfly sim-robot`` (the simulated drive behind slcan over TCP, its ball over UDP)
+  and ``bfly run --backend can`` against it - two processes per robot;
 
-optionally a ``bfly clock --fleet F`` time master (scheme clock, time source master), and
-test-only clock offsets/drifts per robot. Each `bfly run` writes its telemetry CSV and its
-`--json` (with the `fleet` report). `merge_runs` maps every robot's loop time onto the host
-monotonic clock (the JSON's `fleet.loop_clock_to_monotonic_s`), resamples on one grid and
-computes the metrics of the lock-step fleet (`tools.fleet_metrics.fleet_metrics`): who counts
-(ACTIVE, contributing status), spread = max_i |tau_i - mean tau|, settling. Children are
-reaped (SIGTERM, then SIGKILL) even if this raises.
+optionally a ``bfly clock --fleet F`` time master (scheme clock, time source master), a
+process without the key attacking the fleet (`tools.fleet_attack`), a raw Zenoh session
+bursting bad traffic (`tools.fleet_hostile`), test-only clock offsets/drifts per robot.
+
+Events (`cfg`'s times, s after the origin, the parent's start): robot i is started at its
+launch time (without --launch: i * `stagger_s`, a process's start-up being its most
+CPU-hungry moment), sent SIGTERM at its stop time (a clean stop: zero torque, telemetry
+flushed, its JSON written, its session closed) or SIGKILL at its kill time. Each robot
+runs `cfg.duration_s` minus its launch time (`bfly run --duration`, counted from its loop's
+start: a robot's start-up, 1-5 s on a loaded host, delays its end, not its run) and ends
+by itself (exit 0); the parent waits for them (at most 60 s beyond the duration), or with
+an attack ends the run 0.5 s after it (SIGTERM); then the helpers are stopped. A SIGTERM
+to the parent (`tools.common.Terminated`) stops the robots at once and what they measured
+is merged (metrics["terminated_at_s"]). Every child is reaped (SIGTERM, SIGKILL after
+10 s) even if this raises. Each `bfly run` writes its telemetry CSV and its `--json` (with
+the `fleet` report); `tools.fleet_records.merge_runs` makes the FleetResult (the metrics
+of the lock-step fleet). The CPU time of every child is read from /proc while it runs
+(metrics["cpu"]).
 """
 from __future__ import annotations
 
-import json
+import math
 import os
 import signal
 import subprocess
 import sys
+import tempfile
 import time
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 from pathlib import Path
 
-import numpy as np
-
-from firmware_py.fleet_wire import PeerStatus
-from tools.fleet_metrics import FleetResult, fleet_metrics
-from tools.fleet_plan import FleetSimConfig
+from firmware_py.laws import LawConfig
+from tools.common import Terminated, ignore_sigterm
+from tools.fleet_metrics import FleetResult
+from tools.fleet_plan import FleetSimConfig, RobotPlan, plan_robots
+from tools.fleet_records import failed_robots, merge_runs, spread_after
 
 REPO = Path(__file__).resolve().parents[1]
-_CONTRIB = [int(s) for s in PeerStatus if s.contributing]
 
 
 @dataclass(frozen=True)
 class RunsPlan:
-    """What to start. h0_s: per robot initial lateness (s). clock_offsets_s /
-    clock_drifts_ppm: per robot test-only clock errors (() = none). time_source: clock
-    scheme's source (system | master: a `bfly clock` process is started). hil: each robot
-    a `bfly sim-robot` + `bfly run --backend can` pair. extra_args: added to every `bfly
-    run`. port: the Zenoh port every robot listens on (its own address). camera_rate_hz /
-    camera_delay_s: the simulated ball channel (sim backend; the process fleet's 100 Hz,
-    no delay: with `bfly run`'s 60 Hz and 15 ms a robot launched at a slow phase can stall
-    its ball before its estimator has converged - measured in the lock-step fleet).
-    stagger_s: robot i starts i * stagger_s after the first (a process's start-up is its
-    most CPU-hungry moment; h0 is on the shared clock, so the stagger does not change
-    the initial lateness)."""
+    """How to run the fleet. h0_s: per robot initial lateness (s; () = from the fleet
+    plan's spread). clock_offsets_s / clock_drifts_ppm: per robot test-only clock errors.
+    time_source: the clock scheme's source (system | master: a `bfly clock` process is
+    started). hil: each robot a `bfly sim-robot` + `bfly run --backend can` pair;
+    hil_args: added to every `bfly sim-robot`. extra_args: added to every `bfly run`.
+    port: the Zenoh port every robot listens on (its own address; 0 = a free one).
+    camera_rate_hz / camera_delay_s: the simulated ball channel (sim backend). stagger_s:
+    robot i starts i * stagger_s after the first when cfg has no launch times. fleet_key:
+    the key file (authenticated self-times). stream: a `firmware_py.stream.StreamConfig`
+    every robot publishes its live stream to (None: --no-stream). hostile_at_s: two
+    bursts of bad traffic, at this time and 1 s later (`hostile_forged` forgeries under
+    robot 1's id, `hostile_flood` flood messages each). attack: (t, d[, rate[, (spread,
+    timeout)]]) for `tools.fleet_attack.start_attack`; the run ends 0.5 s after it."""
 
     h0_s: tuple[float, ...] = ()
     clock_offsets_s: tuple[float, ...] = ()
     clock_drifts_ppm: tuple[float, ...] = ()
     time_source: str = "system"
     hil: bool = False
+    hil_args: tuple[str, ...] = ()
     extra_args: tuple[str, ...] = ()
     port: int = 0
     camera_rate_hz: float = 100.0
     camera_delay_s: float = 0.0
     stagger_s: float = 0.5
+    fleet_key: str | None = None
+    stream: object = None
+    hostile_at_s: float | None = None
+    hostile_forged: int = 30
+    hostile_flood: int = 2000
+    attack: tuple | None = None
 
 
 def _bfly(*args) -> list[str]:
@@ -74,26 +95,45 @@ def _free_port() -> int:
     return free_loopback_port()
 
 
-def robot_command(cfg: FleetSimConfig, plan: RunsPlan, i: int, fleet: str, port: int,
-                  wd: Path, backend_args: list[str]) -> list[str]:
-    n = cfg.robots
-    me = f"tcp/127.0.0.{2 + i}:{port}"
+def endpoint(i: int, port: int) -> str:
+    """Robot i's listen endpoint: its own loopback address 127.0.0.(2+i)."""
+    return f"tcp/127.0.0.{2 + i}:{port}"
+
+
+def law_arguments(lc: LawConfig) -> list[str]:
+    """The `bfly run` options that give its controller the law `lc` (the sync law)."""
+    return ["--law", lc.law, f"--k={lc.k_late_s_per_rad!r}", f"--k-early={lc.k_early_s_per_rad!r}",
+            f"--eps={lc.eps_s!r}", f"--ki={lc.ki_per_rad!r}", f"--torque-limit={lc.torque_limit_nm!r}",
+            f"--torque-comp={lc.torque_comp!r}", f"--rate-exponent={lc.rate_exponent!r}"]
+
+
+def robot_command(cfg: FleetSimConfig, plan: RunsPlan, rp: RobotPlan, fleet: str, port: int,
+                  wd: Path, backend_args: list[str], h0: float) -> list[str]:
+    """Robot rp's `bfly run` (module docstring)."""
+    i = rp.robot_id
     cmd = _bfly("run", *backend_args, "--fleet", fleet, "--robot-id", i, "--scheme", cfg.scheme,
-                "--zenoh-listen", me, "--rate", cfg.rate_hz, "--duration", cfg.duration_s,
-                "--join-wait", cfg.join_wait_s,
+                "--zenoh-listen", endpoint(i, port), "--rate", cfg.rate_hz,
+                "--duration", max(1.0, cfg.duration_s - rp.launch_s),
+                "--join-wait", cfg.join_wait_s, "--seed", i,
                 "--telemetry", wd / f"telemetry_{i}.csv", "--json", wd / f"run_{i}.json",
-                "--quiet", "--no-stream")
-    for j in range(n):
+                "--quiet", f"--h0={h0!r}")
+    for j in range(cfg.robots):
         if j != i:
-            cmd += ["--zenoh-connect", f"tcp/127.0.0.{2 + j}:{port}"]
-    h0 = plan.h0_s[i] if i < len(plan.h0_s) else 0.0
-    cmd.append(f"--h0={h0!r}")
+            cmd += ["--zenoh-connect", endpoint(j, port)]
     if cfg.scheme == "clock":
         cmd += ["--time-source", plan.time_source]
     if i < len(plan.clock_offsets_s) and plan.clock_offsets_s[i]:
         cmd.append(f"--clock-offset={plan.clock_offsets_s[i]!r}")
     if i < len(plan.clock_drifts_ppm) and plan.clock_drifts_ppm[i]:
         cmd.append(f"--clock-drift-ppm={plan.clock_drifts_ppm[i]!r}")
+    if plan.fleet_key:
+        cmd += ["--fleet-key", str(Path(plan.fleet_key).resolve())]
+    s = plan.stream
+    if s is not None and getattr(s, "enabled", True):
+        cmd += ["--stream-rate", repr(s.rate_hz), "--fleet-name", fleet,
+                "--stream-connect", *s.connect_endpoints]
+    else:
+        cmd.append("--no-stream")
     return cmd + list(plan.extra_args)
 
 
@@ -101,21 +141,22 @@ def _popen(cmd, wd: Path, name: str) -> subprocess.Popen:
     out = open(wd / f"{name}.out", "w")
     err = open(wd / f"{name}.err", "w")
     try:
-        return subprocess.Popen(cmd, cwd=REPO, stdout=out, stderr=err, stdin=subprocess.DEVNULL,
-                                start_new_session=False)
+        return subprocess.Popen(cmd, cwd=REPO, stdout=out, stderr=err, stdin=subprocess.DEVNULL)
     finally:
         out.close()
         err.close()
 
 
-def _hil_pair(i: int, wd: Path, procs: dict, cfg: FleetSimConfig) -> list[str]:
-    """Start robot i's `bfly sim-robot` (slcan over TCP, ball over UDP, on 127.0.0.1);
+def _hil_pair(rp: RobotPlan, wd: Path, helpers: dict, cfg: FleetSimConfig,
+              plan: RunsPlan) -> list[str]:
+    """Start robot rp's `bfly sim-robot` (slcan over TCP, ball over UDP, on 127.0.0.1);
     return the `bfly run --backend can` arguments that drive it."""
+    i = rp.robot_id
     can_port, ball_port, src_port = _free_port(), _free_port(), _free_port()
-    procs[f"sim_robot_{i}"] = _popen(_bfly(
+    helpers[f"sim_robot_{i}"] = _popen(_bfly(
         "sim-robot", "--listen", f"127.0.0.1:{can_port}", "--ball-send", f"127.0.0.1:{ball_port}",
         "--ball-source", f"127.0.0.1:{src_port}", "--duration", cfg.duration_s + 60.0,
-        "--seed", i), wd, f"sim_robot_{i}")
+        "--seed", i, f"--param-error={rp.inertia_error!r}", *plan.hil_args), wd, f"sim_robot_{i}")
     return ["--backend", "can", "--can-interface", "slcan", "--can-channel",
             f"socket://127.0.0.1:{can_port}", "--ball", "udp", "--ball-listen",
             f"127.0.0.1:{ball_port}", "--ball-from", f"127.0.0.1:{src_port}"]
@@ -134,124 +175,228 @@ def _wait_ready(wd: Path, n: int, timeout_s: float = 30.0) -> None:
             raise RuntimeError(f"bfly sim-robot {i} did not start (see {f})")
 
 
+def _cpu_s(pid: int) -> float | None:
+    """utime + stime of a live child from /proc (s), None if it is gone."""
+    try:
+        with open(f"/proc/{pid}/stat") as fh:
+            f = fh.read().rsplit(")", 1)[1].split()
+        return (int(f[11]) + int(f[12])) / os.sysconf("SC_CLK_TCK")
+    except (OSError, IndexError, ValueError):
+        return None
+
+
+def fleet_events(cfg: FleetSimConfig, plans: list, hostile_at_s: float | None) -> list:
+    """The run's events (t after the origin, order, kind, plan), in firing order: each
+    robot's launch and its stop or kill (if before the end), the two hostile bursts."""
+    events = []
+    for p in plans:
+        events.append((p.launch_s, 0, "launch", p))
+        if p.stop_s < p.kill_s and p.stop_s < cfg.duration_s:
+            events.append((p.stop_s, 1, "stop", p))
+        elif p.kill_s < cfg.duration_s:
+            events.append((p.kill_s, 1, "kill", p))
+    if hostile_at_s is not None:
+        events += [(hostile_at_s, 2, "hostile", None), (hostile_at_s + 1.0, 2, "hostile", None)]
+    events.sort(key=lambda e: (e[0], e[1], e[3].robot_id if e[3] else -1))
+    return events
+
+
+def _plans(cfg: FleetSimConfig, plan: RunsPlan, period_s: float) -> tuple[list, list]:
+    """(robot plans with their launch times, h0 per robot). Without launch times robot i
+    starts at i * stagger_s; h0 is the plan's (clock: its lateness; ring/average: minus
+    its self-time offset, so the offsets are those of the plan on the shared host clock)."""
+    plans = plan_robots(cfg, period_s)
+    if not cfg.launch_s:
+        plans = [replace(p, launch_s=i * plan.stagger_s) for i, p in enumerate(plans)]
+    first = min(p.launch_s for p in plans)
+    h0 = [p.h0_s if p.h0_s is not None else -(p.tau0_s - (0.0 if p.joiner else p.launch_s - first))
+          for p in plans]
+    if plan.h0_s:
+        h0 = list(plan.h0_s) + [0.0] * (cfg.robots - len(plan.h0_s))
+    return plans, h0
+
+
+class _RunsFleet:
+    """The parent's state of one run: the robot processes (`robots`, by id), the helper
+    processes (`helpers`: sim-robots, clock master, by name), the events as they happened
+    (`ev`), the hostile session, the last CPU times read. `origin` / `t_end`: monotonic s."""
+
+    def __init__(self, cfg, plan: RunsPlan, wd: Path, fleet: str, port: int, h0, progress):
+        self.cfg, self.plan, self.wd, self.fleet, self.port = cfg, plan, wd, fleet, port
+        self.h0, self.progress = h0, progress
+        self.robots: dict[int, subprocess.Popen] = {}
+        self.helpers: dict[str, subprocess.Popen] = {}
+        self.backend: dict[int, list[str]] = {}
+        self.ev = {"launches": {}, "stops": {}, "kills": {}, "sync_off_s": None}
+        self.hostile = None
+        self.cpu: dict[str, dict] = {}
+        self.origin = self.t_end = math.nan
+
+    def start_helpers(self, plans) -> None:
+        """The clock master, the sim-robots (waited for until they serve)."""
+        cfg, plan = self.cfg, self.plan
+        if cfg.scheme == "clock" and plan.time_source == "master":
+            ep = f"tcp/127.0.0.1:{_free_port()}"
+            self.helpers["clock"] = _popen(_bfly("clock", "--fleet", self.fleet, "--zenoh-listen",
+                                                 ep), self.wd, "clock")
+            self.plan = replace(plan, extra_args=tuple(plan.extra_args) + ("--zenoh-connect", ep))
+        for p in plans:
+            if plan.hil:
+                self.backend[p.robot_id] = _hil_pair(p, self.wd, self.helpers, cfg, plan)
+            else:
+                self.backend[p.robot_id] = [
+                    "--backend", "sim", "--clock", "wall", "--camera-rate", plan.camera_rate_hz,
+                    "--delay", plan.camera_delay_s, f"--param-error={p.inertia_error!r}"]
+        if plan.hil:
+            _wait_ready(self.wd, cfg.robots)
+        self.write_pids()
+
+    def play(self, events: list, attacker) -> float | None:
+        """Carry out the events on time, then wait for the end: every robot ended (at most
+        60 s after t_end), or 0.5 s after the attacker ended. Returns when a SIGTERM to the
+        parent stopped the run (s after the origin), else None."""
+        t_end = self.t_end
+        try:
+            for t_ev, _, kind, p in events:
+                self._sleep_until(self.origin + t_ev)
+                self.event(kind, p, time.monotonic() - self.origin)
+            if attacker is not None:            # the run ends 0.5 s after the attack
+                while attacker.poll() is None and time.monotonic() < t_end:
+                    self._sleep_until(time.monotonic() + 0.05)
+                self._sleep_until(min(t_end, time.monotonic() + 0.5))
+            else:
+                while any(po.poll() is None for po in self.robots.values()) \
+                        and time.monotonic() < t_end + 60.0:
+                    self._sleep_until(time.monotonic() + 0.1)
+        except Terminated:
+            terminated_at = time.monotonic() - self.origin
+            ignore_sigterm()
+            self._say(f"t = {terminated_at:5.2f} s: SIGTERM - stopping the robots")
+            return terminated_at
+        return None
+
+    def event(self, kind: str, p, now: float) -> None:
+        if kind == "launch":
+            self._launch(p, now)
+        elif kind in ("stop", "kill"):
+            po = self.robots.get(p.robot_id)
+            if po is not None and po.poll() is None:
+                self._read_cpu()
+                po.send_signal(signal.SIGTERM if kind == "stop" else signal.SIGKILL)
+            self.ev["stops" if kind == "stop" else "kills"][p.robot_id] = now
+            self._say(f"t = {now:5.2f} s: {'SIGTERM' if kind == 'stop' else 'SIGKILL'} "
+                      f"robot {p.robot_id}")
+        elif kind == "hostile":
+            from tools.fleet_hostile import ZenohHostile
+            if self.hostile is None:
+                self.hostile = ZenohHostile(self.fleet, [endpoint(j, self.port) for j in self.robots])
+                time.sleep(0.3)
+            n = self.hostile.burst(forged=self.plan.hostile_forged, flood=self.plan.hostile_flood)
+            self._say(f"t = {now:5.2f} s: hostile burst of {n} messages")
+
+    def _launch(self, p: RobotPlan, now: float) -> None:
+        i = p.robot_id
+        cmd = robot_command(self.cfg, self.plan, p, self.fleet, self.port, self.wd,
+                            self.backend[i], self.h0[i])
+        self.robots[i] = _popen(cmd, self.wd, f"robot_{i}")
+        self.ev["launches"][i] = self.cfg.launch_of(i)     # planned (the metrics' groups)
+        self.ev.setdefault("launched_at_s", {})[i] = now
+        self.write_pids()
+        self._say(f"t = {now:5.2f} s: launched robot {i} (pid {self.robots[i].pid}) on "
+                  f"127.0.0.{2 + i}")
+
+    def write_pids(self) -> None:
+        """wd/pids.json: {process name: pid} of every child started so far."""
+        import json
+        pids = {f"robot_{i}": po.pid for i, po in self.robots.items()}
+        pids.update({k: po.pid for k, po in self.helpers.items()})
+        (self.wd / "pids.json").write_text(json.dumps(pids))
+
+    def _say(self, line: str) -> None:
+        if self.progress:
+            self.progress(line)
+
+    def _sleep_until(self, t_abs: float) -> None:
+        """Sleep in steps of <= 0.25 s, reading the children's CPU times meanwhile."""
+        while (dt := t_abs - time.monotonic()) > 0:
+            time.sleep(min(dt, 0.25))
+            self._read_cpu()
+
+    def _read_cpu(self) -> None:
+        now = time.monotonic()
+        for name, po in [(f"robot_{i}", po) for i, po in self.robots.items()] + \
+                list(self.helpers.items()):
+            c = _cpu_s(po.pid) if po.poll() is None else None
+            if c is not None:
+                rec = self.cpu.setdefault(name, {"t_first_s": now, "cpu_first_s": c})
+                rec.update(t_last_s=now, cpu_last_s=c)
+
+    def reap(self, grace_s: float = 10.0) -> None:
+        """SIGTERM the robots, wait; then the helpers (a sim-robot outlives its robot, so
+        that the robot's last torque command reaches a live drive); SIGKILL stragglers."""
+        self._read_cpu()
+        for group in (list(self.robots.values()), list(self.helpers.values())):
+            for po in group:
+                if po.poll() is None:
+                    po.send_signal(signal.SIGTERM)
+            deadline = time.monotonic() + grace_s
+            for po in group:
+                try:
+                    po.wait(timeout=max(0.1, deadline - time.monotonic()))
+                except subprocess.TimeoutExpired:
+                    po.kill()
+                    po.wait(timeout=5)
+
+    def cpu_fractions(self) -> dict:
+        """{process name: CPU s per wall s from its first to its last reading} (start-up
+        imports included from the first reading on)."""
+        return {k: round((v["cpu_last_s"] - v["cpu_first_s"]) / (v["t_last_s"] - v["t_first_s"]), 4)
+                for k, v in sorted(self.cpu.items()) if v["t_last_s"] - v["t_first_s"] > 1.0}
+
+
 def run_fleet_of_runs(cfg: FleetSimConfig, plan: RunsPlan = RunsPlan(), workdir=None,
-                      fleet: str | None = None, progress=None) -> FleetResult:
-    """Start the fleet (see the module docstring), wait for every robot to end (its
-    --duration), merge. Returns the FleetResult (metrics["runs"]: each robot's JSON)."""
-    import tempfile
-    wd = Path(workdir or tempfile.mkdtemp(prefix="bfly_fleet_runs_"))
+                      fleet: str | None = None, progress=None,
+                      law_cfg: LawConfig = LawConfig()) -> FleetResult:
+    """Run the fleet (module docstring) with the law `law_cfg` (the sync law; passed to
+    every `bfly run`); returns the merged FleetResult. metrics: "runs" (each robot's JSON),
+    "exit_codes" (robot id -> status), "helper_exit_codes", "failed_robots", "cpu",
+    "workdir", "fleet", "terminated_at_s", "attack" (with plan.attack)."""
+    from gains.table import GainTable
+    from tools.fleet_attack import end_attack, start_attack, tell
+    table = GainTable.default()
+    wd = Path(workdir).absolute() if workdir else Path(tempfile.mkdtemp(prefix="bfly_fleet_"))
     wd.mkdir(parents=True, exist_ok=True)
     fleet = fleet or f"r{os.getpid()}x{int(time.monotonic() * 1000) % 100000}"
-    port = plan.port or _free_port()
-    procs: dict[str, subprocess.Popen] = {}
+    plans, h0 = _plans(cfg, plan, table.period_s)
+    plan = replace(plan, extra_args=tuple(law_arguments(law_cfg)) + tuple(plan.extra_args))
+    run = _RunsFleet(cfg, plan, wd, fleet, plan.port or _free_port(), h0, progress)
+    attacker, attack_counts, terminated_at = None, None, None
     try:
-        if cfg.scheme == "clock" and plan.time_source == "master":
-            procs["clock"] = _popen(_bfly("clock", "--fleet", fleet, "--zenoh-listen",
-                                          f"tcp/127.0.0.1:{port}"), wd, "clock")
-            plan = RunsPlan(**{**plan.__dict__, "extra_args": tuple(plan.extra_args) + (
-                "--zenoh-connect", f"tcp/127.0.0.1:{port}")})
-        hil = {i: _hil_pair(i, wd, procs, cfg) for i in range(cfg.robots)} if plan.hil else {}
-        if hil:
-            _wait_ready(wd, cfg.robots)
-        for i in range(cfg.robots):
-            if i:
-                time.sleep(plan.stagger_s)
-            backend = hil[i] if plan.hil else \
-                ["--backend", "sim", "--clock", "wall", "--camera-rate", plan.camera_rate_hz,
-                 "--delay", plan.camera_delay_s]
-            procs[f"robot_{i}"] = _popen(robot_command(cfg, plan, i, fleet, port, wd, backend),
-                                         wd, f"robot_{i}")
-            if progress:
-                progress(f"started robot {i} (pid {procs[f'robot_{i}'].pid}) on 127.0.0.{2 + i}")
-        t_end = time.monotonic() + cfg.duration_s + 60.0
-        for i in range(cfg.robots):
-            p = procs[f"robot_{i}"]
-            p.wait(timeout=max(1.0, t_end - time.monotonic()))
+        run.start_helpers(plans)
+        if plan.attack is not None:      # before the robots: its start-up is not the attack
+            attacker = start_attack(fleet, [endpoint(i, run.port) for i in range(cfg.robots)],
+                                    plan.attack, wd, REPO)
+        run.origin = time.monotonic() + 0.2
+        run.t_end = run.origin + cfg.duration_s
+        if attacker is not None:
+            tell(attacker, f"{run.origin + plan.attack[0]!r}\n")
+        terminated_at = run.play(fleet_events(cfg, plans, plan.hostile_at_s), attacker)
     finally:
-        _reap(procs)
-    res = merge_runs(cfg, wd)
-    res.metrics.update(workdir=str(wd), fleet=fleet,
-                       exit_codes={k: p.returncode for k, p in procs.items()})
+        if run.hostile is not None:
+            run.hostile.close()
+        if attacker is not None:
+            attack_counts = end_attack(attacker, wd, run.origin)
+        run.reap()
+    res = merge_runs(cfg, wd, run.origin, run.ev, table, law_cfg)
+    m = res.metrics
+    m.update(workdir=str(wd), fleet=fleet, terminated_at_s=terminated_at, cpu=run.cpu_fractions(),
+             exit_codes={str(i): po.returncode for i, po in sorted(run.robots.items())},
+             helper_exit_codes={k: po.returncode for k, po in run.helpers.items()})
+    if plan.attack is not None:
+        m["attack"] = attack_counts
+    m["failed_robots"] = failed_robots(m, run.ev)
     return res
 
 
-def _reap(procs: dict, grace_s: float = 10.0) -> None:
-    for p in procs.values():
-        if p.poll() is None:
-            p.send_signal(signal.SIGTERM)
-    deadline = time.monotonic() + grace_s
-    for p in procs.values():
-        try:
-            p.wait(timeout=max(0.1, deadline - time.monotonic()))
-        except subprocess.TimeoutExpired:
-            p.kill()
-            p.wait(timeout=5)
-
-
-def merge_runs(cfg: FleetSimConfig, wd: Path, record_dt_s: float | None = None) -> FleetResult:
-    """Every robot's telemetry on one monotonic-time grid -> FleetResult (module doc)."""
-    from firmware_py.lifecycle import LifecycleState
-    from firmware_py.telemetry import read_columns
-    dt = record_dt_s or cfg.record_dt_s
-    runs, data, counters = {}, {}, {}
-    for i in range(cfg.robots):
-        try:
-            runs[i] = json.loads((wd / f"run_{i}.json").read_text())
-        except (OSError, json.JSONDecodeError):
-            runs[i] = None
-        try:
-            d = read_columns(wd / f"telemetry_{i}.csv", ("t_start_s", "state", "tau", "h",
-                                                         "u_sync", "fleet_status", "fleet_sources"))
-        except Exception:
-            continue
-        off = ((runs[i] or {}).get("fleet") or {}).get("loop_clock_to_monotonic_s", 0.0)
-        d["t_mono"] = d["t_start_s"] + off
-        data[i] = d
-        counters[i] = ((runs[i] or {}).get("fleet") or {}).get("counters", {})
-    if not data:
-        raise RuntimeError(f"no robot telemetry in {wd}")
-    t0 = min(float(d["t_mono"][0]) for d in data.values())
-    t1 = max(float(d["t_mono"][-1]) for d in data.values())
-    grid = np.arange(t0, t1, dt)
-    n, K = cfg.robots, grid.size
-    tau = np.full((n, K), np.nan)
-    h = np.full((n, K), np.nan)
-    u_sync = np.full((n, K), np.nan)
-    counts = np.zeros((n, K), dtype=bool)
-    status = np.zeros((n, K), dtype=np.int16)
-    launches = {}
-    for i, d in data.items():
-        t = d["t_mono"]
-        j = np.searchsorted(t, grid, side="right") - 1
-        live = (j >= 0) & (grid <= t[-1])
-        jj = np.clip(j, 0, t.size - 1)
-        act = (d["state"][jj] == int(LifecycleState.ACTIVE)) & live & np.isfinite(d["tau"][jj])
-        st = np.nan_to_num(d["fleet_status"][jj]).astype(int)
-        ok = np.isfinite(d["tau"]) & (d["state"] == int(LifecycleState.ACTIVE))
-        if ok.sum() >= 2:
-            tau[i] = np.where(act, np.interp(grid, t[ok], d["tau"][ok]), np.nan)
-        h[i] = np.where(act, d["h"][jj], np.nan)
-        u_sync[i] = np.where(act, d["u_sync"][jj], np.nan)
-        status[i] = np.where(live, st, 0)
-        counts[i] = act & np.isin(st, _CONTRIB)
-        launches[i] = float(t[0] - t0)
-    series = {"t": grid - t0, "tau": tau, "h": h, "u_sync": u_sync, "counts": counts,
-              "status": status, "n_active_peers": np.full((n, K), -1, dtype=np.int16)}
-    first = min(launches.values())
-    events = {"launches": {i: first for i in launches}, "stops": {}, "kills": {},
-              "sync_off_s": None, "started_at_s": launches}
-    extra = {"mode": "bfly run processes", "rate_hz": cfg.rate_hz,
-             "runs": {str(i): r for i, r in runs.items()},
-             "loop_timing": {str(i): (r or {}).get("timing_ms") for i, r in runs.items()}}
-    return FleetResult(fleet_metrics(cfg, series, events, counters, extra), series, events)
-
-
-def spread_after(res: FleetResult, t_from_s: float) -> float | None:
-    """max spread (s) over the record times >= t_from_s where >= 2 robots count."""
-    from tools.fleet_metrics import relative_lateness
-    _, spread = relative_lateness(res.series)
-    sel = (res.series["t"] >= t_from_s) & np.isfinite(spread)
-    return float(np.max(spread[sel])) if sel.any() else None
-
-
-__all__ = ["RunsPlan", "run_fleet_of_runs", "merge_runs", "spread_after", "robot_command"]
+__all__ = ["RunsPlan", "run_fleet_of_runs", "robot_command", "spread_after", "failed_robots",
+           "endpoint", "REPO"]

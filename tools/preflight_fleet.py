@@ -28,10 +28,9 @@ import math
 import threading
 import time
 
+from firmware_py.fleet_watch import FAIL_S, WARN_S
 from tools.preflight_can import Check
 
-WARN_S = 0.005
-FAIL_S = 0.050
 MASTER_EXCHANGES = 8
 _FIX_CLOCK = ("run chrony (or linuxptp) on every rig against one LAN server and check "
               "`chronyc tracking` (offset well under 1 ms), or give the fleet a time master: "

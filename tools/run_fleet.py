@@ -147,8 +147,10 @@ def _fleet_key(m):
 
 
 def fleet_controller(member, ctl):
+    """The loop's FleetController: the robot's agent publishing after every tick, and its
+    `FleetWatch` (active-list log, schedule offsets; a warning is one line on stderr)."""
     from firmware_py.fleet_agent import FleetController
-    return FleetController(ctl, member.agent())
+    return FleetController(ctl, member.agent(), on_tick=member.watch(warn).sample)
 
 
 def warn(msg: str) -> None:

@@ -1,5 +1,5 @@
 """Bug 16.2 acceptance: a fleet with authentication on, real Zenoh sessions on 127.0.0.1
-(multicast scouting off), one OS process per robot (`tools.fleet_proc`), under a 10 s
+(multicast scouting off), one `bfly run` process per robot (`tools.fleet_runs`), under a 10 s
 attack by a process without the key (`tools.fleet_attack`: impersonation of robot 1 with
 its boot id and the sequence number 590 ahead and tau + 3 s, forgeries with random boot
 ids, replays of captured messages, under other robots' keys, altered copies). The attack
@@ -19,7 +19,7 @@ import numpy as np
 import pytest
 
 
-from tools.fleet_proc import REPO, run_fleet_procs
+from tools.fleet_runs import REPO, RunsPlan, run_fleet_of_runs
 from tools.fleet_metrics import relative_lateness
 from tools.fleet_plan import FleetSimConfig
 
@@ -49,7 +49,7 @@ def attacked_fleet(workdir, key: str | None):
     grid with all three robots on their orbits)."""
     cfg = FleetSimConfig(robots=3, scheme="average", duration_s=DURATION_S,
                          rate_hz=200.0, spread_s=0.02, launch_s=(0.0, 0.0, 0.0))
-    r = run_fleet_procs(cfg, workdir=str(workdir), fleet_key=key, attack=ATTACK)
+    r = run_fleet_of_runs(cfg, RunsPlan(fleet_key=key, attack=ATTACK), workdir=str(workdir))
     _, spread = relative_lateness(r.series)
     t = r.series["t"]
     t0, t1 = r.metrics["attack"]["t_start_s"], r.metrics["attack"]["t_end_s"]
@@ -60,7 +60,7 @@ def attacked_fleet(workdir, key: str | None):
     stats = {"max": float(np.max(during[ok])) if ok.any() else np.inf,
              "worst_1s_median": float(np.max(medians)), "covered": float(np.mean(ok)),
              "window_s": (round(t0, 2), round(t1, 2))}
-    summaries = {i: json.loads((workdir / f"robot_{i}.json").read_text()) for i in range(3)}
+    summaries = {i: json.loads((workdir / f"run_{i}.json").read_text())["fleet"] for i in range(3)}
     return r.metrics, stats, summaries
 
 
@@ -99,10 +99,9 @@ def test_a_key_file_readable_by_others_is_refused(tmp_path, capsys):
     err = capsys.readouterr().err.strip().splitlines()
     assert len(err) == 1 and "--fleet-key" in err[0] and "group/others" in err[0]
     assert not (tmp_path / "w").exists()
-    p = subprocess.run([sys.executable, "-m", "tools.fleet_robot", "--fleet", "x",
-                        "--id", "0", "--scheme", "average", "--listen", "tcp/127.0.0.1:7447",
-                        "--origin", "0", "--tau0", "0", "--csv", str(tmp_path / "a.csv"),
-                        "--summary", str(tmp_path / "a.json"), "--fleet-key", loose],
+    p = subprocess.run([sys.executable, "-m", "tools.cli", "run", "--backend", "sim", "--clock",
+                        "wall", "--fleet", "x", "--zenoh-listen", "tcp/127.0.0.2:7447",
+                        "--telemetry", str(tmp_path / "a.csv"), "--no-stream", "--fleet-key", loose],
                        cwd=REPO, capture_output=True, text=True, timeout=60)
     assert p.returncode == 2 and "group/others" in p.stderr
     assert main(["fleet", "--lockstep", "--robots", "2", "--duration", "1",

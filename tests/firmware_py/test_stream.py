@@ -186,9 +186,9 @@ def test_bfly_run_sim_streams_by_default_endpoint_option(tmp_path):
 
 
 def test_process_fleet_robots_stream_with_their_fleet_view(tmp_path):
-    """Real-time robot processes (tools.fleet_proc) publish their streams; the status
-    carries whom each robot counts and its exchange counters."""
-    from tools.fleet_proc import run_fleet_procs
+    """The process fleet's `bfly run` robots (tools.fleet_runs) publish their streams; the
+    status carries whom each robot counts and its exchange counters."""
+    from tools.fleet_runs import RunsPlan, run_fleet_of_runs
     from tools.fleet_plan import FleetSimConfig
     ep = f"tcp/127.0.0.1:{free_loopback_port()}"
     st = MonitorState(stale_s=0.5)
@@ -204,17 +204,17 @@ def test_process_fleet_robots_stream_with_their_fleet_view(tmp_path):
                         seen[r["key"]] = r["status"]
         th = threading.Thread(target=watch, daemon=True)
         th.start()
-        res = run_fleet_procs(FleetSimConfig(robots=2, duration_s=6.0, rate_hz=200.0),
-                              workdir=str(tmp_path), fleet="pstream",
-                              stream=StreamConfig(connect_endpoints=(ep,)))
+        res = run_fleet_of_runs(FleetSimConfig(robots=2, duration_s=6.0, rate_hz=200.0),
+                                RunsPlan(stream=StreamConfig(connect_endpoints=(ep,))),
+                                workdir=str(tmp_path), fleet="pstream")
         done.set()
         th.join(2)
         assert _wait(lambda: all(r["condition"] == "gone" for r in st.snapshot()["robots"]))
         robots = st.snapshot()["robots"]
-    # every robot that ran its loop (a starved host may not even start one in 6 s) was
+    # every robot that ran its loop (a starved host may not even start one) was
     # seen and said goodbye with its stop reason in words
-    ran = [i for i in (0, 1) if (tmp_path / f"robot_{i}.json").exists()
-           and json.loads((tmp_path / f"robot_{i}.json").read_text())["loop"]["n_ticks"] > 0]
+    ran = [i for i in (0, 1) if (tmp_path / f"run_{i}.json").exists()
+           and json.loads((tmp_path / f"run_{i}.json").read_text())["timing_ms"]["n_ticks"] > 0]
     assert ran
     by_key = {r["key"]: r for r in robots}
     for i in ran:

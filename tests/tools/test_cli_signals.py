@@ -1,6 +1,6 @@
 """SIGTERM to commands with children, and fleet exit codes (issue 16, bugs 3 and 4).
 
-Real processes: `bfly fleet` (process mode: one robot process each, Zenoh on loopback),
+Real processes: `bfly fleet` (process mode: one `bfly run` process per robot, Zenoh on loopback),
 `bfly compare` (a spawn pool of workers), `bfly report` (in-process fleets, then a
 pool). SIGTERM must stop the children promptly, write what was measured (or a clear
 partial result) and exit 143.
@@ -17,7 +17,7 @@ from pathlib import Path
 
 import pytest
 
-from tools.fleet_proc import REPO
+from tools.fleet_runs import REPO
 
 BFLY = [sys.executable, "-m", "tools.cli"]
 
@@ -68,8 +68,8 @@ def test_sigterm_to_a_process_fleet_stops_its_robots_and_writes_the_partial_resu
                              env=dict(os.environ, PYTHONPATH=str(REPO)))
     try:
         _wait_for(err, f"launched robot {robots - 1}", 90)
-        for i in range(robots):                       # sessions open, loops starting
-            _wait_for(tmp_path / "rel_wd" / f"robot_{i}.out", "ready", 60)
+        for i in range(robots):                       # every loop running (50 rows flushed)
+            _wait_for(tmp_path / "rel_wd" / f"telemetry_{i}.csv", "\n40,", 60)
         time.sleep(2.0)
         kids = _children(p.pid)
         assert len(kids) >= robots
@@ -88,7 +88,7 @@ def test_sigterm_to_a_process_fleet_stops_its_robots_and_writes_the_partial_resu
     assert Path(m["workdir"]) == tmp_path / "rel_wd"
     assert all(code == 143 for code in m["exit_codes"].values()), m["exit_codes"]   # loop stop
     for i in range(robots):
-        assert (tmp_path / "rel_wd" / f"robot_{i}.json").exists()
+        assert (tmp_path / "rel_wd" / f"run_{i}.json").exists()
     text = err.read_text()
     assert "Traceback" not in text
     assert "terminated (SIGTERM)" in text
@@ -148,7 +148,7 @@ def test_sigterm_to_report_writes_a_partial_report(tmp_path):
 def test_a_fleet_whose_robot_failed_exits_non_zero(capsys):
     """Bug 4: a fleet exited 0 "diverged none" while its robots had exit status 1."""
     from tools.cmd_fleet import _exit_code
-    from tools.fleet_proc import failed_robots
+    from tools.fleet_runs import failed_robots
     events = {"stops": {}, "kills": {2: 3.0}}
     m = {"exit_codes": {"0": 143, "1": 1, "2": -9, "3": 0}, "diverged": {"0": None, "3": "ball off"},
          "terminated_at_s": None, "workdir": "/w"}

@@ -17,7 +17,7 @@ import pytest
 from hal.can_bus import CanBusConfig, CanLink
 from sim_hal.slcan_server import SlcanServer
 from tools.cli import main
-from tools.fleet_proc import REPO
+from tools.fleet_runs import REPO
 
 CASES = [
     (["--seed", "-1"], "--seed"),

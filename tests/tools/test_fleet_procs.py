@@ -1,56 +1,48 @@
-"""The real-time process fleet (`tools.fleet_proc`, `bfly fleet` without --lockstep): one OS
-process per robot (the production ControlLoop on the monotonic clock, DirectDrive +
-DirectBallSensor on a ButterflyPlant), self-times over real Zenoh sessions on
-tcp/127.0.0.1 with multicast scouting off. Kept small: 3 robots, 200 Hz, ~10 s.
+"""The real-time process fleet (`tools.fleet_runs`, `bfly fleet` without --lockstep): one
+`bfly run --backend sim --clock wall --fleet ...` process per robot, each on its own
+loopback address (127.0.0.2, ...) with explicit endpoints, self-times over real Zenoh
+sessions with multicast scouting off, and the scripted events (launch, SIGTERM, SIGKILL,
+hostile bursts). Kept small: 3 robots, 200 Hz, ~10 s.
 
-`run_fleet_procs` reaps every child (SIGTERM, then SIGKILL) in a finally block; the test
+`run_fleet_of_runs` reaps every child (SIGTERM, then SIGKILL) in a finally block; the test
 checks that none is left."""
 from __future__ import annotations
 
+import json
 import math
 import os
-import subprocess
-import sys
 
 import numpy as np
 
 
 from firmware_py.fleet_wire import PeerStatus
-from tools.fleet_proc import REPO, run_fleet_procs
-from tools.fleet_records import read_robot_csv
+from firmware_py.telemetry import read_columns
+from tools.fleet_runs import RunsPlan, run_fleet_of_runs
 from tools.fleet_metrics import relative_lateness
 from tools.fleet_plan import FleetSimConfig
 
 
-def test_robot_process_refuses_bad_arguments(tmp_path):
-    p = subprocess.run([sys.executable, "-m", "tools.fleet_robot", "--fleet", "x",
-                        "--id", "0", "--scheme", "average", "--listen", "tcp/10.0.0.1:7447",
-                        "--origin", "0", "--tau0", "0", "--csv", str(tmp_path / "a.csv"),
-                        "--summary", str(tmp_path / "a.json")],
-                       cwd=REPO, capture_output=True, text=True, timeout=30)
-    assert p.returncode == 2 and "loopback only" in p.stderr
-
-
 def test_three_processes_sync_survive_hostile_traffic_and_drop_a_killed_robot(tmp_path):
     """Robots 0-2 (average, 0.3 s of initial spread) start 0.25 s apart (the start-up of
-    three processes at once is the most CPU-starved moment); a raw Zenoh session
-    sends garbage, mislabelled and flood traffic at 1.5 s and 2.5 s (forged ids are the
-    lock-step test's: here they would only add the 2 s distrust of that id); robot 2 gets
-    SIGKILL at 7.5 s, robot 1 SIGTERM at 9.5 s; robot 0 ends alone (orbital only)."""
-    cfg = FleetSimConfig(robots=3, scheme="average", duration_s=10.5, rate_hz=200.0,
-                         spread_s=0.3, launch_s=(0.0, 0.25, 0.5), stop_s=(math.inf, 9.5),
-                         kill_s=(math.inf, math.inf, 7.5))
-    r = run_fleet_procs(cfg, workdir=str(tmp_path), hostile_at_s=1.5, hostile_forged=0,
-                        hostile_flood=300)
+    three processes at once is the most CPU-starved moment; a `bfly run` takes 1.5-4.5 s
+    on this loaded VM from its launch to its loop); a raw Zenoh session sends garbage,
+    mislabelled and flood traffic at 5 s and 6 s (forged ids are the lock-step test's:
+    here they would only add the 2 s distrust of that id); robot 2 gets SIGKILL at 11 s,
+    robot 1 SIGTERM at 12.5 s; robot 0 ends alone (orbital only) when its 14 s are over."""
+    cfg = FleetSimConfig(robots=3, scheme="average", duration_s=14.0, rate_hz=200.0,
+                         spread_s=0.3, launch_s=(0.0, 0.25, 0.5), stop_s=(math.inf, 12.5),
+                         kill_s=(math.inf, math.inf, 11.0))
+    r = run_fleet_of_runs(cfg, RunsPlan(hostile_at_s=5.0, hostile_forged=0, hostile_flood=300),
+                          workdir=str(tmp_path))
     m = r.metrics
     print(f"\n[fleet] processes: SIGKILL dropout {m['kill_dropout_s']} s, SIGTERM dropout "
           f"{m['stop_dropout_s']} s, exit codes {m['exit_codes']}, "
           f"rejected {m['rejected_messages']['by_reason']}"
           f", loop overruns {[(k, (v or {}).get('overruns')) for k, v in m['loop_timing'].items()]}")
-    # every child is gone (reaped by run_fleet_procs)
-    for pid in (s for s in _pids(tmp_path)):
+    # every child is gone (reaped by run_fleet_of_runs)
+    for pid in _pids(tmp_path):
         assert not os.path.exists(f"/proc/{pid}") or _zombie_or_gone(pid)
-    assert m["exit_codes"] == {"0": 143, "1": 143, "2": -9}
+    assert m["exit_codes"] == {"0": 0, "1": 143, "2": -9}
     assert all(v is None for v in m["diverged"].values())
     # the killed robot leaves both survivors' active lists within 2 s (Zenoh liveliness)
     drop = m["kill_dropout_s"]["2"]
@@ -59,14 +51,16 @@ def test_three_processes_sync_survive_hostile_traffic_and_drop_a_killed_robot(tm
     # synchronized among the three before the kill, and 0/1 after it
     _, spread = relative_lateness(r.series)
     t = r.series["t"]
-    before = np.nanmedian(spread[(t > 6.5) & (t < 7.5)])
-    after = np.nanmedian(spread[(t > 8.5) & (t < 9.5)])
-    print(f"[fleet] processes: median spread 6.5-7.5 s {before:.4f} s, 8.5-9.5 s "
+    before = np.nanmedian(spread[(t > 10.0) & (t < 11.0)])
+    after = np.nanmedian(spread[(t > 11.5) & (t < 12.5)])
+    print(f"[fleet] processes: median spread 10-11 s {before:.4f} s, 11.5-12.5 s "
           f"{after:.4f} s (initial 0.3 s)")
     assert before < 0.05 and after < 0.05
-    # robot 0 ends alone: orbital only, no lateness
-    d0 = read_robot_csv(tmp_path / "robot_0.csv")
-    assert d0["status"][-1] == PeerStatus.ORBITAL_ONLY and d0["active"][-1] == ()
+    # robot 0 ends alone: orbital only, nobody in its active list
+    st0 = read_columns(tmp_path / "telemetry_0.csv", ("fleet_status",))["fleet_status"]
+    assert st0[np.isfinite(st0)][-1] == PeerStatus.ORBITAL_ONLY     # its last ACTIVE tick
+    f0 = m["runs"]["0"]["fleet"]
+    assert f0["active_peers"] == [] and f0["active_changes"][-1][2] == []
     # hostile traffic: dropped and counted by reason, at both survivors
     for i in ("0", "1"):
         rej = m["rejected_messages"]["by_robot"][i]
@@ -84,9 +78,8 @@ def test_three_processes_sync_survive_hostile_traffic_and_drop_a_killed_robot(tm
 
 
 def _pids(wd):
-    import json
-    for f in wd.glob("robot_*.json"):
-        yield json.loads(f.read_text())["pid"]
+    for f in wd.glob("pids.json"):
+        yield from json.loads(f.read_text()).values()
 
 
 def _zombie_or_gone(pid):

@@ -69,7 +69,7 @@ def test_two_bfly_run_processes_synchronize_on_the_average(tmp_path):
     if len(ran) == 2:
         for i in ran:
             assert runs[i]["fleet"]["counters"].get("accepted", 0) > 50, runs[i]["fleet"]
-    if all(runs[i]["exit_code"] == 0 for i in ("0", "1")):
+    if all(runs[i]["exit_code"] in (0, 143) for i in ("0", "1")):
         # ... and when both ran to the end, their self-times came together (0.7 s apart at
         # the start) while each followed the fleet average of 2 robots
         _, spread = relative_lateness(r.series)
@@ -91,13 +91,34 @@ def test_clock_scheme_master_time_with_injected_offsets_and_drift(tmp_path):
                                         clock_drifts_ppm=(0.0, 50.0), time_source="master"),
                           workdir=str(tmp_path))
     m = r.metrics
-    assert m["exit_codes"]["clock"] == 0
+    assert m["helper_exit_codes"]["clock"] in (0, 143)
     for i, v in m["runs"].items():
         ts = v["fleet"]["time_source"]
         print(f"\n[fleet clock] robot {i}: {json.dumps(ts)}")
         assert ts["source"] == "master" and ts["exchanges_used"] >= 10
         assert abs(ts["estimated_offset_s"] - ts["injected_offset_now_s"]) < 0.005
     assert m["runs"]["1"]["fleet"]["time_source"]["injected_offset_now_s"] > -1.0   # drifting
+
+
+def test_system_time_source_robots_measure_and_warn_about_their_schedule_offset(tmp_path):
+    """Scheme clock on the OS clock, robot 1's clock 20 ms ahead (test-only --clock-offset):
+    each running robot measures the other's schedule offset from its self-times and warns
+    once (stderr, and its --json `fleet.schedule_offsets`) above bfly check's 5 ms."""
+    cfg = FleetSimConfig(robots=2, scheme="clock", duration_s=13.0, rate_hz=200.0)
+    r = run_fleet_of_runs(cfg, RunsPlan(h0_s=(0.0, 0.0), clock_offsets_s=(0.0, 0.02),
+                                        time_source="system"), workdir=str(tmp_path))
+    runs = r.metrics["runs"]
+    for i, want in (("0", 0.02), ("1", -0.02)):
+        so = runs[i]["fleet"]["schedule_offsets"]
+        peer = so["peers"]["1" if i == "0" else "0"]
+        print(f"\n[fleet offset] robot {i}: {json.dumps(so)}")
+        assert so["bound_s"] == 0.005 and peer["samples"] > 100
+        if runs[i]["exit_code"] not in (0, 143):       # a robot this VM starved into a fall
+            continue
+        assert peer["offset_s"] is not None and abs(peer["offset_s"] - want) < 0.005
+        assert peer["warned"] and len(so["warnings"]) == 1
+        err = (tmp_path / f"robot_{i}.err").read_text()
+        assert err.count("warning: schedule offset to robot") == 1, err
 
 
 def test_hil_pairs_two_sim_robots_and_bfly_run_over_slcan(tmp_path):
@@ -107,7 +128,7 @@ def test_hil_pairs_two_sim_robots_and_bfly_run_over_slcan(tmp_path):
     r = run_fleet_of_runs(cfg, RunsPlan(hil=True), workdir=str(tmp_path))
     m = r.metrics
     print(f"\n[fleet hil] exit codes {m['exit_codes']}, sync {m['t_sync_after_launch_s']}")
-    assert m["exit_codes"]["sim_robot_0"] == 0 and m["exit_codes"]["sim_robot_1"] == 0
+    assert m["helper_exit_codes"] == {"sim_robot_0": 0, "sim_robot_1": 0}
     runs = m["runs"]
     assert all(v is not None and v["backend"] == "can" and v["fleet"]["scheme"] == "average"
                for v in runs.values())
@@ -115,7 +136,7 @@ def test_hil_pairs_two_sim_robots_and_bfly_run_over_slcan(tmp_path):
     for i in ran:
         if len(ran) == 2:
             assert runs[i]["fleet"]["counters"].get("accepted", 0) > 50
-    if all(runs[i]["exit_code"] == 0 for i in ("0", "1")):
+    if all(runs[i]["exit_code"] in (0, 143) for i in ("0", "1")):
         _, spread = relative_lateness(r.series)
         t = r.series["t"]
         both = np.isfinite(spread)

@@ -21,7 +21,7 @@ from hal.can_bus import CanBusConfig
 from hal.can_motor import CanMotorConfig, CanMotorDriver
 from hal.interfaces import MonotonicClock
 from sim_hal.plant import BallOff, ButterflyPlant, HeldOnOrbit
-from tools.fleet_proc import REPO
+from tools.fleet_runs import REPO
 
 DT = 0.0005
 

@@ -74,8 +74,9 @@ def test_a_simulated_fleet_member_starts_on_its_orbit_at_its_self_time():
 
 
 def test_direct_parts_are_the_one_simulated_robot_of_run_and_the_fleets():
-    """`bfly run`'s sim fleet member and both `bfly fleet` robots take their drive and ball
-    channel from `wiring.direct_parts` (the BACKENDS "direct" entries), with the lab's noise
+    """`bfly run`'s sim fleet member (which is also every robot of the process fleet,
+    `tools.fleet_runs`) and the lock-step fleet's robots take their drive and ball channel
+    from `wiring.direct_parts` (the BACKENDS "direct" entries), with the lab's noise
     constants when asked."""
     import inspect
 
@@ -83,7 +84,7 @@ def test_direct_parts_are_the_one_simulated_robot_of_run_and_the_fleets():
     from hal.interfaces import SimClock
     from sim_hal.ball_sensors import BALL_NOISE_RAD, VELOCITY_NOISE_RAD_S
     from sim_hal.plant import ButterflyPlant
-    from tools import fleet_robot, fleet_sim, wiring
+    from tools import fleet_runs, fleet_sim, wiring
 
     plant = ButterflyPlant(ButterflyParams(), [0.0, 0.0, 0.0, 0.0])
     drive, ball = wiring.direct_parts(plant, SimClock(), camera_rate_hz=100.0, camera_delay_s=0.01,
@@ -94,6 +95,7 @@ def test_direct_parts_are_the_one_simulated_robot_of_run_and_the_fleets():
     assert ball.period_s == 0.01 and ball.delay_s == 0.01 and ball.drive is drive
     quiet = wiring.direct_parts(plant, SimClock(), camera_rate_hz=60.0)
     assert quiet[0].velocity_noise_rad_s == 0.0 and quiet[1].noise_rad == 0.0
-    for mod in (fleet_sim, fleet_robot):
-        src = inspect.getsource(mod)
-        assert "direct_parts(" in src and "DirectDrive(" not in src, mod.__name__
+    for src in (inspect.getsource(fleet_sim), inspect.getsource(wiring._direct_drive)):
+        assert "direct_parts(" in src and "DirectDrive(" not in src
+    # the process fleet's sim robots are `bfly run --backend sim --clock wall` processes
+    assert '"--backend", "sim", "--clock", "wall"' in inspect.getsource(fleet_runs)
