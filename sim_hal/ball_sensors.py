@@ -1,8 +1,9 @@
 """Ball sensors of the simulated robot that are not cameras.
 
-- `PlantBallSensor`: an ideal ball channel (the plant's varphi at each exposure, late by a
-  latency, optional Gaussian noise, dropouts) on the loop's clock - the reference against
-  which the rendered-image pipeline is compared.
+- `PlantBallSensor`: the ideal ball channel (`sim_hal.sensor_models.BallChannel`: the
+  plant's varphi at each exposure from its history, late by a latency, optional Gaussian
+  noise, dropouts) on the loop's clock - the reference against which the rendered-image
+  pipeline is compared.
 - `UdpBallSender` / `UdpBallSensor`: for hardware-in-the-loop across processes, the
   simulated robot sends its ball samples over a loopback UDP socket to the controller
   process (both stamp with the host's monotonic clock, which the processes share). The
@@ -20,17 +21,12 @@ from __future__ import annotations
 import math
 import socket
 import struct
-from collections import deque
-
-import numpy as np
 
 from hal.interfaces import BallSample, BallSensor, Clock, MonotonicClock
+from sim_hal.sensor_models import BALL_NOISE_RAD, VELOCITY_NOISE_RAD_S, BallChannel
 
-#: the lab plant's sensor noise, 1 sigma (every simulated robot's --noise / `noise=True`):
-#: the ball's varphi as the camera pipeline reports it, rad (~0.2 deg)
-BALL_NOISE_RAD = 0.0035
-#: the frame's measured angular velocity, rad/s
-VELOCITY_NOISE_RAD_S = 0.005
+__all__ = ["BALL_NOISE_RAD", "VELOCITY_NOISE_RAD_S", "PlantBallSensor", "UdpBallSender",
+           "UdpBallSensor", "decode_ball", "default_ball_source", "parse_endpoint"]
 
 BALL_MAGIC = b"BFB1"
 BALL_FORMAT = "<4sIddd"          # magic, seq (u32), t_exposure_s, varphi_rad, quality
@@ -64,36 +60,25 @@ def parse_endpoint(text: str) -> tuple[str, int]:
 
 
 class PlantBallSensor(BallSensor):
-    """The plant's ball angle, sampled at exposures k/fps, available latency_s later."""
+    """The plant's ball angle through a `BallChannel`: exposures k / fps_hz on the clock,
+    varphi from the plant's history (`plant.state_at`, plant time = clock time), visible
+    latency_s later."""
 
     def __init__(self, plant, clock: Clock, fps_hz: float = 60.0, latency_s: float = 0.015,
                  noise_rad: float = 0.0, dropout_intervals_s=(), seed: int = 0):
         if fps_hz <= 0 or latency_s < 0:
             raise ValueError("fps_hz must be > 0 and latency_s >= 0")
         self.plant, self.clock = plant, clock
-        self.dt, self.latency, self.noise = 1.0 / fps_hz, latency_s, noise_rad
-        self.dropouts = tuple(dropout_intervals_s)
-        self._rng = np.random.default_rng(seed)
-        self._next = None
-        self._pending: deque = deque()
-        self._latest = None
+        self.channel = BallChannel(fps_hz, latency_s, noise_rad, seed, dropout_intervals_s)
+
+    def _varphi_at(self, t: float) -> float:
+        return self.plant.state_at(t)[1]
 
     def latest(self) -> BallSample | None:
         now = self.clock.now()
-        if self._next is None:
-            self._next = math.ceil(now / self.dt) * self.dt
-        while self._next <= now + 1e-12:
-            self._pending.append(self._next)
-            self._next += self.dt
-        while self._pending and self._pending[0] + self.latency <= now + 1e-12:
-            te = self._pending.popleft()
-            if any(a <= te < b for a, b in self.dropouts):
-                continue
-            ph = self.plant.state_at(te)[1]
-            if self.noise:
-                ph += float(self._rng.normal(0.0, self.noise))
-            self._latest = BallSample(te, math.nan, math.nan, 1.0, ph)
-        return self._latest
+        ch = self.channel
+        ch.sample_from(now, self._varphi_at)
+        return ch.latest(now)
 
 
 class UdpBallSender:

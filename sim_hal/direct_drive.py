@@ -10,12 +10,13 @@ torque is held (zero-order hold) and the plant is integrated in substeps of at m
   `clock.now()`, so in real time the plant is stepped by the elapsed time at each call.
 
 Encoder samples are timestamped at the clock (the time the plant state corresponds to),
-with optional quantization to `counts_per_rev`. For tests it records what it was told
+measured through `sim_hal.sensor_models.EncoderModel` (quantization to `counts_per_rev`,
+velocity noise). For tests it records what it was told
 (`writes`, `events`) and can inject failures (`inject_fault`, `hold_encoder`).
 
-`DirectBallSensor` reports the plant's ball angle at its own frame rate (exposures exactly
-on its grid, the plant is stepped to each exposure instant) and publishes each sample
-`delay_s` after exposure, on the same clock.
+`DirectBallSensor` is the simulated ideal ball channel (`sim_hal.sensor_models.BallChannel`:
+frame rate, delay, noise) on a DirectDrive: the plant is stepped to each exposure instant
+exactly, and each sample is published `delay_s` after exposure, on the same clock.
 
 Not thread-safe: call from the loop's thread (SimClock listeners run in that thread too).
 """
@@ -23,14 +24,14 @@ from __future__ import annotations
 
 import collections
 import math
-import random
 from typing import Protocol
 
 from hal.interfaces import (BallSample, BallSensor, Clock, DriveFault, DriveStatus,
                             EncoderSample, MotorDriver)
 from sim_hal.plant_protocol import FramePlant
+from sim_hal.sensor_models import (BALL_NOISE_RAD, VELOCITY_NOISE_RAD_S, BallChannel,
+                                   EncoderModel)
 
-_TWO_PI = 2.0 * math.pi
 _EPS_S = 1e-12
 
 
@@ -70,16 +71,13 @@ class DirectDrive(MotorDriver):
         super().__init__()
         if not isinstance(plant, FramePlant):
             raise TypeError(f"plant must implement FramePlant, got {type(plant).__name__}")
-        if counts_per_rev is not None and int(counts_per_rev) <= 0:
-            raise ValueError("counts_per_rev must be a positive integer or None")
         if not (math.isfinite(max_substep_s) and max_substep_s > 0):
             raise ValueError("max_substep_s must be finite and > 0")
         self.plant = plant
         self.clock = clock
-        self.counts_per_rev = None if counts_per_rev is None else int(counts_per_rev)
+        self.encoder = EncoderModel(counts_per_rev, velocity_noise_rad_s, seed)
+        self.counts_per_rev = self.encoder.counts_per_rev
         self.max_substep_s = float(max_substep_s)
-        self.velocity_noise_rad_s = float(velocity_noise_rad_s)
-        self._rng = random.Random(seed)
         self.writes: collections.deque[tuple[float, float]] = collections.deque(maxlen=record_max)
         self.events: collections.deque[tuple[float, str]] = collections.deque(maxlen=record_max)
         self._t = clock.now()          # clock time the plant state corresponds to
@@ -185,13 +183,8 @@ class DirectDrive(MotorDriver):
         self.sync(self.clock.now())
         if self._hold and self._held is not None:
             return self._held
-        q = self.plant.frame_angle_rad
-        cpr = self.counts_per_rev
-        if cpr is not None:
-            q = round(q * cpr / _TWO_PI) * _TWO_PI / cpr
-        v = self.plant.frame_velocity_rad_s
-        if self.velocity_noise_rad_s:
-            v += self._rng.gauss(0.0, self.velocity_noise_rad_s)
+        plant = self.plant
+        q, v = self.encoder.measure(plant.frame_angle_rad, plant.frame_velocity_rad_s)
         s = EncoderSample(self._t, q, v, self._status, self._error_code)
         self._held = s
         return s
@@ -221,7 +214,7 @@ class DirectDrive(MotorDriver):
 
 
 class DirectBallSensor(BallSensor):
-    """BallSensor reporting a DirectDrive's plant ball angle at a frame rate, with delay.
+    """BallSensor reporting a DirectDrive's plant ball angle through a `BallChannel`.
 
     drive: the DirectDrive whose plant and clock it shares.
     rate_hz: exposures per second; exposures at t_first + j / rate_hz, where t_first is
@@ -229,73 +222,81 @@ class DirectBallSensor(BallSensor):
     delay_s: a sample becomes visible `delay_s` after its exposure (latency >= 0).
     centre_path: optional object with `r(varphi) -> metres` (gains CentrePath); if given,
       x_m/y_m are the ball centre in the plane (p = R(vartheta) r(varphi) e(varphi)),
-      otherwise NaN. varphi_rad is always the plant's ball angle.
+      otherwise NaN. varphi_rad is always the plant's ball angle (+ noise).
     When the plant's ball angle is NaN (no ball), no sample is produced for that exposure.
     noise_rad: standard deviation of white noise on varphi (seeded with `seed`; 0 = exact).
+    dropouts: ((t_from, t_to), ...) s without samples. keep: unused (kept for callers).
     """
 
     def __init__(self, drive: DirectDrive, rate_hz: float = 60.0, delay_s: float = 0.0,
                  quality: float = 1.0, centre_path=None, keep: int = 64,
-                 noise_rad: float = 0.0, seed: int = 0) -> None:
-        if not (math.isfinite(rate_hz) and rate_hz > 0):
-            raise ValueError("rate_hz must be finite and > 0")
-        if not (math.isfinite(delay_s) and delay_s >= 0):
-            raise ValueError("delay_s must be finite and >= 0")
+                 noise_rad: float = 0.0, seed: int = 0, dropouts=()) -> None:
         self.drive = drive
-        self.period_s = 1.0 / float(rate_hz)
-        self.delay_s = float(delay_s)
-        self.quality = float(quality)
+        self.channel = BallChannel(rate_hz, delay_s, noise_rad, seed, dropouts, quality)
+        self.period_s = self.channel.period_s
+        self.delay_s = self.channel.delay_s
         self.centre_path = centre_path
-        self.noise_rad = float(noise_rad)
-        self._rng = random.Random(seed)
-        self._j = 0
-        self._t_first = math.inf
-        self._pending: collections.deque[BallSample] = collections.deque(maxlen=keep)
-        self._latest: BallSample | None = None
         self._open = False
 
     @property
     def next_event_s(self) -> float:
-        return self._t_first + self._j * self.period_s if self._open else math.inf
+        return self.channel.next_exposure_s if self._open else math.inf
 
     def observe(self, t_s: float, plant: FramePlant) -> None:
-        te = self.next_event_s
-        if t_s + _EPS_S < te:
+        ch = self.channel
+        if t_s + _EPS_S < ch.next_exposure_s:
             return
         phi = plant.ball_angle_rad
-        if math.isfinite(phi):
-            if self.noise_rad:
-                phi += self._rng.gauss(0.0, self.noise_rad)
-            x = y = math.nan
-            if self.centre_path is not None:
-                r = float(self.centre_path.r(phi))
-                a = phi - plant.frame_angle_rad          # inertial polar angle
-                x, y = r * math.sin(a), r * math.cos(a)
-            self._pending.append(BallSample(te, x, y, self.quality, phi))
-        # next exposure strictly after t_s (never a burst of exposures)
-        self._j = max(self._j + 1, math.floor((t_s - self._t_first) / self.period_s + 1e-9) + 1)
+        x = y = math.nan
+        if self.centre_path is not None and math.isfinite(phi):
+            r = float(self.centre_path.r(phi))
+            a = phi - plant.frame_angle_rad          # inertial polar angle
+            x, y = r * math.sin(a), r * math.cos(a)
+        ch.expose(t_s, phi, x, y)
 
     def open(self) -> None:
         if self._open:
             return
         t = self.drive.t_s
-        self._t_first = math.ceil(t / self.period_s - 1e-9) * self.period_s
-        self._j = 0
+        self.channel.start(t)
         self._open = True
         self.drive.add_observer(self)
-        if self._t_first <= t + _EPS_S:     # an exposure right now
+        if self.channel.next_exposure_s <= t + _EPS_S:     # an exposure right now
             self.observe(t, self.drive.plant)
 
     def latest(self) -> BallSample | None:
         """The newest sample whose exposure + delay_s is at or before the clock's now."""
         now = self.drive.clock.now()
         self.drive.sync(now)
-        pend = self._pending
-        while pend and pend[0].t + self.delay_s <= now + _EPS_S:
-            self._latest = pend.popleft()
-        return self._latest
+        return self.channel.latest(now)
 
     def close(self) -> None:
         if self._open:
             self._open = False
             self.drive.remove_observer(self)
+
+
+def direct_parts(plant, clock, *, camera_rate_hz: float, camera_delay_s: float = 0.0,
+                 noise: bool = False, drive_seed: int = 0, ball_seed: int = 1,
+                 max_substep_s: float = 2e-3, record_max: int = 16,
+                 counts_per_rev: int | None = None, velocity_noise_rad_s: float | None = None,
+                 ball_noise_rad: float | None = None):
+    """The simulated robot every in-process simulated robot runs on (`bfly sim` and what
+    runs it, `bfly run`'s sim fleet member, the `bfly fleet` lock-step and process robots):
+    `plant` behind a `DirectDrive` stepped by `clock` (substeps <= max_substep_s, s: a
+    host stall is integrated with the torque held, as on a rig) and its ideal ball
+    channel, a `DirectBallSensor` (`sim_hal.sensor_models.BallChannel`) at camera_rate_hz,
+    camera_delay_s late (rendering costs ~0.85 of a core per robot at 500 Hz, and several
+    simulated robots share a PC). noise: the lab's sensor noise (`sim_hal.sensor_models`
+    constants) on both, seeded; velocity_noise_rad_s / ball_noise_rad: other levels (1
+    sigma) instead. Returns (drive, ball), both not yet opened."""
+    if velocity_noise_rad_s is None:
+        velocity_noise_rad_s = VELOCITY_NOISE_RAD_S if noise else 0.0
+    if ball_noise_rad is None:
+        ball_noise_rad = BALL_NOISE_RAD if noise else 0.0
+    drive = DirectDrive(plant, clock, counts_per_rev=counts_per_rev, max_substep_s=max_substep_s,
+                        record_max=record_max, velocity_noise_rad_s=velocity_noise_rad_s,
+                        seed=drive_seed)
+    ball = DirectBallSensor(drive, camera_rate_hz, camera_delay_s, noise_rad=ball_noise_rad,
+                            seed=ball_seed)
+    return drive, ball

@@ -3,8 +3,10 @@
 `initial_state(table, tau0_s)` -> (theta0, nu0, x0): the robot exactly on the designed
 orbit x*(theta0) at the phase whose self-time is tau0 (tau = t*(theta) + nu T). Every
 simulated robot that starts "on the orbit at a self-time" uses it (the lock-step fleet,
-the process fleet, `bfly run --backend sim` in a fleet). `held_on_orbit(...)`: that robot's
-plant, held on the orbit until the controller's first torque (the lab's launch).
+the process fleet, `bfly run --backend sim` in a fleet, `bfly sim` and what runs it, `bfly
+sim-robot`). `held_on_orbit(...)`: that robot's plant, held on the orbit (or off it by a
+transverse error xi0) until the controller's first torque (the lab's launch).
+`self_time_of_phase(table, theta0)`: the self-time tau0 = t*(theta0) of a start phase.
 """
 from __future__ import annotations
 
@@ -38,11 +40,25 @@ def initial_state(table: GainTable, tau0_s: float) -> tuple[float, int, list[flo
     return theta0, int(nu0), x0
 
 
-def held_on_orbit(table: GainTable, params, plant_cfg, tau0_s: float):
+def self_time_of_phase(table: GainTable, theta0_rad: float) -> float:
+    """tau0 = t*(theta0) (s, period 0) of the start phase theta0 (rad, wrapped)."""
+    require_finite("theta0_rad", theta0_rad)
+    return float(table.lookup(theta0_rad % TWO_PI)[IDX["t_star"]])
+
+
+def held_on_orbit(table: GainTable, params, plant_cfg, tau0_s: float,
+                  xi0=(0.0, 0.0, 0.0), **held):
     """(plant, theta0, nu0): a `ButterflyPlant` (params, plant_cfg: `PlantConfig`) exactly on
     the orbit at self-time tau0_s, its clock at the orbit's time of that phase, wrapped in a
-    `HeldOnOrbit` that keeps it there until the first non-zero torque."""
+    `HeldOnOrbit` that keeps it there until the first non-zero torque. xi0 = (xi1, xi2, xi3):
+    held off the orbit by this transverse error instead (vartheta + xi1, dvartheta + xi2,
+    dvarphi + xi3; rad, rad/s), released from there. held: `HeldOnOrbit`'s rest_after_s,
+    on_event."""
     from sim_hal.plant import ButterflyPlant, HeldOnOrbit
+    require_finite("xi0", *xi0)
     theta0, nu0, x0 = initial_state(table, tau0_s)
+    off = (float(xi0[0]), 0.0, float(xi0[1]), float(xi0[2]))
+    x0 = [a + b for a, b in zip(x0, off)]
     s0 = tau0_s - nu0 * table.period_s                  # the orbit's time of that phase
-    return HeldOnOrbit(ButterflyPlant(params, x0, plant_cfg, t0=s0), table), theta0, nu0
+    plant = ButterflyPlant(params, x0, plant_cfg, t0=s0)
+    return HeldOnOrbit(plant, table, offset=off, **held), theta0, nu0

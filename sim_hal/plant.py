@@ -180,11 +180,12 @@ class HeldOnOrbit:
     shows no ball) and `step` no longer raises; after rest_after_s s of zero torque (the
     drive idle: the controller ended, stopped or is gone) the plant is held on the orbit
     again, as at the start, for the next controller. on_event(text): told of each fall
-    and each return to rest (e.g. to print it).
+    and each return to rest (e.g. to print it). offset: 4 values added to the held state
+    (a start off the orbit, `sim_hal.orbit.held_on_orbit`'s xi0).
     """
 
     def __init__(self, plant: ButterflyPlant, table, rest_after_s: float | None = None,
-                 on_event=None):
+                 on_event=None, offset=(0.0, 0.0, 0.0, 0.0)):
         from gains.table import IDX
         self.plant, self.table = plant, table
         self.held = True
@@ -195,13 +196,15 @@ class HeldOnOrbit:
         self.rests = 0
         self._zero_s = 0.0                 # how long the torque has been zero, s
         self._ix = [IDX[f"tv_x_{i}"] for i in range(4)]
+        self._offset = [float(v) for v in offset]
         self._t0 = 0.0
 
     def _orbit_state(self, t: float):
         T = self.table.period_s
         k = math.floor(t / T)
         r = self.table.lookup_time(t)
-        x = [r[i] for i in self._ix]
+        o = self._offset
+        x = [r[i] + d for i, d in zip(self._ix, o)]
         x[0] += 2 * math.pi * k
         x[1] += 2 * math.pi * k
         return x

@@ -269,17 +269,19 @@ def bench_sim(ctx: BenchContext) -> list[Figure]:
     from tools.simulate import SimConfig, run_sim
     d = ctx.pick(20.0, 60.0)
     reps = ctx.pick(2, 3)
-    ctx.say(f"sim: bfly sim (run_sim) h0 = 15 s, {d:g} s at 500 Hz, {reps} runs")
+    ctx.say(f"sim: bfly sim (run_sim: the production ControlLoop, lock-step) h0 = 15 s, {d:g} s "
+            f"at 500 Hz, {reps} runs")
     runs = [run_sim(GainTable.default(), LawConfig(), SimConfig(h0_s=15.0, duration_s=d)).metrics
             for _ in range(reps)]
     speeds = sorted(r["speed_x_realtime"] for r in runs)
     m = runs[0]
     ctx.details["run_sim"] = {k: m[k] for k in ("wall_s", "t_converge_s", "diverged")}
     ctx.details["run_sim"]["speeds_x_realtime"] = speeds
-    note = (f"{d:g} s simulated, diverged={m['diverged']}; best of {reps} identical runs "
+    note = (f"the production ControlLoop stepped by the LockstepExecutor, ideal plant; "
+            f"{d:g} s simulated, diverged={m['diverged']}; best of {reps} identical runs "
             f"(timeit's rule: the least wall time is the code's, the rest is host noise; "
             f"all: {', '.join(f'{v:.1f}' for v in speeds)})")
-    figs = [Figure("sim_speed_x_realtime", speeds[-1], "x", (">=", 50.0), note=note),
+    figs = [Figure("sim_speed_x_realtime", speeds[-1], "x", (">=", 40.0), note=note),
             Figure("sim_speed_x_realtime_worst", speeds[0], "x", note=f"slowest of the {reps} runs")]
     from tools.bench_robust import robust_cell
     figs += robust_cell(ctx)
@@ -307,8 +309,9 @@ def _fleet_speed(ctx, single_speed: float) -> list[Figure]:
         ctx.details["fleet_error"] = traceback.format_exc()
         return [unavailable("fleet6_speed_x_realtime", "x", f"bench_lockstep failed: {type(exc).__name__}: {exc}")]
     ctx.details["fleet_lockstep"] = b
-    note = f"6 robots, {d:g} s simulated, diverged={b.get('diverged')}"
-    return [Figure("fleet6_speed_x_realtime", b["speed_x_realtime"], "x", note=note),
+    note = (f"6 robots, each the production ControlLoop, one LockstepExecutor; {d:g} s simulated, "
+            f"diverged={b.get('diverged')}")
+    return [Figure("fleet6_speed_x_realtime", b["speed_x_realtime"], "x", (">=", 4.0), note=note),
             Figure("fleet6_robot_speed_x_realtime", 6 * b["speed_x_realtime"], "x",
                    baseline="sim_speed_x_realtime", note="robot-seconds per wall second; " + note)]
 

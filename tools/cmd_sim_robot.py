@@ -121,48 +121,50 @@ def _check_options(args) -> None:
                 "(127.0.0.1:PORT)")
 
 
-def _ball_loop(plant, sender, rate, latency, noise, stop, rng):
-    """Every 1/rate: the ball angle `latency` ago, stamped on the host's monotonic clock.
+def _ball_loop(plant, sender, channel, stop):
+    """The camera: the plant's ball through `channel` (`sim_hal.sensor_models.BallChannel`:
+    exposures on its grid in plant time, varphi from the plant's history, noise, delay),
+    each sample sent once it is visible, stamped on the host's monotonic clock. Woken
+    every exposure period.
 
     The plant runs on drive-local time (it may lag the wall when the drive thread is
     descheduled); its origin on the monotonic clock is the smallest (now - plant time) seen,
     so a sample's exposure time is that of the plant state it shows, lag or not.
     """
-    from sim_hal.ball_sensors import BALL_NOISE_RAD
-    dt = 1.0 / rate
+    dt = channel.period_s
     t_next = time.monotonic()
     origin = math.inf
+    varphi_at = lambda te: plant.state_at(te)[1]     # noqa: E731
     while not stop.is_set():
         t_next += dt
         wait = t_next - time.monotonic()
         if wait > 0:
             stop.wait(wait)
-        if not plant.ball_on:               # fallen: no ball in view
-            continue
-        mono = time.monotonic()
         t_plant = plant.t_s
-        origin = min(origin, mono - t_plant)
-        t_exp = t_plant - latency
-        ph = plant.state_at(t_exp)[1]
-        if noise:
-            ph += float(rng.normal(0.0, BALL_NOISE_RAD))
-        sender.send(origin + t_exp, ph)
+        if not plant.ball_on:               # fallen: no ball in view (no exposures)
+            channel.start(t_plant)
+            continue
+        origin = min(origin, time.monotonic() - t_plant)
+        channel.sample_from(t_plant, varphi_at)
+        for b in channel.take(t_plant):
+            sender.send(origin + b.t, b.varphi_rad)
 
 
 def run(args) -> int:
-    import numpy as np
     from gains.table import GainTable
-    from sim_hal.plant import ButterflyPlant, HeldOnOrbit
+    from sim_hal.orbit import held_on_orbit
+    from sim_hal.sensor_models import BALL_NOISE_RAD, BallChannel
     from tools.config import load_config
-    from tools.wiring import start_state
     _check_options(args)
     cfg = load_config(args.config)
     dcfg, pcfg, sender, port = _settings(args)
     table = GainTable.default()
-    x0 = start_state(table, floats(args.xi0, 3, "--xi0"))
-    plant = HeldOnOrbit(ButterflyPlant(cfg.plant, x0, pcfg), table, rest_after_s=REST_AFTER_S,
-                        on_event=lambda text: print(f"bfly sim-robot: {text}", file=sys.stderr,
-                                                    flush=True))
+    plant = held_on_orbit(table, cfg.plant, pcfg, 0.0, floats(args.xi0, 3, "--xi0"),
+                          rest_after_s=REST_AFTER_S,
+                          on_event=lambda text: print(f"bfly sim-robot: {text}", file=sys.stderr,
+                                                      flush=True))[0]
+    channel = BallChannel(args.camera_rate, args.delay, BALL_NOISE_RAD if args.noise else 0.0,
+                          args.seed)
     sys.setswitchinterval(2e-4)         # the drive, link and camera threads share the GIL
     stop = threading.Event()
     for sig in (signal.SIGINT, signal.SIGTERM):
@@ -175,8 +177,7 @@ def run(args) -> int:
         stop.set()
     previous_hook, threading.excepthook = threading.excepthook, thread_failed
     ball = threading.Thread(target=_ball_loop, daemon=True,
-                            args=(plant, sender, args.camera_rate, args.delay, args.noise, stop,
-                                  np.random.default_rng(args.seed)))
+                            args=(plant, sender, channel, stop))
     timer = threading.Timer(args.duration, stop.set) if args.duration > 0 else None
     if timer is not None:
         timer.daemon = True           # a signal ends the process now, not at --duration

@@ -1,11 +1,15 @@
-"""The closed-loop simulator behind `bfly sim` and `bfly compare`.
+"""The closed-loop simulator behind `bfly sim`, `compare`, `report` and `robust`.
 
-The robot's own controller (`firmware_py.controller.Controller`: estimator, phase, law)
-runs against the simulated plant (`sim_hal.plant`) with simple sensor models: the encoder
-every tick (quantised and noisy with --noise), the ball channel at the camera rate and
-late by --delay (varphi only, as a camera gives it). Time is simulated (lock-step), the
-torque held between ticks. The robot starts on the orbit (x*(theta0) plus xi0) with its
-schedule offset by h0: t_ref(t) = t + h0 (positive = late).
+One simulated robot run as the lab runs it: the production `firmware_py.loop.ControlLoop`
+(lifecycle: arming, the ready gate, activation; watchdogs; safety checks; telemetry off
+or streamed to a file) around the robot's `Controller` (estimator, phase, law), stepped by
+`firmware_py.lockstep.LockstepExecutor` on a `SimClock` (as fast as it goes), against the
+simulated plant (`sim_hal.plant`) behind a `DirectDrive` with the ideal sensors of
+`sim_hal.sensor_models` (`sim_hal.direct_drive.direct_parts`): the encoder every tick (quantized
+and noisy with --noise), the ball channel at the camera rate and late by --delay (varphi
+only, as a camera gives it). The torque is held between ticks. The robot starts held on
+the orbit at theta0 (off it by xi0) until its first torque, with its schedule offset by
+h0: t_ref(t) = t + h0 + t*(theta0) (positive = late).
 """
 from __future__ import annotations
 
@@ -18,13 +22,19 @@ import numpy as np
 from firmware_py.controller import Controller, ControllerConfig
 from firmware_py.estimate import EstimatorConfig
 from firmware_py.laws import LawConfig
+from firmware_py.lifecycle import ExitCode, LifecycleState
+from firmware_py.lockstep import LockstepExecutor
+from firmware_py.loop import ControlLoop, LoopConfig, open_loop_telemetry
 from firmware_py.phase import BAND_MIN_S, convergence
 from gains.models.butterfly import ButterflyParams
 from gains.config_validation import require_finite, require_positive
 from gains.table import IDX, GainTable
-from hal.interfaces import BallSample, DriveStatus, EncoderSample
-from sim_hal.ball_sensors import BALL_NOISE_RAD, VELOCITY_NOISE_RAD_S
-from sim_hal.plant import BallOff, ButterflyPlant, PlantConfig
+from hal.interfaces import SimClock
+from sim_hal.direct_drive import direct_parts
+from sim_hal.orbit import held_on_orbit, self_time_of_phase
+from sim_hal.plant import PlantConfig
+from sim_hal.sensor_models import BALL_NOISE_RAD, COUNTS_PER_REV, VELOCITY_NOISE_RAD_S
+
 
 TWO_PI = 2 * math.pi
 
@@ -41,7 +51,7 @@ class SimConfig:
     delay_s: float = 0.0
     camera_rate_hz: float = 0.0            # 0: the ball channel at the control rate
     noise: bool = False
-    encoder_counts_per_rev: int = 32768
+    encoder_counts_per_rev: int = COUNTS_PER_REV
     encoder_velocity_noise_rad_s: float = VELOCITY_NOISE_RAD_S
     ball_noise_rad: float = BALL_NOISE_RAD
     seed: int = 0
@@ -99,156 +109,144 @@ class SimResult:
     series: dict = field(repr=False)
 
 
-class _Sensors:
-    """Encoder and delayed ball channel of the simulated robot."""
-
-    def __init__(self, plant: ButterflyPlant, sc: SimConfig):
-        self.plant, self.sc = plant, sc
-        self.rng = np.random.default_rng(sc.seed + 1)
-        self.q = TWO_PI / sc.encoder_counts_per_rev
-        self.cam_dt = 1.0 / (sc.camera_rate_hz or sc.rate_hz)
-        self.next_exposure = 0.0
-        self.pending: list = []
-        self.ball = None
-        self._z: list = []         # standard normals drawn ahead in blocks (the same sequence)
-        self._zi = 0
-
-    def _normal(self, sigma: float) -> float:
-        """sigma * N(0, 1): float(rng.normal(0, sigma)) bit for bit, without a numpy call per draw."""
-        if self._zi >= len(self._z):
-            self._z, self._zi = self.rng.standard_normal(4096).tolist(), 0
-        z = self._z[self._zi]
-        self._zi += 1
-        return sigma * z
-
-    def encoder(self, t: float) -> EncoderSample:
-        x = self.plant.x
-        th, dth = x[0], x[2]
-        if self.sc.noise:
-            th = round(th / self.q) * self.q
-            dth += self._normal(self.sc.encoder_velocity_noise_rad_s)
-        return EncoderSample(t, th, dth, DriveStatus.ARMED, 0)
-
-    def ball_sample(self, t: float):
-        sc = self.sc
-        while self.next_exposure <= t + 1e-12:
-            te = self.next_exposure
-            self.pending.append(te)
-            self.next_exposure = te + self.cam_dt
-        while self.pending and self.pending[0] + sc.delay_s <= t + 1e-12:
-            te = self.pending.pop(0)
-            ph = self.plant.state_at(te)[1]
-            if sc.noise:
-                ph += self._normal(sc.ball_noise_rad)
-            self.ball = BallSample(te, math.nan, math.nan, 1.0, ph)
-        return self.ball
+def sim_robot(table: GainTable, sc: SimConfig, plant_cfg: PlantConfig, params: ButterflyParams,
+              clock: SimClock):
+    """The simulated robot of one run: (plant, drive, ball). The plant starts held on the
+    orbit at theta0 off it by xi0 (`sim_hal.orbit.held_on_orbit`: released by the first
+    torque), behind a `DirectDrive` on `clock` with its ideal ball channel (`direct_parts`:
+    camera_rate_hz or the control rate, delay_s late) and, with `noise`, the encoder
+    quantized to encoder_counts_per_rev with velocity noise and the ball channel's noise
+    (seeded from `seed`)."""
+    plant = held_on_orbit(table, params, plant_cfg, self_time_of_phase(table, sc.theta0_rad),
+                          sc.xi0)[0]
+    n = sc.noise
+    drive, ball = direct_parts(
+        plant, clock, camera_rate_hz=sc.camera_rate_hz or sc.rate_hz, camera_delay_s=sc.delay_s,
+        drive_seed=sc.seed, ball_seed=sc.seed + 1, max_substep_s=1.0 / sc.rate_hz, record_max=1,
+        counts_per_rev=sc.encoder_counts_per_rev if n else None,
+        velocity_noise_rad_s=sc.encoder_velocity_noise_rad_s if n else 0.0,
+        ball_noise_rad=sc.ball_noise_rad if n else 0.0)
+    return plant, drive, ball
 
 
 def run_sim(table: GainTable, law_cfg: LawConfig, sc: SimConfig,
             plant_cfg: PlantConfig = PlantConfig(), est_cfg: EstimatorConfig = EstimatorConfig(),
             params: ButterflyParams | None = None, progress=None,
-            ctl_cfg: ControllerConfig = ControllerConfig()) -> SimResult:
-    """Simulate one robot; returns metrics and time series. Never raises on divergence."""
+            ctl_cfg: ControllerConfig = ControllerConfig(), telemetry: str | None = None) -> SimResult:
+    """Simulate one robot; returns metrics and time series. Never raises on divergence.
+
+    The robot is the lab's: the production `ControlLoop` (lifecycle with its ready gate,
+    watchdogs, safety checks) around the `Controller`, stepped by a `LockstepExecutor` on a
+    `SimClock`, against `sim_robot`'s plant, drive and ball channel. Its schedule is
+    t_ref = t + h0 + t*(theta0). What the series and metrics call true (x0..x3, h_true,
+    min_true_dvarphi, the early stop once converged) is read from the plant, never from
+    the controller. telemetry: a CSV path the loop streams its rows to (None: off)."""
     params = params or ButterflyParams()
     dt = 1.0 / sc.rate_hz
-    row = table.lookup(sc.theta0_rad)
-    x0 = [row[IDX["x_star_0"]] + sc.xi0[0], sc.theta0_rad,
-          row[IDX["x_star_2"]] + sc.xi0[1], row[IDX["x_star_3"]] + sc.xi0[2]]
-    plant = ButterflyPlant(params, x0, plant_cfg)
-    tau0 = float(row[IDX["t_star"]])
-    h0 = sc.h0_s
-    sync_off = sc.sync_off_at_s
+    clock = SimClock(0.0)
+    plant, drive, ball = sim_robot(table, sc, plant_cfg, params, clock)
+    tau0, h0 = self_time_of_phase(table, sc.theta0_rad), sc.h0_s
     ctl = Controller(table, law_cfg, est_cfg, params, t_ref_of=lambda t: t + h0 + tau0, cfg=ctl_cfg)
-    ctl.record_fields = False
-    sens = _Sensors(plant, sc)
-    n = int(round(sc.duration_s * sc.rate_hz))
+    lcfg = LoopConfig(rate_hz=sc.rate_hz, torque_limit_nm=law_cfg.torque_limit_nm, gc_freeze=False)
+    tel = None
+    if telemetry is None:
+        ctl.record_fields, ctl.telemetry_fields = False, ()    # no per-tick field dict
+    else:
+        tel = open_loop_telemetry(telemetry, ctl, lcfg, metadata={"command": "bfly sim"})
     run = _RunRecord(table, sc, plant, h0, tau0)
-    active = 0
-    u = 0.0
-    diverged, reason = False, None
     t_wall = time.perf_counter()
-    law = ctl.law
-    for k in range(n):
-        t = k * dt
-        enc = sens.encoder(t)
-        ball = sens.ball_sample(t)
-        if k and t >= sync_off and law.has_sync_term and law.sync_enabled:
-            law.sync_enabled = False
-        if not active:
-            ok, why = ctl.ready(t, enc, ball)
-            u = 0.0
-            if ok:
-                active = k + 1
-        else:
-            out = ctl.step(t, enc, ball)
-            u = out.torque_nm
-            if run.after_step(k, t, u, ctl, out.stop_reason):
-                if out.stop_reason:
-                    diverged, reason = True, out.stop_reason
-                break
-        if t >= sc.hold_ball_at_s and plant.ball_held_at is None:
-            plant.hold_ball()
-        try:
-            plant.step(u, dt)
-        except BallOff as exc:
-            diverged, reason = True, str(exc)
-            break
-        run.report(k, t, progress)
+    with drive, ball:
+        ex = LockstepExecutor(clock)
+        ex.add(0, ControlLoop(drive, ball, clock, ctl, lcfg, tel))
+        k = _drive_run(ex, ctl, drive, plant, run, sc, progress)
+        res = ex.close("duration reached" if k == run.n else "converged")[0]
     wall = time.perf_counter() - t_wall
-    series = {k: np.asarray(v) for k, v in run.rec.items()}
+    diverged = res.exit_code != ExitCode.OK
+    series = {key: np.asarray(v) for key, v in run.rec.items()}
     series["h_true"] = true_lateness(table, series)
-    metrics = _metrics(series, law_cfg, sc, diverged, reason, run.clipped, active, k + 1,
-                       run.max_abs_u, run.max_xi, ctl, wall, dt)
+    metrics = _metrics(series, law_cfg, sc, diverged, res.stop_reason if diverged else None,
+                       run, res.t_stop_s, ctl, wall, ex.ticks * dt)
     metrics.update(_true_lateness_metrics(series))
     return SimResult(metrics, series)
 
 
-class _RunRecord:
-    """What `run_sim` keeps of the active ticks: the bounded series, clipped ticks, max |u|,
-    max |xi_i|, and the early stop once the true lateness stays within BAND_MIN_S for
-    `stop_after_converged_s`. The reference time is t_ref = t + h0 + tau0, s."""
+def _drive_run(ex: LockstepExecutor, ctl, drive, plant, run: "_RunRecord", sc: SimConfig,
+               progress) -> int:
+    """Tick the executor at k / rate_hz for k < run.n: the sync term off from
+    sync_off_at_s, each ACTIVE tick booked in `run`, the ball held from hold_ball_at_s.
+    Returns the last tick's k (run.n once the duration is reached); stops at the loop's
+    own stop or once `run` says converged."""
+    dt = 1.0 / sc.rate_hz
+    law = ctl.law
+    lc = ex.loops[0].lifecycle if ex.loops else None
+    if lc is None:
+        return 0
+    sync_off, hold_at = sc.sync_off_at_s, sc.hold_ball_at_s
+    k = 0
+    for k in range(run.n):
+        t = k * dt
+        if k and t >= sync_off and law.has_sync_term and law.sync_enabled:
+            law.sync_enabled = False
+        if ex.tick(t):
+            return k                        # the loop stopped itself (see its result)
+        if lc.state is LifecycleState.ACTIVE and run.after_step(k, t, drive.torque_nm, ctl):
+            return k
+        if t >= hold_at and plant.ball_held_at is None:
+            plant.hold_ball()
+        run.report(k, t, progress)
+    return run.n
 
-    def __init__(self, table: GainTable, sc: SimConfig, plant: ButterflyPlant, h0: float,
-                 tau0: float) -> None:
+
+class _RunRecord:
+    """What `run_sim` keeps of the active ticks: the bounded series (the plant's state read
+    from the plant), clipped ticks, max |u|, max |xi_i|, and the early stop once the true
+    lateness stays within BAND_MIN_S for `stop_after_converged_s`. The reference time is
+    t_ref = t + h0 + tau0, s."""
+
+    def __init__(self, table: GainTable, sc: SimConfig, plant, h0: float, tau0: float) -> None:
         self.sc, self.plant, self.h0, self.tau0 = sc, plant, h0, tau0
+        self.n = int(round(sc.duration_s * sc.rate_hz))
         self.rec = BoundedSeries(("t", "h", "s", "xi1", "xi2", "xi3", "dtheta", "u",
                                   "theta_unwrapped", "x0", "x1", "x2", "x3", "t_ref", "u_sync",
                                   "est_x3"), sc.max_records)
         self.clipped = 0
+        self.active = 0
         self.max_abs_u = 0.0
         self.max_xi = [0.0, 0.0, 0.0]
         self.conv_since = None
         self.true_tau = _TrueSelfTime(table)
         self.bar_set, self.per_s = None, max(1, int(sc.rate_hz))
 
-    def after_step(self, k: int, t: float, u: float, ctl, stop_reason) -> bool:
-        """Book tick k (t s, torque u N*m) after ctl.step; True if the run stops here (a
-        stop reason, or converged for long enough)."""
+    def after_step(self, k: int, t: float, u: float, ctl) -> bool:
+        """Book ACTIVE tick k (t s, torque u N*m held on the plant) after the controller's
+        step; True if the run stops here (converged for long enough)."""
         sc = self.sc
         ph, lo = ctl.last
+        self.active += 1
         if lo.clipped:
             self.clipped += 1
-        if stop_reason:
-            return True
-        if k % sc.record_every == 0:
+        rec = k % sc.record_every == 0
+        if rec:
             x = self.plant.x
             self.rec.add((("t", t), ("h", lo.h), ("s", lo.s), ("xi1", ph.xi[0]),
                           ("xi2", ph.xi[1]), ("xi3", ph.xi[2]), ("dtheta", x[3]), ("u", u),
                           ("theta_unwrapped", x[1]), ("x0", x[0]), ("x1", x[1]), ("x2", x[2]),
                           ("x3", x[3]), ("t_ref", t + self.h0 + self.tau0), ("u_sync", lo.u_sync),
                           ("est_x3", ctl.estimator.x[3])))
-        self.max_abs_u = max(self.max_abs_u, abs(u))
-        if sc.stop_after_converged_s < math.inf and k % sc.record_every == 0:
+        if abs(u) > self.max_abs_u:
+            self.max_abs_u = abs(u)
+        mx = self.max_xi
+        for i in range(3):
+            a = abs(ph.xi[i])
+            if a > mx[i]:
+                mx[i] = a
+        if rec and sc.stop_after_converged_s < math.inf:
             if abs(t + self.h0 + self.tau0 - self.true_tau(self.plant.x[1])) <= BAND_MIN_S:
                 self.conv_since = t if self.conv_since is None else self.conv_since
                 if t - self.conv_since >= sc.stop_after_converged_s:
                     return True
             else:
                 self.conv_since = None
-        for i in range(3):
-            a = abs(ph.xi[i])
-            if a > self.max_xi[i]:
-                self.max_xi[i] = a
         return False
 
     def report(self, k: int, t: float, progress) -> None:
@@ -300,31 +298,30 @@ class _TrueSelfTime:
         return self.ts[i] + (self.ts[i + 1] - self.ts[i]) * (th - t0) / (t1 - t0) + nu * self.T
 
 
-def _metrics(s, law_cfg, sc, diverged, reason, clipped, active, ticks, max_abs_u, max_xi, ctl, wall, dt):
+def _metrics(s, law_cfg, sc, diverged, reason, run: _RunRecord, t_stop, ctl, wall, sim_s):
     t, h = s["t"], s["h"]
     xi = np.stack([s["xi1"], s["xi2"], s["xi3"]])
     t_conv, band, rms_after, m = after_convergence(t, s["h_true"], xi, sc.duration_s, diverged)
     rms_h_after = None if m is None else float(np.sqrt(np.mean(s["h_true"][m] ** 2)))
-    n_active = max(1, ticks - active + 1) if active else 1
     return {
         "law": law_cfg.law, "h0": sc.h0_s, "duration_s": float(t[-1]) if t.size else 0.0,
         "requested_duration_s": sc.duration_s,
         "final_abs_h": float(abs(h[-1])) if h.size else None,
         "t_converge_s": t_conv, "converge_band_s": band, "converged_on": "true lateness",
         "true_rms_h_after_converge": rms_h_after,
-        "max_abs_xi": [float(v) for v in max_xi],
+        "max_abs_xi": [float(v) for v in run.max_xi],
         "rms_xi_after_converge": rms_after,
-        "max_abs_u": float(max_abs_u),
+        "max_abs_u": float(run.max_abs_u),
         "min_true_dvarphi": float(np.min(s["x3"])) if s["x3"].size else None,
-        "saturated_fraction": clipped / n_active,
+        "saturated_fraction": run.clipped / max(1, run.active),
         "diverged": bool(diverged), "divergence_reason": reason,
-        "t_stop_s": (ticks - 1) * dt if diverged else None,
+        "t_stop_s": t_stop if diverged else None,
         "periods": int(ctl.tracker.counter.nu),
         "rate_hz": sc.rate_hz, "delay_s": sc.delay_s, "noise": sc.noise,
         "k_late": law_cfg.k_late_s_per_rad, "k_early": law_cfg.k_early_s_per_rad,
         "eps": law_cfg.eps_s, "h_max": law_cfg.h_max_s if math.isfinite(law_cfg.h_max_s) else None,
         "estimator_rejected": ctl.estimator.rejected,
-        "wall_s": wall, "speed_x_realtime": (ticks * dt) / wall if wall > 0 else None,
+        "wall_s": wall, "speed_x_realtime": sim_s / wall if wall > 0 else None,
     }
 
 

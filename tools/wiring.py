@@ -196,27 +196,12 @@ def _sim_can_motor(cls, b: _Build):
     return cls(b.plant, b.clock, dcfg, b.motor_config(), record_path=b.lab.can.record_file)
 
 
-def direct_parts(plant, clock, *, camera_rate_hz: float, camera_delay_s: float = 0.0,
-                 noise: bool = False, drive_seed: int = 0, ball_seed: int = 1,
-                 max_substep_s: float = 2e-3, record_max: int = 16,
-                 counts_per_rev: int | None = None):
-    """The simulated robot every in-process simulated robot runs on (`bfly run`'s sim
-    fleet member, the `bfly fleet` lock-step and process robots): `plant` behind a
-    `DirectDrive` stepped by `clock` (substeps <= max_substep_s, s: a host stall is
-    integrated with the torque held, as on a rig) and its ideal ball channel, a
-    `DirectBallSensor` at camera_rate_hz, camera_delay_s late (rendering costs ~0.85 of a
-    core per robot at 500 Hz, and several simulated robots share a PC). noise: the lab's
-    sensor noise (`sim_hal.ball_sensors` constants) on both, seeded. Returns (drive, ball),
-    both not yet opened."""
-    from sim_hal.ball_sensors import BALL_NOISE_RAD, VELOCITY_NOISE_RAD_S
-    drive_cls = load_backend("motor", "direct")
-    ball_cls = load_backend("ball", "direct")
-    drive = drive_cls(plant, clock, counts_per_rev=counts_per_rev, max_substep_s=max_substep_s,
-                      record_max=record_max,
-                      velocity_noise_rad_s=VELOCITY_NOISE_RAD_S if noise else 0.0, seed=drive_seed)
-    ball = ball_cls(drive, camera_rate_hz, camera_delay_s,
-                    noise_rad=BALL_NOISE_RAD if noise else 0.0, seed=ball_seed)
-    return drive, ball
+def direct_parts(plant, clock, **options):
+    """The simulated robot every in-process simulated robot runs on: (DirectDrive, its ideal
+    ball channel), see `sim_hal.direct_drive.direct_parts` (options: camera_rate_hz,
+    camera_delay_s, noise, seeds, substeps, encoder and noise levels)."""
+    from sim_hal.direct_drive import direct_parts as parts
+    return parts(plant, clock, **options)
 
 
 def _direct_drive(cls, b: _Build):

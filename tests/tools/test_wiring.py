@@ -91,10 +91,10 @@ def test_direct_parts_are_the_one_simulated_robot_of_run_and_the_fleets():
                                       noise=True, drive_seed=3, ball_seed=4)
     assert type(drive) is wiring.load_backend("motor", "direct")
     assert type(ball) is wiring.load_backend("ball", "direct")
-    assert drive.velocity_noise_rad_s == VELOCITY_NOISE_RAD_S and ball.noise_rad == BALL_NOISE_RAD
+    assert drive.encoder.velocity_noise_rad_s == VELOCITY_NOISE_RAD_S and ball.channel.noise_rad == BALL_NOISE_RAD
     assert ball.period_s == 0.01 and ball.delay_s == 0.01 and ball.drive is drive
     quiet = wiring.direct_parts(plant, SimClock(), camera_rate_hz=60.0)
-    assert quiet[0].velocity_noise_rad_s == 0.0 and quiet[1].noise_rad == 0.0
+    assert quiet[0].encoder.velocity_noise_rad_s == 0.0 and quiet[1].channel.noise_rad == 0.0
     for src in (inspect.getsource(fleet_sim), inspect.getsource(wiring._direct_drive)):
         assert "direct_parts(" in src and "DirectDrive(" not in src
     # the process fleet's sim robots are `bfly run --backend sim --clock wall` processes
