@@ -177,8 +177,9 @@ class Controller:
 
     def _estimate(self, t, enc, ball):
         self._remember(enc)
-        x = self.estimator.update(t, enc, ball, self.u_prev)
-        m = self.estimator.measured
+        est = self.estimator
+        x = est.update(t, enc, ball, self.u_prev)
+        m = est.measured
         if m is not None and m is not self._m_fed:
             # each measured sample once (StallMonitor.add ignores a repeat; skipping it is
             # a call less on the ticks between camera samples)

@@ -168,11 +168,19 @@ class StallMonitor:
         t0 = self._t0
         if t0 is None or t_s - t0 > 10.0:
             self._rebase(q[0][0])
+            t0 = self._t0
         else:
             self._acc(t_s, varphi_rad, 1.0)
         t_old = t_s - self.window
+        s = self._s
         while q[0][0] < t_old:
-            self._acc(*q.popleft(), -1.0)
+            # _acc(t, v, -1.0) inlined (-1.0 * a is -a exactly, so the sums are the same)
+            t, v = q.popleft()
+            dt = t - t0
+            s[0] -= dt
+            s[1] -= v
+            s[2] -= dt * dt
+            s[3] -= dt * v
 
     def rate(self) -> float | None:
         q = self._q

@@ -85,32 +85,35 @@ class ButterflyPlant:
         self._record()
 
     def _record(self):
+        hist = self.hist
         with self._lock:
-            self.hist.append((self._t, *self.x))
-            while self.hist[0][0] < self._t - self.cfg.history_s:
-                self.hist.popleft()
+            hist.append((self._t, *self.x))
+            t_old = self._t - self.cfg.history_s
+            while hist[0][0] < t_old:
+                hist.popleft()
 
     def step(self, torque_nm: float, dt_s: float) -> None:
         """Advance by dt_s with torque held (plus noise if configured). Raises BallOff."""
         if dt_s <= 0:
             return
         u = float(torque_nm)                # a numpy scalar would slow every stage ~2x
-        if self.cfg.torque_noise_nm:
-            u += float(self._rng.normal(0.0, self.cfg.torque_noise_nm))
+        cfg, fm = self.cfg, self.fm
+        if cfg.torque_noise_nm:
+            u += float(self._rng.normal(0.0, cfg.torque_noise_nm))
         self.torque_nm = u
-        n = max(1, int(math.ceil(dt_s / self.cfg.max_substep_s - 1e-9)))
+        n = max(1, int(math.ceil(dt_s / cfg.max_substep_s - 1e-9)))
         h = dt_s / n
         x = self.x
         for _ in range(n):
-            x = self.fm.rk4(x, u, h)
+            x = fm.rk4(x, u, h)
         if self.ball_held_at is not None:
             x = [x[0], self.ball_held_at, x[2], 0.0]
         self.x = x
         self._t += dt_s
         if not math.isfinite(x[0] + x[1] + x[2] + x[3]):     # a NaN or inf in any entry
             raise BallOff(f"plant state became non-finite at t = {self._t:.3f} s")
-        a, b = self.fm.last_stage_acc      # RK4's last stage: the acceleration at the step's end
-        self.normal_force_n = normal_force(self.fm, x[0], x[1], x[2], x[3], a, b)
+        a, b = fm.last_stage_acc           # RK4's last stage: the acceleration at the step's end
+        self.normal_force_n = normal_force(fm, x[0], x[1], x[2], x[3], a, b)
         self._record()
         if self.normal_force_n <= 0.0 and self.ball_held_at is None:
             raise BallOff(f"the ball left the rim at t = {self._t:.3f} s "

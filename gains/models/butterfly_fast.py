@@ -124,10 +124,19 @@ class FastButterfly:
     def input_gain(self, ph: float) -> tuple[float, float]:
         """d(ddvartheta, ddvarphi)/du at ball angle ph: the accelerations per N*m of motor
         torque (1/(kg*m^2)); the inverse mass matrix's first column, independent of velocity."""
-        r, r1, _ = self.path(ph)
-        s1 = math.sqrt(r * r + r1 * r1)
-        mrr = self.m * r * r
-        M11, M12, M22 = self._J0 + mrr, -mrr - self._Jb_Rb * s1, self.mb * s1 * s1
+        # path(ph)'s r and r' inlined (the estimator's torque observer calls this every tick)
+        scale, n, table, m, Jb_Rb, mb, _, J0, _ = self._consts
+        sk = (ph % PI) * scale
+        k = int(sk)
+        if k >= n:
+            k = n - 1
+        f = sk - k
+        a0, a1, a2, a3, b0, b1, b2, b3 = table[k][:8]
+        r = a0 + f * (a1 + f * (a2 + f * a3))
+        r1 = b0 + f * (b1 + f * (b2 + f * b3))
+        s1 = _sqrt(r * r + r1 * r1)
+        mrr = m * r * r
+        M11, M12, M22 = J0 + mrr, -mrr - Jb_Rb * s1, mb * s1 * s1
         det = M11 * M22 - M12 * M12
         return M22 / det, -M12 / det
 
@@ -137,15 +146,18 @@ class FastButterfly:
         acc = self.accel
         a1, b1 = acc(th, ph, dth, dph, u)
         h2 = 0.5 * dt
-        a2, b2 = acc(th + h2 * dth, ph + h2 * dph, dth + h2 * a1, dph + h2 * b1, u)
-        a3, b3 = acc(th + h2 * (dth + h2 * a1), ph + h2 * (dph + h2 * b1),
-                     dth + h2 * a2, dph + h2 * b2, u)
-        a4, b4 = acc(th + dt * (dth + h2 * a2), ph + dt * (dph + h2 * b2),
-                     dth + dt * a3, dph + dt * b3, u)
+        # the stages' velocities, each computed once and reused (the same values as spelt
+        # out in every place they appear: the same operations on the same operands)
+        v2, w2 = dth + h2 * a1, dph + h2 * b1
+        a2, b2 = acc(th + h2 * dth, ph + h2 * dph, v2, w2, u)
+        v3, w3 = dth + h2 * a2, dph + h2 * b2
+        a3, b3 = acc(th + h2 * v2, ph + h2 * w2, v3, w3, u)
+        v4, w4 = dth + dt * a3, dph + dt * b3
+        a4, b4 = acc(th + dt * v3, ph + dt * w3, v4, w4, u)
         self.last_stage_acc = (a4, b4)
         s = dt / 6.0
-        return [th + s * (dth + 2 * (dth + h2 * a1) + 2 * (dth + h2 * a2) + (dth + dt * a3)),
-                ph + s * (dph + 2 * (dph + h2 * b1) + 2 * (dph + h2 * b2) + (dph + dt * b3)),
+        return [th + s * (dth + 2 * v2 + 2 * v3 + v4),
+                ph + s * (dph + 2 * w2 + 2 * w3 + w4),
                 dth + s * (a1 + 2 * a2 + 2 * a3 + a4),
                 dph + s * (b1 + 2 * b2 + 2 * b3 + b4)]
 
