@@ -154,11 +154,6 @@ class Controller:
         self.record_fields = True     # False: skip the telemetry dict (fast simulations)
         reference.attach(self)
 
-    def _remember(self, enc) -> None:
-        if enc is not None and (not self._enc_hist or enc.t > self._enc_hist[-1][0]):
-            lat = self.estimator.cfg.encoder_latency_s
-            self._enc_hist.append((enc.t - lat, enc.angle_rad))
-
     def vartheta_at(self, t: float) -> float:
         """vartheta at a past time t from the encoder samples seen (linear interpolation;
         NaN before the first sample). For the camera: varphi = vartheta(t_exposure) + a."""
@@ -176,8 +171,10 @@ class Controller:
         return f"bfly.{self.law.name}"
 
     def _estimate(self, t, enc, ball):
-        self._remember(enc)
         est = self.estimator
+        h = self._enc_hist                # (t, vartheta) for vartheta_at
+        if enc is not None and (not h or enc.t > h[-1][0]):
+            h.append((enc.t - est.cfg.encoder_latency_s, enc.angle_rad))
         x = est.update(t, enc, ball, self.u_prev)
         m = est.measured
         if m is not None and m is not self._m_fed:
@@ -244,11 +241,12 @@ class Controller:
         self.last = (ph, out)
         xi = ph.xi
         stop = None
+        cfg = self.cfg
         if self.estimator.ball_lost:
             stop = f"ball lost (no valid camera sample for > {self.estimator.cfg.max_ball_gap_s:g} s)"
         elif (why := self._stalled(t, x)) is not None:
             stop = why
-        elif abs(xi[0]) > self.cfg.tube_xi1_rad or abs(xi[2]) > self.cfg.tube_xi3_rad_s:
+        elif abs(xi[0]) > cfg.tube_xi1_rad or abs(xi[2]) > cfg.tube_xi3_rad_s:
             stop = f"left the tube around the orbit (xi1 = {xi[0]:.3f} rad, xi3 = {xi[2]:.3f} rad/s)"
         if not self.record_fields:
             return ControlOutput(out.torque_nm, {}, stop)

@@ -199,9 +199,13 @@ class StateEstimator:
             self.rejected += 1
             return
         gap = tc - self._last_ball_t if self._last_ball_t is not None else 0.02
-        gap = min(max(gap, 1e-3), 0.05)
+        # min(max(gap, 1e-3), 0.05) and min(0.9, 2 w gap) as the builtins evaluate them
+        # (the same value for every input, NaN included), without three calls per sample
+        gap = 1e-3 if 1e-3 > gap else gap
+        gap = 0.05 if 0.05 < gap else gap
         w = cfg.observer_bandwidth_rad_s
-        a = min(0.9, 2.0 * w * gap)
+        a = 2.0 * w * gap
+        a = a if a < 0.9 else 0.9
         b = w * w * gap
         d = (t - tc) if comp else 0.0
         x[1] += a * e + b * e * d
