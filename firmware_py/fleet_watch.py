@@ -56,7 +56,7 @@ class FleetWatch:
 
     def __init__(self, exchange, agent, schedule: bool = False, to_mono=None, warn=None,
                  sample_dt_s: float = 1.0 / 60.0, window_s: float = 1.5,
-                 steady_s: float = 0.002, settled_s: float = WARN_S,
+                 steady_s: float = 0.003, settled_s: float = WARN_S,
                  bound_s: float = WARN_S) -> None:
         self.exchange, self.agent, self.schedule = exchange, agent, bool(schedule)
         self.to_mono = to_mono or (lambda t: t)

@@ -102,7 +102,8 @@ def _model_arguments(p):
     p.add_argument("--camera-rate", type=float, dest="camera_rate",
                    help="ball channel rate, Hz (default: control rate lock-step, 100 Hz processes)")
     p.add_argument("--camera-delay", type=float, default=0.0, dest="camera_delay",
-                   help="lock-step ball channel delay, s")
+                   help="ball channel delay, s (lock-step; processes: the sim backend's and the "
+                        "sim-robots' camera)")
     p.add_argument("--noise", action="store_true", help="lock-step sensor noise")
     p.add_argument("--join-wait", type=float, default=1.0, dest="join_wait",
                    help="how long a new robot looks for a fleet before keeping its own count, s")
@@ -240,10 +241,10 @@ def _run_processes(args, fc, lc, prog):
     offs = tuple(floats(args.clock_offsets, fc.robots, "--clock-offsets")) if args.clock_offsets else ()
     drifts = tuple(floats(args.clock_drifts, fc.robots, "--clock-drifts-ppm")) if args.clock_drifts else ()
     # the simulated plant's options reach the sim backend's robots; a HIL pair's plant is
-    # the sim-robot's (its friction option), its sensors are the sim-robot's
+    # the sim-robot's (its friction option; its camera: --camera-rate/--camera-delay)
     sim = () if args.hil else (("--noise",) if fc.noise else ()) + (("--friction",) if fc.friction else ())
     hil = ("--friction",) if args.hil and fc.friction else ()
-    plan = RunsPlan(h0_s=h0, hil=args.hil, hil_args=hil + _hil_rates(args), time_source=args.time_source,
+    plan = RunsPlan(h0_s=h0, hil=args.hil, hil_args=hil, time_source=args.time_source,
                     camera_rate_hz=fc.camera_rate_hz, camera_delay_s=fc.camera_delay_s,
                     extra_args=sim, clock_offsets_s=offs, clock_drifts_ppm=drifts,
                     fleet_key=args.fleet_key and str(Path(args.fleet_key).resolve()),
@@ -255,11 +256,6 @@ def _run_processes(args, fc, lc, prog):
                                  progress=prog, law_cfg=lc)
     finally:
         stop.set()
-
-
-def _hil_rates(args) -> tuple[str, ...]:
-    """--hil: the sim-robots' camera rate (--camera-rate, if given)."""
-    return (f"--camera-rate={args.camera_rate!r}",) if args.hil and args.camera_rate else ()
 
 
 def _check_fleet_key(args) -> None:
@@ -377,7 +373,22 @@ def format_metrics(m: dict) -> str:
         lines.append(f"SIGKILL dropout        {m['kill_dropout_s']} s")
     if m.get("speed_x_realtime"):
         lines.append(f"speed                  {m['speed_x_realtime']:.3g}x real time")
+    lines += _process_lines(m)
     return "\n".join(lines)
+
+
+def _process_lines(m: dict) -> list[str]:
+    """The process fleet: each robot's loop timing and end, each child's CPU share."""
+    out = []
+    for rid, t in sorted((m.get("loop_timing") or {}).items()):
+        if t:
+            out.append(f"robot {rid} loop: {t['n_ticks']} ticks, lateness p50 {t['lateness_p50_ms']:.3f} "
+                       f"p99 {t['lateness_p99_ms']:.3f} max {t['lateness_max_ms']:.3f} ms, compute p99 "
+                       f"{t['compute_p99_ms']:.3f} ms, overruns {t['overruns']}, skipped "
+                       f"{t['skipped_deadlines']}; {(m.get('stop_reasons') or {}).get(rid)}")
+    if m.get("cpu"):
+        out.append("CPU (core share)       " + ", ".join(f"{k} {v:.2f}" for k, v in m["cpu"].items()))
+    return out
 
 
 def main(argv=None) -> int:

@@ -61,12 +61,21 @@ def add_arguments(p):
     p.add_argument("--error-passive-at", type=float, dest="error_passive_at",
                    help="inject error-passive at t, s")
     p.add_argument("--xi0", default="0,0,0")
+    p.add_argument("--h0", type=float, default=None,
+                   help="start held at the phase of self-time (host monotonic clock - H0)"
+                        " instead of phase 0: sim-robots on one host then start with these "
+                        "lateness differences (bfly fleet --hil --h0)")
     p.add_argument("--friction", action="store_true")
     p.add_argument("--param-error", type=float, default=0.0, dest="param_error")
     p.add_argument("--can-drop", type=float, default=0.0, dest="can_drop")
     p.add_argument("--can-delay", type=float, default=0.0, dest="can_delay")
     p.add_argument("--can-silence-at", type=float, default=None, dest="can_silence_at")
     p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--rt-priority", type=int, dest="rt_priority", metavar="1..99",
+                   help="SCHED_FIFO at this priority for every thread of the simulated robot "
+                        "(set before they start; a warning if not permitted): a host whose "
+                        "other work stalls the drive's encoder stream beyond the controller's "
+                        "watchdog (the HIL fleet on a loaded 2-core machine)")
     p.add_argument("--duration", type=float, default=0.0, help="seconds to serve (0: until a signal)")
 
 
@@ -103,6 +112,8 @@ def _check_options(args) -> None:
     xi0 = floats(args.xi0, 3, "--xi0")
     if not all(math.isfinite(v) and abs(v) <= 1.0 for v in xi0):
         bad("--xi0", args.xi0, "each initial error must be finite and within +-1")
+    if args.h0 is not None and not (finite(args.h0) and abs(args.h0) <= 1e6):
+        bad("--h0", args.h0, "the initial lateness must be finite")
     from sim_hal.ball_sensors import default_ball_source, parse_endpoint
     try:
         parse_endpoint(args.ball_send)
@@ -159,13 +170,15 @@ def run(args) -> int:
     cfg = load_config(args.config)
     dcfg, pcfg, sender, port = _settings(args)
     table = GainTable.default()
-    plant = held_on_orbit(table, cfg.plant, pcfg, 0.0, floats(args.xi0, 3, "--xi0"),
+    tau0 = 0.0 if args.h0 is None else time.monotonic() - args.h0   # self-time mono - h0
+    plant = held_on_orbit(table, cfg.plant, pcfg, tau0, floats(args.xi0, 3, "--xi0"),
                           rest_after_s=REST_AFTER_S,
                           on_event=lambda text: print(f"bfly sim-robot: {text}", file=sys.stderr,
                                                       flush=True))[0]
     channel = BallChannel(args.camera_rate, args.delay, BALL_NOISE_RAD if args.noise else 0.0,
                           args.seed)
     sys.setswitchinterval(2e-4)         # the drive, link and camera threads share the GIL
+    _realtime(args.rt_priority)
     stop = threading.Event()
     for sig in (signal.SIGINT, signal.SIGTERM):
         signal.signal(sig, lambda *_: stop.set())
@@ -194,6 +207,20 @@ def run(args) -> int:
         print(f"bfly sim-robot: the simulation ended: {failed[0]}", file=sys.stderr)
         return 1
     return 0
+
+
+def _realtime(priority: int | None) -> None:
+    """SCHED_FIFO for this (main) thread, inherited by the threads it starts afterwards
+    (`firmware_py.realtime`; no memory locking); a refusal is one warning line."""
+    if priority is None:
+        return
+    from firmware_py.realtime import RealtimeConfig, apply_realtime
+    try:
+        rep = apply_realtime(RealtimeConfig(enabled=True, priority=priority, lock_memory=False))
+    except ValueError as exc:
+        raise ConfigError(f"--rt-priority: {exc}") from None
+    for w in rep.warnings:
+        print(f"bfly sim-robot: warning: {w}", file=sys.stderr)
 
 
 def _settings(args):

@@ -73,6 +73,8 @@ class RunsPlan:
     time_source: str = "system"
     hil: bool = False
     hil_args: tuple[str, ...] = ()
+    hil_encoder_per_tick: float = 2.0
+    hil_rt_priority: int | None = 10
     extra_args: tuple[str, ...] = ()
     port: int = 0
     camera_rate_hz: float = 100.0
@@ -148,15 +150,20 @@ def _popen(cmd, wd: Path, name: str) -> subprocess.Popen:
 
 
 def _hil_pair(rp: RobotPlan, wd: Path, helpers: dict, cfg: FleetSimConfig,
-              plan: RunsPlan) -> list[str]:
-    """Start robot rp's `bfly sim-robot` (slcan over TCP, ball over UDP, on 127.0.0.1);
-    return the `bfly run --backend can` arguments that drive it."""
+              plan: RunsPlan, h0: float) -> list[str]:
+    """Start robot rp's `bfly sim-robot` (slcan over TCP, ball over UDP, on 127.0.0.1; held
+    on its orbit at self-time t_mono - h0); return the `bfly run --backend can` arguments
+    that drive it."""
     i = rp.robot_id
     can_port, ball_port, src_port = _free_port(), _free_port(), _free_port()
+    rt = () if plan.hil_rt_priority is None else (f"--rt-priority={plan.hil_rt_priority}",)
     helpers[f"sim_robot_{i}"] = _popen(_bfly(
         "sim-robot", "--listen", f"127.0.0.1:{can_port}", "--ball-send", f"127.0.0.1:{ball_port}",
         "--ball-source", f"127.0.0.1:{src_port}", "--duration", cfg.duration_s + 60.0,
-        "--seed", i, f"--param-error={rp.inertia_error!r}", *plan.hil_args), wd, f"sim_robot_{i}")
+        "--seed", i, f"--param-error={rp.inertia_error!r}", f"--h0={h0!r}",
+        f"--camera-rate={plan.camera_rate_hz!r}", f"--delay={plan.camera_delay_s!r}",
+        f"--encoder-rate={plan.hil_encoder_per_tick * cfg.rate_hz!r}", *rt, *plan.hil_args),
+        wd, f"sim_robot_{i}")
     return ["--backend", "can", "--can-interface", "slcan", "--can-channel",
             f"socket://127.0.0.1:{can_port}", "--ball", "udp", "--ball-listen",
             f"127.0.0.1:{ball_port}", "--ball-from", f"127.0.0.1:{src_port}"]
@@ -242,7 +249,8 @@ class _RunsFleet:
             self.plan = replace(plan, extra_args=tuple(plan.extra_args) + ("--zenoh-connect", ep))
         for p in plans:
             if plan.hil:
-                self.backend[p.robot_id] = _hil_pair(p, self.wd, self.helpers, cfg, plan)
+                self.backend[p.robot_id] = _hil_pair(p, self.wd, self.helpers, cfg, plan,
+                                                     self.h0[p.robot_id])
             else:
                 self.backend[p.robot_id] = [
                     "--backend", "sim", "--clock", "wall", "--camera-rate", plan.camera_rate_hz,

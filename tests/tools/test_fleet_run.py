@@ -104,7 +104,7 @@ def test_system_time_source_robots_measure_and_warn_about_their_schedule_offset(
     """Scheme clock on the OS clock, robot 1's clock 20 ms ahead (test-only --clock-offset):
     each running robot measures the other's schedule offset from its self-times and warns
     once (stderr, and its --json `fleet.schedule_offsets`) above bfly check's 5 ms."""
-    cfg = FleetSimConfig(robots=2, scheme="clock", duration_s=13.0, rate_hz=200.0)
+    cfg = FleetSimConfig(robots=2, scheme="clock", duration_s=14.0, rate_hz=200.0)
     r = run_fleet_of_runs(cfg, RunsPlan(h0_s=(0.0, 0.0), clock_offsets_s=(0.0, 0.02),
                                         time_source="system"), workdir=str(tmp_path))
     runs = r.metrics["runs"]
