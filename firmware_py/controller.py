@@ -5,8 +5,10 @@ Implements the loop's `Controller` protocol (`firmware_py.loop`): `ready()` duri
 reference time comes from the *reference stage* the controller is built with
 (`reference=`, a `ReferenceStage`: the robot's own clock schedule `ClockSchedule`, or the
 fleet's `firmware_py.fleet_agent.FleetAgent`); when it returns None the robot has no
-schedule to keep and runs orbital stabilization only (the sync term off), and says so in
-its telemetry (`sync_active` = 0).
+schedule to keep: the law is given tau* = tau, i.e. a lateness of zero, and says so in its
+telemetry (`sync_active` = 0, `h` and `t_ref` NaN). The sync term of (21) is then not off:
+with h = 0 it acts on n(theta)^T xi alone (bounded by k / b, small near the orbit), and the
+lateness term of (17) is zero.
 """
 from __future__ import annotations
 
@@ -234,7 +236,7 @@ class Controller:
         sync_active = t_ref is not None
         law = self.law
         if not sync_active:
-            t_ref = ph.tau                      # no schedule: h = 0, sync term silent
+            t_ref = ph.tau                      # no schedule: h = 0 (s = n^T xi)
         law.u_comp = -self.comp * self._compensated(t)
         out = law(ph, t_ref, x)
         self.u_prev = out.torque_nm
