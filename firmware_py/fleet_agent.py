@@ -108,6 +108,9 @@ class FleetAgent:
         self.sync_enabled = True
         self._t_on_orbit: float | None = None
         self._jump = 0
+        self._phase = None        # the Phase of the controller's latest t_ref call
+        # a publication due at t? (skips this tick's tau and rate when not; optional)
+        self._due = getattr(exchange, "publish_due", None)
 
     # ------------------------------------------------------------------ ReferenceStage
     def attach(self, controller) -> None:
@@ -118,6 +121,7 @@ class FleetAgent:
         self.T = controller.table.period_s
 
     def t_ref(self, t: float, phase=None) -> float | None:
+        self._phase = phase
         return self.t_ref_of(t)
 
     # ------------------------------------------------------------------ controls
@@ -134,7 +138,12 @@ class FleetAgent:
         """The self-time for the tracker's latest phase and current count, s (or None)."""
         tr = self.ctl.tracker
         th = tr.counter.theta
-        return None if th is None else tr.self_time(th, tr.counter.nu)
+        if th is None:
+            return None
+        ph = self._phase
+        if ph is not None and ph.theta is th and ph.nu == tr.counter.nu:
+            return ph.tau         # this tick's phase has it: t*(theta) + nu T, the same sum
+        return tr.self_time(th, tr.counter.nu)
 
     # ------------------------------------------------------------------ per tick
     def t_ref_of(self, t: float) -> float | None:
@@ -218,7 +227,7 @@ class FleetAgent:
 
     def publish(self, t: float) -> bool:
         """Publish this tick's tau and status (the exchange rate-limits to its rate)."""
-        if self.ctl is None:
+        if self.ctl is None or (self._due is not None and not self._due(t)):
             return False
         tau, _, rate = self.current()
         if tau is None:

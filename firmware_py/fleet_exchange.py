@@ -176,6 +176,9 @@ class FleetExchange:
         """Attach (or detach) the transport's send hook."""
         self._send = send
 
+    def publish_due(self, now: float) -> bool:     # `publish` without `force` sends only then
+        return self._next_publish_s is None or now >= self._next_publish_s
+
     def publish(self, now: float, tau_s: float, status: PeerStatus,
                 dtau_dt: float | None = None, force: bool = False) -> bool:
         """Send our self-time if a publication is due at `now` (or `force`); True if sent.
@@ -186,7 +189,7 @@ class FleetExchange:
         slot is skipped, never burst.
         """
         period = 1.0 / self.config.publish_rate_hz
-        due = self._next_publish_s is None or now >= self._next_publish_s
+        due = self.publish_due(now)
         if not due and not force:
             return False
         if due:
@@ -454,8 +457,7 @@ class FleetExchange:
         stream, else 1 (clipped to tau_rate_min..tau_rate_max). By ascending id: the
         `tau_now_s` of `peers(now)`'s active views, without building them (every robot asks
         every tick; the 15-field views were a fifth of a lock-step fleet's time)."""
-        cfg = self.config
-        out = {}
+        cfg, out = self.config, {}
         with self._lock:
             for rid in sorted(self._robots):
                 rec = self._robots[rid]

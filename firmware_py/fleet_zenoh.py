@@ -205,6 +205,9 @@ class ZenohFleet:
         """See `FleetExchange.publish` (rate-limited; never blocks or raises)."""
         return self.exchange.publish(now, tau_s, status, dtau_dt, force)
 
+    def publish_due(self, now: float) -> bool:
+        return self.exchange.publish_due(now)
+
     def active_peers(self, now: float) -> tuple[int, ...]:
         return self.exchange.active_peers(now)
 

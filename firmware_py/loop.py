@@ -327,8 +327,8 @@ class ControlLoop:
         if self.ball is not None:
             self._stage = "ball sensor"
             r[1] = b = self.ball.latest()
-            if b is not None and safety.ball_valid(b) and \
-                    (self._last_ball_t is None or b.t > self._last_ball_t):
+            if b is not None and (self._last_ball_t is None or b.t > self._last_ball_t) and \
+                    safety.ball_valid(b):          # (a sample seen before: no check again)
                 self._last_ball_t = b.t
         self._stage = "drive"
         drv.check(start)

@@ -35,11 +35,14 @@ class DurationHistogram:
         self.n += 1
         if x > self.max:
             self.max = x
-        i = int(x * 1e6) if x > 0 else 0
-        if i < self._N:
+        if x > 0:
+            i = int(x * 1e6)
+            if i >= self._N:
+                self._big.append(x)
+                return
             self._h[i] += 1
-        else:
-            self._big.append(x)
+        else:                     # every tick on a SimClock: no int() of a product
+            self._h[0] += 1
 
     def percentile(self, q: float) -> float:
         if self.n == 0:
