@@ -40,6 +40,7 @@ from gains.config_validation import require_positive
 from gains.table import IDX
 
 TWO_PI = 2.0 * math.pi
+_PI, _isfinite = math.pi, math.isfinite
 _UFF, _K0, _K1, _K2 = IDX["u_star"], IDX["K_0"], IDX["K_1"], IDX["K_2"]
 _KX0, _KX1, _KX2, _KH = IDX["Kx_0"], IDX["Kx_1"], IDX["Kx_2"], IDX["K_h"]
 _N0, _N1, _N2, _B = IDX["n_0"], IDX["n_1"], IDX["n_2"], IDX["b"]
@@ -176,13 +177,14 @@ class SyncLaw(OrbitalLaw):
         self.brake_rho_max = cfg.brake_rho_max
 
     def __call__(self, phase, t_ref: float, x=None) -> LawOutput:
-        r, xi = phase.row, phase.xi
+        r = phase.row
+        xi0, xi1, xi2 = phase.xi
         h = t_ref - phase.tau
         uff = r[_UFF] + self._friction(x)
-        ust = r[_K0] * xi[0] + r[_K1] * xi[1] + r[_K2] * xi[2]
-        s = r[_N0] * xi[0] + r[_N1] * xi[1] + r[_N2] * xi[2] + h
+        ust = r[_K0] * xi0 + r[_K1] * xi1 + r[_K2] * xi2
+        s = r[_N0] * xi0 + r[_N1] * xi1 + r[_N2] * xi2 + h
         usy = 0.0
-        if self.sync_enabled and math.isfinite(s):
+        if self.sync_enabled and _isfinite(s):
             eps = self.eps
             if eps == 0:
                 sat = 1.0 if s > 0 else -1.0 if s < 0 else 0.0
@@ -195,7 +197,7 @@ class SyncLaw(OrbitalLaw):
                 if self.k0:
                     prev, self._theta_prev = self._theta_prev, phase.theta
                     if prev is not None:
-                        dth = (phase.theta - prev + math.pi) % TWO_PI - math.pi
+                        dth = (phase.theta - prev + _PI) % TWO_PI - _PI
                         # inside the layer eps*sat - k0*sigma = s, and subtracting n^T xi
                         # integrates s - n^T xi = h; outside it sigma relaxes to +-eps/k0
                         # (no wind-up while the robot is still catching up)
