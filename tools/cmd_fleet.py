@@ -121,6 +121,10 @@ def _process_arguments(p):
                         "command lines)")
     p.add_argument("--hil", action="store_true", help="processes: each robot a bfly sim-robot "
                    "+ bfly run --backend can pair over slcan")
+    p.add_argument("--rt-priority", type=int, dest="rt_priority", metavar="P",
+                   help="processes: SCHED_FIFO at P for every robot process (and with --hil "
+                        "every sim-robot), where permitted (default: 10 with --hil, else "
+                        "normal scheduling; 0: normal)")
     p.add_argument("--h0", dest="h0_list", metavar="H0,H0,...",
                    help="processes: each robot's initial lateness, s (default: from --spread)")
     p.add_argument("--clock-offsets", dest="clock_offsets", metavar="S,S,...",
@@ -249,13 +253,23 @@ def _run_processes(args, fc, lc, prog):
                     extra_args=sim, clock_offsets_s=offs, clock_drifts_ppm=drifts,
                     fleet_key=args.fleet_key and str(Path(args.fleet_key).resolve()),
                     stream=stream_config(args) if args.stream is not False else None,
-                    hostile_at_s=args.hostile_at)
+                    hostile_at_s=args.hostile_at, **_rt(args))
     stop = _wall_progress(prog)
     try:
         return run_fleet_of_runs(fc, plan, workdir=args.workdir, fleet=args.fleet_name,
                                  progress=prog, law_cfg=lc)
     finally:
         stop.set()
+
+
+def _rt(args) -> dict:
+    """--rt-priority as RunsPlan fields (ConfigError outside 0..99)."""
+    p = args.rt_priority
+    if p is None:
+        return {}
+    if not 0 <= p <= 99:
+        raise ConfigError(f"--rt-priority: 1..99 (0: normal scheduling), got {p}")
+    return {"rt_priority": p, "hil_rt_priority": p or None}
 
 
 def _check_fleet_key(args) -> None:

@@ -135,30 +135,38 @@ def _check_options(args) -> None:
 def _ball_loop(plant, sender, channel, stop):
     """The camera: the plant's ball through `channel` (`sim_hal.sensor_models.BallChannel`:
     exposures on its grid in plant time, varphi from the plant's history, noise, delay),
-    each sample sent once it is visible, stamped on the host's monotonic clock. Woken
-    every exposure period.
+    each sample sent once it is visible, stamped on the host's monotonic clock. Woken when
+    the next exposure becomes visible (then every `_BALL_POLL_S` until the plant's time,
+    advanced by the drive thread, has reached it), so a sample leaves at most a poll
+    interval after it is visible (waking once per period on its own grid aged the samples
+    by up to a period more: 10-20 ms at 100 Hz, where a lab camera's delay is the setting).
 
     The plant runs on drive-local time (it may lag the wall when the drive thread is
     descheduled); its origin on the monotonic clock is the smallest (now - plant time) seen,
     so a sample's exposure time is that of the plant state it shows, lag or not.
     """
     dt = channel.period_s
-    t_next = time.monotonic()
     origin = math.inf
     varphi_at = lambda te: plant.state_at(te)[1]     # noqa: E731
+    wait = 0.0
     while not stop.is_set():
-        t_next += dt
-        wait = t_next - time.monotonic()
         if wait > 0:
             stop.wait(wait)
         t_plant = plant.t_s
         if not plant.ball_on:               # fallen: no ball in view (no exposures)
             channel.start(t_plant)
+            wait = dt
             continue
         origin = min(origin, time.monotonic() - t_plant)
         channel.sample_from(t_plant, varphi_at)
         for b in channel.take(t_plant):
             sender.send(origin + b.t, b.varphi_rad)
+        t_visible = origin + channel.next_exposure_s + channel.delay_s
+        wait = min(dt, max(_BALL_POLL_S, t_visible - time.monotonic()))
+
+
+#: the camera thread's poll while the plant's time catches up with a due exposure, s
+_BALL_POLL_S = 0.0005
 
 
 def run(args) -> int:
