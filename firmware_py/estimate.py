@@ -208,13 +208,13 @@ class StateEstimator:
         a = a if a < 0.9 else 0.9
         b = w * w * gap
         d = (t - tc) if comp else 0.0
-        x[1] += a * e + b * e * d
-        x[3] += b * e
+        ae, be = a * e, b * e
+        x[1] += ae + be * d
+        x[3] += be
         if comp:
             # the history after the exposure must carry the same correction, or the next
             # late sample would be compared against stale, uncorrected estimates
             h = self._hist
-            ae, be = a * e, b * e
             for i in range(len(h) - 1, -1, -1):
                 ti, thi, phi_ = h[i]
                 if ti < tc:

@@ -105,22 +105,20 @@ class DirectDrive(MotorDriver):
     def sync(self, t_s: float) -> None:
         """Integrate the plant with the held torque up to clock time t_s (no-op if past).
 
-        Substeps of at most max_substep_s (+ _EPS_S: a remainder below _EPS_S joins the
-        substep before it) end at the observers' events; an event within _EPS_S before a
-        substep's end is seen at that end (observe accepts it there). The tick grid, the
-        substeps' sums and the camera's exposure grid coincide up to rounding, and a
-        separate substep for the rounding cost a whole plant step for ~1e-16 s on about
-        one tick in six."""
+        Substeps of at most max_substep_s, ending at the observers' events. (The sum of
+        the substeps falls an ulp short of the tick time on about one tick in six, and that
+        rounding remainder is one more whole plant step of ~1e-16 s: skipping it is ~3 %
+        faster, but changes the last bits of the state and, through the encoder's
+        quantization, the realization of a noisy run - kept, for results that stay
+        identical run to run and version to version.)"""
         if t_s <= self._t or self._plant_error is not None:
             return                        # up to date, or the plant failed: nothing to do
         plant = self.plant
         while self._t < t_s:
-            t_next = self._t + self.max_substep_s
-            if t_next > t_s - _EPS_S:
-                t_next = t_s
+            t_next = min(t_s, self._t + self.max_substep_s)
             for obs in self._observers:
                 te = obs.next_event_s
-                if self._t < te < t_next - _EPS_S:
+                if self._t < te < t_next:
                     t_next = te
             try:
                 plant.step(self._torque, t_next - self._t)

@@ -62,7 +62,7 @@ class FastButterfly:
         self._h = PI / n
         self._c = _hermite_table(model.path, n)
         self.m, self.Jf, self.Jb, self.Rb = model.m, model.Jf, model.Jb, model.Rb
-        self.mb, self.mg = model.mb, model.m * model.grav
+        self.mb, self.mg, self.grav = model.mb, model.m * model.grav, model.grav
         self.bv = tuple(float(v) for v in viscous_nms)
         self.cc = tuple(float(v) for v in coulomb_nm)
         self.v0 = float(coulomb_v0_rad_s)
@@ -174,15 +174,17 @@ class FastButterfly:
 def normal_force(fm: FastButterfly, th, ph, dth, dph, ddth, ddph) -> float:
     """Rim reaction on the ball along the centre path's outward normal (scalar), N."""
     r, r1, r2 = fm.path(ph)
-    sp, cp = math.sin(ph), math.cos(ph)
+    sp, cp = _sin(ph), _cos(ph)
     e0, e1, de0, de1 = sp, cp, cp, -sp
     rho0, rho1_ = r * e0, r * e1
     t0, t1 = r1 * e0 + r * de0, r1 * e1 + r * de1            # rho'
-    q0, q1 = (r2 - r) * e0 + 2 * r1 * de0, (r2 - r) * e1 + 2 * r1 * de1   # rho''
-    acc0 = -rho0 * dth * dth - rho1_ * ddth - 2 * dth * dph * t1 + q0 * dph * dph + t0 * ddph
-    acc1 = -rho1_ * dth * dth + rho0 * ddth + 2 * dth * dph * t0 + q1 * dph * dph + t1 * ddph
-    g = fm.model.grav
-    gx, gy = g * math.sin(th), g * math.cos(th)
+    rr, r1x2 = r2 - r, 2 * r1            # (each computed once: the same values as inline)
+    q0, q1 = rr * e0 + r1x2 * de0, rr * e1 + r1x2 * de1       # rho''
+    c2 = 2 * dth * dph
+    acc0 = -rho0 * dth * dth - rho1_ * ddth - c2 * t1 + q0 * dph * dph + t0 * ddph
+    acc1 = -rho1_ * dth * dth + rho0 * ddth + c2 * t0 + q1 * dph * dph + t1 * ddph
+    g = fm.grav
+    gx, gy = g * _sin(th), g * _cos(th)
     nrm = math.hypot(t0, t1)
     n0, n1 = t1 / nrm, -t0 / nrm
     if n0 * rho0 + n1 * rho1_ < 0:
