@@ -178,7 +178,8 @@ class DirectDrive(MotorDriver):
         self.events.append((self._t, "arm"))
 
     def _read_hook(self) -> EncoderSample | None:
-        self.sync(self.clock.now())
+        if not self._listening:           # a listening drive is moved by the clock itself
+            self.sync(self.clock.now())
         if self._hold and self._held is not None:
             return self._held
         plant = self.plant
@@ -188,7 +189,8 @@ class DirectDrive(MotorDriver):
         return s
 
     def _write_hook(self, torque_nm: float) -> None:
-        self.sync(self.clock.now())
+        if not self._listening:
+            self.sync(self.clock.now())
         self.writes.append((self._t, torque_nm))
         self._torque = torque_nm if self._fault is None else 0.0
 
@@ -264,8 +266,10 @@ class DirectBallSensor(BallSensor):
 
     def latest(self) -> BallSample | None:
         """The newest sample whose exposure + delay_s is at or before the clock's now."""
-        now = self.drive.clock.now()
-        self.drive.sync(now)
+        drive = self.drive
+        now = drive.clock.now()
+        if not drive._listening:          # else the clock keeps the plant at now
+            drive.sync(now)
         return self.channel.latest(now)
 
     def close(self) -> None:

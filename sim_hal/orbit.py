@@ -6,6 +6,7 @@ simulated robot that starts "on the orbit at a self-time" uses it (the lock-step
 the process fleet, `bfly run --backend sim` in a fleet, `bfly sim` and what runs it, `bfly
 sim-robot`). `held_on_orbit(...)`: that robot's plant, held on the orbit (or off it by a
 transverse error xi0) until the controller's first torque (the lab's launch).
+`off_orbit_state(table, tau0_s, xi0)`: that state off the orbit by a transverse error;
 `self_time_of_phase(table, theta0)`: the self-time tau0 = t*(theta0) of a start phase.
 """
 from __future__ import annotations
@@ -40,6 +41,14 @@ def initial_state(table: GainTable, tau0_s: float) -> tuple[float, int, list[flo
     return theta0, int(nu0), x0
 
 
+def off_orbit_state(table: GainTable, tau0_s: float, xi0=(0.0, 0.0, 0.0)) -> list[float]:
+    """x0 of `initial_state` off the orbit by the transverse error xi0 = (xi1, xi2, xi3):
+    [vartheta* + xi1, theta0, dvartheta* + xi2, dvarphi* + xi3] (rad, rad/s)."""
+    require_finite("xi0", *xi0)
+    x0 = initial_state(table, tau0_s)[2]
+    return [x0[0] + float(xi0[0]), x0[1], x0[2] + float(xi0[1]), x0[3] + float(xi0[2])]
+
+
 def self_time_of_phase(table: GainTable, theta0_rad: float) -> float:
     """tau0 = t*(theta0) (s, period 0) of the start phase theta0 (rad, wrapped)."""
     require_finite("theta0_rad", theta0_rad)
@@ -55,10 +64,9 @@ def held_on_orbit(table: GainTable, params, plant_cfg, tau0_s: float,
     dvarphi + xi3; rad, rad/s), released from there. held: `HeldOnOrbit`'s rest_after_s,
     on_event."""
     from sim_hal.plant import ButterflyPlant, HeldOnOrbit
-    require_finite("xi0", *xi0)
-    theta0, nu0, x0 = initial_state(table, tau0_s)
+    theta0, nu0, _ = initial_state(table, tau0_s)
+    x0 = off_orbit_state(table, tau0_s, xi0)
     off = (float(xi0[0]), 0.0, float(xi0[1]), float(xi0[2]))
-    x0 = [a + b for a, b in zip(x0, off)]
     s0 = tau0_s - nu0 * table.period_s                  # the orbit's time of that phase
     plant = ButterflyPlant(params, x0, plant_cfg, t0=s0)
     return HeldOnOrbit(plant, table, offset=off, **held), theta0, nu0

@@ -62,6 +62,7 @@ class BallChannel:
         self._gauss = random.Random(seed).gauss
         self._t_first = math.inf
         self._j = 0
+        self.next_exposure_s = math.inf     # the next exposure instant, s (inf before start)
         self._pending: collections.deque[BallSample] = collections.deque()
         self._latest: BallSample | None = None
 
@@ -73,11 +74,7 @@ class BallChannel:
         """The exposure grid begins at the first multiple of the period at or after t_s."""
         self._t_first = math.ceil(t_s / self.period_s - 1e-9) * self.period_s
         self._j = 0
-
-    @property
-    def next_exposure_s(self) -> float:
-        """The next exposure instant, s (inf before `start`)."""
-        return self._t_first + self._j * self.period_s
+        self.next_exposure_s = self._t_first
 
     def expose(self, t_s: float, varphi_rad: float, x_m: float = math.nan,
                y_m: float = math.nan) -> None:
@@ -90,7 +87,8 @@ class BallChannel:
             if self.noise_rad:
                 varphi_rad += self._gauss(0.0, self.noise_rad)
             self._pending.append(BallSample(te, x_m, y_m, self.quality, varphi_rad))
-        self._j = max(self._j + 1, math.floor((t_s - self._t_first) / self.period_s + 1e-9) + 1)
+        j = self._j = max(self._j + 1, math.floor((t_s - self._t_first) / self.period_s + 1e-9) + 1)
+        self.next_exposure_s = self._t_first + j * self.period_s
 
     def sample_from(self, now_s: float, varphi_at) -> None:
         """Every exposure due by now_s, each with varphi_at(t_exposure) (e.g. from the

@@ -153,7 +153,7 @@ def run_sim(table: GainTable, law_cfg: LawConfig, sc: SimConfig,
         ctl.record_fields, ctl.telemetry_fields = False, ()    # no per-tick field dict
     else:
         tel = open_loop_telemetry(telemetry, ctl, lcfg, metadata={"command": "bfly sim"})
-    run = _RunRecord(table, sc, plant, h0, tau0)
+    run = _RunRecord(table, sc, plant.plant, h0, tau0)      # the truth: the held plant's own
     t_wall = time.perf_counter()
     with drive, ball:
         ex = LockstepExecutor(clock)
@@ -182,18 +182,20 @@ def _drive_run(ex: LockstepExecutor, ctl, drive, plant, run: "_RunRecord", sc: S
     if lc is None:
         return 0
     sync_off, hold_at = sc.sync_off_at_s, sc.hold_ball_at_s
+    tick, book, active, per_s = ex.tick, run.after_step, LifecycleState.ACTIVE, run.per_s
     k = 0
     for k in range(run.n):
         t = k * dt
-        if k and t >= sync_off and law.has_sync_term and law.sync_enabled:
+        if t >= sync_off and k and law.has_sync_term and law.sync_enabled:
             law.sync_enabled = False
-        if ex.tick(t):
+        if tick(t):
             return k                        # the loop stopped itself (see its result)
-        if lc.state is LifecycleState.ACTIVE and run.after_step(k, t, drive.torque_nm, ctl):
+        if lc.state is active and book(k, t, drive.torque_nm, ctl):
             return k
         if t >= hold_at and plant.ball_held_at is None:
             plant.hold_ball()
-        run.report(k, t, progress)
+        if k % per_s == 0:
+            run.report(k, t, progress)
     return run.n
 
 
@@ -250,11 +252,12 @@ class _RunRecord:
         return False
 
     def report(self, k: int, t: float, progress) -> None:
-        """Move a `tools.progress.Progress` bar every simulated second; a line every 10 s."""
+        """Tick k (a whole simulated second): move a `tools.progress.Progress` bar; a line
+        every 10 s."""
         bar_set = getattr(progress, "set", None)
-        if k % self.per_s == 0 and bar_set is not None:
+        if bar_set is not None:
             bar_set(t)
-        if progress and k % int(10 * self.sc.rate_hz) == 0 and k:
+        if progress and k % (10 * self.per_s) == 0 and k:
             h = self.rec["h"][-1] if self.rec["h"] else float("nan")
             progress(f"t = {t:6.1f} s / {self.sc.duration_s:g} s   h = {h:+.3f} s")
 

@@ -118,11 +118,9 @@ class Robot:
 # the plant a simulated part drives -------------------------------------------------------
 def start_state(table, xi0) -> list[float]:
     """x0 = x*(0) + (xi1, 0, xi2, xi3): the frame at phase 0 off the orbit by xi0
-    (`bfly run --backend sim`, `bfly sim-robot`)."""
-    from gains.table import IDX
-    row = table.lookup(0.0)
-    return [row[IDX["x_star_0"]] + xi0[0], 0.0, row[IDX["x_star_2"]] + xi0[1],
-            row[IDX["x_star_3"]] + xi0[2]]
+    (`bfly run --backend sim`; `sim_hal.orbit.off_orbit_state` at self-time 0)."""
+    from sim_hal.orbit import off_orbit_state
+    return off_orbit_state(table, 0.0, xi0)
 
 
 class _Build:

@@ -183,3 +183,39 @@ def test_default_early_gain_does_not_stall_the_ball_from_the_slow_phases(default
     3-robot ring, whose robots start at spread phases, found it)."""
     m = _sim(default_table, h0=-2.0, duration=12.0, theta0_rad=theta0).metrics
     assert not m["diverged"], m["divergence_reason"]
+
+
+def test_sim_runs_the_production_loop_its_lifecycle_and_its_telemetry(default_table, tmp_path):
+    """`run_sim` is the lab's loop: its telemetry (streamed to a file) shows every tick, the
+    ready gate (ARMED at zero torque, then ACTIVE), the trailer's exit; the torque the loop
+    commanded is what the plant got; the metrics read the plant's truth."""
+    from firmware_py.lifecycle import ExitCode, LifecycleState
+    from firmware_py.telemetry import read_telemetry, read_telemetry_metadata
+    path = tmp_path / "tel.csv"
+    r = run_sim(default_table, LawConfig(), SimConfig(h0_s=1.0, duration_s=3.0, delay_s=0.01,
+                                                      camera_rate_hz=60.0), telemetry=str(path))
+    tel = read_telemetry(path)
+    st = tel["state"]
+    assert st.size == 1500 and st[0] == LifecycleState.ARMED
+    armed = st == LifecycleState.ARMED
+    assert armed.sum() >= 5 and np.all(tel["torque_cmd_nm"][armed] == 0.0)   # the ready gate
+    assert np.all(st[armed.sum():] == LifecycleState.ACTIVE)
+    trailer = read_telemetry_metadata(path)["trailer"]
+    assert trailer["exit_code"] == int(ExitCode.OK) and trailer["rows_written"] == 1500
+    act = st == LifecycleState.ACTIVE
+    assert np.max(np.abs(tel["torque_cmd_nm"][act])) == pytest.approx(r.metrics["max_abs_u"])
+    # held on the orbit until the first torque: activation finds the robot h0 late, as
+    # estimated (the controller's h) and as true (the plant's varphi)
+    assert tel["h"][act][0] == pytest.approx(1.0, abs=0.01)
+    assert r.series["h_true"][0] == pytest.approx(1.0, abs=0.01) and not r.metrics["diverged"]
+
+
+def test_sim_stops_where_the_lab_loop_would_the_ready_gate_and_the_plant(default_table):
+    """Off the orbit beyond the ready gate (xi1 = 0.5 rad > 0.3) the lab's loop never arms
+    the torque: the run ends on the loop's arm timeout (5 s), not after the duration; a
+    ball that leaves the rim is the drive's fault, reported with the plant's reason."""
+    m = _sim(default_table, h0=1.0, duration=20.0, xi0=(0.5, 0.0, 0.0)).metrics
+    assert m["diverged"] and "arm timeout" in m["divergence_reason"]
+    assert 5.0 < m["t_stop_s"] < 5.1 and m["duration_s"] == 0.0 and m["max_abs_u"] == 0.0
+    m = _sim(default_table, law="tvlqr", h0=1.0, duration=10.0).metrics
+    assert m["diverged"] and m["t_stop_s"] < 10.0
