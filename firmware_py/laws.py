@@ -65,6 +65,9 @@ class LawOutput(NamedTuple):
     h: float
 
 
+_make_output = LawOutput._make
+
+
 def _clip(u: float, lim: float):
     if u > lim:
         return lim, True
@@ -218,7 +221,7 @@ class SyncLaw(OrbitalLaw):
             self.sigma, self._theta_prev = 0.0, None
         req = uff + ust + usy
         u, c = _clip(req, self.lim)
-        return LawOutput(u, req, c, uff, ust, usy, s, h)
+        return _make_output((u, req, c, uff, ust, usy, s, h))    # LawOutput(...), ~0.1 us less
 
 
 class LqrLaw(OrbitalLaw):

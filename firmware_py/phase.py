@@ -73,6 +73,9 @@ class Phase(NamedTuple):
     row: list
 
 
+_make_phase = Phase._make
+
+
 class PhaseTracker:
     """x -> (theta, xi, nu, tau) with a GainTable (O(1) per call)."""
 
@@ -92,7 +95,8 @@ class PhaseTracker:
         d1 = x[0] - x[1] - (row[i0] - theta)          # vartheta - vartheta*(theta), same turn
         d1 = (d1 + math.pi) % TWO_PI - math.pi
         xi = (d1, x[2] - row[i2], x[3] - row[i3])
-        return Phase(theta, xi, nu, row[it] + nu * self.T, row)
+        # _make: the same tuple, without the generated __new__'s Python call (~0.2 us)
+        return _make_phase((theta, xi, nu, row[it] + nu * self.T, row))
 
     def self_time(self, theta: float, nu: int) -> float:
         """tau = t*(theta) + nu T (s): the self-time of phase theta (rad) in period nu."""
