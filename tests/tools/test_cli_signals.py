@@ -62,7 +62,9 @@ def test_sigterm_to_a_process_fleet_stops_its_robots_and_writes_the_partial_resu
     err = tmp_path / "err.txt"
     robots = 3
     with open(err, "w") as fe:
-        p = subprocess.Popen(BFLY + ["fleet", "--robots", str(robots), "--duration", "40",
+        # 0.3 s of initial spread: a small sync pull (a robot whose ball stalls under a large
+        # one at its start is not what this test is about)
+        p = subprocess.Popen(BFLY + ["fleet", "--robots", str(robots), "--duration", "40", "--spread", "0.3",
                                      "--workdir", "rel_wd", "--json", "fleet.json"],
                              cwd=tmp_path, stdout=subprocess.DEVNULL, stderr=fe,
                              env=dict(os.environ, PYTHONPATH=str(REPO)))
@@ -70,6 +72,8 @@ def test_sigterm_to_a_process_fleet_stops_its_robots_and_writes_the_partial_resu
         _wait_for(err, f"launched robot {robots - 1}", 90)
         for i in range(robots):                       # every loop running (50 rows flushed)
             _wait_for(tmp_path / "rel_wd" / f"telemetry_{i}.csv", "\n40,", 60)
+            assert p.poll() is None and not (tmp_path / "rel_wd" / f"run_{i}.json").exists(), \
+                f"robot {i} ended before the SIGTERM: {err.read_text()[-2000:]}"
         time.sleep(2.0)
         kids = _children(p.pid)
         assert len(kids) >= robots
