@@ -178,6 +178,8 @@ def run(args) -> int:
     table = load_table(args, cfg)
     fc = fleet_sim_config(args)
     _check_fleet_key(args)
+    if not args.lockstep:
+        _check_processes(args, fc)
     prog = Progress(quiet=args.quiet)
     mode = "lock-step" if args.lockstep else "real-time processes"
     prog(f"fleet: {fc.robots} robots, scheme {fc.scheme}, {fc.duration_s:g} s at "
@@ -228,14 +230,6 @@ def _run_processes(args, fc, lc, prog):
     own loopback address with explicit endpoints, and the scripted events (`tools.fleet_runs`)."""
     from tools.common import floats
     from tools.fleet_runs import RunsPlan, run_fleet_of_runs
-    if args.table or args.config:
-        raise ConfigError("the process fleet runs the shipped gain table and default plant; "
-                          "use --lockstep with --table/--config")
-    if args.realtime:
-        raise ConfigError("--realtime paces the lock-step fleet; the process fleet is real time")
-    if args.sync_off_at is not None:
-        raise ConfigError("--sync-off-at: the lock-step fleet switches the sync term off "
-                          "(--lockstep); a `bfly run` robot keeps it on")
     procs, cores = fc.robots * (2 if args.hil else 1), os.cpu_count() or 1
     if fc.robots > cores:
         print(f"bfly fleet: warning: {procs} robot processes on {cores} CPU cores: "
@@ -260,6 +254,22 @@ def _run_processes(args, fc, lc, prog):
                                  progress=prog, law_cfg=lc)
     finally:
         stop.set()
+
+
+def _check_processes(args, fc) -> None:
+    """What the process fleet refuses (before anything starts; ConfigError)."""
+    if args.table or args.config:
+        raise ConfigError("the process fleet runs the shipped gain table and default plant; "
+                          "use --lockstep with --table/--config")
+    if args.realtime:
+        raise ConfigError("--realtime paces the lock-step fleet; the process fleet is real time")
+    if args.sync_off_at is not None:
+        raise ConfigError("--sync-off-at: the lock-step fleet switches the sync term off "
+                          "(--lockstep); a `bfly run` robot keeps it on")
+    if fc.publish_rate_hz != 60.0:
+        raise ConfigError("--publish-rate: the process fleet's robots publish at `bfly run`'s "
+                          "[fleet] publish_rate_hz (60 Hz); other rates: --lockstep")
+    _rt(args)
 
 
 def _rt(args) -> dict:
