@@ -175,8 +175,10 @@ class Controller:
     def _estimate(self, t, enc, ball):
         est = self.estimator
         h = self._enc_hist                # (t, vartheta) for vartheta_at
-        if enc is not None and (not h or enc.t > h[-1][0]):
-            h.append((enc.t - est.cfg.encoder_latency_s, enc.angle_rad))
+        if enc is not None:
+            te = enc.t - est.cfg.encoder_latency_s      # when the sample was measured
+            if not h or te > h[-1][0]:                  # a repeated sample is stored once
+                h.append((te, enc.angle_rad))
         x = est.update(t, enc, ball, self.u_prev)
         m = est.measured
         if m is not None and m is not self._m_fed:

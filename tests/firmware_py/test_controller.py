@@ -140,3 +140,20 @@ def test_step_without_samples_asks_to_stop_at_zero_torque(default_table):
 def test_reference_and_t_ref_of_are_exclusive(default_table):
     with pytest.raises(ValueError, match="not both"):
         Controller(default_table, reference=ClockSchedule(), t_ref_of=lambda t: t)
+
+
+def test_a_repeated_encoder_sample_is_remembered_once_with_encoder_latency(default_table):
+    """The camera-geometry history holds each encoder sample once, stamped at its
+    measurement time t - encoder_latency_s, however often the loop passes it (a drive
+    that has no new frame this tick hands the previous sample again)."""
+    from firmware_py.estimate import EstimatorConfig
+    ctl = Controller(default_table, est_cfg=EstimatorConfig(encoder_latency_s=0.004))
+    feed = _Feed(default_table)
+    enc, ball = feed(0.0)
+    for k in range(5):                   # the same sample, five ticks
+        ctl.ready(k / RATE_HZ, enc, ball)
+    enc2, ball = feed(1.0 / RATE_HZ)
+    ctl.ready(5 / RATE_HZ, enc2, ball)
+    ctl.ready(6 / RATE_HZ, enc2, ball)
+    assert [t for t, _ in ctl._enc_hist] == [pytest.approx(-0.004), pytest.approx(1.0 / RATE_HZ - 0.004)]
+    assert ctl.vartheta_at(0.5 / RATE_HZ - 0.004) == pytest.approx((enc.angle_rad + enc2.angle_rad) / 2)
