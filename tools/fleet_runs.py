@@ -56,7 +56,12 @@ class RunsPlan:
     """How to run the fleet. h0_s: per robot initial lateness (s; () = from the fleet
     plan's spread). clock_offsets_s / clock_drifts_ppm: per robot test-only clock errors.
     time_source: the clock scheme's source (system | master: a `bfly clock` process is
-    started). hil: each robot a `bfly sim-robot` + `bfly run --backend can` pair;
+    started). hil: each robot a `bfly sim-robot` + `bfly run --backend can` pair: the
+    sim-robot's camera at camera_rate_hz / camera_delay_s, its encoder at
+    hil_encoder_per_tick frames per control period, its threads at SCHED_FIFO
+    hil_rt_priority (None: normal scheduling; the robot processes too, see rt_priority),
+    the robot's encoder watchdog at hil_encoder_stale_s (None: bfly run's 3 periods; above
+    this VM's 15-20 ms stalls of every process, which no scheduling policy prevents);
     hil_args: added to every `bfly sim-robot`. extra_args: added to every `bfly run`.
     port: the Zenoh port every robot listens on (its own address; 0 = a free one).
     camera_rate_hz / camera_delay_s: the simulated ball channel (sim backend). stagger_s:
@@ -80,6 +85,7 @@ class RunsPlan:
     hil_args: tuple[str, ...] = ()
     hil_encoder_per_tick: float = 2.0
     hil_rt_priority: int | None = 10
+    hil_encoder_stale_s: float | None = 0.05
     rt_priority: int | None = None
     extra_args: tuple[str, ...] = ()
     port: int = 0
@@ -170,9 +176,11 @@ def _hil_pair(rp: RobotPlan, wd: Path, helpers: dict, cfg: FleetSimConfig,
         f"--camera-rate={plan.camera_rate_hz!r}", f"--delay={plan.camera_delay_s!r}",
         f"--encoder-rate={plan.hil_encoder_per_tick * cfg.rate_hz!r}", *rt, *plan.hil_args),
         wd, f"sim_robot_{i}")
+    stale = () if plan.hil_encoder_stale_s is None else (
+        f"--encoder-stale-periods={max(3.0, plan.hil_encoder_stale_s * cfg.rate_hz)!r}",)
     return ["--backend", "can", "--can-interface", "slcan", "--can-channel",
             f"socket://127.0.0.1:{can_port}", "--ball", "udp", "--ball-listen",
-            f"127.0.0.1:{ball_port}", "--ball-from", f"127.0.0.1:{src_port}"]
+            f"127.0.0.1:{ball_port}", "--ball-from", f"127.0.0.1:{src_port}", *stale]
 
 
 def _wait_ready(wd: Path, n: int, timeout_s: float = 30.0) -> None:
