@@ -57,7 +57,7 @@ __all__ = ["Controller", "ControlOutput", "LoopConfig", "ControlLoop", "LoopResu
            "TimingStats", "ExitCode", "LifecycleState", "BASE_COLUMNS", "telemetry_columns",
            "open_loop_telemetry"]
 
-_NAN = math.nan
+_NAN, _STOPPED = math.nan, LifecycleState.STOPPED   # `state is _STOPPED`: .stopped without a call
 
 
 # the loop -----------------------------------------------------------------------------
@@ -94,6 +94,7 @@ class ControlLoop:
         self._fields = controller_fields(controller)
         self._field_set = frozenset(self._fields)
         self._nan_fields = (_NAN,) * len(self._fields)
+        self._enc_max_age_s = self.config.encoder_stale_periods / self.config.rate_hz
         d = self.config.duration_s           # the ticks of a run: _n_max
         self._n_max = math.inf if math.isinf(d) else math.ceil(d * self.config.rate_hz - 1e-9)
         if telemetry is not None and tuple(telemetry.columns) != telemetry_columns(controller):
@@ -170,7 +171,7 @@ class ControlLoop:
         The duration counts ticks as `run()` does; overruns are not possible on a clock
         that does not advance during a tick."""
         lc = self.lifecycle
-        if lc.stopped:
+        if lc.state is _STOPPED:
             return False
         if lc.state is LifecycleState.CONFIGURED:
             raise RuntimeError("step() before start()")
@@ -183,7 +184,7 @@ class ControlLoop:
             self._error = traceback.format_exc()
             lc.stop(self._now(), f"loop error: {type(exc).__name__}: {exc}", ExitCode.INTERNAL_ERROR)
         self._k += 1
-        return not lc.stopped
+        return lc.state is not _STOPPED
 
     def request_stop(self, reason: str, code: ExitCode = ExitCode.TERMINATED) -> None:
         """Ask the loop to stop at its next tick (as a signal does: that tick only reads and
@@ -313,7 +314,7 @@ class ControlLoop:
         except KeyboardInterrupt:
             lc.stop(start, "KeyboardInterrupt", ExitCode.INTERRUPTED)
         t_written = self._t_written
-        if lc.stopped:
+        if lc.state is _STOPPED:
             r[3] = 0.0
             t_written = self.clock.now()
         if self.telemetry is not None or self.sink is not None:
@@ -338,17 +339,16 @@ class ControlLoop:
 
     def _samples_problem(self, start: float, enc) -> str | None:
         """Why the samples cannot be used now (stale encoder, no valid ball), or None."""
-        cfg = self.config
-        why = safety.encoder_problem(enc, start, cfg.encoder_stale_periods / cfg.rate_hz)
+        why = safety.encoder_problem(enc, start, self._enc_max_age_s)
         if why is None and self.ball is not None:
-            why = safety.ball_problem(self._last_ball_t, start, cfg.ball_timeout_s)
+            why = safety.ball_problem(self._last_ball_t, start, self.config.ball_timeout_s)
         return why
 
     def _armed_tick(self, start: float, r: list) -> None:
         """ARMED: zero torque until the samples and the controller are ready (then ACTIVE),
         or the arm timeout."""
         cfg, lc, enc = self.config, self.lifecycle, r[0]
-        why = safety.encoder_problem(enc, start, cfg.encoder_stale_periods / cfg.rate_hz) \
+        why = safety.encoder_problem(enc, start, self._enc_max_age_s) \
             or safety.drive_not_armed(enc)
         if why is None and self.ball is not None:
             why = safety.ball_problem(self._last_ball_t, start, cfg.ball_timeout_s)

@@ -113,22 +113,26 @@ class DirectDrive(MotorDriver):
         identical run to run and version to version.)"""
         if t_s <= self._t or self._plant_error is not None:
             return                        # up to date, or the plant failed: nothing to do
-        plant = self.plant
-        while self._t < t_s:
-            t_next = min(t_s, self._t + self.max_substep_s)
-            for obs in self._observers:
+        plant, step, dt_max, u = self.plant, self.plant.step, self.max_substep_s, self._torque
+        observers = tuple(self._observers)    # those of this call (none adds or removes one)
+        t = self._t
+        while t < t_s:
+            t_next = t + dt_max
+            if not t_next < t_s:              # min(t_s, t + dt_max), as min() evaluates it
+                t_next = t_s
+            for obs in observers:
                 te = obs.next_event_s
-                if self._t < te < t_next:
+                if t < te < t_next:
                     t_next = te
             try:
-                plant.step(self._torque, t_next - self._t)
+                step(u, t_next - t)
             except Exception as exc:      # e.g. BallOff: the drive faults, disarm stays safe
                 self._plant_error = exc
                 self._fault = f"plant failed: {exc}"
                 self._status = DriveStatus.ERROR
                 raise
-            self._t = t_next
-            for obs in list(self._observers):
+            self._t = t = t_next
+            for obs in observers:
                 obs.observe(t_next, plant)
 
     def _on_clock(self, t_from: float, t_to: float) -> None:

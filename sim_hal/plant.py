@@ -37,7 +37,11 @@ class PlantConfig:
     2.2 mN*m is the value identified on a lab rig; the ball's rolling resistance is of the
     order mu_r m g r_ball with mu_r ~ 1e-3 (5e-7 N*m);
     inertia_error: relative error of the frame inertia (0.1 = +10 %); mass_error: of the
-    ball mass; torque_noise_nm: std of white torque noise per step; max_substep_s; seed.
+    ball mass; torque_noise_nm: std of white torque noise per step; max_substep_s; seed;
+    history_s: how much past state `state_at` can see, s (for the sensors that sample the
+    plant's past: rendered camera, `PlantBallSensor`); 0: none kept (a robot whose ball
+    channel samples the plant at each exposure, `DirectBallSensor`, needs none: the record
+    was ~1 us of a ~70 us simulated tick).
     """
 
     friction: bool = False
@@ -61,6 +65,7 @@ class PlantConfig:
         if not (-0.9 < self.inertia_error < 10 and -0.9 < self.mass_error < 10):
             raise ValueError("parameter errors must lie in (-90 %, +1000 %)")
         require_positive("max_substep_s", self.max_substep_s)
+        require_positive("history_s", self.history_s, allow_zero=True)
 
 
 class ButterflyPlant:
@@ -80,11 +85,14 @@ class ButterflyPlant:
         self.torque_nm = 0.0
         self.normal_force_n = math.nan
         self.hist: deque = deque()
+        self._keep = cfg.history_s > 0     # history_s = 0: no history (see PlantConfig)
         self.ball_held_at = None           # varphi at which the ball is held (see hold_ball)
         self._lock = threading.Lock()      # state_at may be called from a camera thread
         self._record()
 
     def _record(self):
+        if not self._keep:
+            return
         hist = self.hist
         with self._lock:
             hist.append((self._t, *self.x))
@@ -136,6 +144,8 @@ class ButterflyPlant:
 
     def state_at(self, t: float):
         """The state at a past time t within the history (linear interpolation), list of 4."""
+        if not self._keep:
+            raise RuntimeError("this plant keeps no history (PlantConfig.history_s = 0)")
         with self._lock:
             return self._state_at(t)
 

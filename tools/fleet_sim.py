@@ -56,7 +56,8 @@ class _SimRobot:
         self.theta0, nu0, x0 = initial_state(table, tau0)
         seed = cfg.seed * 1000 + self.id
         self.plant = ButterflyPlant(params, x0, PlantConfig(
-            friction=cfg.friction, inertia_error=plan.inertia_error, seed=seed), t0=t)
+            friction=cfg.friction, inertia_error=plan.inertia_error, seed=seed,
+            history_s=0.0), t0=t)           # no history: the ideal ball channel needs none
         self.drive, self.ball = direct_parts(
             self.plant, clock, camera_rate_hz=cfg.camera_rate_hz or cfg.rate_hz,
             camera_delay_s=cfg.camera_delay_s, noise=cfg.noise, drive_seed=seed + 1,

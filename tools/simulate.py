@@ -15,7 +15,7 @@ from __future__ import annotations
 
 import math
 import time
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 
 import numpy as np
 
@@ -117,8 +117,9 @@ def sim_robot(table: GainTable, sc: SimConfig, plant_cfg: PlantConfig, params: B
     camera_rate_hz or the control rate, delay_s late) and, with `noise`, the encoder
     quantized to encoder_counts_per_rev with velocity noise and the ball channel's noise
     (seeded from `seed`)."""
-    plant = held_on_orbit(table, params, plant_cfg, self_time_of_phase(table, sc.theta0_rad),
-                          sc.xi0)[0]
+    # no plant history: the ideal ball channel samples the plant at each exposure
+    plant = held_on_orbit(table, params, replace(plant_cfg, history_s=0.0),
+                          self_time_of_phase(table, sc.theta0_rad), sc.xi0)[0]
     n = sc.noise
     drive, ball = direct_parts(
         plant, clock, camera_rate_hz=sc.camera_rate_hz or sc.rate_hz, camera_delay_s=sc.delay_s,
