@@ -457,7 +457,7 @@ class FleetExchange:
         stream, else 1 (clipped to tau_rate_min..tau_rate_max). By ascending id: the
         `tau_now_s` of `peers(now)`'s active views, without building them (every robot asks
         every tick; the 15-field views were a fifth of a lock-step fleet's time)."""
-        cfg, out = self.config, {}
+        cfg, out, lc = self.config, {}, self.config.latency_compensation_s
         with self._lock:
             for rid in sorted(self._robots):
                 rec = self._robots[rid]
@@ -468,7 +468,7 @@ class FleetExchange:
                 if ((rec.alive or not cfg.require_liveliness) and now >= rec.untrusted_until_s
                         and -cfg.jitter_tolerance_s <= age <= cfg.peer_timeout_s and rec.verified
                         and acc.msg.status.contributing):    # PeerView.active, as in _view
-                    out[rid] = self._tau_now(acc, age)
+                    out[rid] = acc.msg.tau_s + (max(age, 0.0) + lc) * acc.rate   # _tau_now's
         return out
 
     def self_id_conflict(self, now: float) -> bool:

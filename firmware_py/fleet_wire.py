@@ -154,13 +154,34 @@ def encode(msg: SelfTimeMessage, key: bytes | None = None) -> bytes:
     return head + name + tag(key, head + name) if key else head + name
 
 
+#: messages decoded lately, by (wire bytes, key): decoding is a pure function of the two and
+#: a message is immutable, so the same bytes are parsed and checked once - in one process a
+#: publication reaches every robot of a lock-step fleet (the emulated network) as the same
+#: bytes (5 decodes in 6 saved at 6 robots). Bounded: emptied when full.
+_DECODED: dict = {}
+_DECODED_MAX = 64
+
+
 def decode(data: bytes, key: bytes | None = None) -> SelfTimeMessage:
     """Parse and schema-check wire bytes; with `key`, require a tag that verifies.
     Raises MessageRejected(reason); nothing else.
 
     A returned message has finite, in-range numbers (see the module docstring). Without
-    a key a message's tag, if any, is not checked.
+    a key a message's tag, if any, is not checked. (Bytes decoded lately: the same message
+    again, see `_DECODED`; a rejection is never remembered.)
     """
+    if type(data) is not bytes:             # bytearray, memoryview, anything else
+        return _decode(data, key)
+    msg = _DECODED.get((data, key))
+    if msg is None:
+        msg = _decode(data, key)
+        if len(_DECODED) >= _DECODED_MAX:
+            _DECODED.clear()
+        _DECODED[(data, key)] = msg
+    return msg
+
+
+def _decode(data, key: bytes | None) -> SelfTimeMessage:
     if not isinstance(data, (bytes, bytearray, memoryview)):
         raise MessageRejected("bad_type", type(data).__name__)
     data = bytes(data)

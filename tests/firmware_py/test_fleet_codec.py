@@ -196,3 +196,25 @@ def test_fleet_config_is_strict():
                 {"listen_endpoint": "tcp/8.8.8.8:1"}]:
         with pytest.raises(ConfigError):
             from_dict(FleetConfig, bad)
+
+
+def test_decoding_the_same_bytes_again_gives_the_same_message_and_checks_the_key():
+    """decode remembers lately decoded bytes (one publication reaches every robot of a
+    lock-step fleet as the same bytes): the same message again, a key still checked per
+    (bytes, key), a rejection never remembered."""
+    from firmware_py import fleet_wire
+    key, other = b"k" * 32, b"o" * 32
+    signed = encode(REF, key)
+    assert decode(REF_BYTES) == REF and decode(REF_BYTES) is decode(REF_BYTES)
+    assert decode(bytearray(REF_BYTES)) == REF            # not cached, decoded as before
+    assert decode(signed, key) == REF
+    with pytest.raises(MessageRejected) as exc:
+        decode(signed, other)                              # the same bytes, the wrong key
+    assert exc.value.reason == "bad_mac"
+    bad = REF_BYTES[:3] + b"\x09" + REF_BYTES[4:]          # version 9
+    for _ in range(2):
+        with pytest.raises(MessageRejected):
+            decode(bad)
+    for i in range(3 * fleet_wire._DECODED_MAX):           # bounded however many it sees
+        decode(encode(dataclasses.replace(REF, seq=i)))
+    assert len(fleet_wire._DECODED) <= fleet_wire._DECODED_MAX
