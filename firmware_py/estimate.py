@@ -235,7 +235,15 @@ class StateEstimator:
             ph = th + math.atan2(ball.x_m, ball.y_m)
         else:
             return None
-        self.x = [th, ph, enc.velocity_rad_s, self.initial_dphi(ph)]
+        dphi = self.initial_dphi(ph)
+        if self._comp:
+            # the sample is d s old: carry its phase to the tick time on the prior's speed
+            # (a midpoint step), or the first innovations would all read the delay as error
+            d = min(max(t - ball.t, 0.0), self._history_s)
+            if d > 0.0 and dphi:
+                ph += self.initial_dphi(ph + 0.5 * dphi * d) * d
+                dphi = self.initial_dphi(ph)
+        self.x = [th, ph, enc.velocity_rad_s, dphi]
         self.t = t
         self._enc_t, self._ball_t, self._last_ball_t = enc.t, ball.t, ball.t
         self._hist.append((t, th, ph))

@@ -53,3 +53,34 @@ def test_ball_lost_when_only_future_samples_arrive_for_longer_than_the_gap():
         t += 0.005
         est.update(t, _enc(t), _ball(t + 10.0), 0.0)
     assert est.ball_lost
+
+
+def test_the_first_sample_is_carried_to_the_tick_time_on_the_prior():
+    """The estimate starts from a ball sample that is already d s old (camera delay): its
+    phase is moved to the tick time on the orbit's speed, not taken as the phase now (which
+    read the delay as an error: the robot activated with xi3 ~ 5 d rad/s on the orbit)."""
+    est = _estimator()
+    est.dphi_prior = lambda varphi: 3.0          # the orbit's dvarphi, rad/s
+    x = est.update(0.015, _enc(0.015), _ball(0.0, varphi=1.0), 0.0)
+    assert math.isclose(x[1], 1.0 + 3.0 * 0.015, rel_tol=1e-12)
+    assert x[3] == 3.0
+
+
+def test_uncompensated_mode_takes_the_first_sample_as_current():
+    est = StateEstimator(FastButterfly(Butterfly(ButterflyParams())), EstimatorConfig(mode="uncompensated"))
+    est.dphi_prior = lambda varphi: 3.0
+    assert est.update(0.015, _enc(0.015), _ball(0.0, varphi=1.0), 0.0)[1] == 1.0
+
+
+def test_on_the_orbit_with_a_delayed_camera_the_robot_activates_near_xi_zero():
+    """The whole production stack (tools.simulate.run_sim: ControlLoop + DirectDrive), the
+    plant held exactly on the orbit, 60 Hz camera 15 ms late: the estimated xi3 at activation
+    and over the first 0.5 s stays within 0.02 rad/s (it was 0.075 before the first sample
+    was carried to the tick time)."""
+    from firmware_py.laws import LawConfig
+    from gains.table import GainTable
+    from tools.simulate import SimConfig, run_sim
+    r = run_sim(GainTable.default(), LawConfig(), SimConfig(h0_s=0.0, delay_s=0.015, camera_rate_hz=60.0,
+                                                           duration_s=1.0, record_every=1))
+    xi3 = r.series["xi3"][:250]
+    assert xi3.size > 100 and float(abs(xi3).max()) < 0.02
