@@ -45,11 +45,13 @@ from tools.wiring import direct_parts
 class _SimRobot:
     """One lock-step robot: its plant behind a `DirectDrive` + `DirectBallSensor`, its
     `Controller` built with its `FleetAgent`, wrapped in a `FleetController`, in the
-    production `ControlLoop` (stepped by the fleet's `LockstepExecutor`)."""
+    production `ControlLoop` (stepped by the fleet's `LockstepExecutor`). fields: the
+    controller builds its telemetry fields every tick (for a live stream, `fields`)."""
 
     def __init__(self, plan: RobotPlan, cfg: FleetSimConfig, table: GainTable,
                  law_cfg: LawConfig, est_cfg: EstimatorConfig, params: ButterflyParams,
-                 net: EmulatedNetwork, fleet: str, clock: SimClock, t: float) -> None:
+                 net: EmulatedNetwork, fleet: str, clock: SimClock, t: float,
+                 fields: bool = True) -> None:
         self.plan = plan
         self.id = plan.robot_id
         tau0 = plan.tau0_s if plan.tau0_s is not None else t - plan.h0_s
@@ -69,6 +71,8 @@ class _SimRobot:
         self.agent = FleetAgent(cfg.scheme, self.id, self.ex, schedule_origin_s=0.0,
                                 join_wait_s=cfg.join_wait_s)
         self.ctl = Controller(table, law_cfg, est_cfg, params, nu0=nu0, reference=self.agent)
+        if not fields:            # nobody reads them (no live stream): no per-tick field dict
+            self.ctl.record_fields, self.ctl.telemetry_fields = False, ()
         self.fc = FleetController(self.ctl, self.agent)
         self.loop = ControlLoop(self.drive, self.ball, clock, self.fc, LoopConfig(
             rate_hz=cfg.rate_hz, torque_limit_nm=law_cfg.torque_limit_nm, gc_freeze=False))
@@ -209,7 +213,7 @@ def run_fleet_lockstep(cfg: FleetSimConfig, table: GainTable | None = None,
             clock.sleep_until(t)                 # the world (plants, network) moves to t
             _plan_events(t, cfg, pending, robots, gone, events, state, ex, net, observer,
                          lambda p, t: _SimRobot(p, cfg, table, law_cfg, est_cfg, params, net,
-                                                fleet, clock, t))
+                                                fleet, clock, t, fields=observer is not None))
             if disturbance is not None:
                 disturbance(t, net)
             for i in ex.tick(t):                 # one production-loop tick of every robot
