@@ -61,8 +61,8 @@ def parse_endpoint(text: str) -> tuple[str, int]:
 
 class PlantBallSensor(BallSensor):
     """The plant's ball angle through a `BallChannel`: exposures k / fps_hz on the clock,
-    varphi from the plant's history (`plant.state_at`, plant time = clock time), visible
-    latency_s later."""
+    varphi from the plant's history (`plant.state_at`, plant time = clock time; an exposure
+    is taken once the plant has reached it), visible latency_s later."""
 
     def __init__(self, plant, clock: Clock, fps_hz: float = 60.0, latency_s: float = 0.015,
                  noise_rad: float = 0.0, dropout_intervals_s=(), seed: int = 0):
@@ -77,7 +77,7 @@ class PlantBallSensor(BallSensor):
     def latest(self) -> BallSample | None:
         now = self.clock.now()
         ch = self.channel
-        ch.sample_from(now, self._varphi_at)
+        ch.sample_from(min(now, self.plant.t_s), self._varphi_at)   # exposures the plant has reached
         return ch.latest(now)
 
 

@@ -223,28 +223,28 @@ class _RunRecord:
     def after_step(self, k: int, t: float, u: float, ctl) -> bool:
         """Book ACTIVE tick k (t s, torque u N*m held on the plant) after the controller's
         step; True if the run stops here (converged for long enough)."""
-        sc = self.sc
         ph, lo = ctl.last
         self.active += 1
         if lo.clipped:
             self.clipped += 1
-        rec = k % sc.record_every == 0
-        if rec:
-            x = self.plant.x
-            self.rec.add((("t", t), ("h", lo.h), ("s", lo.s), ("xi1", ph.xi[0]),
-                          ("xi2", ph.xi[1]), ("xi3", ph.xi[2]), ("dtheta", x[3]), ("u", u),
-                          ("theta_unwrapped", x[1]), ("x0", x[0]), ("x1", x[1]), ("x2", x[2]),
-                          ("x3", x[3]), ("t_ref", t + self.h0 + self.tau0), ("u_sync", lo.u_sync),
-                          ("est_x3", ctl.estimator.x[3])))
-        if abs(u) > self.max_abs_u:
+        if u > self.max_abs_u or -u > self.max_abs_u:
             self.max_abs_u = abs(u)
-        mx = self.max_xi
-        for i in range(3):
-            a = abs(ph.xi[i])
+        xi, mx = ph.xi, self.max_xi
+        for i in (0, 1, 2):
+            a = abs(xi[i])
             if a > mx[i]:
                 mx[i] = a
-        if rec and sc.stop_after_converged_s < math.inf:
-            if abs(t + self.h0 + self.tau0 - self.true_tau(self.plant.x[1])) <= BAND_MIN_S:
+        sc = self.sc
+        if k % sc.record_every:
+            return False
+        x = self.plant.x
+        t_ref = t + self.h0 + self.tau0
+        self.rec.add((("t", t), ("h", lo.h), ("s", lo.s), ("xi1", xi[0]), ("xi2", xi[1]),
+                      ("xi3", xi[2]), ("dtheta", x[3]), ("u", u), ("theta_unwrapped", x[1]),
+                      ("x0", x[0]), ("x1", x[1]), ("x2", x[2]), ("x3", x[3]), ("t_ref", t_ref),
+                      ("u_sync", lo.u_sync), ("est_x3", ctl.estimator.x[3])))
+        if sc.stop_after_converged_s < math.inf:
+            if abs(t_ref - self.true_tau(x[1])) <= BAND_MIN_S:
                 self.conv_since = t if self.conv_since is None else self.conv_since
                 if t - self.conv_since >= sc.stop_after_converged_s:
                     return True
