@@ -210,12 +210,14 @@ class MotorDriver(abc.ABC):
 
     def read(self) -> EncoderSample | None:
         """The newest encoder sample, or None if none has arrived yet. Never blocks long."""
-        self._require_open()
+        if not self._open:                # _require_open(), inline: every tick
+            self._require_open()
         return self._read_hook()
 
     def write(self, torque_nm: float) -> None:
         """Command a torque (N*m at the output). Non-finite values are refused."""
-        self._require_open()
+        if not self._open:                # _require_open(), inline: every tick
+            self._require_open()
         if not math.isfinite(torque_nm):
             raise ValueError(f"non-finite torque {torque_nm!r} refused")
         self._write_hook(float(torque_nm) if self._armed else 0.0)

@@ -87,7 +87,10 @@ class BallChannel:
             if self.noise_rad:
                 varphi_rad += self._gauss(0.0, self.noise_rad)
             self._pending.append(BallSample(te, x_m, y_m, self.quality, varphi_rad))
-        j = self._j = max(self._j + 1, math.floor((t_s - self._t_first) / self.period_s + 1e-9) + 1)
+        j = math.floor((t_s - self._t_first) / self.period_s + 1e-9) + 1
+        if j <= self._j:                  # max(self._j + 1, j) without the call (ints)
+            j = self._j + 1
+        self._j = j
         self.next_exposure_s = self._t_first + j * self.period_s
 
     def sample_from(self, now_s: float, varphi_at) -> None:
