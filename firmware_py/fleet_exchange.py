@@ -458,16 +458,15 @@ class FleetExchange:
         `tau_now_s` of `peers(now)`'s active views, without building them (every robot asks
         every tick; the 15-field views were a fifth of a lock-step fleet's time)."""
         cfg, out, lc = self.config, {}, self.config.latency_compensation_s
+        any_live, lo, hi = not cfg.require_liveliness, -cfg.jitter_tolerance_s, cfg.peer_timeout_s
         with self._lock:
-            for rid in sorted(self._robots):
-                rec = self._robots[rid]
+            for rid, rec in sorted(self._robots.items()):      # ids are unique: by id
                 acc = rec.accepted
                 if acc is None:
                     continue
                 age = now - acc.sent_local_s
-                if ((rec.alive or not cfg.require_liveliness) and now >= rec.untrusted_until_s
-                        and -cfg.jitter_tolerance_s <= age <= cfg.peer_timeout_s and rec.verified
-                        and acc.msg.status.contributing):    # PeerView.active, as in _view
+                if ((rec.alive or any_live) and now >= rec.untrusted_until_s and lo <= age <= hi
+                        and rec.verified and acc.msg.status.contributing):  # PeerView.active
                     out[rid] = acc.msg.tau_s + (max(age, 0.0) + lc) * acc.rate   # _tau_now's
         return out
 
