@@ -17,7 +17,7 @@ if TYPE_CHECKING:
 __all__ = ["ControlOutput", "Controller", "TickSink"]
 
 
-@dataclass(frozen=True, slots=True, init=False)
+@dataclass(frozen=True, slots=True)
 class ControlOutput:
     """What a controller returns each ACTIVE tick.
 
@@ -31,18 +31,6 @@ class ControlOutput:
     torque_nm: float
     fields: Mapping[str, float] = field(default_factory=dict)
     stop_reason: str | None = None
-
-    def __init__(self, torque_nm: float, fields: Mapping[str, float] | None = None,
-                 stop_reason: str | None = None) -> None:
-        # the generated __init__'s work (fields: a new dict if not given) through the
-        # slots' own setters: one output per tick, 0.7 -> 0.45 us
-        s_u, s_f, s_s = _OUTPUT_SETTERS
-        s_u(self, torque_nm)
-        s_f(self, {} if fields is None else fields)
-        s_s(self, stop_reason)
-
-
-_OUTPUT_SETTERS = tuple(getattr(ControlOutput, n).__set__ for n in ("torque_nm", "fields", "stop_reason"))
 
 
 @runtime_checkable

@@ -45,14 +45,7 @@ class DriveStatus(enum.IntEnum):
     ERROR = 3
 
 
-def _slot_setters(cls, names: str) -> tuple:
-    """The slots' own setters of a frozen slots dataclass (each bypasses its frozen
-    __setattr__). A sample is built every tick: set through these, an __init__ takes
-    ~0.5 us, the generated one (an object.__setattr__ call per field) ~0.85 us."""
-    return tuple(getattr(cls, n).__set__ for n in names.split())
-
-
-@dataclass(frozen=True, slots=True, init=False)
+@dataclass(frozen=True, slots=True)
 class EncoderSample:
     """One frame-joint measurement.
 
@@ -69,20 +62,8 @@ class EncoderSample:
     status: DriveStatus = DriveStatus.UNKNOWN
     error_code: int = 0
 
-    def __init__(self, t: float, angle_rad: float, velocity_rad_s: float,
-                 status: DriveStatus = DriveStatus.UNKNOWN, error_code: int = 0) -> None:
-        s_t, s_a, s_v, s_s, s_e = _ENCODER_SETTERS      # the dataclass __init__, faster
-        s_t(self, t)
-        s_a(self, angle_rad)
-        s_v(self, velocity_rad_s)
-        s_s(self, status)
-        s_e(self, error_code)
 
-
-_ENCODER_SETTERS = _slot_setters(EncoderSample, "t angle_rad velocity_rad_s status error_code")
-
-
-@dataclass(frozen=True, slots=True, init=False)
+@dataclass(frozen=True, slots=True)
 class BallSample:
     """One ball measurement from a camera.
 
@@ -101,22 +82,10 @@ class BallSample:
     quality: float = 1.0
     varphi_rad: float | None = None
 
-    def __init__(self, t: float, x_m: float, y_m: float, quality: float = 1.0,
-                 varphi_rad: float | None = None) -> None:
-        s_t, s_x, s_y, s_q, s_v = _BALL_SETTERS          # the dataclass __init__, faster
-        s_t(self, t)
-        s_x(self, x_m)
-        s_y(self, y_m)
-        s_q(self, quality)
-        s_v(self, varphi_rad)
-
     @property
     def inertial_angle_rad(self) -> float:
         """a = atan2(x_b, y_b): the ball's polar angle in the plane (from +y towards +x)."""
         return math.atan2(self.x_m, self.y_m)
-
-
-_BALL_SETTERS = _slot_setters(BallSample, "t x_m y_m quality varphi_rad")
 
 
 class Clock(abc.ABC):
