@@ -196,11 +196,11 @@ def test_realtime_applied_recorded_and_undone():
 
 
 def test_realtime_refused_without_privileges_falls_back_with_warning():
-    """An unprivileged process (root drops to nobody after its imports) is refused."""
-    import resource
-    if os.geteuid() != 0 and resource.getrlimit(resource.RLIMIT_RTPRIO)[0] > 0:
-        pytest.skip("this user may use SCHED_FIFO: nothing is refused")
-    code = ("import json, os; from firmware_py.realtime import *; "
+    """An unprivileged process is refused: the child lowers its real-time priority limit to
+    0 (always allowed) and, run as root, drops to nobody after its imports - so the refusal
+    is produced for any user, root included, and never skipped."""
+    code = ("import json, os, resource; from firmware_py.realtime import *; "
+            "resource.setrlimit(resource.RLIMIT_RTPRIO, (0, 0)); "
             "os.geteuid() == 0 and os.setuid(65534); "
             "r = apply_realtime(RealtimeConfig(enabled=True, lock_memory=False)); "
             "print(json.dumps(r.as_dict()))")
