@@ -28,7 +28,7 @@ def test_check_measures_the_offset_of_a_fleet_robot_from_its_self_times():
     robot = subprocess.Popen(_bfly(
         "run", "--backend", "sim", "--clock", "wall", "--fleet", fleet, "--robot-id", "1",
         "--scheme", "clock", "--time-source", "system", "--clock-offset", str(INJECTED_S),
-        "--zenoh-listen", f"tcp/127.0.0.1:{port}", "--duration", "7", "--no-stream"),
+        "--zenoh-listen", f"tcp/127.0.0.1:{port}", "--duration", "8", "--no-stream"),
         stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True, env=dict(os.environ))
     m = FleetMemberConfig(fleet=fleet, robot_id=0, scheme="clock", time_source="system",
                           connect_endpoints=(f"tcp/127.0.0.1:{port}",))
@@ -37,7 +37,12 @@ def test_check_measures_the_offset_of_a_fleet_robot_from_its_self_times():
     sub = spy.declare_subscriber(f"bfly/{fleet}/*/self_time",
                                  lambda s: heard.add(str(s.key_expr).split("/")[2]))
     try:
-        time.sleep(2.5)                        # the robot starts and gets onto its orbit
+        # the robot starts (its imports take 1-5 s under load) and gets onto its orbit:
+        # wait for its first self-time, then a second more, not a fixed time
+        t_end = time.monotonic() + 30.0
+        while "1" not in heard and robot.poll() is None and time.monotonic() < t_end:
+            time.sleep(0.05)
+        time.sleep(1.0)
         assert robot.poll() is None, robot.stderr.read()
         checks, data = fleet_clock_checks(m, window_s=2.0)
         tokens = [str(r.ok.key_expr) for r in spy.liveliness().get(f"bfly/{fleet}/*/alive")]
