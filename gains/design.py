@@ -17,55 +17,9 @@ from gains.models.butterfly import Butterfly, ButterflyParams
 from gains.orbit import Orbit, OrbitSpec, build_orbit
 from gains.riccati import (HamiltonianFlow, PeriodicLQRResult, RiccatiError,
                            controllability_gramian, periodic_lqr)
-from gains.config_validation import require_finite, require_positive, require_range
+from gains.specs import MAX_CELLS, MAX_WEIGHT, DesignConfig  # noqa: F401  (re-exported)
 from gains.sync import SyncTerms, hermite_gain, riccati_derivative, solve_n, sync_terms
 from gains.transverse import TransverseModel
-
-
-#: bounds of the design numerics: weights beyond 1e9 (or R below 1e-9) leave the Riccati
-#: solution to rounding; a grid beyond 16384 cells needs GBs (the cost is linear in cells)
-MAX_WEIGHT = 1e9
-MAX_CELLS = 16384
-
-
-@dataclass(frozen=True)
-class DesignConfig:
-    """LQR weights and numerics of a design.
-
-    Q: diagonal of the xi weight (paper: 20, 1, 1); R: input weight (paper: 2e4);
-    q_h: weight on the lateness h in the extended design for law (17);
-    cells: number of uniform phase cells (= gain-table grid); b_min: Theorem 1 threshold
-    on min |b(theta)|; method: Riccati method used for the table ("schur" or "sweep"; the
-    other one is always run as a cross-check).
-    """
-
-    Q: tuple[float, float, float] = (20.0, 1.0, 1.0)
-    R: float = 2.0e4
-    q_h: float = 0.1
-    cells: int = 2048
-    b_min: float = 1.0
-    method: str = "schur"
-    Q_tvlqr: tuple[float, float, float, float] = (20.0, 20.0, 1.0, 1.0)
-
-    def __post_init__(self):
-        require_finite("Q", *self.Q)
-        if min(self.Q) < 0:
-            raise ValueError(f"Q must be positive semidefinite (all diagonal entries >= 0), got {self.Q}")
-        if max(self.Q) > MAX_WEIGHT or max(self.Q_tvlqr) > MAX_WEIGHT:
-            raise ValueError(f"Q entries must be at most {MAX_WEIGHT:g}, got {self.Q}")
-        require_positive("R", self.R)
-        require_range("R", self.R, 1.0 / MAX_WEIGHT, MAX_WEIGHT)
-        require_positive("q_h", self.q_h)
-        require_range("q_h", self.q_h, 0.0, MAX_WEIGHT)
-        if self.cells < 64 or self.cells % 32 or self.cells > MAX_CELLS:
-            raise ValueError(f"cells must be a multiple of 32 in 64..{MAX_CELLS} (memory and time "
-                             f"grow with it: the default 2048 takes ~2 s), got {self.cells}")
-        require_positive("b_min", self.b_min)
-        require_finite("Q_tvlqr", *self.Q_tvlqr)
-        if min(self.Q_tvlqr) < 0:
-            raise ValueError(f"Q_tvlqr must be positive semidefinite, got {self.Q_tvlqr}")
-        if self.method not in ("schur", "sweep"):
-            raise ValueError(f"method must be 'schur' or 'sweep', got {self.method!r}")
 
 
 @dataclass

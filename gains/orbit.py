@@ -19,37 +19,13 @@ from scipy.optimize import brentq
 
 from gains.models.butterfly import Butterfly
 from gains.spectral import PeriodicInterpolant, cumulative_integral, uniform_grid
-from gains.config_validation import require_finite, require_positive
+from gains.specs import OrbitSpec  # noqa: F401  (re-exported: the orbit's settings)
 
 TWO_PI = 2.0 * math.pi
 
 
 class OrbitError(ValueError):
     """The requested orbit cannot be built (unreachable period, singular constraint)."""
-
-
-@dataclass(frozen=True)
-class OrbitSpec:
-    """What orbit to build.
-
-    period_s: requested period T.
-    c1, c2: the lab's correction terms of the constraint.
-    grid: number of uniform phase samples used for the spectral solution.
-    dphi_min_rad_s: the slowest ball speed accepted (monotonicity margin of (4)).
-    """
-
-    period_s: float = 4.77
-    c1: float = 0.008
-    c2: float = -0.016
-    grid: int = 4096
-    dphi_min_rad_s: float = 0.1
-
-    def __post_init__(self):
-        require_positive("period_s", self.period_s)
-        require_finite("c1/c2", self.c1, self.c2)
-        if self.grid < 256 or self.grid % 2:
-            raise ValueError(f"orbit grid must be an even number >= 256, got {self.grid}")
-        require_positive("dphi_min_rad_s", self.dphi_min_rad_s)
 
 
 class Constraint:

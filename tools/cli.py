@@ -42,7 +42,10 @@ COMMANDS = {
 NO_CONFIG = ("compare", "report", "bench", "track", "calibrate", "monitor")
 
 
-def _parser() -> argparse.ArgumentParser:
+def _parser(build=None) -> argparse.ArgumentParser:
+    """The `bfly` parser. build: the names of the commands whose options are added (each
+    one imports its module), None = all of them; the others get their name and help only.
+    `main` builds the one command it runs, so that a command imports only what it uses."""
     p = argparse.ArgumentParser(prog="bfly", description="Orbital stabilization and time "
                                 "synchronization of underactuated robots (Butterfly robot).")
     sub = p.add_subparsers(dest="command", metavar="COMMAND")
@@ -50,6 +53,8 @@ def _parser() -> argparse.ArgumentParser:
     import importlib
     for name, (module, help_) in COMMANDS.items():
         sp = sub.add_parser(name, help=help_, description=help_)
+        if build is not None and name not in build:
+            continue
         sp.add_argument("--config", metavar="FILE", help="TOML config file (strict schema)")
         mod = importlib.import_module(module)
         mod.add_arguments(sp)
@@ -117,7 +122,8 @@ def check_options(args) -> None:
 
 
 def main(argv=None) -> int:
-    args = _parser().parse_args(argv)
+    argv = sys.argv[1:] if argv is None else list(argv)
+    args = _parser(build=argv[:1]).parse_args(argv)      # the command: argv[0] (no top options)
     from tools.common import Terminated, sigterm_raises
     try:
         with sigterm_raises():

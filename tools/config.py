@@ -8,9 +8,8 @@ from __future__ import annotations
 
 import dataclasses
 
-from gains.design import DesignConfig
 from gains.models.butterfly import ButterflyParams
-from gains.orbit import OrbitSpec
+from gains.specs import DesignConfig, OrbitSpec   # not gains.design / gains.orbit: no SciPy
 from gains.config_validation import ConfigError, from_dict, load_toml
 
 SECTIONS: dict[str, type] = {}

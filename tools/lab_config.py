@@ -95,7 +95,7 @@ class CameraSection:
         self.capture_config()
 
     def capture_config(self):
-        from vision.capture import CaptureConfig
+        from vision.capture_config import CaptureConfig   # not vision.capture: no cv2
         return CaptureConfig(source=self.source, backend=self.backend, width_px=self.width_px,
                              height_px=self.height_px, fps_hz=self.fps_hz, fourcc=self.fourcc,
                              exposure_s=self.exposure_s, buffer_size_frames=self.buffer_size_frames,
