@@ -21,8 +21,11 @@ demo: $(STAMP)
 
 # The simulated-clock tests on two workers, then the wall-clock ones (marked `realtime` in
 # tests/conftest.py) one at a time; both halves always run, the target fails if either did.
+# The sources are byte-compiled first (~0.6 s): where PYTHONDONTWRITEBYTECODE is set, every
+# `bfly` process the tests start would otherwise compile each module it imports (~0.15 s each).
 PYTEST := $(BIN)/python -m pytest -q -p no:cacheprovider
 test: $(STAMP)
+	@$(BIN)/python -m compileall -q -j 0 gains firmware_py hal vision sim_hal tools >/dev/null
 	@$(PYTEST) -m "not realtime" -n 2 --dist loadfile tests; a=$$?; \
 	$(PYTEST) -m realtime tests; b=$$?; \
 	echo "make test: simulated-clock half exit $$a, real-time half exit $$b"; \
