@@ -35,6 +35,9 @@ from firmware_py.fleet_watch import FleetWatch
 from firmware_py.fleet_zenoh import ZenohFleet, zenoh_config
 from firmware_py.reference import SCHEMES
 
+#: the names Zenoh gives its runtime's threads (the exchange's transport)
+ZENOH_RUNTIME_THREADS = r"(app|acc|net|tx|rx)-\d+"
+
 
 @dataclass(frozen=True)
 class FleetMemberConfig:
@@ -200,6 +203,13 @@ class FleetMember:
         if self._watch is not None:
             out.update(self._watch.report())
         return out
+
+    def transport_threads(self) -> list[tuple[str, int]]:
+        """(name, thread id) of the threads carrying the exchange: Zenoh's runtime pools
+        (named app-N, acc-N, net-N, tx-N, rx-N; one set per process), for real-time
+        scheduling (`firmware_py.realtime`)."""
+        from firmware_py.realtime import native_threads
+        return native_threads(ZENOH_RUNTIME_THREADS)
 
     def close(self) -> None:
         if self.time_source is not None:

@@ -251,6 +251,11 @@ class CanLink:
     def bus(self):
         return self._bus
 
+    def io_threads(self) -> list[tuple[str, int]]:
+        """[(name, native thread id)] of the receive thread while it runs, else []."""
+        th = self._thread
+        return [(th.name, th.native_id)] if th is not None and th.is_alive() else []
+
     @property
     def failed(self) -> str | None:
         """Why the bus stopped working (send or receive error), or None."""

@@ -312,6 +312,9 @@ class CanMotorDriver(MotorDriver):
         return DriveStatus.UNKNOWN
 
     # -- supervision -----------------------------------------------------------------
+    def io_threads(self) -> list[tuple[str, int]]:
+        return self._link.io_threads() if self._link is not None else []
+
     def check(self, now: float) -> None:
         """Raise DriveFault (with the reason) if the drive is faulty, silent or stale.
 

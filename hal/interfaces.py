@@ -252,6 +252,11 @@ class MotorDriver(abc.ABC):
         Default: nothing to check. Backends with supervision override this.
         """
 
+    def io_threads(self) -> list[tuple[str, int]]:
+        """(name, native thread id) of the threads this backend runs to receive for the
+        loop (a CAN receive thread), for real-time scheduling. Default: none."""
+        return []
+
 
 class BallSensor(abc.ABC):
     """The latest ball sample, or None. A context manager; `close` is idempotent."""
@@ -265,6 +270,11 @@ class BallSensor(abc.ABC):
 
     def close(self) -> None:
         """Stop capturing. Idempotent."""
+
+    def io_threads(self) -> list[tuple[str, int]]:
+        """(name, native thread id) of the threads capturing for the loop (started by
+        `open`), for real-time scheduling. Default: none (polled from the loop's thread)."""
+        return []
 
     def __enter__(self):
         self.open()

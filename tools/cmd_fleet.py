@@ -122,9 +122,10 @@ def _process_arguments(p):
     p.add_argument("--hil", action="store_true", help="processes: each robot a bfly sim-robot "
                    "+ bfly run --backend can pair over slcan")
     p.add_argument("--rt-priority", type=int, dest="rt_priority", metavar="P",
-                   help="processes: SCHED_FIFO at P for every robot process (and with --hil "
-                        "every sim-robot), where permitted (default: 10 with --hil, else "
-                        "normal scheduling; 0: normal)")
+                   help="processes: every robot's `bfly run --realtime --rt-priority P` (its "
+                        "loop at SCHED_FIFO P, its CAN receive thread at P+1, its Zenoh threads "
+                        "at P-1) and with --hil every sim-robot at SCHED_FIFO P, where permitted "
+                        "(default: 10 with --hil, else normal scheduling; 0: normal)")
     p.add_argument("--h0", dest="h0_list", metavar="H0,H0,...",
                    help="processes: each robot's initial lateness, s (default: from --spread)")
     p.add_argument("--clock-offsets", dest="clock_offsets", metavar="S,S,...",
@@ -410,9 +411,27 @@ def _process_lines(m: dict) -> list[str]:
                        f"p99 {t['lateness_p99_ms']:.3f} max {t['lateness_max_ms']:.3f} ms, compute p99 "
                        f"{t['compute_p99_ms']:.3f} ms, overruns {t['overruns']}, skipped "
                        f"{t['skipped_deadlines']}; {(m.get('stop_reasons') or {}).get(rid)}")
+    for rid, run in sorted((m.get("runs") or {}).items()):
+        threads = ((run or {}).get("realtime") or {}).get("applied", {}).get("threads")
+        if threads:
+            out.append(f"robot {rid} threads: " + realtime_summary(threads))
     if m.get("cpu"):
         out.append("CPU (core share)       " + ", ".join(f"{k} {v:.2f}" for k, v in m["cpu"].items()))
     return out
+
+
+def realtime_summary(threads: dict) -> str:
+    """`bfly run`'s realtime.applied.threads in one line: each role's policies and priorities
+    as the kernel granted them, e.g. "loop SCHED_FIFO 10, io SCHED_FIFO 11 (1), transport
+    SCHED_FIFO 9 (12)" (thread counts in brackets)."""
+    by_role: dict = {}
+    for t in threads.values():
+        by_role.setdefault(t["role"], []).append(f"{t['policy']} {t['priority']}")
+    parts = []
+    for role, pols in by_role.items():
+        kinds = sorted(set(pols))
+        parts.append(f"{role} {'/'.join(kinds)}" + ("" if role == "loop" else f" ({len(pols)})"))
+    return ", ".join(parts)
 
 
 def main(argv=None) -> int:

@@ -118,20 +118,26 @@ def open_stream(args, columns, torque_limit_nm: float, rate_hz: float, extra=Non
     return hub.start(), sink
 
 
-def _realtime(args, lab, prog):
-    """[realtime] for the loop thread (this one), after the helper threads started; the
-    simulated clock runs in lock-step, so there it is recorded as not applied."""
+def _realtime(args, lab, prog, driver, ball, member):
+    """[realtime] for the loop thread (this one) and the threads feeding it - the
+    driver's and the ball sensor's receive threads, the fleet's transport - once they
+    exist and the start-up is done (`firmware_py.realtime`); the lock-step simulated clock
+    has no real time, so there it is recorded as not applied."""
     from firmware_py.realtime import RealtimeReport, apply_realtime
-    if args.backend == "sim":
+    if args.backend == "sim" and args.clock != "wall":
         rep = RealtimeReport()
         if lab.realtime.enabled:
             rep.warnings.append("[realtime] not applied: --backend sim runs on a simulated clock")
     else:
-        rep = apply_realtime(lab.realtime)
+        rep = apply_realtime(lab.realtime, driver.io_threads() + ball.io_threads(),
+                             member.transport_threads() if member is not None else ())
     for w in rep.warnings:
         print(f"bfly run: warning: {w}", file=sys.stderr)
     if rep.applied:
-        prog(f"run: real-time {rep.applied}")
+        threads = rep.applied.get("threads", {})
+        prog("run: real-time " + ", ".join(f"{k} {v}" for k, v in rep.applied.items()
+                                           if k != "threads")
+             + "".join(f"; {n}: {t['policy']} {t['priority']}" for n, t in threads.items()))
     return rep
 
 
@@ -203,7 +209,7 @@ def _build(args, cfg, table, lc, lab):
     return clock, robot.driver, robot.ball, truth, ctl, loop_ctl, member
 
 
-def _run_loop(args, lc, lcfg, lab, prog, clock, driver, ball, loop_ctl, sink):
+def _run_loop(args, lc, lcfg, lab, prog, clock, driver, ball, loop_ctl, sink, member):
     from firmware_py.loop import ControlLoop, open_loop_telemetry
     try:
         with driver:
@@ -211,12 +217,13 @@ def _run_loop(args, lc, lcfg, lab, prog, clock, driver, ball, loop_ctl, sink):
             try:
                 for w in getattr(ball, "settings_warnings", ()):
                     print(f"bfly run: warning: {w}", file=sys.stderr)
-                rt = _realtime(args, lab, prog)
+                rt = _realtime(args, lab, prog, driver, ball, member)
                 try:
                     tel = open_loop_telemetry(args.telemetry, loop_ctl, lcfg, metadata={
                         "backend": args.backend, "law": lc.law, "h0_s": args.h0,
                         "realtime": rt.as_dict(), "config": _lab_dict(lab)})
-                    return ControlLoop(driver, ball, clock, loop_ctl, lcfg, tel, sink=sink).run()
+                    res = ControlLoop(driver, ball, clock, loop_ctl, lcfg, tel, sink=sink).run()
+                    return res, rt.as_dict()
                 finally:
                     rt.restore()
             finally:
@@ -284,7 +291,8 @@ def run(args) -> int:
         if sink is not None:
             prog(f"live stream bfly/{sink.fleet}/{sink.robot_id}/telemetry at {args.stream_rate:g} Hz "
                  f"-> {' '.join(args.stream_connect)} (watch: bfly monitor; off: --no-stream)")
-        result = _run_loop(args, lc, lcfg, lab, prog, clock, driver, ball, loop_ctl, sink)
+        result, rt = _run_loop(args, lc, lcfg, lab, prog, clock, driver, ball, loop_ctl, sink,
+                               member)
         if member is not None:
             fleet_rep = _leave_fleet(member, clock, result)
     finally:
@@ -293,6 +301,7 @@ def run(args) -> int:
         if member is not None:
             member.close()
     m = _run_metrics(args, lc, truth, result, fleet_rep)
+    m["realtime"] = rt
     if args.plot:
         _plot(args, table, m)
         prog(f"plot written to {args.plot}")

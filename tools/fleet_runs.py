@@ -71,11 +71,11 @@ class RunsPlan:
     bursts of bad traffic, at this time and 1 s later (`hostile_forged` forgeries under
     robot 1's id, `hostile_flood` flood messages each). attack: (t, d[, rate[, (spread,
     timeout)]]) for `tools.fleet_attack.start_attack`; the run ends 0.5 s after it.
-    rt_priority: every thread of every robot process (its loop, CAN receive, Zenoh) at
-    SCHED_FIFO this priority, set by the parent once the robot's loop runs (its first
-    telemetry rows: its start-up - imports, gain table, session - at FIFO would starve the
-    running robots and sim-robots for a second) (None: with hil, hil_rt_priority; else
-    normal scheduling; 0: normal)."""
+    rt_priority: every robot's `bfly run --realtime --rt-priority P`: the robot puts its
+    loop at SCHED_FIFO P, its CAN receive thread at P + 1 and its Zenoh threads at P - 1
+    itself, after its start-up (`firmware_py.realtime`; each run's JSON "realtime" says
+    what the kernel granted) (None: with hil, hil_rt_priority; else normal scheduling;
+    0: normal)."""
 
     h0_s: tuple[float, ...] = ()
     clock_offsets_s: tuple[float, ...] = ()
@@ -142,6 +142,10 @@ def robot_command(cfg: FleetSimConfig, plan: RunsPlan, rp: RobotPlan, fleet: str
         cmd.append(f"--clock-drift-ppm={plan.clock_drifts_ppm[i]!r}")
     if plan.fleet_key:
         cmd += ["--fleet-key", str(Path(plan.fleet_key).resolve())]
+    prio = plan.rt_priority if plan.rt_priority is not None else (
+        plan.hil_rt_priority if plan.hil else None)
+    if prio:
+        cmd += ["--realtime", f"--rt-priority={prio}"]
     s = plan.stream
     if s is not None and getattr(s, "enabled", True):
         cmd += ["--stream-rate", repr(s.rate_hz), "--fleet-name", fleet,
@@ -251,8 +255,6 @@ class _RunsFleet:
         self.ev = {"launches": {}, "stops": {}, "kills": {}, "sync_off_s": None}
         self.hostile = None
         self.cpu: dict[str, dict] = {}
-        self.rt_pending: set[int] = set()
-        self.rt_applied: dict = {}
         self.origin = self.t_end = math.nan
 
     def start_helpers(self, plans) -> None:
@@ -323,40 +325,11 @@ class _RunsFleet:
         cmd = robot_command(self.cfg, self.plan, p, self.fleet, self.port, self.wd,
                             self.backend[i], self.h0[i])
         self.robots[i] = _popen(cmd, self.wd, f"robot_{i}")
-        self.rt_pending.add(i)
         self.ev["launches"][i] = self.cfg.launch_of(i)     # planned (the metrics' groups)
         self.ev.setdefault("launched_at_s", {})[i] = now
         self.write_pids()
         self._say(f"t = {now:5.2f} s: launched robot {i} (pid {self.robots[i].pid}) on "
                   f"127.0.0.{2 + i}")
-
-    def _realtime(self) -> None:
-        """SCHED_FIFO for every thread of each robot whose loop has started (see
-        RunsPlan.rt_priority); a refusal is said once and the fleet runs without it."""
-        prio = self.plan.rt_priority
-        if prio is None:
-            prio = self.plan.hil_rt_priority if self.plan.hil else None
-        for i in list(self.rt_pending):
-            po = self.robots[i]
-            if not prio or po.poll() is not None:
-                self.rt_pending.discard(i)
-                continue
-            try:
-                with open(self.wd / f"telemetry_{i}.csv", "rb") as fh:
-                    if fh.read(65536).count(b"\n") < 4:       # header only: no rows yet
-                        continue
-                for tid in os.listdir(f"/proc/{po.pid}/task"):
-                    os.sched_setscheduler(int(tid), os.SCHED_FIFO, os.sched_param(prio))
-                self.rt_pending.discard(i)
-                self.rt_applied[i] = time.monotonic() - self.origin
-            except FileNotFoundError:
-                continue
-            except OSError as exc:
-                self.rt_pending.discard(i)
-                if not self.rt_applied.get("refused"):
-                    self.rt_applied["refused"] = str(exc)
-                    print(f"bfly fleet: warning: SCHED_FIFO {prio} for the robot processes not "
-                          f"permitted ({exc}); they run with normal scheduling", file=sys.stderr)
 
     def write_pids(self) -> None:
         """wd/pids.json: {process name: pid} of every child started so far."""
@@ -372,11 +345,10 @@ class _RunsFleet:
     def _sleep_until(self, t_abs: float) -> None:
         """Sleep in steps of <= 0.25 s, reading the children's CPU times meanwhile."""
         while (dt := t_abs - time.monotonic()) > 0:
-            time.sleep(min(dt, 0.1 if self.rt_pending else 0.25))
+            time.sleep(min(dt, 0.25))
             self._read_cpu()
 
     def _read_cpu(self) -> None:
-        self._realtime()
         now = time.monotonic()
         for name, po in [(f"robot_{i}", po) for i, po in self.robots.items()] + \
                 list(self.helpers.items()):
@@ -444,7 +416,6 @@ def run_fleet_of_runs(cfg: FleetSimConfig, plan: RunsPlan = RunsPlan(), workdir=
     res = merge_runs(cfg, wd, run.origin, run.ev, table, law_cfg)
     m = res.metrics
     m.update(workdir=str(wd), fleet=fleet, terminated_at_s=terminated_at, cpu=run.cpu_fractions(),
-             sched_fifo_at_s={str(k): v for k, v in run.rt_applied.items()},
              exit_codes={str(i): po.returncode for i, po in sorted(run.robots.items())},
              helper_exit_codes={k: po.returncode for k, po in run.helpers.items()})
     if plan.attack is not None:

@@ -201,6 +201,9 @@ class CameraBallSensor(BallSensor):
         for t in self._threads:
             t.start()
 
+    def io_threads(self) -> list[tuple[str, int]]:
+        return [(t.name, t.native_id) for t in self._threads if t.is_alive()]
+
     def close(self) -> None:
         """Stop both threads and release the device. Idempotent."""
         self._stop.set()

@@ -121,19 +121,89 @@ def test_system_time_source_robots_measure_and_warn_about_their_schedule_offset(
         assert err.count("warning: schedule offset to robot") == 1, err
 
 
+class _ProcThreads:
+    """Reads the robot processes' threads from /proc/<pid>/task/*/stat while a fleet runs
+    (pids from the run's pids.json): per robot {tid: {(comm, policy, rt priority) read}}
+    (the loop restores the policies when it ends); `seen_other[i]`: its main thread was
+    read at SCHED_OTHER first."""
+
+    def __init__(self, wd):
+        import threading
+        self.wd, self.last, self.seen_other = wd, {}, {}
+        self._stop = threading.Event()
+        self._th = threading.Thread(target=self._run, daemon=True)
+        self._th.start()
+
+    @staticmethod
+    def _read(pid):
+        import os
+        out = {}
+        for tid in os.listdir(f"/proc/{pid}/task"):
+            with open(f"/proc/{pid}/task/{tid}/stat") as fh:
+                head, rest = fh.read().rsplit(")", 1)
+            f = rest.split()
+            out[int(tid)] = (head.split("(", 1)[1], int(f[38]), int(f[37]))   # policy, prio
+        return out
+
+    def _run(self):
+        while not self._stop.wait(0.05):
+            try:
+                pids = json.loads((self.wd / "pids.json").read_text())
+            except (OSError, ValueError):
+                continue
+            for name, pid in pids.items():
+                if not name.startswith("robot_"):
+                    continue
+                try:
+                    threads = self._read(pid)
+                except (OSError, ValueError, IndexError):
+                    continue                        # ended (or not yet there)
+                i = name[len("robot_"):]
+                self.seen_other.setdefault(i, threads.get(pid, ("", 1, 0))[1] == 0)
+                for tid, rec in threads.items():
+                    self.last.setdefault(i, {}).setdefault(tid, set()).add(rec)
+
+    def stop(self):
+        self._stop.set()
+        self._th.join(timeout=5)
+
+
 def test_hil_pairs_two_sim_robots_and_bfly_run_over_slcan(tmp_path):
     """`bfly fleet --hil` in short: each robot a `bfly sim-robot` (slcan over TCP, ball over
-    UDP) driven by `bfly run --backend can --fleet ...` (four processes), SCHED_FIFO where
-    permitted. h0 0.3 and 1.0 s, as the sim pair above (with +-2 s one robot's ball stalled at
+    UDP) driven by `bfly run --backend can --fleet ... --realtime --rt-priority 10` (four
+    processes). Each robot schedules itself once started: read from /proc while it runs,
+    its loop (main) thread is at SCHED_FIFO 10, its CAN receive thread at 11 and Zenoh's
+    threads at 9 - what its JSON reports - and the main thread was at SCHED_OTHER during the
+    start-up. h0 0.3 and 1.0 s, as the sim pair above (with +-2 s one robot's ball stalled at
     a slow phase while the sync term pulled it in, in 3 of 5 runs: docs/fleet.md)."""
     cfg = FleetSimConfig(robots=2, scheme="average", duration_s=12.0, rate_hz=200.0)
-    r = run_fleet_of_runs(cfg, RunsPlan(hil=True, h0_s=(0.3, 1.0)), workdir=str(tmp_path))
+    watch = _ProcThreads(tmp_path)
+    try:
+        r = run_fleet_of_runs(cfg, RunsPlan(hil=True, h0_s=(0.3, 1.0)), workdir=str(tmp_path))
+    finally:
+        watch.stop()
     m = r.metrics
     print(f"\n[fleet hil] exit codes {m['exit_codes']}, sync {m['t_sync_after_launch_s']}")
     assert m["helper_exit_codes"] == {"sim_robot_0": 0, "sim_robot_1": 0}
     runs = m["runs"]
     assert all(v is not None and v["backend"] == "can" and v["fleet"]["scheme"] == "average"
                for v in runs.values())
+    for i, v in runs.items():
+        rt = v["realtime"]
+        assert rt["warnings"] == [] and rt["applied"]["sched_policy"] == "SCHED_FIFO"
+        threads, seen = rt["applied"]["threads"], watch.last[i]
+        roles = {t["role"] for t in threads.values()}
+        assert roles == {"loop", "io", "transport"}, threads
+        for t in threads.values():
+            want = {"loop": 10, "io": 11, "transport": 9}[t["role"]]
+            assert (t["policy"], t["priority"]) == ("SCHED_FIFO", want), t
+            assert {r[1:] for r in seen[t["tid"]]} >= {(1, want)}, (t, seen.get(t["tid"]))
+        io = [t for n, t in threads.items() if t["role"] == "io"]
+        assert len(io) == 1 and next(iter(threads)) == "loop"
+        print(f"[fleet hil] robot {i} threads from /proc: "
+              f"{sorted(set().union(*seen.values()))}; main at SCHED_OTHER first: "
+              f"{watch.seen_other.get(i)}")
+        assert watch.seen_other.get(i), "the robot was at FIFO during its start-up"
     ran = [i for i, v in runs.items() if v["timing_ms"]["n_ticks"] > 5 * cfg.rate_hz]
     for i in ran:
         if len(ran) == 2:

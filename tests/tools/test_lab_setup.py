@@ -6,6 +6,7 @@ import json
 import os
 import subprocess
 import sys
+import threading
 import time
 from pathlib import Path
 
@@ -188,6 +189,23 @@ def test_realtime_applied_recorded_and_undone():
     finally:
         rep.restore()
     assert os.sched_getscheduler(0) == before
+    # a feeding thread at io_priority (default loop + 1), put back by restore()
+    e = threading.Event()
+    th = threading.Thread(target=e.wait)
+    th.start()
+    try:
+        rep = apply_realtime(RealtimeConfig(enabled=True, priority=10, lock_memory=False),
+                             io_threads=[("rx", th.native_id)])
+        try:
+            assert rep.applied["threads"]["rx"] == {"tid": th.native_id, "role": "io",
+                                                    "policy": "SCHED_FIFO", "priority": 11}
+            assert os.sched_getscheduler(th.native_id) == os.SCHED_FIFO
+        finally:
+            rep.restore()
+        assert os.sched_getscheduler(th.native_id) == os.SCHED_OTHER
+    finally:
+        e.set()
+        th.join()
     bad = apply_realtime(RealtimeConfig(enabled=True, sched_policy="other", cpu_affinity=(4095,),
                                         lock_memory=False))
     assert bad.applied == {"sched_policy": "SCHED_OTHER"} and "4095" in bad.warnings[0]
@@ -199,17 +217,24 @@ def test_realtime_refused_without_privileges_falls_back_with_warning():
     """An unprivileged process is refused: the child lowers its real-time priority limit to
     0 (always allowed) and, run as root, drops to nobody after its imports - so the refusal
     is produced for any user, root included, and never skipped."""
-    code = ("import json, os, resource; from firmware_py.realtime import *; "
+    code = ("import json, os, resource, threading; from firmware_py.realtime import *; "
             "resource.setrlimit(resource.RLIMIT_RTPRIO, (0, 0)); "
             "os.geteuid() == 0 and os.setuid(65534); "
-            "r = apply_realtime(RealtimeConfig(enabled=True, lock_memory=False)); "
+            "e = threading.Event(); th = threading.Thread(target=e.wait, name='rx'); th.start(); "
+            "r = apply_realtime(RealtimeConfig(enabled=True, lock_memory=False), "
+            "io_threads=[('rx', th.native_id)]); e.set(); "
             "print(json.dumps(r.as_dict()))")
     p = subprocess.run([sys.executable, "-c", code], cwd=ROOT, capture_output=True, text=True,
                        timeout=60)
     assert p.returncode == 0, p.stderr
     out = json.loads(p.stdout)
-    assert out["applied"] == {} and "SCHED_FIFO" in out["warnings"][0]
-    assert "limits.conf" in out["warnings"][0]
+    assert "SCHED_FIFO" in out["warnings"][0] and "limits.conf" in out["warnings"][0]
+    # the I/O thread's refusal is reported, and what the kernel kept it at
+    assert "threads feeding the loop: rx (" in out["warnings"][1]
+    threads = out["applied"].pop("threads")
+    assert out["applied"] == {}
+    assert {n: (t["role"], t["policy"]) for n, t in threads.items()} == {
+        "loop": ("loop", "SCHED_OTHER"), "rx": ("io", "SCHED_OTHER")}
 
 
 def test_realtime_checks_report_kernel_and_privileges():
