@@ -88,7 +88,8 @@ class StateEstimator:
         self.d_hat = 0.0          # estimated unmodelled frame torque (friction), N*m
         self.measured = None      # (exposure time, varphi) of the newest valid ball sample
         # the per-tick calls and settings, looked up once (the estimator runs every tick)
-        self._heun, self._input_gain = model.heun, model.input_gain
+        self._heun_steps, self._input_gain = model.K.heun_steps, model.input_gain
+        self._P, self._T = model.P, model.T
         self._max_step, self._history_s = cfg.max_step_s, cfg.history_s
         self._comp = cfg.mode == "compensated"
 
@@ -114,11 +115,7 @@ class StateEstimator:
         n = max(1, int(math.ceil(dt / self._max_step - 1e-9)))
         h = dt / n
         x = self.x
-        u = u + self.d_hat
-        heun = self._heun
-        for _ in range(n):
-            x = heun(x, u, h)
-        self.x = x
+        self.x = list(self._heun_steps(self._P, self._T, x[0], x[1], x[2], x[3], u + self.d_hat, h, n))
         self.t = t
 
     def _ball_varphi(self, ball, tc: float, ref: float) -> float | None:

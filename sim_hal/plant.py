@@ -20,7 +20,7 @@ from dataclasses import dataclass, replace
 import numpy as np
 
 from gains.models.butterfly import Butterfly, ButterflyParams
-from gains.models.butterfly_fast import FastButterfly, normal_force
+from gains.models.butterfly_fast import FastButterfly
 from gains.config_validation import require_finite, require_positive
 
 
@@ -88,6 +88,7 @@ class ButterflyPlant:
         self._keep = cfg.history_s > 0     # history_s = 0: no history (see PlantConfig)
         self.ball_held_at = None           # varphi at which the ball is held (see hold_ball)
         self._lock = threading.Lock()      # state_at may be called from a camera thread
+        self._kernel = self.fm.K.plant_step
         self._record()
 
     def _record(self):
@@ -110,18 +111,16 @@ class ButterflyPlant:
             u += float(self._rng.normal(0.0, cfg.torque_noise_nm))
         self.torque_nm = u
         n = max(1, int(math.ceil(dt_s / cfg.max_substep_s - 1e-9)))
-        h = dt_s / n
-        x = self.x
-        for _ in range(n):
-            x = fm.rk4(x, u, h)
-        if self.ball_held_at is not None:
-            x = [x[0], self.ball_held_at, x[2], 0.0]
-        self.x = x
+        x, held = self.x, self.ball_held_at
+        # the whole step (n RK4 substeps, the held ball, the finite check, the normal force
+        # from the last stage's accelerations) is one compiled call
+        th, ph, dth, dph, finite, self.normal_force_n = self._kernel(
+            fm.P, fm.T, x[0], x[1], x[2], x[3], u, dt_s / n, n, held is not None,
+            0.0 if held is None else held)
+        self.x = [th, ph, dth, dph]
         self._t += dt_s
-        if not math.isfinite(x[0] + x[1] + x[2] + x[3]):     # a NaN or inf in any entry
+        if not finite:                     # a NaN or inf in any entry
             raise BallOff(f"plant state became non-finite at t = {self._t:.3f} s")
-        a, b = fm.last_stage_acc           # RK4's last stage: the acceleration at the step's end
-        self.normal_force_n = normal_force(fm, x[0], x[1], x[2], x[3], a, b)
         self._record()
         if self.normal_force_n <= 0.0 and self.ball_held_at is None:
             raise BallOff(f"the ball left the rim at t = {self._t:.3f} s "
