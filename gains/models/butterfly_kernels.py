@@ -199,3 +199,21 @@ def plant_step(P, T, th, ph, dth, dph, u, h, n, held, held_at):
     if not math.isfinite(th + ph + dth + dph):
         return th, ph, dth, dph, False, math.nan
     return th, ph, dth, dph, True, normal_force(P, T, th, ph, dth, dph, a, b)
+
+
+def warm() -> None:
+    """Compile (first time in a checkout) or load (later) every kernel once: `make test` runs
+    it before the tests, so that parallel workers and `bfly` processes find them cached."""
+    P = pack(1.0, 1, 1.0, 1.0, 1.0, 1.0, 1.0, True, 0.05, (0.0, 0.0), (0.0, 0.0), 9.81)
+    T = np.zeros((1, 12))
+    T[0, 0] = 0.1
+    T.flags.writeable = False          # as FastButterfly's shared tables (a type of its own)
+    path(P, T, 0.5)
+    input_gain(P, T, 0.5)
+    accel(P, T, 0.0, 0.5, 0.0, 0.0, 0.0)
+    rk4(P, T, 0.0, 0.5, 0.0, 0.0, 0.0, 0.001)
+    heun(P, T, 0.0, 0.5, 0.0, 0.0, 0.0, 0.001)
+    heun_steps(P, T, 0.0, 0.5, 0.0, 0.0, 0.0, 0.001, 1)
+    normal_force(P, T, 0.0, 0.5, 0.0, 0.0, 0.0, 0.0)
+    plant_step(P, T, 0.0, 0.5, 0.0, 0.0, 0.0, 0.001, 1, False, 0.0)
+    hypot(3.0, 4.0)
