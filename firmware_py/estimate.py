@@ -112,10 +112,9 @@ class StateEstimator:
         dt = t - self.t
         if dt <= 0:
             return
-        n = max(1, int(math.ceil(dt / self._max_step - 1e-9)))
-        h = dt / n
-        x = self.x
-        self.x = list(self._heun_steps(self._P, self._T, x[0], x[1], x[2], x[3], u + self.d_hat, h, n))
+        x = self.x      # Heun steps of at most max_step_s, compiled (gains.models.butterfly_kernels)
+        self.x = list(self._heun_steps(self._P, self._T, x[0], x[1], x[2], x[3], u + self.d_hat, dt,
+                                       self._max_step))
         self.t = t
 
     def _ball_varphi(self, ball, tc: float, ref: float) -> float | None:

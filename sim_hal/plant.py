@@ -110,12 +110,11 @@ class ButterflyPlant:
         if cfg.torque_noise_nm:
             u += float(self._rng.normal(0.0, cfg.torque_noise_nm))
         self.torque_nm = u
-        n = max(1, int(math.ceil(dt_s / cfg.max_substep_s - 1e-9)))
         x, held = self.x, self.ball_held_at
-        # the whole step (n RK4 substeps, the held ball, the finite check, the normal force
-        # from the last stage's accelerations) is one compiled call
+        # the whole step (RK4 substeps of at most max_substep_s, the held ball, the finite
+        # check, the normal force from the last stage's accelerations) is one compiled call
         th, ph, dth, dph, finite, self.normal_force_n = self._kernel(
-            fm.P, fm.T, x[0], x[1], x[2], x[3], u, dt_s / n, n, held is not None,
+            fm.P, fm.T, x[0], x[1], x[2], x[3], u, dt_s, cfg.max_substep_s, held is not None,
             0.0 if held is None else held)
         self.x = [th, ph, dth, dph]
         self._t += dt_s

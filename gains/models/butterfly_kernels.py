@@ -157,8 +157,19 @@ def heun(P, T, th, ph, dth, dph, u, dt):
 
 
 @njit(cache=True)
-def heun_steps(P, T, th, ph, dth, dph, u, h, n):
-    """n Heun steps of length h with u held (the estimator's prediction) -> 4 floats."""
+def substeps(dt, max_step):
+    """(n, h): dt split into n = ceil(dt / max_step - 1e-9) >= 1 equal steps h = dt / n."""
+    n = int(math.ceil(dt / max_step - 1e-9))
+    if n < 1:
+        n = 1
+    return n, dt / n
+
+
+@njit(cache=True)
+def heun_steps(P, T, th, ph, dth, dph, u, dt, max_step):
+    """dt in n Heun steps of at most max_step with u held (the estimator's prediction; n, h
+    from `substeps`) -> 4 floats."""
+    n, h = substeps(dt, max_step)
     for _ in range(n):
         th, ph, dth, dph = heun(P, T, th, ph, dth, dph, u, h)
     return th, ph, dth, dph
@@ -187,10 +198,12 @@ def normal_force(P, T, th, ph, dth, dph, ddth, ddph):
 
 
 @njit(cache=True)
-def plant_step(P, T, th, ph, dth, dph, u, h, n, held, held_at):
-    """The simulated plant's whole step: n RK4 substeps of h with u held; a held ball
-    (held true) is put back to varphi = held_at, dvarphi = 0 -> (th, ph, dth, dph, finite,
-    normal force N): finite tells whether every entry is finite (the force is NaN if not)."""
+def plant_step(P, T, th, ph, dth, dph, u, dt, max_step, held, held_at):
+    """The simulated plant's whole step: dt in n RK4 substeps of at most max_step with u held
+    (n, h from `substeps`); a held ball (held true) is put back to varphi = held_at, dvarphi
+    = 0 -> (th, ph, dth, dph, finite, normal force N): finite tells whether every entry is
+    finite (the force is NaN if not)."""
+    n, h = substeps(dt, max_step)
     a, b = 0.0, 0.0
     for _ in range(n):
         th, ph, dth, dph, a, b = rk4(P, T, th, ph, dth, dph, u, h)
@@ -213,7 +226,8 @@ def warm() -> None:
     accel(P, T, 0.0, 0.5, 0.0, 0.0, 0.0)
     rk4(P, T, 0.0, 0.5, 0.0, 0.0, 0.0, 0.001)
     heun(P, T, 0.0, 0.5, 0.0, 0.0, 0.0, 0.001)
-    heun_steps(P, T, 0.0, 0.5, 0.0, 0.0, 0.0, 0.001, 1)
+    heun_steps(P, T, 0.0, 0.5, 0.0, 0.0, 0.0, 0.001, 0.0025)
+    substeps(0.002, 0.002)
     normal_force(P, T, 0.0, 0.5, 0.0, 0.0, 0.0, 0.0)
-    plant_step(P, T, 0.0, 0.5, 0.0, 0.0, 0.0, 0.001, 1, False, 0.0)
+    plant_step(P, T, 0.0, 0.5, 0.0, 0.0, 0.0, 0.001, 0.002, False, 0.0)
     hypot(3.0, 4.0)

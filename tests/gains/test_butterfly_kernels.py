@@ -48,9 +48,9 @@ def _evaluate(fm, n_steps: int) -> dict:
         out["rk4"].append(K.rk4(P, T, th, ph, dth, dph, u, dt))
         out["force"].append((K.normal_force(P, T, th, ph, dth, dph, u * 10, dt * 1e3),))
         if i < n_steps:
-            out["heun"].append(K.heun_steps(P, T, th, ph, dth, dph, u, dt, n))
-            out["plant"].append(K.plant_step(P, T, th, ph, dth, dph, u, dt, n, False, 0.0))
-            out["held"].append(K.plant_step(P, T, th, ph, dth, dph, u, dt, 1, True, 0.25))
+            out["heun"].append(K.heun_steps(P, T, th, ph, dth, dph, u, dt * n, dt))
+            out["plant"].append(K.plant_step(P, T, th, ph, dth, dph, u, dt * n, dt, False, 0.0))
+            out["held"].append(K.plant_step(P, T, th, ph, dth, dph, u, dt, dt, True, 0.25))
     return {k: [[float(v) for v in row] for row in rows] for k, rows in out.items()}
 
 
@@ -83,8 +83,9 @@ def test_each_kernel_equals_its_py_func_exactly():
         args = (P, T, th, ph, dth, dph, u)
         assert K.accel(*args) == K.accel.py_func(*args)
         assert K.rk4(*args, dt) == K.rk4.py_func(*args, dt)
-        assert K.heun_steps(*args, dt, n) == K.heun_steps.py_func(*args, dt, n)
-        assert K.plant_step(*args, dt, n, False, 0.0) == K.plant_step.py_func(*args, dt, n, False, 0.0)
+        assert K.heun_steps(*args, dt * n, dt) == K.heun_steps.py_func(*args, dt * n, dt)
+        assert K.plant_step(*args, dt * n, dt, False, 0.0) == K.plant_step.py_func(*args, dt * n, dt, False, 0.0)
+        assert K.substeps(dt * n, dt) == K.substeps.py_func(dt * n, dt)
         assert K.input_gain(P, T, ph) == K.input_gain.py_func(P, T, ph)
 
 
@@ -113,21 +114,24 @@ def test_the_kernels_match_the_reference_model():
 def test_a_non_finite_state_is_reported_not_read_out_of_the_table():
     fm = _models()["ideal"]
     th, ph, dth, dph, finite, force = K.plant_step(fm.P, fm.T, 0.0, math.nan, 1.0, 1.0, 0.0,
-                                                   0.002, 1, False, 0.0)
+                                                   0.002, 0.002, False, 0.0)
     assert finite is False and math.isnan(force) and math.isnan(ph)
-    assert not K.plant_step(fm.P, fm.T, 0.0, 0.3, 1.0, 1.0, math.inf, 0.002, 1, False, 0.0)[4]
+    assert not K.plant_step(fm.P, fm.T, 0.0, 0.3, 1.0, 1.0, math.inf, 0.002, 0.002, False, 0.0)[4]
+    assert not K.plant_step(fm.P, fm.T, 0.0, 0.3, 1.0, 1.0, 0.0, math.nan, 0.002, False, 0.0)[4]
 
 
 @pytest.mark.parametrize("held", [False, True])
 def test_the_plant_step_is_substeps_of_rk4(held):
     fm = _models()["friction"]
-    x, u, h = [0.1, 0.7, 1.2, 2.9], 0.02, 0.001
+    x, u, dt = [0.1, 0.7, 1.2, 2.9], 0.02, 0.003
+    assert K.substeps(dt, 0.001) == (3, dt / 3) and K.substeps(1e-17, 0.002) == (1, 1e-17)
+    h = dt / 3
     for _ in range(3):
         x = fm.rk4(x, u, h)
     a, b = fm.last_stage_acc
     if held:
         x = [x[0], 0.5, x[2], 0.0]
-    got = K.plant_step(fm.P, fm.T, 0.1, 0.7, 1.2, 2.9, u, h, 3, held, 0.5)
+    got = K.plant_step(fm.P, fm.T, 0.1, 0.7, 1.2, 2.9, u, dt, 0.001, held, 0.5)
     assert list(got[:4]) == x and got[4] is True
     assert got[5] == fm.K.normal_force(fm.P, fm.T, *x, a, b)
 
