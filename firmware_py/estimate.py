@@ -88,7 +88,8 @@ class StateEstimator:
         self.d_hat = 0.0          # estimated unmodelled frame torque (friction), N*m
         self.measured = None      # (exposure time, varphi) of the newest valid ball sample
         # the per-tick calls and settings, looked up once (the estimator runs every tick)
-        self._heun_steps, self._input_gain = model.K.heun_steps, model.input_gain
+        # (the model's compiled kernels, called with its constants P and table T)
+        self._heun_steps, self._input_gain = model.K.heun_steps, model.K.input_gain
         self._P, self._T = model.P, model.T
         self._max_step, self._history_s = cfg.max_step_s, cfg.history_s
         self._comp = cfg.mode == "compensated"
@@ -170,7 +171,7 @@ class StateEstimator:
         (rad/s, measured - predicted over the last tick): the residual torque d - d_hat
         changes the frame velocity by g (d - d_hat) dt, so d_hat += e_v / (g tau) is a
         first-order filter of time constant tau on it (bounded by torque_observer_max_nm)."""
-        g = self._input_gain(varphi)[0]
+        g = self._input_gain(self._P, self._T, varphi)[0]
         lim = self.cfg.torque_observer_max_nm
         d = self.d_hat + e_v / (g * self.cfg.torque_observer_tau_s)
         self.d_hat = lim if d > lim else -lim if d < -lim else d
