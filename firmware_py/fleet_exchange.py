@@ -87,6 +87,7 @@ from firmware_py.fleet_peer import (PeerStream, TokenBucket, accept, clock_check
                                     stale_boot)
 from firmware_py.fleet_wire import (MESSAGE_MAX, ROBOT_ID_MAX, U32_MAX, MessageRejected,
                                     PeerStatus, SelfTimeMessage, decode, encode, peek_robot_id)
+from firmware_py.reference import PeerTaus
 
 Sender = Callable[[bytes, float], None]
 """send(payload, now): hand one encoded message to the transport; must not block."""
@@ -129,7 +130,6 @@ class PeerView:
     rate_used: float
 
 
-
 class FleetExchange:
     """One robot's view of the fleet's self-times (transport-agnostic, thread-safe).
 
@@ -156,6 +156,7 @@ class FleetExchange:
             raise ValueError(f"boot_id {boot_id!r} not a u32")
         self._lock = threading.Lock()
         self._robots: dict[int, PeerStream] = {}
+        self._by_id: list[PeerStream] = []          # the same streams by ascending id
         self._seq = 0
         self._next_publish_s: float | None = None
         self._counts: dict[str, int] = {}
@@ -416,6 +417,7 @@ class FleetExchange:
                                            cfg.flood_factor * cfg.publish_rate_hz,
                                            cfg.flood_burst))
             self._robots[robot_id] = rec
+            self._by_id = sorted(self._robots.values(), key=lambda r: r.robot_id)
         return rec
 
     # ------------------------------------------------------------------ queries
@@ -451,23 +453,22 @@ class FleetExchange:
     def _tau_now(self, acc, age: float) -> float:
         return acc.msg.tau_s + (max(age, 0.0) + self.config.latency_compensation_s) * acc.rate
 
-    def peer_taus(self, now: float) -> dict[int, float]:
+    def peer_taus(self, now: float) -> PeerTaus:
         """Each active peer's tau (s) extrapolated to `now`: tau + (age + latency
         compensation) * rate, rate = the peer's reported dtau/dt, else our estimate from its
         stream, else 1 (clipped to tau_rate_min..tau_rate_max). By ascending id: the
         `tau_now_s` of `peers(now)`'s active views, without building them (every robot asks
         every tick; the 15-field views were a fifth of a lock-step fleet's time)."""
-        cfg, out, lc = self.config, {}, self.config.latency_compensation_s
+        cfg, out, lc = self.config, PeerTaus(), self.config.latency_compensation_s
         any_live, lo, hi = not cfg.require_liveliness, -cfg.jitter_tolerance_s, cfg.peer_timeout_s
         with self._lock:
-            for rid, rec in sorted(self._robots.items()):      # ids are unique: by id
+            for rec in self._by_id:
                 acc = rec.accepted
-                if acc is None:
+                if acc is None or not (acc.contributing and rec.verified):
                     continue
                 age = now - acc.sent_local_s
-                if ((rec.alive or any_live) and now >= rec.untrusted_until_s and lo <= age <= hi
-                        and rec.verified and acc.msg.status.contributing):  # PeerView.active
-                    out[rid] = acc.msg.tau_s + (max(age, 0.0) + lc) * acc.rate   # _tau_now's
+                if (rec.alive or any_live) and now >= rec.untrusted_until_s and lo <= age <= hi:
+                    out[rec.robot_id] = acc.tau_s + (max(age, 0.0) + lc) * acc.rate  # _tau_now
         return out
 
     def self_id_conflict(self, now: float) -> bool:

@@ -31,12 +31,15 @@ class LastMessage:
 
 @dataclass(slots=True)
 class AcceptedMessage:
-    """The last accepted message of a robot, with the rate used to extrapolate it."""
+    """The last accepted message of a robot, with the rate used to extrapolate it (tau_s
+    and contributing: msg's tau and status.contributing, read by every robot every tick)."""
 
     msg: SelfTimeMessage
     receive_time_s: float
     rate: float
     sent_local_s: float                  # sender time mapped onto our clock (<= receive time)
+    tau_s: float
+    contributing: bool
 
 
 @dataclass(slots=True)
@@ -197,7 +200,8 @@ def accept(cfg: FleetConfig, rec: PeerStream, msg: SelfTimeMessage, now: float) 
     tau_rate_min..tau_rate_max), the offset floor, the sequence numbers."""
     lo, hi = cfg.tau_rate_min, cfg.tau_rate_max
     hist = rec.history
-    if msg.status.contributing:
+    contributing = msg.status.contributing
+    if contributing:
         hist.append((msg.sender_time_s, msg.tau_s))
         while len(hist) > 2 and msg.sender_time_s - hist[1][0] >= cfg.rate_window_s:
             hist.popleft()
@@ -221,4 +225,5 @@ def accept(cfg: FleetConfig, rec: PeerStream, msg: SelfTimeMessage, now: float) 
     rec.pending = None
     rec.seq_high = msg.seq
     saw(cfg, rec, msg.seq)
-    rec.accepted = AcceptedMessage(msg, now, rate, min(now, msg.sender_time_s + floor))
+    rec.accepted = AcceptedMessage(msg, now, rate, min(now, msg.sender_time_s + floor),
+                                   msg.tau_s, contributing)

@@ -15,8 +15,8 @@ only (law (11)) and says so (`message_status` gives `PeerStatus.ORBITAL_ONLY`). 
 without a clock time (``t is None``) is status ``"no_clock"``. Synchronization switched off
 (`Reference.enabled = False`) gives ``None`` and status ``"sync_off"``.
 
-The peers' taus are the `FleetExchange.peer_taus(now)` values: already extrapolated to the
-tick's time. None of this reads a clock or blocks.
+The peers' taus are the `FleetExchange.peer_taus(now)` values (a `PeerTaus`): already
+extrapolated to the tick's time. None of this reads a clock or blocks.
 
 Period count of a late joiner
 -----------------------------
@@ -41,22 +41,22 @@ orbit; the phase estimator then increments it at each wrap of theta.
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass
-from typing import Mapping
+from typing import Mapping, NamedTuple
 
 from firmware_py.fleet_wire import PeerStatus
 
 SCHEMES = ("clock", "ring", "average")
 
 
-@dataclass(frozen=True, slots=True)
-class ReferenceResult:
+class ReferenceResult(NamedTuple):
     """tau_star: the reference time, s, or None (no reference: orbital stabilization only).
 
     status: "clock", "ring", "average" (a reference), "alone" (ring/average with no active
     peer), "no_clock" (clock scheme without a clock time), "sync_off" (switched off).
     sources: ids whose self-times formed tau_star (own id included for "average"; empty for
     "clock"). detail: a human-readable line for logs and telemetry.
+    Immutable; a named tuple rather than a frozen dataclass: every robot makes one every
+    tick, and the tuple is built in a third of the time.
     """
 
     tau_star: float | None
@@ -69,8 +69,20 @@ class ReferenceResult:
         return None if self.tau_star is None else self.tau_star - own_tau_s
 
 
+class PeerTaus(dict):
+    """{robot id (int): tau (finite float, s)} of the *other* robots, as
+    `FleetExchange.peer_taus` builds it (ascending ids): the schemes take it as it is,
+    without filtering it again (every robot forms tau* at every tick). Build it only from
+    values that hold that promise; any other mapping is filtered (`_finite_peers`)."""
+
+    __slots__ = ()
+
+
 def _finite_peers(own_id: int, peer_taus: Mapping[int, float]) -> dict[int, float]:
-    """The peers other than `own_id` whose tau is a finite number."""
+    """The peers other than `own_id` whose tau is a finite number (a `PeerTaus` without
+    `own_id` already is that)."""
+    if type(peer_taus) is PeerTaus and own_id not in peer_taus:
+        return peer_taus
     return {int(r): float(v) for r, v in peer_taus.items()
             if int(r) != own_id and isinstance(v, (int, float)) and math.isfinite(v)}
 
