@@ -240,6 +240,7 @@ def _fleet_view(member, clock):
 
 def _leave_fleet(member, clock, result) -> dict:
     """Say goodbye (status STOPPING), then the `fleet` report for the JSON."""
+    from firmware_py.fleet_member import loop_to_mono_of
     from firmware_py.fleet_wire import PeerStatus
     agent = member.agent()
     tau = agent.current()[0] if agent.ctl is not None else None
@@ -247,10 +248,7 @@ def _leave_fleet(member, clock, result) -> dict:
     if tau is not None:
         member.node.publish(now, tau, PeerStatus.STOPPING, force=True)
     rep = member.report(now)
-    if hasattr(clock, "monotonic_at"):
-        rep["loop_clock_to_monotonic_s"] = clock.monotonic_at(0.0)
-    else:
-        rep["loop_clock_to_monotonic_s"] = 0.0
+    rep["loop_clock_to_monotonic_s"] = loop_to_mono_of(clock)(0.0)   # the member's own map
     return rep
 
 
