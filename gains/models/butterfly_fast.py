@@ -58,8 +58,10 @@ class FastButterfly:
 
     def __init__(self, model: Butterfly, table_points: int = 4096,
                  viscous_nms=(0.0, 0.0), coulomb_nm=(0.0, 0.0), coulomb_v0_rad_s: float = 0.05):
-        # imported here: numba (~0.2 s) only in processes that step a model
+        # imported here: numba (~0.3 s) only in processes that step a model; the kernels
+        # loaded now (~0.3 s, once per process), not at a control loop's first tick
         from gains.models import butterfly_kernels as K
+        K.warm()
         self.model = model
         self._n = n = table_points
         self.m, self.Jf, self.Jb, self.Rb = model.m, model.Jf, model.Jb, model.Rb

@@ -214,9 +214,17 @@ def plant_step(P, T, th, ph, dth, dph, u, dt, max_step, held, held_at):
     return th, ph, dth, dph, True, normal_force(P, T, th, ph, dth, dph, a, b)
 
 
+_warm = [False]
+
+
 def warm() -> None:
-    """Compile (first time in a checkout) or load (later) every kernel once: `make test` runs
-    it before the tests, so that parallel workers and `bfly` processes find them cached."""
+    """Compile (first time in a checkout, ~2 s) or load (later, ~0.3 s) every kernel, once per
+    process (later calls return at once). `FastButterfly` calls it when it is built, so that
+    the cost falls on the set-up and never on a control tick (a real-time loop would stall);
+    `make test` calls it before the tests, so that the workers and the `bfly` processes
+    they start find the kernels cached."""
+    if _warm[0]:
+        return
     P = pack(1.0, 1, 1.0, 1.0, 1.0, 1.0, 1.0, True, 0.05, (0.0, 0.0), (0.0, 0.0), 9.81)
     T = np.zeros((1, 12))
     T[0, 0] = 0.1
@@ -231,3 +239,4 @@ def warm() -> None:
     normal_force(P, T, 0.0, 0.5, 0.0, 0.0, 0.0, 0.0)
     plant_step(P, T, 0.0, 0.5, 0.0, 0.0, 0.0, 0.001, 0.002, False, 0.0)
     hypot(3.0, 4.0)
+    _warm[0] = True
