@@ -23,12 +23,12 @@ demo: $(STAMP)
 # tests/conftest.py) one at a time; both halves always run, the target fails if either did.
 # The sources are byte-compiled first (~0.6 s): where PYTHONDONTWRITEBYTECODE is set, every
 # `bfly` process the tests start would otherwise compile each module it imports (~0.15 s each).
-# The dynamics kernels (numba) are compiled into their cache next (~2 s on a clean checkout, ~0.5 s
-# to load when cached): once, not in each worker and `bfly` process that steps a plant.
+# The dynamics kernels (numba) are compiled into their cache next (~3 s on a clean checkout, ~0.6 s
+# when cached): once, not in each worker and `bfly` process that steps a plant.
 PYTEST := $(BIN)/python -m pytest -q -p no:cacheprovider
 test: $(STAMP)
 	@$(BIN)/python -m compileall -q -j 0 gains firmware_py hal vision sim_hal tools >/dev/null
-	@$(BIN)/python -c "from gains.models import butterfly_kernels as k; k.warm()"
+	@$(BIN)/python -c "from gains.models import butterfly_kernels as k; k.warm(every=True)"
 	@$(PYTEST) -m "not realtime" -n 2 --dist loadfile tests; a=$$?; \
 	$(PYTEST) -m realtime tests; b=$$?; \
 	echo "make test: simulated-clock half exit $$a, real-time half exit $$b"; \

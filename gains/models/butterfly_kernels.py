@@ -217,26 +217,29 @@ def plant_step(P, T, th, ph, dth, dph, u, dt, max_step, held, held_at):
 _warm = [False]
 
 
-def warm() -> None:
-    """Compile (first time in a checkout, ~2 s) or load (later, ~0.3 s) every kernel, once per
-    process (later calls return at once). `FastButterfly` calls it when it is built, so that
-    the cost falls on the set-up and never on a control tick (a real-time loop would stall);
-    `make test` calls it before the tests, so that the workers and the `bfly` processes
-    they start find the kernels cached."""
-    if _warm[0]:
+def warm(every: bool = False) -> None:
+    """Load (~0.2 s for the first, a few ms for each further one) or, the first time in a
+    checkout, compile (~2 s) the kernels a running robot calls: the plant's step and the
+    estimator's prediction and input gain; every=True: all of them. Once per process (later
+    calls return at once). `FastButterfly` calls it when it is built, so that the cost falls
+    on the set-up and never on a control tick (a real-time loop would stall); `make test`
+    calls it with every=True before the tests, so that the workers and the `bfly` processes
+    they start find every kernel cached."""
+    if _warm[0] and not every:
         return
     P = pack(1.0, 1, 1.0, 1.0, 1.0, 1.0, 1.0, True, 0.05, (0.0, 0.0), (0.0, 0.0), 9.81)
     T = np.zeros((1, 12))
     T[0, 0] = 0.1
     T.flags.writeable = False          # as FastButterfly's shared tables (a type of its own)
-    path(P, T, 0.5)
-    input_gain(P, T, 0.5)
-    accel(P, T, 0.0, 0.5, 0.0, 0.0, 0.0)
-    rk4(P, T, 0.0, 0.5, 0.0, 0.0, 0.0, 0.001)
-    heun(P, T, 0.0, 0.5, 0.0, 0.0, 0.0, 0.001)
-    heun_steps(P, T, 0.0, 0.5, 0.0, 0.0, 0.0, 0.001, 0.0025)
-    substeps(0.002, 0.002)
-    normal_force(P, T, 0.0, 0.5, 0.0, 0.0, 0.0, 0.0)
     plant_step(P, T, 0.0, 0.5, 0.0, 0.0, 0.0, 0.001, 0.002, False, 0.0)
-    hypot(3.0, 4.0)
+    heun_steps(P, T, 0.0, 0.5, 0.0, 0.0, 0.0, 0.001, 0.0025)
+    input_gain(P, T, 0.5)
     _warm[0] = True
+    if every:
+        path(P, T, 0.5)
+        accel(P, T, 0.0, 0.5, 0.0, 0.0, 0.0)
+        rk4(P, T, 0.0, 0.5, 0.0, 0.0, 0.0, 0.001)
+        heun(P, T, 0.0, 0.5, 0.0, 0.0, 0.0, 0.001)
+        substeps(0.002, 0.002)
+        normal_force(P, T, 0.0, 0.5, 0.0, 0.0, 0.0, 0.0)
+        hypot(3.0, 4.0)
