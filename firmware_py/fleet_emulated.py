@@ -165,11 +165,11 @@ class EmulatedNetwork:
     def _broadcast(self, src: int, payload: bytes, now: float) -> None:
         if not math.isfinite(now):
             return
-        default = self.config.default_link
+        default, links, fifo = self.config.default_link, self._links, self.config.fifo
         for dst in self._nodes:
             if dst == src:
                 continue
-            spec = self._links.get((src, dst), default)
+            spec = links.get((src, dst), default) if links else default
             self.counters["sent"] += 1
             if spec.loss > 0.0 and self._rng.random() < spec.loss:
                 self.counters["lost"] += 1
@@ -177,7 +177,7 @@ class EmulatedNetwork:
             at = now + spec.delay_s
             if spec.jitter_s > 0.0:
                 at += spec.jitter_s * self._rng.random()
-            if self.config.fifo:
+            if fifo:
                 at = max(at, self._last_arrival.get((src, dst), -math.inf))
                 self._last_arrival[(src, dst)] = at
             self._push(at, _MSG, dst, payload)

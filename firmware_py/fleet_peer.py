@@ -199,31 +199,31 @@ def accept(cfg: FleetConfig, rec: PeerStream, msg: SelfTimeMessage, now: float) 
     used to extrapolate it (reported dtau/dt, else the history's, else 1; clipped to
     tau_rate_min..tau_rate_max), the offset floor, the sequence numbers."""
     lo, hi = cfg.tau_rate_min, cfg.tau_rate_max
-    hist = rec.history
+    hist, st = rec.history, msg.sender_time_s
     contributing = msg.status.contributing
     if contributing:
-        hist.append((msg.sender_time_s, msg.tau_s))
-        while len(hist) > 2 and msg.sender_time_s - hist[1][0] >= cfg.rate_window_s:
+        hist.append((st, msg.tau_s))
+        while len(hist) > 2 and st - hist[1][0] >= cfg.rate_window_s:
             hist.popleft()
     else:
         hist.clear()
         rec.verified = False
-    est = None
-    if len(hist) >= 2 and hist[-1][0] - hist[0][0] >= cfg.rate_baseline_s:
+    spans = len(hist) >= 2 and hist[-1][0] - hist[0][0] >= cfg.rate_baseline_s
+    if spans:
         rec.verified = True
-        est = min(hi, max(lo, (hist[-1][1] - hist[0][1]) / (hist[-1][0] - hist[0][0])))
-    if msg.dtau_dt is not None:
+    if msg.dtau_dt is not None:          # the sender's own rate, else the history's, else 1
         rate = min(hi, max(lo, msg.dtau_dt))
+    elif spans:
+        rate = min(hi, max(lo, (hist[-1][1] - hist[0][1]) / (hist[-1][0] - hist[0][0])))
     else:
-        rate = est if est is not None else 1.0
-    offset = now - msg.sender_time_s
-    floor = floor_at(cfg, rec, msg.sender_time_s)
+        rate = 1.0
+    offset = now - st
+    floor = floor_at(cfg, rec, st)
     if floor is None or offset <= floor:
-        rec.floor = (offset, msg.sender_time_s)
+        rec.floor = (offset, st)
         floor = offset
     rec.last = last_of(msg, now)
     rec.pending = None
     rec.seq_high = msg.seq
     saw(cfg, rec, msg.seq)
-    rec.accepted = AcceptedMessage(msg, now, rate, min(now, msg.sender_time_s + floor),
-                                   msg.tau_s, contributing)
+    rec.accepted = AcceptedMessage(msg, now, rate, min(now, st + floor), msg.tau_s, contributing)
