@@ -190,8 +190,12 @@ def _build(args, cfg, table, lc, lab):
         if parts.motor == "direct":
             # a simulated fleet member starts on its orbit: the self-time is read just before
             # the plant starts, the controller built right after with its count (held on the
-            # orbit, the plant keeps that schedule); --xi0 does not apply
+            # orbit, the plant keeps that schedule); --xi0 does not apply. The dynamics
+            # kernels are loaded before (numba, ~0.6 s): between the reading and the plant's
+            # start that time would make the robot as late as it took
+            from gains.models.butterfly_kernels import warm
             from sim_hal.orbit import initial_state
+            warm()
             tau0 = sim_tau0(member, args.h0)
             nu0 = initial_state(table, tau0)[1]
         ctl = wiring.controller(args, cfg, table, lc, member, nu0 or 0)
