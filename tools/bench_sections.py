@@ -296,21 +296,24 @@ def bench_sim(ctx: BenchContext) -> list[Figure]:
 
 
 def _fleet_speed(ctx, single_speed: float) -> list[Figure]:
-    d = ctx.pick(5.0, 20.0)
-    ctx.say(f"sim: lock-step fleet of 6 robots, {d:g} s simulated")
+    d, reps = ctx.pick(5.0, 20.0), ctx.pick(1, 2)
+    ctx.say(f"sim: lock-step fleet of 6 robots, {d:g} s simulated, {reps} run(s)")
     try:
         from tools.fleet_sim import bench_lockstep
     except Exception as exc:
         return [unavailable("fleet6_speed_x_realtime", "x", f"tools.fleet_sim.bench_lockstep: "
                                                            f"{type(exc).__name__}: {exc}")]
     try:
-        b = bench_lockstep(robots=6, sim_seconds=d)
+        runs = [bench_lockstep(robots=6, sim_seconds=d) for _ in range(reps)]
     except Exception as exc:
         ctx.details["fleet_error"] = traceback.format_exc()
         return [unavailable("fleet6_speed_x_realtime", "x", f"bench_lockstep failed: {type(exc).__name__}: {exc}")]
-    ctx.details["fleet_lockstep"] = b
+    speeds = [r["speed_x_realtime"] for r in runs]
+    b = runs[speeds.index(max(speeds))]        # as bfly sim's figure: the least wall time
+    ctx.details["fleet_lockstep"] = dict(b, speeds_x_realtime=speeds)
     note = (f"6 robots, each the production ControlLoop, one LockstepExecutor; {d:g} s simulated, "
-            f"diverged={b.get('diverged')}")
+            f"diverged={b.get('diverged')}; best of {reps} identical runs (all: "
+            f"{', '.join(f'{v:.2f}' for v in speeds)})")
     return [Figure("fleet6_speed_x_realtime", b["speed_x_realtime"], "x", (">=", 4.0), note=note),
             Figure("fleet6_robot_speed_x_realtime", 6 * b["speed_x_realtime"], "x",
                    baseline="sim_speed_x_realtime", note="robot-seconds per wall second; " + note)]
