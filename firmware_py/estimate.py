@@ -33,7 +33,9 @@ class EstimatorConfig:
     of the ball channel; gate_rad: innovations beyond it are rejected; history_s: how far
     back exposure times may lie; max_ball_gap_s: longest camera gap bridged by prediction;
     encoder_latency_s: how much older than its arrival stamp an encoder sample is on average
-    (default 0: the driver stamps samples at arrival), compensated by extrapolation."""
+    (default 0: the driver stamps samples at arrival), compensated by extrapolation: the
+    angle and the velocity of a sample of age a = t - stamp + encoder_latency_s are carried
+    to the tick on the predicted frame acceleration."""
 
     mode: str = "compensated"
     observer_bandwidth_rad_s: float = 25.0
@@ -136,15 +138,25 @@ class StateEstimator:
         cfg = self.cfg
         if self.x is None:
             return self._initialise(t, enc, ball)
+        v_prev, t_prev = self.x[2], self.t
         self._predict(t, u_applied)
         x = self.x
         if enc is not None and enc.t != self._enc_t and _isfinite(enc.angle_rad):
             te, ve = enc.t, enc.velocity_rad_s
             self._enc_t = te
             age = t - te + cfg.encoder_latency_s
+            if age > 0.0 and t > t_prev:
+                # carried to t on the frame acceleration the prediction just used (a drive's
+                # sample is up to its period + the transport old: at the orbit's 20 rad/s^2
+                # a 2.5 ms old velocity is 0.05 rad/s off, and the torque observer would
+                # read that as a torque)
+                acc = (x[2] - v_prev) / (t - t_prev)
+                x0, ve = enc.angle_rad + (ve + 0.5 * acc * age) * age, ve + acc * age
+            else:
+                x0 = enc.angle_rad + ve * age
             if cfg.torque_observer_tau_s and _isfinite(ve):
                 self._observe_torque(ve - x[2], x[1])
-            x[0] = enc.angle_rad + ve * age
+            x[0] = x0
             x[2] = ve
         hist = self._hist
         hist.append((t, x[0], x[1]))

@@ -10,7 +10,12 @@ Conventions (output = frame joint, motor = drive shaft):
   motor torque   = sign * torque_out / gear_ratio            (N*m at the motor)
   Input_Torque   = motor torque               if torque_constant_nm_per_a == 0
                  = motor torque / Kt  (A)      otherwise
-Samples are timestamped with `clock.now()` when the driver sees them (in `read`).
+Samples are timestamped with their receive time: a frame's python-can timestamp (the
+receive thread's, or the kernel's on SocketCAN) on the loop clock when the clock runs in
+real time (`Clock.wall_offset`), else (a simulated clock) `clock.now()` when the driver
+sees them (in `read`). On a link with a receive thread a frame waits there until the next
+read; stamped at the read it looked up to an encoder period + the transport younger than it
+is (measured: scripts/hil_encoder_age.py).
 
 Supervision (`check(now)`, raises DriveFault): link failure, a bus-off or error-passive
 controller (error frames, `hal.can_state`; counted apart from malformed frames), an error in the heartbeat,
@@ -97,6 +102,14 @@ class _Heartbeat:
     t: float
     state: int
     error: int
+
+
+def _received_at(msg, wall_offset: float, now: float) -> float:
+    """A frame's receive time on the loop clock: its python-can timestamp (wall clock: the
+    receive thread's parse for slcan, the kernel's for SocketCAN) + wall_offset, if that
+    lies within the last second; else `now` (no usable stamp)."""
+    t = (msg.timestamp or 0.0) + wall_offset
+    return t if now - 1.0 <= t <= now else now
 
 
 class CanMotorDriver(MotorDriver):
@@ -187,8 +200,10 @@ class CanMotorDriver(MotorDriver):
     # -- I/O hooks -------------------------------------------------------------------
     def _read_hook(self) -> EncoderSample | None:
         now = self.clock.now()
-        for msg in self._link.drain():
-            self._handle(msg, now)
+        msgs = self._link.drain()
+        off = self.clock.wall_offset() if msgs else None
+        for msg in msgs:
+            self._handle(msg, now if off is None else _received_at(msg, off, now))
         self._maybe_probe(now)
         s, hb = self._sample, self._hb
         if s is not None and hb is not None and (s.status, s.error_code) != (self._status(), hb.error):

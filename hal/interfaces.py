@@ -99,6 +99,12 @@ class Clock(abc.ABC):
     def sleep_until(self, t: float) -> None:
         """Block until now() >= t (returns at once if already past)."""
 
+    def wall_offset(self) -> float | None:
+        """now() - time.time() at this instant, for converting a wall-clock receive
+        timestamp (a python-can message's) to this clock; None when the clock does not run
+        in real time (a simulated clock: its receive times are when the loop reads)."""
+        return None
+
 
 class MonotonicClock(Clock):
     """The wall's monotonic clock (`time.monotonic`), immune to wall-clock steps.
@@ -112,6 +118,9 @@ class MonotonicClock(Clock):
 
     def now(self) -> float:
         return time.monotonic()
+
+    def wall_offset(self) -> float | None:
+        return time.monotonic() - time.time()
 
     def sleep_until(self, t: float) -> None:
         while True:

@@ -693,3 +693,31 @@ def test_link_reports_a_dead_peer():
     finally:
         link.close()
         bus.shutdown()
+
+
+@pytest.mark.parametrize("clock_kind", ["monotonic", "sim"])
+def test_an_encoder_sample_carries_its_receive_time_on_a_real_time_clock(clock_kind):
+    """On the monotonic clock a sample is stamped when its frame was received (the
+    python-can timestamp: the receive thread's, the kernel's, the virtual bus's send), not
+    when the loop reads it - a frame that waited 30 ms is 30 ms old; on a simulated clock
+    (no real time) it is stamped at the read."""
+    chan = f"bfly-rx-{uuid.uuid4().hex[:8]}"
+    clock = MonotonicClock() if clock_kind == "monotonic" else SimClock(5.0)
+    drv = CanMotorDriver(CanMotorConfig(encoder_stale_s=1.0),
+                         CanBusConfig(interface="virtual", channel=chan), clock)
+    tx = can.Bus(interface="virtual", channel=chan)
+    try:
+        with drv:
+            tx.send(default_codec().encode_message(0, "Get_Encoder_Estimates",
+                                                   {"Pos_Estimate": 0.25, "Vel_Estimate": 0.0}))
+            t_sent = clock.now()
+            time.sleep(0.03)
+            s = drv.read()
+            t_read = clock.now()
+    finally:
+        tx.shutdown()
+    assert s is not None and s.angle_rad == pytest.approx(math.pi / 2)
+    if clock_kind == "monotonic":
+        assert t_sent - 0.005 <= s.t <= t_sent + 0.005 and t_read - s.t >= 0.029
+    else:
+        assert s.t == t_read == 5.0
