@@ -134,6 +134,8 @@ class Controller:
         self.law = make_law(table, law_cfg)
         self.comp, self.comp_ramp = law_cfg.torque_comp, law_cfg.torque_comp_ramp_s
         self._t_comp = None       # the first active tick (the compensation's ramp starts there)
+        self.sync_ramp = law_cfg.sync_ramp_s
+        self._t_sync = None       # the first tick with a reference (the sync term's ramp)
         fm = FastButterfly(Butterfly(params), viscous_nms=(est_cfg.frame_viscous_nms, 0.0),
                            coulomb_nm=(est_cfg.frame_coulomb_nm, 0.0))
         self.estimator = StateEstimator(fm, est_cfg)
@@ -216,6 +218,14 @@ class Controller:
         el = t - self._t_comp
         return d if el >= self.comp_ramp else d * (el / self.comp_ramp)
 
+    def _ramp_sync(self, t: float) -> None:
+        """The sync term's share, ramped from 0 to 1 over sync_ramp_s from the first tick
+        that has a reference (again after a tick without one)."""
+        if self._t_sync is None:
+            self._t_sync = t
+        el = t - self._t_sync
+        self.law.sync_scale = 1.0 if el >= self.sync_ramp else el / self.sync_ramp
+
     def ready(self, t, enc, ball) -> tuple[bool, str]:
         x = self._estimate(t, enc, ball)
         self.u_prev = 0.0
@@ -239,6 +249,9 @@ class Controller:
         law = self.law
         if not sync_active:
             t_ref = ph.tau                      # no schedule: h = 0 (s = n^T xi)
+            self._t_sync = None
+        elif self.sync_ramp:
+            self._ramp_sync(t)
         law.u_comp = -self.comp * self._compensated(t)
         out = law(ph, t_ref, x)
         self.u_prev = out.torque_nm

@@ -98,6 +98,7 @@ class LawConfig:
     rate_exponent: float = 1.5    # time scaling of the sync term, (dvarphi/theta_dot*)^p; 0 = (21)
     torque_comp: float = 1.0      # fraction of the observed unmodelled frame torque compensated
     torque_comp_ramp_s: float = 2.0  # ... ramped in over this long after activation, s (controller)
+    sync_ramp_s: float = 3.0      # the sync term ramped in over this long once it has a reference, s
     brake_floor: float = 0.0      # governor: braking fades to 0 as rho falls to this (0 = off)
     brake_margin: float = 0.3     # ... over this much rho above the floor
     brake_rho_max: float = 1.0    # the time scaling's rho is clipped here while braking (RHO_MAX: not)
@@ -115,6 +116,7 @@ class LawConfig:
         require_positive("ki_per_rad", self.ki_per_rad, allow_zero=True)
         require_positive("friction_ff_v0_rad_s", self.friction_ff_v0_rad_s)
         require_positive("rate_exponent", self.rate_exponent, allow_zero=True)
+        require_positive("sync_ramp_s", self.sync_ramp_s, allow_zero=True)
         if not (0.0 <= self.brake_floor < 1.0 and 0.0 < self.brake_margin <= 2.0):
             raise ValueError(f"brake_floor must lie in [0, 1) and brake_margin in (0, 2], got "
                              f"{self.brake_floor!r}, {self.brake_margin!r}")
@@ -173,6 +175,7 @@ class SyncLaw(OrbitalLaw):
         self.k_late, self.k_early, self.eps = cfg.k_late_s_per_rad, cfg.k_early_s_per_rad, cfg.eps_s
         self.k0 = cfg.ki_per_rad if cfg.eps_s > 0 else 0.0
         self.sync_enabled = True
+        self.sync_scale = 1.0      # the sync term's share, 0..1 (the controller's ramp-in)
         self.p = cfg.rate_exponent
         self.floor, self.margin = cfg.brake_floor, cfg.brake_margin
         self.sigma = 0.0
@@ -217,6 +220,8 @@ class SyncLaw(OrbitalLaw):
                 # braking (early): bounded by the distance of dvarphi from its floor
                 g = (x[3] / r[_DTH] - self.floor) / self.margin
                 usy *= 0.0 if g <= 0.0 else 1.0 if g >= 1.0 else g
+            if self.sync_scale != 1.0:
+                usy *= self.sync_scale
         else:
             self.sigma, self._theta_prev = 0.0, None
         req = uff + ust + usy
@@ -271,7 +276,8 @@ class TvLqrLaw(OrbitalLaw):
 
 
 #: the LawConfig fields that make the sync law the paper's (21) exactly (with k_early = k_late)
-PAPER21 = {"rate_exponent": 0.0, "ki_per_rad": 0.0, "torque_comp": 0.0, "brake_floor": 0.0}
+PAPER21 = {"rate_exponent": 0.0, "ki_per_rad": 0.0, "torque_comp": 0.0, "brake_floor": 0.0,
+           "sync_ramp_s": 0.0}
 
 LAWS = {"sync": SyncLaw, "lqr": LqrLaw, "orbital": OrbitalLaw, "tvlqr": TvLqrLaw}
 

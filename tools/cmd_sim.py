@@ -38,6 +38,9 @@ def add_arguments(p):
     p.add_argument("--torque-comp-ramp", type=float, dest="torque_comp_ramp",
                    help="the torque compensation ramps in over this long after activation, s "
                         "(default 2; 0 = at once)")
+    p.add_argument("--sync-ramp", type=float, dest="sync_ramp",
+                   help="the sync term ramps in over this long from its first tick with a "
+                        "reference, s (0 = at once)")
     p.add_argument("--paper21", action="store_true",
                    help="the paper's law (21) exactly: the sync law without time scaling, integrator, torque "
                         "compensation and braking governor, one k on both sides")
@@ -86,7 +89,8 @@ def law_config(args, cfg):
     if getattr(args, "ki", None) is not None:
         ch["ki_per_rad"] = args.ki
     for opt, field in (("brake_floor", "brake_floor"), ("brake_margin", "brake_margin"),
-                       ("brake_rho_max", "brake_rho_max"), ("torque_comp_ramp", "torque_comp_ramp_s")):
+                       ("brake_rho_max", "brake_rho_max"), ("torque_comp_ramp", "torque_comp_ramp_s"),
+                       ("sync_ramp", "sync_ramp_s")):
         if getattr(args, opt, None) is not None:
             ch[field] = getattr(args, opt)
     if getattr(args, "torque_comp", None) is not None:

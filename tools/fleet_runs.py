@@ -118,7 +118,8 @@ def law_arguments(lc: LawConfig) -> list[str]:
     """The `bfly run` options that give its controller the law `lc` (the sync law)."""
     return ["--law", lc.law, f"--k={lc.k_late_s_per_rad!r}", f"--k-early={lc.k_early_s_per_rad!r}",
             f"--eps={lc.eps_s!r}", f"--ki={lc.ki_per_rad!r}", f"--torque-limit={lc.torque_limit_nm!r}",
-            f"--torque-comp={lc.torque_comp!r}", f"--rate-exponent={lc.rate_exponent!r}"]
+            f"--torque-comp={lc.torque_comp!r}", f"--rate-exponent={lc.rate_exponent!r}",
+            f"--sync-ramp={lc.sync_ramp_s!r}"]
 
 
 def robot_command(cfg: FleetSimConfig, plan: RunsPlan, rp: RobotPlan, fleet: str, port: int,

@@ -22,8 +22,9 @@ VARIANTS = {
     "paper21": ({**PAPER21, "k_early_s_per_rad": 0.25}, ["--paper21"]),
     "sync-governed": ({"brake_floor": 0.5, "brake_margin": 0.4, "k_early_s_per_rad": 0.3},
                       ["--law", "sync", "--brake-floor", "0.5", "--brake-margin", "0.4", "--k-early", "0.3"]),
-    "sync-unramped": ({"brake_rho_max": RHO_MAX, "torque_comp_ramp_s": 0.0},
-                      ["--law", "sync", "--brake-rho-max", f"{RHO_MAX:g}", "--torque-comp-ramp", "0"]),
+    "sync-unramped": ({"brake_rho_max": RHO_MAX, "torque_comp_ramp_s": 0.0, "sync_ramp_s": 0.0},
+                      ["--law", "sync", "--brake-rho-max", f"{RHO_MAX:g}", "--torque-comp-ramp", "0",
+                       "--sync-ramp", "0"]),
     "lqr17": ({"law": "lqr", "h_max_s": 1.0, "torque_comp": 0.0},
               ["--law", "lqr", "--h-max", "1", "--torque-comp", "0"]),
 }

@@ -88,7 +88,12 @@ def test_late_robot_gets_a_sync_term_that_speeds_it_up(default_table):
     t0 = _arm(ctl, feed)
     out = ctl.step(t0 + 1 / RATE_HZ, *feed(t0 + 1 / RATE_HZ))
     assert out.fields["h"] == pytest.approx(0.5, abs=0.02)
-    assert out.fields["u_sync"] != 0.0 and out.fields["sync_active"] == 1.0
+    # the sync term ramps in from its first tick with a reference (sync_ramp_s, 1 s)
+    assert out.fields["u_sync"] == 0.0 and out.fields["sync_active"] == 1.0
+    for k in range(2, 22):
+        out = ctl.step(t0 + k / RATE_HZ, *feed(t0 + k / RATE_HZ))
+    assert ctl.law.sync_scale == pytest.approx(20 / RATE_HZ / ctl.sync_ramp)
+    assert out.fields["u_sync"] != 0.0
 
 
 def test_without_a_schedule_it_runs_orbital_stabilization_only(default_table):

@@ -185,6 +185,19 @@ def test_default_early_gain_does_not_stall_the_ball_from_the_slow_phases(default
     assert not m["diverged"], m["divergence_reason"]
 
 
+def test_the_sync_term_ramps_in_so_an_early_start_before_a_slow_phase_keeps_its_ball(default_table):
+    """Switched on at full strength ~1 s before a slow phase (theta0 = 1.6 rad, 1.2 s early:
+    the saturated braking term is 0.02 N*m where b is small) the sync term kicked the frame
+    and the ball's true speed fell to 0.05 rad/s at the slow phase (2.75 rad; the HIL fleet's
+    early joiner stalled there, docs/fleet.md). Ramped in over sync_ramp_s (default 1 s) from
+    its first tick with a reference, the ball keeps 0.4 rad/s (the orbit's least: 0.83)."""
+    kw = dict(h0=-1.2, duration=4.0, theta0_rad=1.6)
+    ramped = _sim(default_table, **kw).metrics
+    stepped = _sim(default_table, sync_ramp_s=0.0, **kw).metrics
+    assert ramped["min_true_dvarphi"] > 0.3 and not ramped["diverged"]
+    assert stepped["min_true_dvarphi"] < 0.1
+
+
 def test_sim_runs_the_production_loop_its_lifecycle_and_its_telemetry(default_table, tmp_path):
     """`run_sim` is the lab's loop: its telemetry (streamed to a file) shows every tick, the
     ready gate (ARMED at zero torque, then ACTIVE), the trailer's exit; the torque the loop
