@@ -233,10 +233,23 @@ def _apply_threads(cfg: RealtimeConfig, rep: RealtimeReport, roles) -> None:
                             f"{', '.join(refused)}; they run with the normal scheduler")
 
 
-def apply_realtime(cfg: RealtimeConfig, io_threads=(), transport_threads=()) -> RealtimeReport:
-    """Apply cfg to the calling thread (the loop's) and the given threads, each a
-    sequence of (name, native thread id) (see module doc); never raises for a refusal."""
+def lock_memory(cfg: RealtimeConfig) -> RealtimeReport:
+    """mlockall now, if cfg asks for it (the report to continue with apply_realtime's
+    `locked=`): before the I/O threads start - locking a Python process's pages holds its
+    address space for tens of ms (36-60 ms measured with numba and Zenoh loaded), and a
+    receive thread that faults meanwhile hands the loop's first tick an old sample."""
     rep = RealtimeReport()
+    if cfg.enabled and platform.system() == "Linux":
+        _apply_mlock(cfg, rep)
+    return rep
+
+
+def apply_realtime(cfg: RealtimeConfig, io_threads=(), transport_threads=(),
+                   locked: RealtimeReport | None = None) -> RealtimeReport:
+    """Apply cfg to the calling thread (the loop's) and the given threads, each a
+    sequence of (name, native thread id) (see module doc); never raises for a refusal.
+    locked: the report of an earlier `lock_memory(cfg)` (memory is not locked again)."""
+    rep = RealtimeReport() if locked is None else locked
     if not cfg.enabled:
         return rep
     if platform.system() != "Linux":
@@ -252,7 +265,8 @@ def apply_realtime(cfg: RealtimeConfig, io_threads=(), transport_threads=()) -> 
         _apply_threads(cfg, rep, (("io", io_priority(cfg), list(io_threads)),
                                   ("transport", transport_priority(cfg), list(transport_threads))))
     _apply_affinity(cfg, rep)
-    _apply_mlock(cfg, rep)
+    if locked is None:
+        _apply_mlock(cfg, rep)
     return rep
 
 

@@ -118,7 +118,16 @@ def open_stream(args, columns, torque_limit_nm: float, rate_hz: float, extra=Non
     return hub.start(), sink
 
 
-def _realtime(args, lab, prog, driver, ball, member):
+def _lock_memory(args, lab):
+    """[realtime] lock_memory before the driver's and the ball's threads start (see
+    `firmware_py.realtime.lock_memory`); None where _realtime records it as not applied."""
+    if args.backend == "sim" and args.clock != "wall":
+        return None
+    from firmware_py.realtime import lock_memory
+    return lock_memory(lab.realtime)
+
+
+def _realtime(args, lab, prog, driver, ball, member, locked=None):
     """[realtime] for the loop thread (this one) and the threads feeding it - the
     driver's and the ball sensor's receive threads, the fleet's transport - once they
     exist and the start-up is done (`firmware_py.realtime`); the lock-step simulated clock
@@ -130,7 +139,7 @@ def _realtime(args, lab, prog, driver, ball, member):
             rep.warnings.append("[realtime] not applied: --backend sim runs on a simulated clock")
     else:
         rep = apply_realtime(lab.realtime, driver.io_threads() + ball.io_threads(),
-                             member.transport_threads() if member is not None else ())
+                             member.transport_threads() if member is not None else (), locked)
     for w in rep.warnings:
         print(f"bfly run: warning: {w}", file=sys.stderr)
     if rep.applied:
@@ -215,13 +224,22 @@ def _build(args, cfg, table, lc, lab):
 
 def _run_loop(args, lc, lcfg, lab, prog, clock, driver, ball, loop_ctl, sink, member):
     from firmware_py.loop import ControlLoop, open_loop_telemetry
+    if lcfg.gc_freeze:
+        # the start-up's objects collected and frozen before the receive threads start: the
+        # loop's own collect before its first tick then takes ~0 instead of 50-70 ms (numba,
+        # Zenoh, scipy loaded) that the receive thread waited for the interpreter, handing
+        # tick 0 a frame that old (an "encoder stale" stop with samples stamped on receipt)
+        import gc
+        gc.collect()
+        gc.freeze()
+    locked = _lock_memory(args, lab)
     try:
         with driver:
             ball.open()
             try:
                 for w in getattr(ball, "settings_warnings", ()):
                     print(f"bfly run: warning: {w}", file=sys.stderr)
-                rt = _realtime(args, lab, prog, driver, ball, member)
+                rt = _realtime(args, lab, prog, driver, ball, member, locked)
                 try:
                     tel = open_loop_telemetry(args.telemetry, loop_ctl, lcfg, metadata={
                         "backend": args.backend, "law": lc.law, "h0_s": args.h0,

@@ -178,6 +178,9 @@ def run(args) -> int:
     cfg = load_config(args.config)
     dcfg, pcfg, sender, port = _settings(args)
     table = GainTable.default()
+    from gains.models import butterfly_kernels
+    butterfly_kernels.warm()        # before tau0: loading the kernels (0.3-1 s) delayed the
+    # plant's start behind the self-time it was held at (the robot ~1 s later than --h0)
     tau0 = 0.0 if args.h0 is None else time.monotonic() - args.h0   # self-time mono - h0
     plant = held_on_orbit(table, cfg.plant, pcfg, tau0, floats(args.xi0, 3, "--xi0"),
                           rest_after_s=REST_AFTER_S,
