@@ -708,6 +708,7 @@ def test_an_encoder_sample_carries_its_receive_time_on_a_real_time_clock(clock_k
     tx = can.Bus(interface="virtual", channel=chan)
     try:
         with drv:
+            t_before = clock.now()
             tx.send(default_codec().encode_message(0, "Get_Encoder_Estimates",
                                                    {"Pos_Estimate": 0.25, "Vel_Estimate": 0.0}))
             t_sent = clock.now()
@@ -718,6 +719,6 @@ def test_an_encoder_sample_carries_its_receive_time_on_a_real_time_clock(clock_k
         tx.shutdown()
     assert s is not None and s.angle_rad == pytest.approx(math.pi / 2)
     if clock_kind == "monotonic":
-        assert t_sent - 0.005 <= s.t <= t_sent + 0.005 and t_read - s.t >= 0.029
+        assert t_before - 0.002 <= s.t <= t_sent + 0.002 and t_read - s.t >= 0.029
     else:
         assert s.t == t_read == 5.0
