@@ -1,6 +1,6 @@
 """A `bfly` command imports only what it uses: the heavy libraries (SciPy's solvers, OpenCV,
-python-can, Zenoh, Matplotlib, distributed) stay out of the commands and the config loading
-that do not need them. Each case runs in a fresh interpreter and reads its `sys.modules`."""
+python-can, Zenoh, Matplotlib, distributed, numba) stay out of the commands and the config
+loading that do not need them. Each case runs in a fresh interpreter and reads its `sys.modules`."""
 from __future__ import annotations
 
 import json
@@ -11,12 +11,14 @@ from pathlib import Path
 import pytest
 
 ROOT = Path(__file__).resolve().parents[2]
-HEAVY = ("scipy", "cv2", "can", "cantools", "zenoh", "matplotlib", "distributed")
+HEAVY = ("scipy", "cv2", "can", "cantools", "zenoh", "matplotlib", "distributed", "numba")
 
 
-def _modules_after(code: str) -> set[str]:
-    """The top-level packages imported once `code` has run in a fresh interpreter."""
-    probe = code + "\nimport json, sys\nprint(json.dumps(sorted({m.split('.')[0] for m in sys.modules})))"
+def _modules_after(code: str, modules: bool = True) -> set[str]:
+    """The top-level packages imported once `code` has run in a fresh interpreter (modules
+    False: the JSON list `code` prints itself last)."""
+    probe = "import json\n" + code + ("\nimport sys\nprint(json.dumps(sorted({m.split('.')[0] "
+                                      "for m in sys.modules})))" if modules else "")
     r = subprocess.run([sys.executable, "-c", probe], cwd=ROOT, capture_output=True, text=True,
                        timeout=120)
     assert r.returncode == 0, r.stderr
@@ -30,18 +32,25 @@ def test_loading_the_config_imports_no_heavy_library():
 
 @pytest.mark.parametrize("command", ["sim-robot", "check", "run", "fleet"])
 def test_a_command_builds_only_its_own_options(command):
-    code = ("import contextlib, io, sys\nfrom tools.cli import main\n"
-            "with contextlib.redirect_stdout(io.StringIO()):\n"
-            f"    try:\n        main([{command!r}, '--help'])\n    except SystemExit:\n        pass\n"
-            "print(sorted(m for m in sys.modules if m.startswith('tools.cmd_')), file=sys.stderr)")
-    r = subprocess.run([sys.executable, "-c", code], cwd=ROOT, capture_output=True, text=True,
-                       timeout=120)
-    assert r.returncode == 0, r.stderr
-    loaded = set(eval(r.stderr.strip().splitlines()[-1]))
+    mods = _modules_after("import contextlib, io\nfrom tools.cli import main\n"
+                          "with contextlib.redirect_stdout(io.StringIO()):\n"
+                          f"    try:\n        main([{command!r}, '--help'])\n"
+                          "    except SystemExit:\n        pass\n"
+                          "import sys\ncmds = sorted(m for m in sys.modules if m.startswith('tools.cmd_'))\n"
+                          "print(json.dumps(cmds))", modules=False)
     own = "tools.cmd_" + command.replace("-", "_")
-    assert own in loaded
+    assert own in mods
     # cmd_run reuses cmd_sim's law options; cmd_fleet cmd_run's stream options
-    assert loaded <= {own, "tools.cmd_sim", "tools.cmd_run"}, sorted(loaded)
+    assert mods <= {own, "tools.cmd_sim", "tools.cmd_run"}, sorted(mods)
+
+
+@pytest.mark.parametrize("command", ["sim-robot", "check", "run", "fleet", "monitor"])
+def test_a_command_line_help_imports_no_heavy_library(command):
+    mods = _modules_after("import contextlib, io\nfrom tools.cli import main\n"
+                          "with contextlib.redirect_stdout(io.StringIO()):\n"
+                          f"    try:\n        main([{command!r}, '--help'])\n"
+                          "    except SystemExit:\n        pass")
+    assert not mods & set(HEAVY), sorted(mods & set(HEAVY))
 
 
 def test_the_settings_kept_apart_are_the_ones_the_heavy_modules_use():
