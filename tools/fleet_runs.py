@@ -61,7 +61,9 @@ class RunsPlan:
     hil_encoder_per_tick frames per control period, its threads at SCHED_FIFO
     hil_rt_priority (None: normal scheduling; the robot processes too, see rt_priority),
     the robot's encoder watchdog at hil_encoder_stale_s (None: bfly run's 3 periods; above
-    this VM's 15-20 ms stalls of every process, which no scheduling policy prevents);
+    this VM's stalls of a process, 15-20 ms of every one at once and 55-81 ms of a single
+    SCHED_FIFO robot while other work on the host ran at FIFO too, which no scheduling
+    policy of ours prevents; the simulated drive's own watchdog waits 0.5 s in real time);
     hil_args: added to every `bfly sim-robot`. extra_args: added to every `bfly run`.
     port: the Zenoh port every robot listens on (its own address; 0 = a free one).
     camera_rate_hz / camera_delay_s: the simulated ball channel (sim backend). stagger_s:
@@ -85,7 +87,7 @@ class RunsPlan:
     hil_args: tuple[str, ...] = ()
     hil_encoder_per_tick: float = 2.0
     hil_rt_priority: int | None = 10
-    hil_encoder_stale_s: float | None = 0.05
+    hil_encoder_stale_s: float | None = 0.1
     rt_priority: int | None = None
     extra_args: tuple[str, ...] = ()
     port: int = 0

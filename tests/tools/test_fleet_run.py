@@ -174,8 +174,9 @@ def test_hil_pairs_two_sim_robots_and_bfly_run_over_slcan(tmp_path):
     processes). Each robot schedules itself once started: read from /proc while it runs,
     its loop (main) thread is at SCHED_FIFO 10, its CAN receive thread at 11 and Zenoh's
     threads at 9 - what its JSON reports - and the main thread was at SCHED_OTHER during the
-    start-up. h0 0.3 and 1.0 s, as the sim pair above (with +-2 s one robot's ball stalled at
-    a slow phase while the sync term pulled it in, in 3 of 5 runs: docs/fleet.md)."""
+    start-up. h0 0.3 and 1.0 s, as the sim pair above: a real 2.3 s difference (-2 / 0.3)
+    runs through but needs more than these 12 s to settle, and -2 / +2 is only 0.4 s apart
+    modulo the period (docs/fleet.md)."""
     cfg = FleetSimConfig(robots=2, scheme="average", duration_s=12.0, rate_hz=200.0)
     watch = _ProcThreads(tmp_path)
     try:
