@@ -219,11 +219,12 @@ class Controller:
         return d if el >= self.comp_ramp else d * (el / self.comp_ramp)
 
     def _ramp_sync(self, t: float) -> None:
-        """The bound on the sync term's saturation |sat(s/eps)|, ramped from 0 to 1 over
+        """The bound on the sync term's braking -sat(s/eps), ramped from 0 to 1 over
         sync_ramp_s from the first tick that has a reference (again after a tick without
-        one): a large lateness engages the term gradually instead of a step at activation,
+        one): an early robot engages its braking gradually instead of a step at activation,
         which ~1 s before a slow phase left the ball too slow there; a lateness inside the
-        boundary layer is not held back once the bound exceeds its |sat|."""
+        boundary layer is not held back once the bound exceeds its -sat; pushing (late) is
+        not bounded."""
         if self._t_sync is None:
             self._t_sync = t
         el = t - self._t_sync

@@ -84,8 +84,9 @@ class LawConfig:
     for s > 0 / s < 0 (s/rad); eps_s: boundary layer of sign(s) (s; 0 = exact sign);
     h_max_s: saturation of h in law (17) (inf = none); torque_limit_nm: output clamp.
     rate_exponent: time scaling of the sync term (see the module doc; 0 = the paper's (21)).
-    sync_ramp_s: from its first tick with a reference the sync term's |sat| is bounded by a
-    ramp from 0 to 1 over this long (the controller sets `SyncLaw.sync_scale`; 0 = none).
+    sync_ramp_s: from its first tick with a reference the sync term's braking (early, sat < 0)
+    is bounded, -sat <= a ramp from 0 to 1 over this long (the controller sets
+    `SyncLaw.sync_scale`; 0 = none); pushing (late) is not: a step of it never stalled a ball.
     """
 
     law: str = "sync"
@@ -100,7 +101,7 @@ class LawConfig:
     rate_exponent: float = 1.5    # time scaling of the sync term, (dvarphi/theta_dot*)^p; 0 = (21)
     torque_comp: float = 1.0      # fraction of the observed unmodelled frame torque compensated
     torque_comp_ramp_s: float = 2.0  # ... ramped in over this long after activation, s (controller)
-    sync_ramp_s: float = 3.0      # |sat| of the sync term bounded by a 0 -> 1 ramp over this long, s
+    sync_ramp_s: float = 3.0      # braking: -sat bounded by a 0 -> 1 ramp over this long, s
     brake_floor: float = 0.0      # governor: braking fades to 0 as rho falls to this (0 = off)
     brake_margin: float = 0.3     # ... over this much rho above the floor
     brake_rho_max: float = 1.0    # the time scaling's rho is clipped here while braking (RHO_MAX: not)
@@ -177,7 +178,7 @@ class SyncLaw(OrbitalLaw):
         self.k_late, self.k_early, self.eps = cfg.k_late_s_per_rad, cfg.k_early_s_per_rad, cfg.eps_s
         self.k0 = cfg.ki_per_rad if cfg.eps_s > 0 else 0.0
         self.sync_enabled = True
-        self.sync_scale = 1.0      # bound on |sat(.)|, 0..1 (the controller's ramp-in)
+        self.sync_scale = 1.0      # bound on -sat(.) while braking, 0..1 (the controller's ramp-in)
         self.p = cfg.rate_exponent
         self.floor, self.margin = cfg.brake_floor, cfg.brake_margin
         self.sigma = 0.0
@@ -212,9 +213,9 @@ class SyncLaw(OrbitalLaw):
                         inside = -eps < sc < eps
                         self.sigma += dth * (eps * sat - self.k0 * self.sigma - ((s - h) if inside else 0.0))
             k = self.k_late if sc > 0 else self.k_early
-            b = self.sync_scale         # the ramp-in bounds |sat| (a small s passes unchanged)
-            if b < 1.0:
-                sat = b if sat > b else -b if sat < -b else sat
+            b = self.sync_scale         # the ramp-in bounds the braking side (sat < 0) only
+            if sat < -b:
+                sat = -b
             usy = -k * sat / r[_B]
             if self.p and x is not None:
                 rho = x[3] / r[_DTH]

@@ -88,7 +88,17 @@ def test_late_robot_gets_a_sync_term_that_speeds_it_up(default_table):
     t0 = _arm(ctl, feed)
     out = ctl.step(t0 + 1 / RATE_HZ, *feed(t0 + 1 / RATE_HZ))
     assert out.fields["h"] == pytest.approx(0.5, abs=0.02)
-    # the sync term ramps in from its first tick with a reference (sync_ramp_s, 1 s)
+    assert out.fields["u_sync"] != 0.0 and out.fields["sync_active"] == 1.0
+
+
+def test_early_robot_ramps_its_braking_in(default_table):
+    """Early (h < 0), the sync term brakes: from its first tick with a reference its -sat is
+    bounded by a ramp from 0 to 1 over sync_ramp_s (a late robot pushes at once, above)."""
+    ctl = Controller(default_table, reference=ClockSchedule(-0.5))  # 0.5 s early
+    feed = _Feed(default_table)
+    t0 = _arm(ctl, feed)
+    out = ctl.step(t0 + 1 / RATE_HZ, *feed(t0 + 1 / RATE_HZ))
+    assert out.fields["h"] == pytest.approx(-0.5, abs=0.02)
     assert out.fields["u_sync"] == 0.0 and out.fields["sync_active"] == 1.0
     for k in range(2, 22):
         out = ctl.step(t0 + k / RATE_HZ, *feed(t0 + k / RATE_HZ))
