@@ -5,6 +5,7 @@ from __future__ import annotations
 import contextlib
 import gc
 import math
+import time
 from dataclasses import dataclass
 from typing import Literal
 
@@ -59,14 +60,23 @@ class LoopConfig:
         return 1.0 / self.rate_hz
 
 
+#: how long the I/O threads get to catch up after the collection (s)
+_CATCH_UP_S = 0.02
+
+
 @contextlib.contextmanager
 def gc_frozen(enabled: bool):
-    """gc.collect() + gc.freeze() for the duration (see LoopConfig.gc_freeze)."""
+    """gc.collect() + gc.freeze() for the duration (see LoopConfig.gc_freeze), then a
+    short sleep: the collection holds the interpreter (50-250 ms in a process with a large
+    heap: numba, Zenoh, a test session), so a receive thread that is already running (an
+    open CAN driver's) could not take the frames that arrived meanwhile, and the first tick
+    would see its newest sample that old ("encoder stale"); the sleep lets it catch up."""
     if not enabled:
         yield
         return
     gc.collect()
     gc.freeze()
+    time.sleep(_CATCH_UP_S)
     try:
         yield
     finally:
