@@ -67,8 +67,13 @@ def test_a_second_controller_is_told_the_robot_is_taken():
     with SlcanServer(bus, owns_bus=True) as server:
         first = CanLink.open(CanBusConfig(interface="slcan", channel=server.url))
         try:
+            # python-can writes its set-up commands as soon as the socket connects; the
+            # server's hang-up must have arrived before them for the write to fail, so the
+            # second controller waits 0.2 s after opening (under load the server's thread
+            # was once later than the writes: the open succeeded on a closing socket)
             with pytest.raises(Exception) as info:
-                CanLink.open(CanBusConfig(interface="slcan", channel=server.url)).close()
+                CanLink.open(CanBusConfig(interface="slcan", channel=server.url,
+                                          slcan_sleep_after_open_s=0.2)).close()
         finally:
             first.close()
     assert "serves one controller at a time" in str(info.value)
