@@ -35,11 +35,12 @@ COMMANDS = {
     "demo": ("tools.cmd_demo", "the main job: simulated robot end to end"),
     "bench": ("tools.cmd_bench", "measure speed and accuracy on this machine"),
     "monitor": ("tools.cmd_monitor", "a live web page of a robot or a fleet (or a recorded run)"),
+    "log": ("tools.cmd_log", "convert a recorded run (bfly telemetry or the lab's log)"),
 }
 
 
 #: commands that take no config file: `--config` is refused, not ignored
-NO_CONFIG = ("compare", "report", "bench", "track", "calibrate", "monitor")
+NO_CONFIG = ("compare", "report", "bench", "track", "calibrate", "monitor", "log")
 
 
 def _parser(build=None) -> argparse.ArgumentParser:

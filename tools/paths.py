@@ -31,6 +31,7 @@ PATHS: dict[str, tuple[tuple[str, ...], tuple[str, ...], tuple[str, ...]]] = {
     "check": (("--config", "--calib"), ("--json", "--can-record"), ()),
     "zero": (("--config", "--calib"), ("--json", "--can-record"), ()),
     "monitor": (("--config", "--file"), (), ()),
+    "log": (("--config", "--input"), ("--output", "--json"), ()),
 }
 
 #: outputs whose value may be '-' (stdout)

@@ -44,7 +44,7 @@ def test_a_command_builds_only_its_own_options(command):
     assert mods <= {own, "tools.cmd_sim", "tools.cmd_run"}, sorted(mods)
 
 
-@pytest.mark.parametrize("command", ["sim-robot", "check", "run", "fleet", "monitor"])
+@pytest.mark.parametrize("command", ["sim-robot", "check", "run", "fleet", "monitor", "log"])
 def test_a_command_line_help_imports_no_heavy_library(command):
     mods = _modules_after("import contextlib, io\nfrom tools.cli import main\n"
                           "with contextlib.redirect_stdout(io.StringIO()):\n"
