@@ -19,9 +19,12 @@ from pathlib import Path
 
 from gains.config_validation import ConfigError
 from tools import robust as R
-from tools.common import Progress, floats
+from gains.files import atomic_write
+from tools.common import Progress, emit_json, floats
 
 #: acceptance on the 8 and 15 ms cells of the default law (issue 11)
+#: local workers at most per usable CPU (a cell is one busy interpreter)
+JOBS_PER_CPU = 2
 ACCEPT = {"rms_h_after_converge_max_s": 0.03, "peak_torque_nm": 0.1,
           "t_converge_from_15_late_s": 45.0, "t_converge_from_40_early_s": 200.0}
 
@@ -40,9 +43,13 @@ def add_arguments(p):
     p.add_argument("--sample", type=int, default=0,
                    help="a seeded sample of this many cells per law and delay (0 = all)")
     p.add_argument("--sample-seed", type=int, default=0, dest="sample_seed")
-    p.add_argument("--jobs", type=int, default=os.cpu_count() or 1, help="local worker processes")
+    p.add_argument("--jobs", type=int, default=None,
+                   help=f"local worker processes (default: the usable CPUs; at most the cells and "
+                        f"{JOBS_PER_CPU} x the usable CPUs)")
     p.add_argument("--scheduler", metavar="tcp://HOST:8786", help="run the cells on this Dask cluster")
-    p.add_argument("--json", metavar="FILE", help="write every cell and the table as JSON")
+    p.add_argument("--scheduler-timeout", type=float, default=10.0, dest="scheduler_timeout",
+                   help="seconds to connect to the scheduler and for its first answer (default 10)")
+    p.add_argument("--json", metavar="FILE", help="write every cell and the table as JSON ('-' = stdout)")
     p.add_argument("--plot", metavar="FILE.png", help="time to converge against h0, per delay")
     p.add_argument("--quiet", action="store_true")
 
@@ -61,8 +68,12 @@ def cells_of(args) -> list:
         seeds = [int(s) for s in text.split(",") if s.strip()]
     except ValueError:
         raise ConfigError(f"--seeds: expected comma-separated integers, got {args.seeds!r}") from None
-    if args.jobs < 1:
+    if not seeds or not all(0 <= s < 2**32 for s in seeds):
+        raise ConfigError(f"--seeds: expected integers in 0..4294967295, got {args.seeds!r}")
+    if args.jobs is not None and args.jobs < 1:
         raise ConfigError(f"--jobs must be >= 1, got {args.jobs}")
+    if not (args.scheduler_timeout == args.scheduler_timeout and 0 < args.scheduler_timeout <= 3600):
+        raise ConfigError(f"--scheduler-timeout must lie in (0, 3600] s, got {args.scheduler_timeout!r}")
     q = args.quick
     cells = R.grid(laws, _values(args.h0, R.H0_QUICK if q else R.H0_FULL, "--h0"),
                    _values(args.theta0, R.THETA0_QUICK if q else R.THETA0_FULL, "--theta0"),
@@ -77,10 +88,48 @@ def cells_of(args) -> list:
     return R.sample(cells, args.sample, args.sample_seed)
 
 
-def executor_of(args):
+def usable_cpus() -> int:
+    """CPUs this process may run on (its affinity mask), not the machine's count."""
+    try:
+        return max(1, len(os.sched_getaffinity(0)))
+    except (AttributeError, OSError):        # pragma: no cover - not Linux
+        return max(1, os.cpu_count() or 1)
+
+
+def jobs_for(requested: int | None, n_cells: int) -> tuple[int, str | None]:
+    """(worker processes, the line saying why fewer than asked, or None): at most the
+    cells and JOBS_PER_CPU x the usable CPUs; default: the usable CPUs."""
+    cpus = usable_cpus()
+    want = cpus if requested is None else int(requested)
+    jobs = max(1, min(want, n_cells, JOBS_PER_CPU * cpus))
+    if requested is None or jobs == requested:
+        return jobs, None
+    return jobs, (f"--jobs {requested} capped at {jobs} ({n_cells} cell{'s' * (n_cells != 1)}, "
+                  f"{cpus} usable CPU{'s' * (cpus != 1)}, at most {JOBS_PER_CPU} per CPU)")
+
+
+def executor_of(args, n_cells: int = 1 << 30, say=None):
+    """The executor of --scheduler or --jobs (ConfigError when the scheduler is not one)."""
     if args.scheduler:
-        return R.DaskExecutor(args.scheduler)
-    return R.LocalExecutor(args.jobs)
+        try:
+            return R.DaskExecutor(args.scheduler, timeout_s=args.scheduler_timeout)
+        except RuntimeError as exc:
+            raise ConfigError(str(exc)) from None
+    jobs, note = jobs_for(args.jobs, n_cells)
+    if note and say is not None:
+        say(note)
+    return R.LocalExecutor(jobs)
+
+
+def check_outputs(args) -> None:
+    """Before any cell runs: --json's progress file (FILE.partial) must be writable too
+    (the paths themselves: `tools.paths`, as for every command)."""
+    from gains.files import OutputPathError, check_output_path
+    if args.json and args.json != "-":
+        try:
+            check_output_path(args.json + ".partial", "--json (its progress file)")
+        except OutputPathError as exc:
+            raise ConfigError(str(exc)) from None
 
 
 def _f(v, fmt="{:.3g}"):
@@ -125,16 +174,17 @@ def acceptance(rows) -> list[str]:
 
 def run(args) -> int:
     cells = cells_of(args)
+    check_outputs(args)
     prog = Progress(quiet=args.quiet)
-    ex = executor_of(args)
+    ex = executor_of(args, len(cells), say=lambda m: print(f"bfly robust: {m}", file=sys.stderr))
     where = f"the Dask cluster {args.scheduler}" if args.scheduler else f"{ex.jobs} local processes"
     prog(f"robust: {len(cells)} cells on {where}")
 
     def progress(done, total, eta, rows):
-        if args.json and (done % 10 == 0 or done == total):      # a long run keeps what it did
+        if args.json not in (None, "-") and (done % 10 == 0 or done == total):  # a long run keeps what it did
             done_rows = [r for r in rows if r is not None]
-            Path(args.json + ".partial").write_text(json.dumps(
-                {"summary": R.summary(done_rows), "rows": done_rows}, indent=1))
+            atomic_write(args.json + ".partial", json.dumps(
+                {"summary": R.summary(done_rows), "rows": done_rows}, indent=1), "--json")
         if not args.quiet:
             print(f"\r  {done}/{total} cells  ETA {eta:5.0f} s ", end="", file=sys.stderr, flush=True)
             if done == total:
@@ -145,12 +195,13 @@ def run(args) -> int:
         raise ConfigError(str(exc)) from None
     summ = R.summary(rows)
     md = markdown(rows, summ)
-    print(md)
+    print(md, file=sys.stderr if args.json == "-" else sys.stdout)   # stdout: the JSON
     fails = acceptance(rows) if args.quick else []
     out = {"summary": summ, "by_h0": R.by_h0(rows, "sync", (0.008, 0.015)), "rows": rows,
            "acceptance_failures": fails}
-    if args.json:
-        Path(args.json).write_text(json.dumps(out, indent=1))
+    emit_json(out, args.json)
+    if args.json not in (None, "-"):
+        Path(args.json + ".partial").unlink(missing_ok=True)
     if args.plot:
         from tools.plots import plot_robust
         plot_robust(rows, args.plot)

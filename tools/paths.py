@@ -32,6 +32,7 @@ PATHS: dict[str, tuple[tuple[str, ...], tuple[str, ...], tuple[str, ...]]] = {
     "zero": (("--config", "--calib"), ("--json", "--can-record"), ()),
     "monitor": (("--config", "--file"), (), ()),
     "log": (("--config", "--input"), ("--output", "--json"), ()),
+    "robust": ((), ("--json", "--plot"), ()),
 }
 
 #: outputs whose value may be '-' (stdout)

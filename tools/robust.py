@@ -133,15 +133,26 @@ def _indexed(job):
 
 class DaskExecutor:
     """Cells on a Dask distributed cluster at `address` (tcp://HOST:8786), or on a given
-    `distributed.Client`. The workers need bfly installed (the same version)."""
+    `distributed.Client`. The workers need bfly installed (the same version).
 
-    def __init__(self, address=None, client=None):
+    Before `distributed` connects, `probe_scheduler` checks that something at the address
+    answers as a Dask scheduler does (RuntimeError, one line naming it, otherwise)."""
+
+    def __init__(self, address=None, client=None, timeout_s: float = 10.0):
         try:
             from distributed import Client
         except ImportError as exc:       # declared in pyproject.toml; say so if missing
             raise RuntimeError(f"--scheduler needs the 'distributed' package: {exc}") from None
         self._own = client is None
-        self.client = client if client is not None else Client(address, timeout=10)
+        if client is None:
+            from tools.robust_scheduler import probe_scheduler
+            address = probe_scheduler(address, timeout_s)
+            try:
+                client = Client(address, timeout=timeout_s)
+            except Exception as exc:
+                raise RuntimeError(f"scheduler {address}: cannot connect: "
+                                   f"{type(exc).__name__}: {exc}".splitlines()[0]) from None
+        self.client = client
 
     def map(self, fn, items):
         from distributed import as_completed

@@ -47,6 +47,7 @@ def here(tmp_path, monkeypatch):
     Path("u16.toml").write_bytes("[plant]\ng_m_s2 = 9.81\n".encode("utf-16"))
     Path("cfgdir.toml").mkdir()
     Path("outdir").mkdir()
+    Path("busy.json.partial").mkdir()
     Path("unread.toml").write_text("[plant]\n")
     os.chmod("unread.toml", 0)
     Path("list.json").write_text("[1, 2, 3]\n")
@@ -120,6 +121,13 @@ CASES = [
     ("run --telemetry FIFO", ["run", "--backend", "sim", "--telemetry", "fifo"], "--telemetry fifo"),
     ("fleet --workdir FILE", ["fleet", "--workdir", "existing.json"], "--workdir existing.json"),
     ("fleet --json /dev/full", ["fleet", "--lockstep", "--json", "full"], "--json full"),
+    # bfly robust follows the same rules, before any cell runs (issue 24, bug 3)
+    ("robust --json /dev/full", ["robust", "--json", "full"], "--json full"),
+    ("robust --json DIR", ["robust", "--json", "outdir"], "--json outdir"),
+    ("robust --json FIFO", ["robust", "--json", "fifo"], "--json fifo"),
+    ("robust --plot -", ["robust", "--plot", "-"], "--plot -"),
+    ("robust --json = --plot", ["robust", "--json", "x.png", "--plot", "x.png"], "same file"),
+    ("robust --json FILE.partial DIR", ["robust", "--json", "busy.json"], "busy.json.partial"),
     # one path as input and output (bug 5)
     ("run --table = --telemetry", ["run", "--backend", "sim", "--table", "t.bfg", "--telemetry", "t.bfg"],
      "--telemetry t.bfg is the input --table"),
@@ -175,6 +183,16 @@ CASES = [
     ("run --can-bitrate -5", ["run", "--backend", "can", "--can-bitrate", "-5"], "--can-bitrate"),
     ("run --rate 1e9", ["run", "--backend", "sim", "--rate", "1e9"], "--rate"),
     ("report --jobs 0", ["report", "--jobs", "0"], "--jobs"),
+    ("robust --jobs 0", ["robust", "--jobs", "0"], "--jobs"),
+    ("robust --seeds -5", ["robust", "--seeds", "-5"], "--seeds"),
+    ("robust --seeds 2**32", ["robust", "--seeds", "4294967296"], "--seeds"),
+    ("robust --scheduler-timeout nan", ["robust", "--scheduler-timeout", "nan"], "--scheduler-timeout"),
+    # --scheduler: a wrong scheme, no listener (issue 24, bug 5; a silent and a garbage
+    # server: tests/tools/test_robust.py)
+    ("robust --scheduler http://", ["robust", "--scheduler", f"http://127.0.0.1:{PORT}"], "only tcp://"),
+    ("robust --scheduler no port", ["robust", "--scheduler", "tcp://127.0.0.1"], "expected tcp://HOST:PORT"),
+    ("robust --scheduler nobody listens", ["robust", "--scheduler", f"tcp://127.0.0.1:{PORT}"],
+     f"scheduler tcp://127.0.0.1:{PORT}: cannot connect"),
     ("compare --jobs 0", ["compare", "--jobs", "0"], "--jobs"),
     ("fleet --robots 0", ["fleet", "--lockstep", "--robots", "0"], "--robots"),
     ("fleet --duration 1e308", ["fleet", "--lockstep", "--duration", "1e308"], "--duration"),

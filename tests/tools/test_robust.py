@@ -166,3 +166,77 @@ def test_paper21_is_one_option_away():
     assert lc.k_early_s_per_rad == lc.k_late_s_per_rad
     assert LawConfig(**R.VARIANTS["paper21"][0]) == lc
     assert R.VARIANTS["paper21"][1] == ["--paper21"]
+
+
+def _server(answer: bytes | None):
+    """A loopback server that accepts and then says `answer` (None: never a word; b"":
+    hangs up at once)."""
+    import socket
+    import threading
+    srv = socket.socket()
+    srv.bind(("127.0.0.1", 0))
+    srv.listen(4)
+    held = []
+
+    def serve():
+        while True:
+            try:
+                c, _ = srv.accept()
+            except OSError:
+                return
+            held.append(c)
+            if answer is not None:
+                c.sendall(answer)
+            if answer == b"":
+                c.close()
+    threading.Thread(target=serve, daemon=True).start()
+    return srv, held
+
+
+@pytest.mark.parametrize("answer,words", [
+    (None, "no answer within 0.5 s"),
+    (b"HTTP/1.1 400 Bad Request\r\nContent-Length: 0\r\n\r\n", "not a Dask scheduler"),
+    (b"\x10\x00\x00\x00\x00\x00\x00\x00" + b"\x00" * 16, "not a Dask scheduler"),
+    (b"", "closed the connection"),
+])
+def test_robust_scheduler_that_is_not_one_is_one_line(capsys, answer, words):
+    """Issue 24, bug 5: a server that accepts and never answers hung `bfly robust` for
+    ever; a garbage one made distributed allocate 7 EiB. Now: one line naming it, exit 2,
+    within the --scheduler-timeout."""
+    import time
+    srv, held = _server(answer)
+    addr = f"tcp://127.0.0.1:{srv.getsockname()[1]}"
+    t0 = time.monotonic()
+    try:
+        rc = main(["robust", "--h0", "0.5", "--theta0", "0", "--delay", "0", "--inertia", "0",
+                   "--scheduler", addr, "--scheduler-timeout", "0.5", "--quiet"])
+    finally:
+        srv.close()
+        for c in held:
+            c.close()
+    err = capsys.readouterr().err
+    assert rc == 2 and err.count("\n") == 1 and words in err and addr in err, err
+    assert "Traceback" not in err and time.monotonic() - t0 < 5.0
+
+
+def test_robust_json_to_stdout_and_jobs_capped(tmp_path, monkeypatch, capsys):
+    """Issue 24, bugs 3 and 4: `--json -` wrote a file named '-'; `--jobs 10000` for one
+    cell spawned interpreters until memory ran out. Now the JSON goes to stdout (the table
+    to stderr) and the workers are capped at the cells, said in one line."""
+    monkeypatch.chdir(tmp_path)
+    rc = main(["robust", "--h0", "0.5", "--theta0", "1.5708", "--delay", "0.008", "--inertia", "0",
+               "--duration", "5", "--jobs", "10000", "--json", "-", "--quiet"])
+    out, err = capsys.readouterr()
+    assert rc == 0, err
+    assert json.loads(out)["rows"][0]["cell"][1] == 0.5
+    assert "--jobs 10000 capped at 1 (1 cell," in err and "| sync | 8 | 1 |" in err
+    assert list(tmp_path.iterdir()) == []
+
+
+def test_jobs_are_capped_at_a_multiple_of_the_usable_cpus(monkeypatch):
+    from tools import cmd_robust as C
+    monkeypatch.setattr(C.os, "sched_getaffinity", lambda pid: {0, 1})
+    assert C.jobs_for(300, 1000) == (2 * C.JOBS_PER_CPU, f"--jobs 300 capped at {2 * C.JOBS_PER_CPU} "
+                                     f"(1000 cells, 2 usable CPUs, at most {C.JOBS_PER_CPU} per CPU)")
+    assert C.jobs_for(None, 1000) == (2, None) and C.jobs_for(2, 1000) == (2, None)
+    assert C.jobs_for(None, 1)[0] == 1
