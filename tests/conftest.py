@@ -43,7 +43,7 @@ REALTIME_MODULES = frozenset({
     "test_fleet_zenoh.py", "test_lab_doc.py", "test_lab_setup.py", "test_loop.py",
     "test_loop_direct_drive.py", "test_loop_realtime.py", "test_monitor.py",
     "test_monitor_browser.py", "test_sim_robot.py", "test_slcan_bulk.py", "test_stream.py",
-    "test_telemetry.py", "test_vision_capture.py",
+    "test_recording.py", "test_telemetry.py", "test_vision_capture.py",
 })
 
 

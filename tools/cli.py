@@ -120,6 +120,8 @@ def check_options(args) -> None:
         raise UserError(f"--config: bfly {args.command} does not read a config file ({why}); drop --config")
     check_bounds(args.command, args)
     check_paths(args.command, args, args._defaults)
+    from tools.record_options import check_record_path
+    check_record_path(args)
 
 
 def main(argv=None) -> int:

@@ -222,7 +222,7 @@ def _build(args, cfg, table, lc, lab):
     return clock, robot.driver, robot.ball, truth, ctl, loop_ctl, member
 
 
-def _run_loop(args, lc, lcfg, lab, prog, clock, driver, ball, loop_ctl, sink, member):
+def _run_loop(args, lc, lcfg, lab, prog, clock, driver, ball, loop_ctl, sink, member, recording=None):
     from firmware_py.loop import ControlLoop, open_loop_telemetry
     if lcfg.gc_freeze:
         # the start-up's objects collected and frozen before the receive threads start: the
@@ -241,9 +241,13 @@ def _run_loop(args, lc, lcfg, lab, prog, clock, driver, ball, loop_ctl, sink, me
                     print(f"bfly run: warning: {w}", file=sys.stderr)
                 rt = _realtime(args, lab, prog, driver, ball, member, locked)
                 try:
+                    off = clock.wall_offset()
                     tel = open_loop_telemetry(args.telemetry, loop_ctl, lcfg, metadata={
                         "backend": args.backend, "law": lc.law, "h0_s": args.h0,
-                        "realtime": rt.as_dict(), "config": _lab_dict(lab)})
+                        "realtime": rt.as_dict(), "config": _lab_dict(lab),
+                        "unix_minus_loop_s": None if off is None else -off})
+                    if recording is not None:     # after the CSV exists: it follows that file
+                        recording.start()
                     res = ControlLoop(driver, ball, clock, loop_ctl, lcfg, tel, sink=sink).run()
                     return res, rt.as_dict()
                 finally:
@@ -252,6 +256,27 @@ def _run_loop(args, lc, lcfg, lab, prog, clock, driver, ball, loop_ctl, sink, me
                 ball.close()
     except Exception as exc:                  # opening the device failed: nothing ran
         raise ConfigError(f"cannot start the {args.backend} backend: {type(exc).__name__}: {exc}") from None
+
+
+def _recording(args, cfg, lc, lcfg, member, prog):
+    """The --record recorder (started by _run_loop once the CSV is open), or None."""
+    if not args.record:
+        return None
+    from firmware_py.stream import DEFAULT_FLEET
+    from tools.record_options import run_metadata
+    from tools.recording_live import LiveRecording
+    robot = member.cfg.robot_id if member is not None else (args.robot_id or 0)
+    fleet = args.fleet_name or DEFAULT_FLEET
+    prog(f"recording {args.record}: channels /bfly/{fleet}/{robot}/{{tick,drive,fleet,log}}")
+    return LiveRecording(args.record, [(args.telemetry, fleet, robot)],
+                         {"bfly": run_metadata("run", args, cfg, lc, lcfg)})
+
+
+def _note_recording(m: dict, summary, args, prog) -> None:
+    if summary is not None:
+        m["recording"] = summary
+        prog(f"recording {args.record}: {summary.get('messages')} messages"
+             + (f" (cut: {summary['cut']})" if summary.get("cut") else ""))
 
 
 def _fleet_view(member, clock):
@@ -302,17 +327,18 @@ def run(args) -> int:
          f"{args.duration:g} s; telemetry {args.telemetry}"
          + (f"; fleet {member.cfg.fleet} robot {member.cfg.robot_id} ({member.cfg.scheme})"
             if member is not None else ""))
-    hub = fleet_rep = None
+    hub = fleet_rep = recording = None
     try:
         if member is not None and args.fleet_name is None:
             args.fleet_name = member.cfg.fleet
+        recording = _recording(args, cfg, lc, lcfg, member, prog)
         hub, sink = open_stream(args, telemetry_columns(loop_ctl), lcfg.torque_limit_nm,
                                 lcfg.rate_hz, None if member is None else _fleet_view(member, clock))
         if sink is not None:
             prog(f"live stream bfly/{sink.fleet}/{sink.robot_id}/telemetry at {args.stream_rate:g} Hz "
                  f"-> {' '.join(args.stream_connect)} (watch: bfly monitor; off: --no-stream)")
         result, rt = _run_loop(args, lc, lcfg, lab, prog, clock, driver, ball, loop_ctl, sink,
-                               member)
+                               member, recording)
         if member is not None:
             fleet_rep = _leave_fleet(member, clock, result)
     finally:
@@ -320,7 +346,9 @@ def run(args) -> int:
             hub.close()
         if member is not None:
             member.close()
+        rec_summary = recording.finish() if recording is not None else None
     m = _run_metrics(args, lc, truth, result, fleet_rep)
+    _note_recording(m, rec_summary, args, prog)
     m["realtime"] = rt
     if args.plot:
         _plot(args, table, m)

@@ -1,6 +1,7 @@
 """`bfly sim`: one simulated robot under one law (paper Figs. 3, 4)."""
 from __future__ import annotations
 
+import contextlib
 import math
 
 from gains.config_validation import ConfigError
@@ -62,6 +63,8 @@ def add_arguments(p):
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--json", metavar="FILE", help="write the metrics JSON here ('-' = stdout)")
     p.add_argument("--plot", metavar="FILE.png", help="write Figs. 3-4 style plots")
+    from tools.record_options import add_record_argument
+    add_record_argument(p)
     p.add_argument("--quiet", action="store_true")
 
 
@@ -150,10 +153,11 @@ def run(args) -> int:
         from tools.progress import Progress as Bar
         prog = Bar(sc.duration_s, "sim (simulated s)")
     prog(f"simulating law {lc.law} from h0 = {sc.h0_s:g} s for {sc.duration_s:g} s at {sc.rate_hz:g} Hz")
-    res = run_sim(table, lc, sc, plant_config(args), EstimatorConfig(mode=args.estimator), cfg.plant,
-                  progress=prog)
-    if hasattr(prog, "close"):
-        prog.close()
+    with _recorded(args, cfg, lc, sc, prog) as tel:
+        res = run_sim(table, lc, sc, plant_config(args), EstimatorConfig(mode=args.estimator), cfg.plant,
+                      progress=prog, telemetry=tel)
+        if hasattr(prog, "close"):
+            prog.close()
     m = res.metrics
     if args.plot:
         from tools.plots import plot_sim
@@ -162,6 +166,24 @@ def run(args) -> int:
     if not emit_json(m, args.json):
         print(format_metrics(m))
     return 0
+
+
+@contextlib.contextmanager
+def _recorded(args, cfg, lc, sc, prog):
+    """--record: the loop's telemetry into a temporary CSV, converted to the MCAP file after
+    the run (a lock-step run has no real time to protect); yields the CSV path or None."""
+    if not args.record:
+        yield None
+        return
+    import tempfile
+    from tools.record_options import run_metadata
+    from tools.recording_convert import csv_to_mcap
+    with tempfile.TemporaryDirectory(prefix="bfly-sim-") as d:
+        csv = f"{d}/telemetry.csv"
+        yield csv
+        rep = csv_to_mcap([(csv, "solo", 0)], args.record,
+                          {"bfly": run_metadata("sim", args, cfg, lc, sc)})
+        prog(f"recording {args.record}: {rep['messages']} messages, channels /bfly/solo/0/...")
 
 
 def format_metrics(m: dict) -> str:

@@ -18,11 +18,12 @@ from gains.files import check_distinct, check_output_dir, check_output_path
 #: the option flags (dest = flag without dashes, '-' -> '_')
 PATHS: dict[str, tuple[tuple[str, ...], tuple[str, ...], tuple[str, ...]]] = {
     "gains": (("--config", "--params"), ("--out",), ()),
-    "sim": (("--config", "--table"), ("--json", "--plot"), ()),
+    "sim": (("--config", "--table"), ("--json", "--plot", "--record"), ()),
     "run": (("--config", "--table", "--calib", "--zenoh-config"),
-            ("--telemetry", "--json", "--plot", "--can-record"), ()),
+            ("--telemetry", "--json", "--plot", "--can-record", "--record"), ()),
     "clock": (("--config", "--zenoh-config"), ("--json",), ()),
-    "fleet": (("--config", "--table", "--fleet-key"), ("--json", "--plot", "--series"), ("--workdir",)),
+    "fleet": (("--config", "--table", "--fleet-key"), ("--json", "--plot", "--series", "--record"),
+              ("--workdir",)),
     "compare": (("--config",), ("--json",), ("--out",)),
     "report": (("--config",), (), ("--out",)),
     "bench": (("--config",), ("--json",), ()),
