@@ -90,6 +90,9 @@ def load_track(path, max_points: int = DEFAULT_MAX_POINTS) -> Track:
     with the header's field count: what the loop writes) is scanned with numpy on its bytes;
     anything else goes line by line, dropping the damaged rows."""
     path = Path(path)
+    from tools.recording_read import is_mcap
+    if is_mcap(path):
+        return _load_mcap(path, max_points)
     try:
         data = path.read_bytes()
     except OSError as exc:
@@ -133,6 +136,32 @@ def load_track(path, max_points: int = DEFAULT_MAX_POINTS) -> Track:
     out["overruns"] = _bucket(over, b, "last") if n else nan
     t_first = float(_loadtxt([lines[0]], [header.index("t_start_s")], nh)[0, 0]) if n else 0.0
     return _to_track(_metadata(comments), out, n, b, t_first)
+
+
+def _load_mcap(path: Path, max_points: int) -> Track:
+    """load_track of an MCAP recording (`--record`): its first robot's tick channel, the
+    same reduction; a cut recording (`tools.recording_read`) says so in the status."""
+    from tools.recording_read import RecordingReadError, read_tick_columns
+    names = list(dict.fromkeys(list(_PLAIN.values()) + list(_EXTRA)))
+    meta: dict = {}
+    try:
+        cols, report = read_tick_columns(path, names, metadata=meta, strict=False)
+    except RecordingReadError as exc:
+        raise TelemetryError(str(exc)) from None
+    n = len(cols["t_start_s"])
+    b = max(1, math.ceil(n / max(1, int(max_points))))
+    out = {sc: _bucket(cols[src], b, "last") if n else cols[src] for sc, src in _PLAIN.items()}
+    for key, src, how in (("lateness_max_s", "lateness_s", "max"), ("compute_max_s", "compute_s", "max"),
+                          ("clipped", "clipped", "max")):
+        out[key] = _bucket(cols[src], b, how) if n else cols[src]
+    over = np.cumsum(np.nan_to_num(cols["skipped"]) > 0).astype(float)
+    out["overruns"] = _bucket(over, b, "last") if n else over
+    robot = next((k for k in meta if k.count("/") == 2 and k.startswith("bfly/")), None)
+    tr = _to_track({"header": meta.get(robot, {}), "trailer": meta.get(f"{robot}/trailer", {})}, out,
+                   n, b, float(cols["t_start_s"][0]) if n else 0.0)
+    if report.cut:
+        tr.status["recording_cut"] = report.cut
+    return tr
 
 
 class _Lines:

@@ -173,30 +173,39 @@ def tick_topics(path) -> list[str]:
     return out
 
 
-def read_tick_columns(path, names, topic: str | None = None) -> tuple[dict, ReadReport]:
+def read_tick_columns(path, names, topic: str | None = None, metadata: dict | None = None,
+                      strict: bool = True) -> tuple[dict, ReadReport]:
     """({name: float64 array}, report) of the tick channel `topic` (default: the first
-    robot's); a field a message lacks or holds null is NaN. Raises RecordingReadError when
-    there is no tick channel or a name is not one of its fields."""
+    robot's); a field a message lacks or holds null is NaN. metadata: a dict filled with
+    the metadata records met ({name: {key: value}}). Raises RecordingReadError when there
+    is no tick channel or (strict) a name is not one of its fields (else it is all NaN)."""
     from array import array
+    from mcap.records import Channel, Message, Metadata, Schema
     report = ReadReport(str(path))
     arrays = [array("d") for _ in names]
     nan = float("nan")
-    checked = False
-    for ch, schema, _, data in iter_messages(path, report):
-        if not ch.topic.endswith("/tick") or (topic is not None and ch.topic != topic):
-            continue
-        topic = ch.topic
-        if not checked:
-            props = json.loads(schema.data).get("properties", {}) if schema is not None else {}
+    schemas, chan = {}, None
+    for rec in iter_records(path, report):
+        if isinstance(rec, Message):
+            if chan is None or rec.channel_id != chan:
+                continue
+            m = json.loads(rec.data)
+            for a, n in zip(arrays, names):
+                v = m.get(n)
+                a.append(nan if v is None else v)
+        elif isinstance(rec, Schema):
+            schemas[rec.id] = rec
+        elif isinstance(rec, Channel) and chan is None and rec.topic.endswith("/tick") \
+                and (topic is None or rec.topic == topic):
+            chan, topic = rec.id, rec.topic
+            s = schemas.get(rec.schema_id)
+            props = json.loads(s.data).get("properties", {}) if s is not None else {}
             missing = [n for n in names if n not in props]
-            if missing:
+            if missing and strict:
                 raise RecordingReadError(f"{path}: {topic} has no field(s) {missing}")
-            checked = True
-        m = json.loads(data)
-        for a, n in zip(arrays, names):
-            v = m.get(n)
-            a.append(nan if v is None else v)
-    if topic is None:
+        elif isinstance(rec, Metadata) and metadata is not None:
+            metadata[rec.name] = {k: _json_or_text(v) for k, v in rec.metadata.items()}
+    if chan is None:
         raise RecordingReadError(f"{path}: no /bfly/<fleet>/<robot>/tick channel"
                                  + (f" ({report.cut})" if report.cut else ""))
     return {n: np.frombuffer(a, dtype=float).copy() for n, a in zip(names, arrays)}, report

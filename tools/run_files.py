@@ -38,6 +38,7 @@ _NUM = r"([-+]?(?:\d+\.?\d*|\.\d+)(?:[eE][-+]?\d+)?|[-+]?nan|[-+]?inf)"
 _LAB_RE = re.compile(",".join(f"{k}={_NUM}" for k in LAB_FIELDS) + r"\s*$")
 _ESC_RE = re.compile(r"\x1b(?:\[[0-?]*[ -/]*[@-~]|\][^\x07\x1b]*(?:\x07|\x1b\\)?|[@-Z\\-_])")
 _TELEMETRY_MAGIC = '# {"format":"bfly-telemetry"'
+_MCAP_MAGIC = "\ufffdMCAP0"          # b"\x89MCAP0" read as ASCII with errors replaced
 #: a camera value older than this many camera periods is "no ball" in a written lab log
 _LOST_PERIODS = 3.0
 
@@ -78,7 +79,30 @@ def read_runs(path) -> RunFile:
         raise RunFileError(f"cannot read run file {p}: {exc.strerror or exc}") from None
     if head.startswith(_TELEMETRY_MAGIC):
         return _read_bfly(p)
+    if head.startswith(_MCAP_MAGIC):
+        return _read_mcap(p)
     return _read_lab(p)
+
+
+def _read_mcap(p: Path) -> RunFile:
+    """An MCAP recording (`--record`): its first robot's tick channel, read as the bfly
+    telemetry it holds (`tools.recording_convert.mcap_to_csv`); a cut file says so in notes."""
+    import tempfile
+    from tools.recording_convert import mcap_to_csv
+    from tools.recording_read import RecordingReadError
+    with tempfile.TemporaryDirectory(prefix="bfly-mcap-") as d:
+        try:
+            rep = mcap_to_csv(p, Path(d) / "tick.csv")
+        except RecordingReadError as exc:
+            raise RunFileError(str(exc)) from None
+        rf = _read_bfly(Path(d) / "tick.csv")
+    rf.path, rf.kind = str(p), "mcap"
+    for seg in rf.segments:
+        seg.source = str(p)
+    rf.notes.append(f"MCAP channel {rep['topic']}")
+    if rep["cut"]:
+        rf.notes.append(rep["cut"])
+    return rf
 
 
 def read_all(paths) -> list[Segment]:

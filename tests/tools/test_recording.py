@@ -177,6 +177,15 @@ def test_bfly_run_sim_record_equals_csv(tmp_path):
     meta = rec.metadata["bfly"]
     assert meta["command"] == "bfly run" and meta["spec"]["law"]["law"] == "sync"
     assert "plant" in meta["config"] and rec.metadata["bfly/solo/0"]["backend"] == "sim"
+    # bfly monitor --file shows the recording as it shows the CSV
+    from tools.monitor_file import load_track
+    a, b = load_track(tel, max_points=200), load_track(out, max_points=200)
+    assert a.rows == b.rows and a.status == b.status and 100 < len(a.rows) <= 200
+    # bfly log convert reads it as the telemetry it holds, and writes MCAP
+    assert main(["log", "convert", str(out), str(tmp_path / "back.csv")]) == 0
+    assert main(["log", "convert", str(tel), str(tmp_path / "again.mcap")]) == 0
+    again = read_recording(tmp_path / "again.mcap")
+    assert again.topics["/bfly/solo/0/tick"]["messages"] == tick["messages"]
 
 
 def test_record_must_be_mcap(tmp_path, capsys):
