@@ -35,6 +35,8 @@ COMMANDS = {
     "demo": ("tools.cmd_demo", "the main job: simulated robot end to end"),
     "bench": ("tools.cmd_bench", "measure speed and accuracy on this machine"),
     "monitor": ("tools.cmd_monitor", "a live web page of a robot or a fleet (or a recorded run)"),
+    "excite": ("tools.cmd_excite", "run an identification experiment and record it (step, hold, chirp, rolling)"),
+    "identify": ("tools.cmd_identify", "identify the plant (inertia, friction, camera, ball) from recorded runs"),
     "log": ("tools.cmd_log", "convert a recorded run (bfly telemetry or the lab's log)"),
 }
 

@@ -132,16 +132,21 @@ def _opt(v):
     return math.inf if v is None else v
 
 
-def plant_config(args):
+def plant_config(args, params=None):
+    """The simulated plant's unmodelled effects; with --friction the friction of [plant]
+    (`params`, e.g. identified by `bfly identify --toml-out`; the defaults without one)."""
+    from gains.models.butterfly import FRICTION_KEYS
     from sim_hal.plant import PlantConfig
+    fr = {k: getattr(params, k) for k in FRICTION_KEYS} if params is not None else {}
     try:
-        return PlantConfig(friction=args.friction, inertia_error=args.param_error, seed=args.seed)
+        return PlantConfig(friction=args.friction, inertia_error=args.param_error, seed=args.seed,
+                           **fr)
     except ValueError as exc:
         raise ConfigError(str(exc)) from None
 
 
 def run(args) -> int:
-    from firmware_py.estimate import EstimatorConfig
+    import dataclasses
     from tools.config import load_config
     from tools.simulate import run_sim, tracking_error
     cfg = load_config(args.config)
@@ -153,8 +158,9 @@ def run(args) -> int:
         from tools.progress import Progress as Bar
         prog = Bar(sc.duration_s, "sim (simulated s)")
     prog(f"simulating law {lc.law} from h0 = {sc.h0_s:g} s for {sc.duration_s:g} s at {sc.rate_hz:g} Hz")
+    est = dataclasses.replace(cfg.estimator, mode=args.estimator)     # [estimator], --estimator
     with _recorded(args, cfg, lc, sc, prog) as tel:
-        res = run_sim(table, lc, sc, plant_config(args), EstimatorConfig(mode=args.estimator), cfg.plant,
+        res = run_sim(table, lc, sc, plant_config(args, cfg.plant), est, cfg.plant,
                       progress=prog, telemetry=tel)
         if hasattr(prog, "close"):
             prog.close()

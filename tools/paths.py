@@ -32,6 +32,8 @@ PATHS: dict[str, tuple[tuple[str, ...], tuple[str, ...], tuple[str, ...]]] = {
     "check": (("--config", "--calib"), ("--json", "--can-record"), ()),
     "zero": (("--config", "--calib"), ("--json", "--can-record"), ()),
     "monitor": (("--config", "--file"), (), ()),
+    "excite": (("--config",), ("--out",), ()),
+    "identify": (("--config", "--runs"), ("--json", "--plot", "--toml-out"), ()),
     "log": (("--config", "--input"), ("--output", "--json"), ()),
     "robust": ((), ("--json", "--plot"), ()),
 }
@@ -53,7 +55,13 @@ def check_paths(command: str, args, defaults: dict) -> None:
     """
     ins, outs, dirs = PATHS.get(command, ((), (), ()))
     get = lambda f: getattr(args, _dest(f), None)          # noqa: E731
-    inputs = {f: get(f) for f in ins}
+    inputs = {}
+    for f in ins:                       # a list of inputs (bfly identify RUN...): each one
+        v = get(f)
+        if isinstance(v, (list, tuple)):
+            inputs.update({f"{f}[{i}]": x for i, x in enumerate(v)})
+        else:
+            inputs[f] = v
     outputs = {f: get(f) for f in outs}
     for f, v in list(outputs.items()):
         if not v:

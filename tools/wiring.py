@@ -147,9 +147,10 @@ class _Build:
         from tools.cmd_sim import plant_config
         if self.tau0_s is None:
             x0 = start_state(self.table, floats(self.args.xi0, 3, "--xi0"))
-            return ButterflyPlant(self.cfg.plant, x0, plant_config(self.args))
+            return ButterflyPlant(self.cfg.plant, x0, plant_config(self.args, self.cfg.plant))
         from sim_hal.orbit import held_on_orbit
-        return held_on_orbit(self.table, self.cfg.plant, plant_config(self.args), self.tau0_s)[0]
+        return held_on_orbit(self.table, self.cfg.plant, plant_config(self.args, self.cfg.plant),
+                             self.tau0_s)[0]
 
     def motor_config(self):
         try:

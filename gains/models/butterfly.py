@@ -25,6 +25,8 @@ from gains.config_validation import ConfigError, from_dict, load_toml, require_f
 #: gravity; an absurd value overflows the orbit search instead of failing cleanly)
 PLAUSIBLE = {"g_m_s2": 100.0, "ball_mass_kg": 10.0, "frame_inertia_kgm2": 10.0,
              "ball_radius_m": 1.0}
+#: the friction keys of [plant] (not part of the design: see ButterflyParams)
+FRICTION_KEYS = ("viscous_frame_nms", "coulomb_frame_nm", "viscous_ball_nms", "coulomb_ball_nm")
 
 
 @dataclass(frozen=True)
@@ -34,6 +36,10 @@ class ButterflyParams:
     path_file: optional JSON file with the centre path {"A_m": [...]}; empty = shipped path.
     rim_coeffs_m: optional rim cosine series (the older published frame:
       (0.1095, -0.0405)); when given, the centre path is the rim offset by R_b.
+    viscous_frame_nms, coulomb_frame_nm, viscous_ball_nms, coulomb_ball_nm: the joints'
+      friction (N*m*s/rad, N*m; `bfly identify --toml-out` writes the rig's), which the
+      simulated plant uses with `bfly sim --friction`; the design's model is frictionless,
+      so they are no part of `as_dict` (a gain table does not depend on them).
     """
 
     g_m_s2: float = 9.81
@@ -43,8 +49,14 @@ class ButterflyParams:
     half_gap_m: float = 0.0135
     path_file: str = ""
     rim_coeffs_m: tuple[float, ...] = ()
+    viscous_frame_nms: float = 2.0e-4
+    coulomb_frame_nm: float = 2.2e-3
+    viscous_ball_nms: float = 1.0e-7
+    coulomb_ball_nm: float = 5.0e-7
 
     def __post_init__(self):
+        for name in FRICTION_KEYS:
+            require_positive(name, getattr(self, name), allow_zero=True)
         for name in ("g_m_s2", "ball_mass_kg", "frame_inertia_kgm2", "ball_radius_m"):
             require_positive(name, getattr(self, name))
         require_positive("half_gap_m", self.half_gap_m, allow_zero=True)

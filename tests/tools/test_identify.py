@@ -1,0 +1,75 @@
+"""`bfly excite` on the simulated rig (friction and noise on, J_f 20 % off the default) and
+`bfly identify` from its telemetry and from the same runs in the lab's log format."""
+from __future__ import annotations
+
+import json
+
+import pytest
+
+from gains.models.butterfly import ButterflyParams
+from tools.cli import main
+
+J_TRUE = ButterflyParams().frame_inertia_kgm2 * 1.2
+C_TRUE, B_TRUE = ButterflyParams().coulomb_frame_nm, ButterflyParams().viscous_frame_nms
+
+
+def _excite(tmp_path, name, *extra):
+    out = tmp_path / f"{name}.csv"
+    assert main(["excite", "--non-interactive", "--sim-inertia-error", "0.2", "--seed", "3",
+                 "--out", str(out), *extra]) == 0
+    return out
+
+
+@pytest.fixture(scope="module")
+def frame_runs(tmp_path_factory):
+    d = tmp_path_factory.mktemp("frame")
+    return [_excite(d, "step", "--experiment", "step", "--duration", "8"),
+            _excite(d, "hold", "--experiment", "hold", "--speeds", "1,3,6", "--hold-s", "1.5")]
+
+
+@pytest.mark.parametrize("fmt", ["bfly", "lab"])
+def test_identify_recovers_the_frame(frame_runs, tmp_path, fmt):
+    runs = frame_runs
+    if fmt == "lab":
+        runs = []
+        for r in frame_runs:
+            out = tmp_path / (r.stem + ".log")
+            assert main(["log", "convert", str(r), str(out), "--to", "lab", "--reduce-pi"]) == 0
+            runs.append(out)
+    js = tmp_path / "id.json"
+    assert main(["identify", *map(str, runs), "--json", str(js)]) == 0
+    f = json.loads(js.read_text())["frame"]
+    assert f["frame_inertia_kgm2"]["value"] == pytest.approx(J_TRUE, rel=0.02)
+    for k in ("coulomb_pos_nm", "coulomb_neg_nm"):
+        assert f[k]["value"] == pytest.approx(C_TRUE, rel=0.10)
+    assert f["viscous_nms"]["value"] == pytest.approx(B_TRUE, rel=0.25)
+    # the confidence interval covers the truth within a few of its widths
+    assert abs(f["frame_inertia_kgm2"]["value"] - J_TRUE) < 5 * f["frame_inertia_kgm2"]["ci95"]
+
+
+def test_a_frame_only_experiment_refuses_a_ball_on_the_frame(tmp_path, capsys):
+    out = tmp_path / "x.csv"
+    assert main(["excite", "--non-interactive", "--experiment", "step", "--sim-ball", "on",
+                 "--out", str(out)]) == 2
+    assert "sees a ball" in capsys.readouterr().err and not out.exists()
+    assert main(["excite", "--non-interactive", "--experiment", "rolling", "--sim-ball", "off",
+                 "--out", str(out)]) == 2
+
+
+def test_the_ball_runs_give_the_camera_geometry_and_the_rolling_damping(tmp_path):
+    cfg = tmp_path / "rig.toml"
+    cfg.write_text("[plant]\nviscous_ball_nms = 5e-6\ncoulomb_ball_nm = 0.0\n")
+    common = ["--config", str(cfg), "--sim-offset", "0.03", "--sim-pivot-mm", "1.5,-1"]
+    runs = [_excite(tmp_path, "rolling", "--experiment", "rolling", "--duration", "8", *common),
+            _excite(tmp_path, "held", "--experiment", "chirp", "--ball-held", "--duration", "5",
+                    *common)]
+    js, toml = tmp_path / "id.json", tmp_path / "plant.toml"
+    assert main(["identify", "--config", str(cfg), *map(str, runs), "--json", str(js),
+                 "--toml-out", str(toml)]) == 0
+    r = json.loads(js.read_text())
+    g = r["geometry"]
+    assert abs(g["offset_rad"]["value"] - 0.03) < 0.01
+    assert g["pivot_identified"] and abs(g["pivot_m"][0] - 1.5e-3) < 5e-4
+    assert g["path_rms_mm"] < 1.0
+    assert r["rolling"]["viscous_ball_nms"]["value"] == pytest.approx(5e-6, rel=0.25)
+    assert ButterflyParams.from_file(toml).viscous_ball_nms == pytest.approx(5e-6, rel=0.25)

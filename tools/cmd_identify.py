@@ -1,0 +1,80 @@
+"""`bfly identify RUN... [--json F] [--plot F.png] [--toml-out F]`: the plant from runs.
+
+Every RUN (bfly telemetry or a lab log, `tools.run_files`) gives segments. Frame-only
+segments (the camera never saw a ball) identify J_f, Coulomb friction per direction and
+viscous friction (`gains.identify.frame`); segments with the ball identify the camera
+geometry - the encoder's offset to the camera's vertical, the pivot in the camera, the
+centre path's fit in mm RMS - and the ball's rolling damping (`gains.identify.ball`).
+--config gives what is known (geometry, ball); --toml-out writes the [plant] (and
+[estimator]) TOML that `bfly gains --config` and `bfly sim --config --friction` use.
+"""
+from __future__ import annotations
+
+import sys
+
+from gains.config_validation import ConfigError
+
+
+def add_arguments(p):
+    p.add_argument("runs", nargs="+", metavar="RUN", help="bfly telemetry or lab logs")
+    p.add_argument("--json", metavar="FILE", help="the result as JSON ('-' = stdout)")
+    p.add_argument("--plot", metavar="FILE.png", help="a figure of the fits")
+    p.add_argument("--toml-out", dest="toml_out", metavar="FILE",
+                   help="write the identified [plant] section (TOML)")
+
+
+def identify(segments, params) -> dict:
+    """Every fit the segments allow, as one JSON-able dict (see the module docstring)."""
+    from gains.identify.frame import IdentifyError, fit_frame
+    frame = [s for s in segments if not s.has_ball]
+    ball = [s for s in segments if s.has_ball]
+    r = {"runs": [s.label for s in segments], "n_frame_only": len(frame), "n_ball": len(ball),
+         "notes": []}
+    if frame:
+        try:
+            r["frame"] = fit_frame(frame).as_dict()
+        except IdentifyError as exc:
+            r["notes"].append(f"frame: {exc}")
+    if ball:
+        _identify_ball(ball, params, r)
+    if "frame" not in r and "geometry" not in r:
+        raise ConfigError("the runs identify nothing: " + "; ".join(r["notes"] or ["no motion"]))
+    return r
+
+
+def _identify_ball(ball, params, r: dict) -> None:
+    from gains.identify.ball import fit_geometry, fit_rolling
+    from gains.identify.frame import IdentifyError
+    try:
+        geo = fit_geometry(ball, params)
+    except IdentifyError as exc:
+        r["notes"].append(f"camera geometry: {exc}")
+        return
+    r["geometry"] = geo.as_dict()
+    try:
+        r["rolling"] = fit_rolling(ball, params, geo).as_dict()
+    except IdentifyError as exc:
+        r["notes"].append(f"rolling: {exc}")
+
+
+def run(args) -> int:
+    from tools.common import emit_json
+    from tools.config import load_config
+    from tools.run_files import read_all
+    cfg = load_config(args.config)
+    segs = read_all(args.runs)
+    r = identify(segs, cfg.plant)
+    if args.toml_out:
+        from gains.files import atomic_write
+        from tools.identify_report import plant_toml
+        atomic_write(args.toml_out, plant_toml(r, cfg.plant), "--toml-out")
+    if args.plot:
+        from tools.identify_plot import plot_identify
+        plot_identify(segs, r, cfg.plant, args.plot)
+    if not emit_json(r, args.json):
+        from tools.identify_report import format_report
+        print(format_report(r))
+        if args.toml_out:
+            print(f"wrote {args.toml_out}")
+    sys.stdout.flush()
+    return 0

@@ -1,0 +1,84 @@
+"""What `bfly identify` prints and writes: the text report and the `[plant]` TOML.
+
+`format_report(result)` is the human summary; `plant_toml(result, params)` the TOML with
+the [plant] section (the configured plant's keys, the identified ones replaced) and an
+[estimator] section with the frame friction the estimator compensates.
+"""
+from __future__ import annotations
+
+import json
+import math
+
+
+def _pm(e: dict, scale: float = 1.0, unit: str = "") -> str:
+    return f"{e['value'] * scale:.5g} +- {e['ci95'] * scale:.2g}{unit}"
+
+
+def format_report(r: dict) -> str:
+    out = [f"runs: {len(r['runs'])} segment(s): {r['n_frame_only']} frame-only, "
+           f"{r['n_ball']} with the ball"]
+    f = r.get("frame")
+    if f:
+        out += ["frame (95 % confidence):",
+                f"  J_f            {_pm(f['frame_inertia_kgm2'], 1e3, ' g*m^2')}",
+                f"  Coulomb +      {_pm(f['coulomb_pos_nm'], 1e3, ' mN*m')}",
+                f"  Coulomb -      {_pm(f['coulomb_neg_nm'], 1e3, ' mN*m')}",
+                f"  viscous        {_pm(f['viscous_nms'], 1e3, ' mN*m*s/rad')}",
+                f"  residual RMS   {f['residual_rms_nm'] * 1e3:.3g} mN*m over {f['n_samples']} samples"]
+    g = r.get("geometry")
+    if g:
+        piv = "identified" if g["pivot_identified"] else "not identifiable from these runs: kept"
+        out += ["camera geometry:",
+                f"  frame offset   {_pm(g['offset_rad'], 1.0, ' rad')} (true vartheta = encoder + offset)",
+                f"  pivot          x {g['pivot_m'][0] * 1e3:.3g} mm, y {g['pivot_m'][1] * 1e3:.3g} mm ({piv})",
+                f"  centre path    {g['path_rms_mm']:.3g} mm RMS over {g['n_samples']} camera samples"]
+    b = r.get("rolling")
+    if b:
+        out += ["ball (rolling):",
+                f"  viscous        {_pm(b['viscous_ball_nms'], 1e6, ' uN*m*s/rad')}",
+                f"  Coulomb        {_pm(b['coulomb_ball_nm'], 1e6, ' uN*m')}",
+                f"  residual RMS   {b['residual_rms_rad'] * 1e3:.3g} mrad over {b['n_samples']} samples"]
+    for n in r.get("notes", []):
+        out.append(f"note: {n}")
+    return "\n".join(out)
+
+
+def _toml_value(v) -> str:
+    if isinstance(v, bool):
+        return "true" if v else "false"
+    if isinstance(v, (int, float)):
+        return repr(float(v)) if math.isfinite(v) else "nan"
+    if isinstance(v, (list, tuple)):
+        return "[" + ", ".join(_toml_value(x) for x in v) + "]"
+    return json.dumps(str(v))
+
+
+def plant_toml(r: dict, params) -> str:
+    """The TOML text: [plant] = the configured plant with what the runs identified."""
+    from gains.config_validation import to_dict
+    plant = to_dict(params)
+    est = {}
+    f = r.get("frame")
+    lines = ["# written by `bfly identify` from " + ", ".join(r["runs"])]
+    if f:
+        plant["frame_inertia_kgm2"] = f["frame_inertia_kgm2"]["value"]
+        plant["coulomb_frame_nm"] = max(0.0, f["coulomb_mean_nm"])
+        plant["viscous_frame_nms"] = max(0.0, f["viscous_nms"]["value"])
+        est = {"frame_coulomb_nm": plant["coulomb_frame_nm"],
+               "frame_viscous_nms": plant["viscous_frame_nms"]}
+        lines.append(f"# Coulomb per direction: + {f['coulomb_pos_nm']['value']:.6g}, "
+                     f"- {f['coulomb_neg_nm']['value']:.6g} N*m (the mean below)")
+    b = r.get("rolling")
+    if b:
+        plant["viscous_ball_nms"] = max(0.0, b["viscous_ball_nms"]["value"])
+        plant["coulomb_ball_nm"] = max(0.0, b["coulomb_ball_nm"]["value"])
+    g = r.get("geometry")
+    if g:
+        lines.append(f"# the encoder reads {g['offset_rad']['value']:.6g} rad less than the frame's "
+                     f"angle to the camera's vertical: subtract it from [motor] zero_offset_rad")
+    lines.append("[plant]")
+    lines += [f"{k} = {_toml_value(v)}" for k, v in plant.items()
+              if not (k == "path_file" and not v) and not (k == "rim_coeffs_m" and not v)]
+    if est:
+        lines += ["", "[estimator]"] + [f"{k} = {_toml_value(v)}" for k, v in est.items()]
+    return "\n".join(lines) + "\n"
