@@ -44,7 +44,7 @@ import math
 import random
 import threading
 from collections import deque
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from typing import Callable, Sequence
 
 from firmware_py.lifecycle import LifecycleState
@@ -53,6 +53,8 @@ DEFAULT_MONITOR_PORT = 7450
 DEFAULT_MONITOR_ENDPOINT = f"tcp/127.0.0.1:{DEFAULT_MONITOR_PORT}"
 DEFAULT_FLEET = "solo"
 FORMAT_VERSION = 1
+#: the fastest stream (samples per second of loop time): what `bfly monitor` keeps per robot
+MAX_RATE_HZ = 1000.0
 
 #: published columns, in order; (name, source column in the loop's telemetry)
 _SOURCES: tuple[tuple[str, str], ...] = (
@@ -85,6 +87,9 @@ class StreamConfig:
     message per robot per period). queue_max: samples held for the stream thread (oldest
     dropped beyond). connect_endpoints / listen_endpoint: Zenoh endpoints (see the module
     doc). allow_non_loopback: permit endpoints off 127.0.0.0/8 (across machines).
+    key: the fleet key (`firmware_py.fleet_auth`) or None: with it every message carries
+    `stream_tag` as its Zenoh attachment, so a monitor given the key can tell this robot
+    from a process publishing under its name.
     """
 
     enabled: bool = True
@@ -94,6 +99,7 @@ class StreamConfig:
     connect_endpoints: tuple[str, ...] = (DEFAULT_MONITOR_ENDPOINT,)
     listen_endpoint: str | None = None
     allow_non_loopback: bool = False
+    key: bytes | None = field(default=None, repr=False)
 
     def __post_init__(self) -> None:
         from firmware_py.fleet_config import check_endpoint
@@ -101,11 +107,28 @@ class StreamConfig:
             v = getattr(self, name)
             if isinstance(v, bool) or not isinstance(v, (int, float)) or not math.isfinite(v) or v <= 0:
                 raise ValueError(f"stream {name} must be finite and > 0, got {v!r}")
+        if self.rate_hz > MAX_RATE_HZ:
+            raise ValueError(f"stream rate_hz must be <= {MAX_RATE_HZ:g} (what a monitor keeps "
+                             f"per robot), got {self.rate_hz!r}")
         if int(self.queue_max) < 1:
             raise ValueError(f"stream queue_max must be >= 1, got {self.queue_max!r}")
         object.__setattr__(self, "connect_endpoints", tuple(self.connect_endpoints))
         for ep in self.connect_endpoints + ((self.listen_endpoint,) if self.listen_endpoint else ()):
             check_endpoint(ep, self.allow_non_loopback)
+
+
+def stream_tag(key: bytes, key_expr: str, body: bytes) -> bytes:
+    """The 32-byte HMAC-SHA256 of a stream message under the fleet key: over its key
+    expression and its bytes (so a tagged message cannot be moved to another robot's key;
+    its boot id and sequence number, inside the body, are under the tag too)."""
+    from firmware_py.fleet_auth import tag
+    return tag(key, key_expr.encode() + b"\n" + body)
+
+
+def verify_stream_tag(key: bytes, key_expr: str, body: bytes, mac: bytes) -> bool:
+    """True if `mac` is stream_tag(key, key_expr, body) (constant-time)."""
+    import hmac
+    return len(mac) == 32 and hmac.compare_digest(stream_tag(key, key_expr, body), mac)
 
 
 def zenoh_stream_config(cfg: StreamConfig):
@@ -363,7 +386,12 @@ class StreamHub:
                 r.status["final"] = True              # the process is closing its stream
             if closing or r.ended:
                 self._await_match(session, r._pub)
-            r._pub.put(r._message())
+            body = r._message()
+            if self.config.key is None:
+                r._pub.put(body)
+            else:
+                r._pub.put(body, attachment=stream_tag(
+                    self.config.key, key_telemetry(r.fleet, r.robot_id), body))
             self.messages_sent += 1
             if r.ended or closing:
                 self._withdraw(r)

@@ -35,6 +35,9 @@ def add_arguments(p):
                    help="no sample for this long: show 'no data' (default 1 s)")
     p.add_argument("--allow-non-loopback", action="store_true", dest="allow_non_loopback",
                    help="permit HTTP and Zenoh addresses off 127.0.0.0/8 (across machines)")
+    p.add_argument("--fleet-key", metavar="FILE", dest="fleet_key",
+                   help="the fleet key (mode 0600): show which robots' streams it authenticates "
+                        "(robots run with the same --fleet-key tag their streams)")
 
 
 def parse_http(text: str, allow_non_loopback: bool) -> tuple[str, int]:
@@ -56,6 +59,8 @@ def _state(args):
         if not (v == v and 0 < v < 1e6):
             raise ConfigError(f"--{name.replace('_', '-')}: must be > 0, got {v!r}")
     if args.file:
+        if args.fleet_key:
+            raise ConfigError("--fleet-key: a recorded file (--file) has no streams to authenticate")
         from firmware_py.telemetry import TelemetryError
         from tools.monitor_file import load_track
         st = MonitorState(keep_s=args.keep_min * 60, mode="file", source=args.file)
@@ -64,11 +69,18 @@ def _state(args):
         except TelemetryError as exc:
             raise ConfigError(str(exc)) from None
         return st, None
+    from firmware_py.fleet_auth import FleetKeyError, load_fleet_key
     from tools.monitor import MonitorNode
+    try:
+        key = load_fleet_key(args.fleet_key) if args.fleet_key else None
+    except FleetKeyError as exc:
+        raise ConfigError(str(exc)) from None
     listen = None if args.zenoh_listen in ("", "none") else args.zenoh_listen
+    where = [f"listening on {listen}" if listen else "",
+             " ".join(f"connected to {e}" for e in args.zenoh_connect),
+             "streams authenticated with the fleet key" if key else ""]
     st = MonitorState(keep_s=args.keep_min * 60, stale_s=args.stale_s, fleet=args.fleet,
-                      source=" ".join(x for x in [f"listening on {listen}" if listen else "",
-                                                  " ".join(f"connected to {e}" for e in args.zenoh_connect)] if x))
+                      source=" ".join(x for x in where if x), key=key)
     try:
         node = MonitorNode(st, listen, tuple(args.zenoh_connect), args.allow_non_loopback)
     except ValueError as exc:
@@ -92,7 +104,7 @@ def run(args) -> int:
             raise ConfigError(f"cannot open the Zenoh session ({st.source}): "
                               f"{type(exc).__name__}: {exc}") from None
     try:
-        sig = serve(st, host, port, on_ready=ready)
+        sig = serve(st, host, port, on_ready=ready, allow_any_ip=args.allow_non_loopback)
     except OSError as exc:
         raise ConfigError(f"cannot serve on {host}:{port}: {exc}") from None
     finally:

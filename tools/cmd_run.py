@@ -91,13 +91,16 @@ def add_stream_arguments(p, fleet: bool = False):
 
 
 def stream_config(args):
-    """The StreamConfig the stream options describe (ConfigError when they are bad)."""
+    """The StreamConfig the stream options describe (ConfigError when they are bad); with
+    --fleet-key the stream's messages are tagged with the fleet key."""
+    from firmware_py.fleet_auth import load_fleet_key
     from firmware_py.stream import StreamConfig
     try:
+        key = load_fleet_key(args.fleet_key) if getattr(args, "fleet_key", None) else None
         return StreamConfig(rate_hz=args.stream_rate, connect_endpoints=tuple(args.stream_connect),
                             listen_endpoint=args.stream_listen,
-                            allow_non_loopback=args.allow_non_loopback)
-    except ValueError as exc:
+                            allow_non_loopback=args.allow_non_loopback, key=key)
+    except ValueError as exc:                 # FleetKeyError is one
         raise ConfigError(f"live stream: {exc}") from None
 
 

@@ -23,6 +23,9 @@ from firmware_py.telemetry import TelemetryError
 from tools.monitor import Track
 
 DEFAULT_MAX_POINTS = 4000
+#: the largest file `bfly monitor --file` reads (it holds the file in memory): about 50
+#: minutes of the loop's telemetry at 500 Hz
+MAX_FILE_BYTES = 1 << 30
 #: stream column -> loop telemetry column (loaded as-is, last row of each bucket)
 _PLAIN = {"t": "t_start_s", "state": "state", "lateness_s": "lateness_s", "theta": "theta",
           "nu": "nu", "tau": "tau", "h": "h", "s": "s", "xi1": "xi1", "xi2": "xi2",
@@ -62,7 +65,17 @@ def _loadtxt(lines: list[bytes], usecols: list[int], n_cols: int) -> np.ndarray:
         good = [ln for ln in lines if ln.count(b",") == n_cols - 1 and not ln.startswith(b"#")]
         if not good:
             return np.zeros((0, len(usecols)))
-        return np.loadtxt(good, delimiter=",", dtype=float, usecols=usecols, ndmin=2)
+        try:
+            return np.loadtxt(good, delimiter=",", dtype=float, usecols=usecols, ndmin=2)
+        except ValueError:                        # a field that is no number: NaN there
+            return np.array([[_float(ln.split(b",")[c]) for c in usecols] for ln in good]).reshape(-1, len(usecols))
+
+
+def _float(b: bytes) -> float:
+    try:
+        return float(b)
+    except ValueError:
+        return math.nan
 
 
 def _bucket(a: np.ndarray, b: int, how: str) -> np.ndarray:
@@ -90,13 +103,10 @@ def load_track(path, max_points: int = DEFAULT_MAX_POINTS) -> Track:
     with the header's field count: what the loop writes) is scanned with numpy on its bytes;
     anything else goes line by line, dropping the damaged rows."""
     path = Path(path)
-    from tools.recording_read import is_mcap
-    if is_mcap(path):
+    data = read_regular(path, MAX_FILE_BYTES)
+    from tools.recording_read import MAGIC
+    if data.startswith(MAGIC):
         return _load_mcap(path, max_points)
-    try:
-        data = path.read_bytes()
-    except OSError as exc:
-        raise TelemetryError(f"cannot read telemetry file {path}: {exc}") from exc
     lay = _layout(data)
     fast = None
     if lay is not None:
@@ -162,6 +172,39 @@ def _load_mcap(path: Path, max_points: int) -> Track:
     if report.cut:
         tr.status["recording_cut"] = report.cut
     return tr
+
+
+def read_regular(path: Path, max_bytes: int) -> bytes:
+    """The bytes of a regular file of at most max_bytes (TelemetryError otherwise). Opened
+    without blocking, so a FIFO is refused at once instead of waiting for a writer, and a
+    device (/dev/zero) is refused instead of read until memory runs out."""
+    import os
+    import stat
+    try:
+        fd = os.open(path, os.O_RDONLY | os.O_NONBLOCK)
+    except OSError as exc:
+        raise TelemetryError(f"cannot read telemetry file {path}: {exc.strerror or exc}") from None
+    try:
+        st = os.fstat(fd)
+        kind = "regular" if stat.S_ISREG(st.st_mode) else "a FIFO" if stat.S_ISFIFO(st.st_mode) \
+            else "a directory" if stat.S_ISDIR(st.st_mode) else "a device or socket"
+        data = b""
+        if kind == "regular" and st.st_size <= max_bytes:
+            os.set_blocking(fd, True)
+            with os.fdopen(fd, "rb", closefd=False) as fh:
+                data = fh.read(max_bytes + 1)
+    except OSError as exc:
+        raise TelemetryError(f"cannot read telemetry file {path}: {exc.strerror or exc}") from None
+    finally:
+        os.close(fd)
+    if kind != "regular":
+        raise TelemetryError(f"telemetry file {path}: is {kind}, not a regular file")
+    if st.st_size > max_bytes:
+        raise TelemetryError(f"telemetry file {path}: {st.st_size / 2**20:.0f} MiB, more than "
+                             f"the {max_bytes / 2**20:.0f} MiB bfly monitor --file reads")
+    if len(data) > max_bytes:
+        raise TelemetryError(f"telemetry file {path}: grew past {max_bytes / 2**20:.0f} MiB while read")
+    return data
 
 
 class _Lines:
@@ -266,13 +309,29 @@ def _metadata(comments: list[bytes]) -> dict:
     for i, c in enumerate(comments):
         try:
             obj = json.loads(c[1:].decode("ascii", "replace"))
-        except ValueError:
+        except (ValueError, RecursionError):
             continue
         if isinstance(obj, dict) and "trailer" in obj:
-            trailer = obj["trailer"] or {}
+            trailer = obj["trailer"] if isinstance(obj["trailer"], dict) else \
+                {"stop_reason": f"unreadable trailer: {str(obj['trailer'])[:200]}"}
         elif i == 0 and isinstance(obj, dict):
             head = obj
     return {"header": head, "trailer": trailer}
+
+
+def _state_name(v: float) -> str:
+    """The lifecycle state's name of a telemetry value (any number: 'state 7?')."""
+    if not math.isfinite(v):
+        return "unknown"
+    try:
+        return LifecycleState(int(v)).name if v == int(v) else f"state {v:g}?"
+    except (ValueError, OverflowError):
+        return f"state {v:g}?"
+
+
+def _number(v) -> float | None:
+    return float(v) if isinstance(v, (int, float)) and not isinstance(v, bool) \
+        and math.isfinite(v) else None
 
 
 def _to_track(meta: dict, out: dict, n: int, b: int, t_first: float) -> Track:
@@ -285,14 +344,20 @@ def _to_track(meta: dict, out: dict, n: int, b: int, t_first: float) -> Track:
         for i in range(m):
             row = [None if not math.isfinite(v) else v for v in table[i].tolist()]
             tr.rows.append([0, float(xs[i])] + row)
-    head, trailer = meta.get("header") or {}, meta.get("trailer") or {}
-    lcfg = head.get("loop_config") or {}
-    state = "STOPPED" if trailer else (LifecycleState(int(out["state"][-1])).name if m and
-                                       math.isfinite(out["state"][-1]) else "unknown")
-    tr.status = {"state": state, "stop_reason": trailer.get("stop_reason") if trailer else
-                 "no trailer: the run did not end cleanly (killed?)",
-                 "exit_code": trailer.get("exit_code"), "torque_limit_nm": lcfg.get("torque_limit_nm"),
-                 "rate_hz": lcfg.get("rate_hz"), "rows": n, "rows_per_point": b, "final": True}
+    head, trailer = meta.get("header"), meta.get("trailer")
+    head = head if isinstance(head, dict) else {}
+    trailer = trailer if isinstance(trailer, dict) or not trailer else \
+        {"stop_reason": f"unreadable trailer: {str(trailer)[:200]}"}
+    trailer = trailer or {}
+    lcfg = head.get("loop_config")
+    lcfg = lcfg if isinstance(lcfg, dict) else {}
+    state = "STOPPED" if trailer else (_state_name(out["state"][-1]) if m else "unknown")
+    reason = trailer.get("stop_reason") if trailer else "no trailer: the run did not end cleanly (killed?)"
+    code = trailer.get("exit_code")
+    tr.status = {"state": state, "stop_reason": str(reason)[:500] if reason is not None else None,
+                 "exit_code": code if isinstance(code, int) and not isinstance(code, bool) else None,
+                 "torque_limit_nm": _number(lcfg.get("torque_limit_nm")),
+                 "rate_hz": _number(lcfg.get("rate_hz")), "rows": n, "rows_per_point": b, "final": True}
     tr.gone_reason = "recorded run: " + str(tr.status["stop_reason"])
     tr.final = True
     return tr

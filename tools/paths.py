@@ -31,7 +31,7 @@ PATHS: dict[str, tuple[tuple[str, ...], tuple[str, ...], tuple[str, ...]]] = {
     "sim-robot": (("--config",), (), ()),
     "check": (("--config", "--calib"), ("--json", "--can-record"), ()),
     "zero": (("--config", "--calib"), ("--json", "--can-record"), ()),
-    "monitor": (("--config", "--file"), (), ()),
+    "monitor": (("--config", "--file", "--fleet-key"), (), ()),
     "excite": (("--config",), ("--out",), ()),
     "identify": (("--config", "--runs"), ("--json", "--plot", "--toml-out"), ()),
     "log": (("--config", "--input"), ("--output", "--json"), ()),

@@ -114,7 +114,8 @@ def test_server_serves_page_vendored_files_and_strict_json(tmp_path):
         assert "NaN" not in text
         d = json.loads(text)
         assert d["mode"] == "file" and len(d["robots"]) == 1 and len(d["robots"][0]["rows"]) == 1000
-        assert json.loads(get(f"/api/data?since={d['seq']}").read())["robots"][0]["rows"] == []
+        again = json.loads(get(f"/api/data?since={d['seq']}").read())
+        assert again["robots"] == [] and [i[:2] for i in again["index"]] == [["file/0", "recorded"]]
         with pytest.raises(urllib.error.HTTPError):
             get("/api/data?since=abc")
         with pytest.raises(urllib.error.HTTPError):

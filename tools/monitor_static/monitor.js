@@ -1,5 +1,7 @@
 // bfly monitor page: polls /api/data for samples newer than the last it has, keeps them per
 // robot (the server keeps the same window), and draws them with uPlot. No build step.
+// Everything from a stream or a file is data, never markup: every string that reaches
+// innerHTML goes through esc(), numbers through fmt()/num() (a string is no number).
 "use strict";
 (function () {
   const COLORS = ["#2563eb", "#dc2626", "#16a34a", "#9333ea", "#ea580c", "#0891b2", "#ca8a04", "#db2777"];
@@ -11,12 +13,14 @@
   window.bfly = S;
 
   const fmt = (v, d = 3) => (v === null || v === undefined || !isFinite(v)) ? "-" : Number(v).toFixed(d);
-  const esc = (s) => String(s).replace(/[&<>"]/g, (c) => ({ "&": "&amp;", "<": "&lt;", ">": "&gt;", '"': "&quot;" }[c]));
+  const esc = (s) => String(s).replace(/[&<>"']/g, (c) => ({ "&": "&amp;", "<": "&lt;", ">": "&gt;", '"': "&quot;", "'": "&#39;" }[c]));
+  const num = (v) => (typeof v === "number" && isFinite(v)) ? v : null;
+  const CONDITIONS = { "live": "live", "no data": "nodata", "gone": "gone", "recorded": "recorded" };
 
   function track(key, idx) {
     let st = S.robots.get(key);
     if (!st) {
-      st = { key, color: COLORS[S.robots.size % COLORS.length], info: null };
+      st = { key, color: COLORS[S.robots.size % COLORS.length], info: null, lastSeq: 0 };
       for (const f of FIELDS) st[f] = [];
       S.robots.set(key, st);
     }
@@ -29,15 +33,25 @@
     for (const f of FIELDS) idx[f] = snap.cols.indexOf(f);
     const xMin = snap.now_x - snap.keep_s;
     for (const r of snap.robots) {
-      const st = track(r.key);
+      const st = track(String(r.key));
       st.info = r;
       for (const row of r.rows) {
-        for (const f of FIELDS) st[f].push(row[idx[f]]);
+        if (!(row[0] > st.lastSeq)) continue;        // already have it (an answer cut short)
+        st.lastSeq = row[0];
+        for (const f of FIELDS) st[f].push(num(row[idx[f]]));
       }
       let cut = 0;
       if (snap.mode !== "file") while (cut < st.x.length && st.x[cut] < xMin) cut++;
       if (cut > 0) for (const f of FIELDS) st[f].splice(0, cut);
     }
+    // every robot the monitor still lists, with its condition now; the others are dropped
+    const listed = new Set();
+    for (const [key, cond, age, auth] of snap.index || []) {
+      const st = S.robots.get(String(key));
+      listed.add(String(key));
+      if (st && st.info) Object.assign(st.info, { condition: cond, age_s: age, auth });
+    }
+    if (snap.index) for (const k of [...S.robots.keys()]) if (!listed.has(k)) S.robots.delete(k);
     S.since = snap.seq;
     S.snap = snap;
   }
@@ -55,26 +69,38 @@
     return m;
   }
   function rejectedText(status) {
-    const rj = {};
+    // the robot's own counters rejected.<reason>: only numbers are summed; every key and
+    // value is shown escaped
+    const rj = [];
+    let n = 0;
     for (const [k, v] of Object.entries(status || {}))
-      if (k.startsWith("rejected.")) rj[k.slice(9)] = v;
-    const n = Object.values(rj).reduce((a, b) => a + b, 0);
-    if (!n) return status && "accepted" in status ? "0" : "-";
-    return n + " (" + Object.entries(rj).map(([k, v]) => `${esc(k)} ${v}`).join(", ") + ")";
+      if (k.startsWith("rejected.")) { rj.push([k.slice(9), v]); if (num(v) !== null) n += v; }
+    if (!rj.length || (!n && rj.every(([, v]) => num(v) !== null)))
+      return status && "accepted" in status ? "0" : "-";
+    return esc(n) + " (" + rj.map(([k, v]) => `${esc(k)} ${esc(v)}`).join(", ") + ")";
+  }
+  function droppedText(r) {
+    const d = Object.entries(r.dropped || {});
+    return d.length ? d.map(([k, v]) => `${esc(k)} ${esc(v)}`).join(", ") : "0";
+  }
+  function authText(r) {
+    if (r.auth === true) return `<td class="live">yes</td>`;
+    if (r.auth === false) return `<td class="gone">NOT authenticated</td>`;
+    return `<td>-</td>`;
   }
   function renderTable() {
     const body = document.querySelector("#robots tbody");
-    if (!S.robots.size) return;
+    if (!S.robots.size) { if (S.snap && S.snap.robots) body.innerHTML = ""; return; }
     const rows = [];
     for (const st of S.robots.values()) {
       const r = st.info, s = r.status || {};
       const live = r.condition === "live" || r.condition === "recorded";
       const nd = `<td class="nodata">no data</td>`;
-      const cls = r.condition.replace(" ", "");
+      const cls = CONDITIONS[r.condition] || "";
       const xi = [lastFinite(st.xi1), lastFinite(st.xi2), lastFinite(st.xi3)];
       const xin = xi.every((v) => v !== null) ? Math.hypot(...xi) : null;
       const late = recentMax(st, "lateness_max_s", 5);
-      const sees = Array.isArray(s.active) ? (s.active.length ? s.active.join(", ") : "nobody") : "-";
+      const sees = Array.isArray(s.active) ? (s.active.length ? s.active.map(String).join(", ") : "nobody") : "-";
       const reason = r.gone_reason || s.stop_reason || "";
       rows.push(`<tr data-key="${esc(r.key)}"><td><span class="swatch" style="background:${st.color}"></span>${esc(r.key)}</td>` +
         `<td class="${cls}">${esc(r.condition)}${r.condition === "no data" && r.age_s !== null ? " for " + fmt(r.age_s, 1) + " s" : ""}</td>` +
@@ -82,14 +108,20 @@
         (live ? `<td>${fmt(lastFinite(st.h), 3)} s</td><td>${fmt(xin, 3)}</td><td>${fmt(lastFinite(st.torque_nm), 4)} N&middot;m</td>` +
                 `<td>${late === null ? "-" : fmt(late * 1e3, 2) + " ms"}</td><td>${fmt(lastFinite(st.overruns), 0)}</td>`
               : nd + nd + nd + nd + nd) +
-        `<td>${esc(live ? sees : "-")}</td><td>${rejectedText(s)}</td><td class="reason">${esc(reason)}</td></tr>`);
+        `<td>${esc(live ? sees : "-")}</td><td>${rejectedText(s)}</td><td class="reason">${esc(reason)}</td>` +
+        authText(r) + `<td>${droppedText(r)}</td></tr>`);
     }
     body.innerHTML = rows.join("");
     const snap = S.snap;
     const rj = Object.entries(snap.rejected || {}).map(([k, v]) => `${k} ${v}`).join(", ");
-    document.getElementById("source").textContent =
+    const dr = Object.entries(snap.dropped_rows || {}).map(([k, v]) => `${k} ${v}`).join(", ");
+    const caps = snap.caps || {};
+    document.getElementById("source").textContent =     // textContent: never markup
       (snap.mode === "file" ? "recorded run: " : "live: ") + (snap.source || "") +
-      ` - ${snap.received || 0} messages` + (rj ? `, monitor rejected ${rj}` : "");
+      ` - ${snap.received || 0} messages` + (rj ? `, monitor rejected ${rj}` : "") +
+      (dr ? `; rows dropped ${dr}` : "") + (snap.tracks_dropped ? `; ${snap.tracks_dropped} robots dropped` : "") +
+      ` - keeps ${snap.rows_kept || 0} rows (caps: ${caps.robots} robots, ${caps.rows_per_robot} rows a robot, ` +
+      `${caps.rows_total} in all)`;
   }
 
   // -- charts ---------------------------------------------------------------------------
@@ -135,8 +167,8 @@
     const st = S.robots.get(S.selected);
     if (!st || !st.x.length) return;
     const ms = (a) => a.map((v) => v === null ? null : v * 1e3);
-    const lim = st.info.status && st.info.status.torque_limit_nm;
-    const limUp = st.x.map(() => (lim === null || lim === undefined) ? null : lim);
+    const lim = num(st.info.status && st.info.status.torque_limit_nm);
+    const limUp = st.x.map(() => lim);
     const limDn = limUp.map((v) => v === null ? null : -v);
     const k = st.key;
     setChart("r_hs", k, () => [[{ label: "h", stroke: "#2563eb", width: 1.5 }, { label: "s", stroke: "#ea580c" }],
@@ -164,7 +196,8 @@
   });
 
   function render() {
-    const notes = new Set([...S.robots.values()].map((st) => st.info && st.info.status && st.info.status.timing_note).filter(Boolean));
+    const notes = new Set([...S.robots.values()].map((st) => st.info && st.info.status && st.info.status.timing_note)
+                          .filter(Boolean).map(String));
     document.getElementById("late_note").textContent = notes.size ? "- " + [...notes].join("; ") : "";
     renderTable();
     renderTabs();
@@ -191,7 +224,8 @@
       S.errors++;
     }
     tick();
-    if (!S.snap || S.snap.mode !== "file") setTimeout(poll, POLL_MS);
+    if (S.snap && S.snap.more) setTimeout(poll, 0);          // an answer cut short: the rest
+    else if (!S.snap || S.snap.mode !== "file") setTimeout(poll, POLL_MS);
   }
   window.addEventListener("resize", () => {
     for (const [id, ch] of Object.entries(S.charts)) ch.setSize({ width: widthOf(id, id.startsWith("fleet")), height: ch.height });
