@@ -35,7 +35,13 @@ class EstimatorConfig:
     encoder_latency_s: how much older than its arrival stamp an encoder sample is on average
     (default 0: the driver stamps samples at arrival), compensated by extrapolation: the
     angle and the velocity of a sample of age a = t - stamp + encoder_latency_s are carried
-    to the tick on the predicted frame acceleration."""
+    to the tick on the predicted frame acceleration.
+    observer_gap_exponent q / observer_ref_gap_s g0: the ball channel's bandwidth for camera
+    samples g apart is w (g0 / g)^q where g > g0 (w at g0 and faster): a sample of noise
+    sigma every g s is a measurement of noise density sigma^2 g, and the Kalman filter of the
+    prediction's error (a double integrator driven by white acceleration) has the bandwidth
+    (q_a / (sigma^2 g))^(1/4) - q = 0.25 keeps that trade-off at every camera rate
+    (default 0: one bandwidth for every rate)."""
 
     mode: str = "compensated"
     observer_bandwidth_rad_s: float = 25.0
@@ -48,6 +54,8 @@ class EstimatorConfig:
     frame_viscous_nms: float = 0.0
     torque_observer_tau_s: float = 0.025
     torque_observer_max_nm: float = 0.02
+    observer_gap_exponent: float = 0.0
+    observer_ref_gap_s: float = 0.002
 
     def __post_init__(self):
         if self.mode not in ("compensated", "uncompensated"):
@@ -59,6 +67,9 @@ class EstimatorConfig:
         require_positive("frame_viscous_nms", self.frame_viscous_nms, allow_zero=True)
         require_positive("torque_observer_tau_s", self.torque_observer_tau_s, allow_zero=True)
         require_positive("torque_observer_max_nm", self.torque_observer_max_nm)
+        require_positive("observer_ref_gap_s", self.observer_ref_gap_s)
+        if not 0.0 <= self.observer_gap_exponent <= 0.5:
+            raise ValueError(f"observer_gap_exponent must lie in [0, 0.5], got {self.observer_gap_exponent!r}")
         if not 1e-5 <= self.max_step_s <= 0.01:
             raise ValueError(f"max_step_s must lie in [1e-5, 0.01] s (a smaller step would stall "
                              f"the loop), got {self.max_step_s!r}")
@@ -95,6 +106,7 @@ class StateEstimator:
         self._P, self._T = model.P, model.T
         self._max_step, self._history_s = cfg.max_step_s, cfg.history_s
         self._comp = cfg.mode == "compensated"
+        self._w, self._g0, self._gq = cfg.observer_bandwidth_rad_s, cfg.observer_ref_gap_s, cfg.observer_gap_exponent
 
     # ------------------------------------------------------------------ helpers
     def _theta_at(self, tc: float, which: int) -> float | None:
@@ -212,7 +224,8 @@ class StateEstimator:
         # (the same value for every input, NaN included), without three calls per sample
         gap = 1e-3 if 1e-3 > gap else gap
         gap = 0.05 if 0.05 < gap else gap
-        w = cfg.observer_bandwidth_rad_s
+        # (a camera at g0 or faster, within 1 us of jitter: the bandwidth w itself)
+        w = self._w if gap <= self._g0 + 1e-6 else self._w * (self._g0 / gap) ** self._gq
         a = 2.0 * w * gap
         a = a if a < 0.9 else 0.9
         b = w * w * gap

@@ -22,11 +22,15 @@ from tools import robust as R
 from gains.files import atomic_write
 from tools.common import Progress, emit_json, floats
 
-#: acceptance on the 8 and 15 ms cells of the default law (issue 11)
 #: local workers at most per usable CPU (a cell is one busy interpreter)
 JOBS_PER_CPU = 2
+#: acceptance on the 8 and 15 ms cells of the default law (issue 11) with the camera at the
+#: control rate (0) or at >= 100 Hz (issue 23): every cell survives and converges, ...
 ACCEPT = {"rms_h_after_converge_max_s": 0.03, "peak_torque_nm": 0.1,
           "t_converge_from_15_late_s": 45.0, "t_converge_from_40_early_s": 200.0}
+#: ... and on the 15 ms cells at a 60 Hz camera (issue 23): at least this share survives and
+#: converges (the rest are named with their command), from 15 s late within 60 s
+ACCEPT_60HZ = {"survived_converged_min_pct": 98.0, "t_converge_from_15_late_s": 60.0}
 
 
 def add_arguments(p):
@@ -36,6 +40,9 @@ def add_arguments(p):
     p.add_argument("--theta0", help="start phases, rad (default: 8, k pi/4)")
     p.add_argument("--delay", help="camera delays, s (default 0,0.008,0.015,0.02)")
     p.add_argument("--inertia", help="frame-inertia errors (default -0.1,0,0.1)")
+    p.add_argument("--camera-rate", dest="camera_rate",
+                   help="ball camera rates, Hz, comma-separated (0 = the control rate; default 0; "
+                        "--quick: its own cells)")
     p.add_argument("--seeds", help="noise seeds, comma-separated integers (default 1; --quick: 2, the seed on "
                                    "which the earlier default lost the ball from the slow phases)")
     p.add_argument("--duration", type=float, default=0.0,
@@ -75,16 +82,23 @@ def cells_of(args) -> list:
     if not (args.scheduler_timeout == args.scheduler_timeout and 0 < args.scheduler_timeout <= 3600):
         raise ConfigError(f"--scheduler-timeout must lie in (0, 3600] s, got {args.scheduler_timeout!r}")
     q = args.quick
-    cells = R.grid(laws, _values(args.h0, R.H0_QUICK if q else R.H0_FULL, "--h0"),
-                   _values(args.theta0, R.THETA0_QUICK if q else R.THETA0_FULL, "--theta0"),
-                   _values(args.delay, R.DELAY_QUICK if q else R.DELAY_FULL, "--delay"),
-                   _values(args.inertia, R.INERTIA_QUICK if q else R.INERTIA_FULL, "--inertia"), seeds,
-                   args.duration)
+    cams = _values(getattr(args, "camera_rate", None), None, "--camera-rate")
+    if q and cams is None and all(getattr(args, k) is None for k in ("h0", "theta0", "delay", "inertia")):
+        cells = R.quick_cells(laws, seeds, args.duration)
+    else:
+        cells = R.grid(laws, _values(args.h0, R.H0_QUICK if q else R.H0_FULL, "--h0"),
+                       _values(args.theta0, R.THETA0_QUICK if q else R.THETA0_FULL, "--theta0"),
+                       _values(args.delay, R.DELAY_QUICK if q else R.DELAY_FULL, "--delay"),
+                       _values(args.inertia, R.INERTIA_QUICK if q else R.INERTIA_FULL, "--inertia"), seeds,
+                       args.duration, cams if cams is not None else R.CAMERA_FULL)
     if not (0 <= args.duration <= 3600):
         raise ConfigError(f"--duration must lie in 0..3600 s, got {args.duration!r}")
     for c in cells:
         if not (0 <= c.delay_s <= 0.2 and -0.9 < c.inertia_error < 10):
             raise ConfigError(f"cell out of range: delay {c.delay_s} s, inertia error {c.inertia_error}")
+        if not (c.camera_rate_hz == 0 or 1.0 <= c.camera_rate_hz <= 20000):
+            raise ConfigError(f"--camera-rate: {c.camera_rate_hz:g} Hz out of range (0 = the control rate, "
+                              f"or 1 .. 20000 Hz)")
     return R.sample(cells, args.sample, args.sample_seed)
 
 
@@ -137,14 +151,16 @@ def _f(v, fmt="{:.3g}"):
 
 
 def markdown(rows, summ) -> str:
-    L = ["| law | delay [ms] | cells | survived | converged | t_converge median / max [s] | band [s] | "
-         "true h RMS after converging, median / max [s] | peak abs u [N*m] |", "|---|---|---|---|---|---|---|---|---|"]
+    L = ["| law | camera [Hz] | delay [ms] | cells | survived | converged | t_converge median / max [s] | band [s] | "
+         "true h RMS after converging, median / max [s] | peak abs u [N*m] | slowest true ball [rad/s] |",
+         "|---|---|---|---|---|---|---|---|---|---|---|"]
     for s in summ:
-        L.append(f"| {s['law']} | {1e3 * s['delay_s']:g} | {s['cells']} | {s['survived_pct']:.1f} % | "
+        cam = f"{s['camera_rate_hz']:g}" if s.get("camera_rate_hz") else "control rate"
+        L.append(f"| {s['law']} | {cam} | {1e3 * s['delay_s']:g} | {s['cells']} | {s['survived_pct']:.1f} % | "
                  f"{s['converged_pct']:.1f} % | {_f(s['t_converge_median_s'], '{:.1f}')} / "
                  f"{_f(s['t_converge_max_s'], '{:.1f}')} | {_f(s['band_max_s'])} | "
                  f"{_f(s['rms_h_after_converge_median_s'])} / {_f(s['rms_h_after_converge_max_s'])} | "
-                 f"{s['peak_torque_nm']:.3f} |")
+                 f"{s['peak_torque_nm']:.3f} | {_f(s.get('min_true_dvarphi'))} |")
     L += ["", "Worst cells (reproduce with the command):", ""]
     for r in R.worst(rows):
         what = (f"lost at {r['t_stop_s']:.2f} s: {r['reason']}" if not r["survived"] else
@@ -154,12 +170,13 @@ def markdown(rows, summ) -> str:
 
 
 def acceptance(rows) -> list[str]:
-    """The issue's acceptance on the default law's 8 and 15 ms cells (the failures, [] = met)."""
-    sel = [r for r in rows if r["cell"][0] == "sync" and r["cell"][3] in (0.008, 0.015)]
+    """The acceptance on the default law's cells (the failures, [] = met): at 8 and 15 ms
+    with the camera at the control rate or at >= 100 Hz, ACCEPT on every cell (issues 11,
+    23); at 60-99 Hz with 15 ms, ACCEPT_60HZ (issue 23). Other cells are not judged."""
+    sync = [r for r in rows if r["cell"][0] == "sync"]
+    fast = [r for r in sync if r["cell"][3] in (0.008, 0.015) and (R.camera_of(r) == 0 or R.camera_of(r) >= 100)]
     fails = []
-    if not sel:
-        return fails
-    for r in sel:
+    for r in fast:
         if not (r["survived"] and r["converged"]):
             fails.append(f"not survived/converged: {r['command']}")
         elif r["true_rms_h_after_converge"] > ACCEPT["rms_h_after_converge_max_s"]:
@@ -169,6 +186,18 @@ def acceptance(rows) -> list[str]:
         lim = {15.0: ACCEPT["t_converge_from_15_late_s"], -40.0: ACCEPT["t_converge_from_40_early_s"]}.get(r["cell"][1])
         if lim and r["converged"] and r["t_converge_s"] > lim:
             fails.append(f"converged at {r['t_converge_s']:.1f} s > {lim:g} s: {r['command']}")
+    for cam, g in sorted(R._group([r for r in sync if r["cell"][3] == 0.015 and 0 < R.camera_of(r) < 100],
+                                  R.camera_of).items()):
+        bad = [r for r in g if not (r["survived"] and r["converged"])]
+        pct = 100.0 * (len(g) - len(bad)) / len(g)
+        if pct < ACCEPT_60HZ["survived_converged_min_pct"]:
+            fails.append(f"{cam:g} Hz, 15 ms: {pct:.1f} % of {len(g)} cells survived and converged "
+                         f"(< {ACCEPT_60HZ['survived_converged_min_pct']:g} %): "
+                         + "; ".join(r["command"] for r in bad))
+        for r in g:
+            lim = ACCEPT_60HZ["t_converge_from_15_late_s"]
+            if r["cell"][1] == 15.0 and r["converged"] and r["t_converge_s"] > lim:
+                fails.append(f"converged at {r['t_converge_s']:.1f} s > {lim:g} s: {r['command']}")
     return fails
 
 
@@ -196,7 +225,7 @@ def run(args) -> int:
     summ = R.summary(rows)
     md = markdown(rows, summ)
     print(md, file=sys.stderr if args.json == "-" else sys.stdout)   # stdout: the JSON
-    fails = acceptance(rows) if args.quick else []
+    fails = acceptance(rows)
     out = {"summary": summ, "by_h0": R.by_h0(rows, "sync", (0.008, 0.015)), "rows": rows,
            "acceptance_failures": fails}
     emit_json(out, args.json)
@@ -208,10 +237,14 @@ def run(args) -> int:
     speeds = [r["speed_x_realtime"] for r in rows if r["speed_x_realtime"]]
     if speeds:
         prog(f"one cell: {min(speeds):.0f}x .. {max(speeds):.0f}x real time")
-    if args.quick:
+    if not args.quick:
+        if fails and not args.duration:        # (a shortened run is not judged)
+            prog("acceptance (issues 11, 23) not met on these cells:\n  " + "\n  ".join(fails))
+    else:
         if fails:
             print("acceptance NOT met on the quick subset:\n  " + "\n  ".join(fails), file=sys.stderr)
             return 1
-        prog("acceptance met on the quick subset (default law, 8 and 15 ms: every cell survived and "
-             "converged, true h RMS <= 0.03 s, peak |u| <= 0.1 N*m, time limits)")
+        prog("acceptance met on the quick subset (default law; 8 and 15 ms at the control rate and 100 Hz: "
+             "every cell survived and converged, true h RMS <= 0.03 s, peak |u| <= 0.1 N*m, time limits; "
+             "60 Hz at 15 ms: >= 98 % survived and converged, from 15 s late within 60 s)")
     return 0

@@ -104,21 +104,30 @@ def series_from_telemetry(tel: dict) -> dict:
 
 
 def plot_robust(rows: list, path) -> None:
-    """`bfly robust`: time to converge against h0 per law and delay (lost cells as x at 0)."""
-    fig, ax = plt.subplots(figsize=(9, 5))
+    """`bfly robust`: time to converge against h0 per law and delay (lost cells as x at 0),
+    one panel per camera rate (0: the control rate)."""
+    def cam(r):
+        return r["cell"][7] if len(r["cell"]) > 7 else 0.0
+    cams = sorted({cam(r) for r in rows})
+    fig, axes = plt.subplots(1, len(cams), figsize=(9 if len(cams) == 1 else 5 * len(cams), 5), sharey=True,
+                             squeeze=False)
     keys = sorted({(r["cell"][0], r["cell"][3]) for r in rows})
-    for j, (law, d) in enumerate(keys):
-        g = [r for r in rows if (r["cell"][0], r["cell"][3]) == (law, d)]
-        ok = [r for r in g if r["survived"] and r["converged"]]
-        lost = [r for r in g if not r["survived"]]
-        ax.scatter([r["cell"][1] for r in ok], [r["t_converge_s"] for r in ok], s=10, color=f"C{j}",
-                   label=f"{law}, {1e3 * d:g} ms")
-        if lost:
-            ax.scatter([r["cell"][1] for r in lost], [0.0] * len(lost), marker="x", color=f"C{j}")
-    ax.set_xlabel("initial lateness h0 [s]")
-    ax.set_ylabel("time to converge [s] (x: lost)")
-    ax.legend(fontsize=8)
-    ax.grid(alpha=0.3)
+    for ax, c in zip(axes[0], cams):
+        for j, (law, d) in enumerate(keys):
+            g = [r for r in rows if (r["cell"][0], r["cell"][3]) == (law, d) and cam(r) == c]
+            ok = [r for r in g if r["survived"] and r["converged"]]
+            lost = [r for r in g if not r["survived"]]
+            if ok:
+                ax.scatter([r["cell"][1] for r in ok], [r["t_converge_s"] for r in ok], s=10, color=f"C{j}",
+                           label=f"{law}, {1e3 * d:g} ms")
+            if lost:
+                ax.scatter([r["cell"][1] for r in lost], [0.0] * len(lost), marker="x", color=f"C{j}")
+        ax.set_title(f"camera {c:g} Hz" if c else "camera at the control rate", fontsize=10)
+        ax.set_xlabel("initial lateness h0 [s]")
+        if ax.get_legend_handles_labels()[0]:
+            ax.legend(fontsize=8)
+        ax.grid(alpha=0.3)
+    axes[0][0].set_ylabel("time to converge [s] (x: lost)")
     fig.tight_layout()
     fig.savefig(path, dpi=110)
     plt.close(fig)

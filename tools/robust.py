@@ -1,10 +1,11 @@
 """The robustness matrix behind `bfly robust`: cells, the executors that run them, the table.
 
 A cell is one simulated run on the lab plant (friction and sensor noise on): a law variant,
-an initial lateness h0, a start phase theta0, a camera delay, a frame-inertia error and a
-seed. `run_cell` is a pure function of the cell (same cell, same result, on any machine), so
-the cells can go to local worker processes (`LocalExecutor`) or to a Dask distributed
-cluster (`DaskExecutor`, `--scheduler tcp://HOST:8786`) with identical results.
+an initial lateness h0, a start phase theta0, a camera delay, a frame-inertia error, a
+seed and the camera's rate (0: the control rate). `run_cell` is a pure function of the cell
+(same cell, same result, on any machine), so the cells can go to local worker processes
+(`LocalExecutor`) or to a Dask distributed cluster (`DaskExecutor`, `--scheduler
+tcp://HOST:8786`) with identical results.
 """
 from __future__ import annotations
 
@@ -32,11 +33,16 @@ H0_FULL = (-40.0, -20.0, -10.0, -5.0, -2.0, -0.5, 0.5, 2.0, 5.0, 15.0, 30.0)
 THETA0_FULL = tuple(round(i * math.pi / 4, 4) for i in range(8))
 DELAY_FULL = (0.0, 0.008, 0.015, 0.02)
 INERTIA_FULL = (-0.1, 0.0, 0.1)
+#: camera rates, Hz (0: the ball channel at the control rate, the ideal camera)
+CAMERA_FULL = (0.0,)
 #: the quick subset (CI): the hard corners of the lab plant
 H0_QUICK = (-40.0, -2.0, 15.0)
 THETA0_QUICK = (round(math.pi / 4, 4), round(math.pi / 2, 4))
 DELAY_QUICK = (0.008, 0.015)
 INERTIA_QUICK = (-0.1, 0.1)
+#: ... and its real-camera cells (issue 23), camera rate Hz -> (h0s, theta0s, delays, inertias)
+#: (empty until the early side holds its ball at these rates)
+CAMERA_QUICK: dict = {}
 #: a cell ends once the true |h| has stayed inside BAND_MIN_S for this long, s
 HOLD_AFTER_CONVERGED_S = 12.0
 
@@ -51,6 +57,7 @@ class Cell(NamedTuple):
     inertia_error: float
     seed: int
     duration: float = 0.0       # run length, s; 0: long enough to converge (see duration_s)
+    camera_rate_hz: float = 0.0  # the ball camera's rate, Hz; 0: the control rate
 
     def duration_s(self) -> float:
         """Long enough to converge at the default law's rate with margin (-40 s: 240 s)."""
@@ -61,25 +68,43 @@ class Cell(NamedTuple):
         opts = VARIANTS[self.law][1] + [
             "--h0", f"{self.h0_s:g}", "--theta0", f"{self.theta0_rad:g}", "--delay", f"{self.delay_s:g}",
             f"--param-error={self.inertia_error:g}", "--friction", "--noise", "--seed", str(self.seed),
+            *(["--camera-rate", f"{self.camera_rate_hz:g}"] if self.camera_rate_hz else []),
             "--duration", f"{self.duration_s():g}", "--stop-after-converged", f"{HOLD_AFTER_CONVERGED_S:g}"]
         return "bfly sim " + " ".join(opts)
 
 
-def grid(laws, h0s, theta0s, delays, inertias, seeds, duration_s: float = 0.0) -> list[Cell]:
+def grid(laws, h0s, theta0s, delays, inertias, seeds, duration_s: float = 0.0,
+         cameras=(0.0,)) -> list[Cell]:
     """The full cross product, in a fixed order."""
-    return [Cell(law, h0, th, d, e, s, duration_s) for law in laws for d in delays for h0 in h0s for th in theta0s
-            for e in inertias for s in seeds]
+    return [Cell(law, h0, th, d, e, s, duration_s, cam) for law in laws for cam in cameras for d in delays
+            for h0 in h0s for th in theta0s for e in inertias for s in seeds]
+
+
+def quick_cells(laws, seeds, duration_s: float = 0.0) -> list[Cell]:
+    """The quick subset (CI): the hard corners at the control rate (H0_QUICK x THETA0_QUICK x
+    DELAY_QUICK x INERTIA_QUICK) and CAMERA_QUICK's cells at its camera rates."""
+    cells = grid(laws, H0_QUICK, THETA0_QUICK, DELAY_QUICK, INERTIA_QUICK, seeds, duration_s)
+    for cam, (h0s, ths, ds, es) in CAMERA_QUICK.items():
+        cells += grid(laws, h0s, ths, ds, es, seeds, duration_s, (cam,))
+    return cells
+
+
+def camera_of(row: dict) -> float:
+    """The camera rate of a result row, Hz (0: the control rate; rows written before the
+    camera axis have 7 cell fields)."""
+    c = row["cell"]
+    return c[7] if len(c) > 7 else 0.0
 
 
 def sample(cells: list[Cell], n: int, seed: int = 0) -> list[Cell]:
-    """A seeded sample of n cells per (law, delay) stratum (all of a stratum if n <= 0 or
-    n >= its size), in grid order."""
+    """A seeded sample of n cells per (law, camera rate, delay) stratum (all of a stratum if
+    n <= 0 or n >= its size), in grid order."""
     if n <= 0:
         return list(cells)
     rng = random.Random(seed)
     strata: dict = {}
     for i, c in enumerate(cells):
-        strata.setdefault((c.law, c.delay_s), []).append(i)
+        strata.setdefault((c.law, c.camera_rate_hz, c.delay_s), []).append(i)
     keep = []
     for key in sorted(strata):
         idx = strata[key]
@@ -101,6 +126,7 @@ def run_cell(cell: Cell) -> dict:
         _TABLE = GainTable.default()
     lc = LawConfig(**VARIANTS[cell.law][0])
     sc = SimConfig(h0_s=cell.h0_s, theta0_rad=cell.theta0_rad, delay_s=cell.delay_s, noise=True,
+                   camera_rate_hz=cell.camera_rate_hz,
                    seed=cell.seed, duration_s=cell.duration_s(),
                    stop_after_converged_s=HOLD_AFTER_CONVERGED_S)
     r = run_sim(_TABLE, lc, sc, PlantConfig(friction=True, inertia_error=cell.inertia_error, seed=cell.seed))
@@ -189,31 +215,34 @@ def _group(rows, key):
 
 
 def summary(rows: list[dict]) -> list[dict]:
-    """One line per (law, delay): the counts and the statistics of the table."""
+    """One line per (law, camera rate, delay): the counts and the statistics of the table."""
     out = []
-    for (law, delay), g in sorted(_group(rows, lambda r: (r["cell"][0], r["cell"][3])).items()):
+    for (law, cam, delay), g in sorted(_group(rows, lambda r: (r["cell"][0], camera_of(r), r["cell"][3])).items()):
         surv = [r for r in g if r["survived"]]
         conv = [r for r in surv if r["converged"]]
         tc = [r["t_converge_s"] for r in conv]
         rms = [r["true_rms_h_after_converge"] for r in conv]
-        out.append({"law": law, "delay_s": delay, "cells": len(g),
+        out.append({"law": law, "camera_rate_hz": cam, "delay_s": delay, "cells": len(g),
                     "survived_pct": 100.0 * len(surv) / len(g), "converged_pct": 100.0 * len(conv) / len(g),
                     "t_converge_median_s": statistics.median(tc) if tc else None,
                     "t_converge_max_s": max(tc) if tc else None,
                     "rms_h_after_converge_max_s": max(rms) if rms else None,
                     "rms_h_after_converge_median_s": statistics.median(rms) if rms else None,
                     "band_max_s": max(r["band_s"] for r in g),
-                    "peak_torque_nm": max(r["max_abs_u"] for r in g)})
+                    "peak_torque_nm": max(r["max_abs_u"] for r in g),
+                    "min_true_dvarphi": min((r["min_true_dvarphi"] for r in g if r["min_true_dvarphi"] is not None),
+                                            default=None)})
     return out
 
 
 def by_h0(rows: list[dict], law: str, delays) -> list[dict]:
-    """Per h0 (law, delays given): converged % and the max time to converge."""
+    """Per camera rate and h0 (law, delays given): converged % and the max time to converge."""
     out = []
     sel = [r for r in rows if r["cell"][0] == law and r["cell"][3] in delays]
-    for h0, g in sorted(_group(sel, lambda r: r["cell"][1]).items()):
+    for (cam, h0), g in sorted(_group(sel, lambda r: (camera_of(r), r["cell"][1])).items()):
         tc = [r["t_converge_s"] for r in g if r["survived"] and r["converged"]]
-        out.append({"h0_s": h0, "cells": len(g), "survived_pct": 100.0 * sum(r["survived"] for r in g) / len(g),
+        out.append({"camera_rate_hz": cam, "h0_s": h0, "cells": len(g),
+                    "survived_pct": 100.0 * sum(r["survived"] for r in g) / len(g),
                     "converged_pct": 100.0 * len(tc) / len(g), "t_converge_max_s": max(tc) if tc else None})
     return out
 

@@ -90,7 +90,7 @@ def test_robust_cli_and_a_dask_cluster_give_identical_cells(tmp_path, capsys):
                "--duration", "15", "--jobs", "1", "--quiet", "--json", str(j)])
     assert rc == 0
     out = capsys.readouterr().out
-    assert "| sync | 8 | 2 |" in out and "bfly sim --law sync --h0 0.5 --theta0 1.5708" in out
+    assert "| sync | control rate | 8 | 2 |" in out and "bfly sim --law sync --h0 0.5 --theta0 1.5708" in out
     local = json.loads(j.read_text())["rows"]
     assert all(r["survived"] for r in local) and all(r["sim_s"] == pytest.approx(15.0, abs=0.01) for r in local)
     import distributed       # a declared dependency: no skip
@@ -111,8 +111,10 @@ def test_robust_rejects_bad_input(capsys):
 
 
 def test_reproducing_command_is_a_valid_bfly_sim_command(tmp_path):
-    """The command printed for a cell reproduces it (same outcome and numbers)."""
-    cell = R.Cell("paper21", -2.0, 0.7854, 0.008, -0.1, 2, 12.0)
+    """The command printed for a cell reproduces it (same outcome and numbers), its camera
+    rate included."""
+    cell = R.Cell("paper21", -2.0, 0.7854, 0.008, -0.1, 2, 12.0, 100.0)
+    assert "--camera-rate 100" in cell.command()
     row = R.run_cell(cell)
     j = tmp_path / "m.json"
     args = cell.command().split()[1:] + ["--quiet", "--json", str(j)]
@@ -229,7 +231,7 @@ def test_robust_json_to_stdout_and_jobs_capped(tmp_path, monkeypatch, capsys):
     out, err = capsys.readouterr()
     assert rc == 0, err
     assert json.loads(out)["rows"][0]["cell"][1] == 0.5
-    assert "--jobs 10000 capped at 1 (1 cell," in err and "| sync | 8 | 1 |" in err
+    assert "--jobs 10000 capped at 1 (1 cell," in err and "| sync | control rate | 8 | 1 |" in err
     assert list(tmp_path.iterdir()) == []
 
 
@@ -240,3 +242,27 @@ def test_jobs_are_capped_at_a_multiple_of_the_usable_cpus(monkeypatch):
                                      f"(1000 cells, 2 usable CPUs, at most {C.JOBS_PER_CPU} per CPU)")
     assert C.jobs_for(None, 1000) == (2, None) and C.jobs_for(2, 1000) == (2, None)
     assert C.jobs_for(None, 1)[0] == 1
+
+
+def _row(h0, cam, delay=0.015, ok=True, t_conv=30.0):
+    return {"cell": ["sync", h0, 1.5708, delay, 0.1, 1, 0.0, cam], "survived": ok, "converged": ok,
+            "t_converge_s": t_conv if ok else None, "true_rms_h_after_converge": 0.01 if ok else None,
+            "max_abs_u": 0.05, "command": f"bfly sim --h0 {h0:g} --camera-rate {cam:g}"}
+
+
+def test_acceptance_by_camera_rate():
+    """Issue 23's acceptance per camera rate: every cell at >= 100 Hz (and the control rate);
+    >= 98 % at 60 Hz with the lost ones named, from 15 s late within 60 s there."""
+    from tools.cmd_robust import acceptance
+    fast = [_row(h0, cam) for cam in (0.0, 100.0) for h0 in (-2.0, 15.0)]
+    assert acceptance(fast) == []
+    assert any("--camera-rate 100" in f for f in acceptance(fast + [_row(-20.0, 100.0, ok=False)]))
+    slow = [_row(-2.0, 60.0) for _ in range(99)]
+    assert acceptance(slow + [_row(-20.0, 60.0, ok=False)]) == []          # 99 %
+    f = acceptance(slow[:48] + [_row(-20.0, 60.0, ok=False)])              # 48 / 49
+    assert len(f) == 1 and "60 Hz" in f[0] and "--h0 -20 --camera-rate 60" in f[0]
+    assert acceptance(slow + [_row(15.0, 60.0, t_conv=55.0)]) == []
+    assert "> 60 s" in acceptance(slow + [_row(15.0, 60.0, t_conv=61.0)])[0]
+    assert acceptance([_row(-20.0, 60.0, delay=0.008, ok=False)]) == []   # not judged
+    old = dict(_row(-2.0, 0.0), cell=["sync", -2.0, 1.5708, 0.015, 0.1, 1, 0.0])   # 7 fields
+    assert R.camera_of(old) == 0.0 and acceptance([old]) == []
