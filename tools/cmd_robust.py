@@ -244,7 +244,10 @@ def run(args) -> int:
         if fails:
             print("acceptance NOT met on the quick subset:\n  " + "\n  ".join(fails), file=sys.stderr)
             return 1
-        prog("acceptance met on the quick subset (default law; 8 and 15 ms at the control rate and 100 Hz: "
-             "every cell survived and converged, true h RMS <= 0.03 s, peak |u| <= 0.1 N*m, time limits; "
-             "60 Hz at 15 ms: >= 98 % survived and converged, from 15 s late within 60 s)")
+        cams = sorted({R.camera_of(r) for r in rows} - {0.0})
+        prog("acceptance met on the quick subset (default law; 8 and 15 ms at the control rate"
+             + "".join(f", {c:g} Hz" for c in cams if c >= 100) + ": every cell survived and converged, "
+             "true h RMS <= 0.03 s, peak |u| <= 0.1 N*m, time limits"
+             + ("; " + ", ".join(f"{c:g}" for c in cams if c < 100) + " Hz at 15 ms: >= 98 % survived and "
+                "converged, from 15 s late within 60 s" if any(c < 100 for c in cams) else "") + ")")
     return 0
