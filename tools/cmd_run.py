@@ -8,6 +8,10 @@ the simulated plant; the ball comes through rendered camera images and the real 
 can0/vcan0, slcan serial ports or socket://127.0.0.1:PORT, virtual); the ball from a
 camera (--ball camera) or, for hardware-in-the-loop with `bfly sim-robot`, from the
 simulated robot over loopback UDP (--ball udp --ball-listen 127.0.0.1:PORT).
+--backend servo: the paper's rig - the drive behind a TCP servo box (--servo-endpoint
+HOST:PORT, [servo]), the ball from the lab's TCP tracker (--ball tracker, the default,
+--tracker-endpoint); each tick starts on the box's state packet ([servo] pacing "box",
+the default, at --rate 1 / [servo] period_s unless given) or on bfly's clock ("clock").
 The exit code says why the run ended (0: duration reached; see firmware_py.lifecycle).
 """
 from __future__ import annotations
@@ -22,9 +26,10 @@ from tools.common import Progress, emit_json
 
 def add_arguments(p):
     from tools.cmd_sim import add_arguments as sim_args
-    p.add_argument("--backend", choices=["sim", "can"], required=True)
+    p.add_argument("--backend", choices=["sim", "can", "servo"], required=True)
     sim_args(p)
-    p.set_defaults(h0=0.0, duration=60.0, delay=0.015, camera_rate=60.0)
+    # --rate None: 500 Hz, or the servo box's state rate (`_default_rate`)
+    p.set_defaults(h0=0.0, duration=60.0, delay=0.015, camera_rate=60.0, rate=None)
     p.add_argument("--telemetry", metavar="FILE", default="out/run/telemetry.csv")
     p.add_argument("--camera", choices=["render", "ideal"],
                    help="sim: the ball through rendered images and the tracker (default), or ideal")
@@ -40,7 +45,8 @@ def add_arguments(p):
                    help="sim: the bus goes bus-off at this time, s (an error frame, then silence)")
     p.add_argument("--can-error-passive-at", type=float, dest="can_error_passive_at",
                    help="sim: the controller reports error-passive at this time, s")
-    p.add_argument("--ball", choices=["camera", "udp"], help="can: ball source (default udp)")
+    p.add_argument("--ball", choices=["camera", "udp", "tracker"],
+                   help="can / servo: ball source (default udp / tracker)")
     p.add_argument("--ball-listen", dest="ball_listen", help="can, --ball udp: loopback HOST:PORT "
                    "(default 127.0.0.1:47001)")
     p.add_argument("--ball-from", dest="ball_from", help="can, --ball udp: the only sender "
@@ -59,7 +65,36 @@ def add_arguments(p):
 SIM_ONLY = ("camera", "dropout", "can_drop", "can_delay", "can_silence_at", "can_bus_off_at",
             "can_error_passive_at", "clock")
 #: options only the rig uses beyond the lab options
-CAN_ONLY_EXTRA = ("ball", "ball_listen", "ball_from")
+CAN_ONLY_EXTRA = ("ball", "ball_listen", "ball_from", "tracker_endpoint")
+#: options only --backend servo uses
+SERVO_ONLY = ("servo_endpoint", "servo_pacing")
+#: the CAN bus options (not for --backend servo)
+CAN_BUS = ("can_interface", "can_channel", "can_bitrate", "can_record")
+
+
+def _default_rate(args, cfg) -> None:
+    """--rate when not given: the servo box's state rate (1 / [servo] period_s) with the
+    box pacing the loop, else 500 Hz."""
+    if args.rate is None:
+        servo = cfg.servo
+        pacing = getattr(args, "servo_pacing", None) or servo.pacing
+        args.rate = 1.0 / servo.period_s if args.backend == "servo" and pacing == "box" else 500.0
+
+
+def _refuse_ignored(args) -> None:
+    """Options the chosen backend would ignore are errors (naming the backend they are for)."""
+    from tools.lab_config import CAN_ONLY, refuse_ignored
+    if args.backend == "servo":
+        given = [d for d in SIM_ONLY + CAN_BUS if getattr(args, d, None) not in (None, [], False)]
+        if given:
+            raise ConfigError(f"{', '.join('--' + d.replace('_', '-') for d in given)}: not used "
+                              "with --backend servo")
+        return
+    refuse_ignored(args, args.backend, CAN_ONLY + CAN_ONLY_EXTRA if args.backend == "sim" else SIM_ONLY)
+    given = [d for d in SERVO_ONLY if getattr(args, d, None) is not None]
+    if given:
+        raise ConfigError(f"{', '.join('--' + d.replace('_', '-') for d in given)}: only used "
+                          f"with --backend servo, not --backend {args.backend}")
 
 
 def add_stream_arguments(p, fleet: bool = False):
@@ -155,7 +190,8 @@ def _realtime(args, lab, prog, driver, ball, member, locked=None):
 
 def _lab_dict(lab) -> dict:
     from gains.config_validation import to_dict
-    return {name: to_dict(getattr(lab, name)) for name in ("motor", "can", "camera", "realtime")}
+    return {name: to_dict(getattr(lab, name))
+            for name in ("motor", "can", "camera", "realtime", "servo", "tracker")}
 
 
 def _check_options(args) -> None:
@@ -194,7 +230,7 @@ def _build(args, cfg, table, lc, lab):
     if args.backend == "sim" and args.clock != "wall" and in_fleet:
         raise ConfigError("a fleet runs in real time: use --backend sim --clock wall (the "
                           "lock-step simulated clock runs faster than its peers)")
-    parts = wiring.choose_parts(args, in_fleet)
+    parts = wiring.choose_parts(args, in_fleet, lab)
     clock = wiring.make_clock(parts)
     member = open_member(args, cfg, clock)
     try:
@@ -308,6 +344,7 @@ def run(args) -> int:
     from tools.wiring import law_and_table, loop_config
     _check_options(args)
     cfg = load_config(args.config)
+    _default_rate(args, cfg)
     lc, table = law_and_table(args, cfg)
     prog = Progress(quiet=args.quiet)
     from tools.run_fleet import member_config
@@ -317,8 +354,8 @@ def run(args) -> int:
         import dataclasses
         lc = dataclasses.replace(lc, ki_per_rad=0.0)
     lcfg = loop_config(args, lc)
-    from tools.lab_config import CAN_ONLY, lab_setup, refuse_ignored
-    refuse_ignored(args, args.backend, CAN_ONLY + CAN_ONLY_EXTRA if args.backend == "sim" else SIM_ONLY)
+    from tools.lab_config import lab_setup
+    _refuse_ignored(args)
     in_fleet = bool(args.fleet or cfg.fleet.fleet)
     if in_fleet and args.backend == "sim" and args.camera == "render":
         raise ConfigError("a simulated fleet robot has the ideal ball channel (tools.wiring: 'direct' parts)")

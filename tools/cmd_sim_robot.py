@@ -6,7 +6,12 @@ real time and answers on a CAN bus: slcan over TCP on 127.0.0.1 (--listen), Sock
 (exposure time on the host's monotonic clock, varphi) to the controller over loopback
 UDP (--ball-send, from --ball-source: the one sender `bfly run --ball-from` accepts; by
 default the port after the ball port, 127.0.0.1:47002 for 47001).
-Prints `SIM_ROBOT_READY port=<tcp port>` once serving; stops on SIGINT/SIGTERM or after
+With --servo-listen 127.0.0.1:PORT the simulated robot is the paper's rig instead: the
+drive behind a TCP servo box (`sim_hal.servo_box`, a state every 1.1 ms) in place of the
+CAN drive; --tracker-listen 127.0.0.1:PORT adds the lab's TCP ball tracker
+(`sim_hal.tracker_server`, the same camera samples as the UDP ones), with either drive.
+Prints `SIM_ROBOT_READY port=<tcp port>` once serving (with the servo box:
+`SIM_ROBOT_READY servo=<port> tracker=<port or 0>`); stops on SIGINT/SIGTERM or after
 --duration (exit 0).
 
 Between controllers the robot rests: until a controller's first non-zero torque the
@@ -77,6 +82,10 @@ def add_arguments(p):
                         "other work stalls the drive's encoder stream beyond the controller's "
                         "watchdog (the HIL fleet on a loaded 2-core machine)")
     p.add_argument("--duration", type=float, default=0.0, help="seconds to serve (0: until a signal)")
+    p.add_argument("--servo-listen", dest="servo_listen", metavar="127.0.0.1:PORT",
+                   help="be the paper's servo box on this TCP port (instead of the CAN drive)")
+    p.add_argument("--tracker-listen", dest="tracker_listen", metavar="127.0.0.1:PORT",
+                   help="also be the lab's ball tracker on this TCP port")
 
 
 #: zero torque this long returns a free (or fallen) robot to its rest state, s
@@ -125,6 +134,12 @@ def _check_options(args) -> None:
         parse_endpoint(args.ball_source)
     except ValueError as exc:
         raise ConfigError(f"--ball-source: {exc}") from None
+    for opt, value in (("--servo-listen", args.servo_listen), ("--tracker-listen", args.tracker_listen)):
+        if value is not None:
+            try:
+                parse_endpoint(value)
+            except ValueError as exc:
+                raise ConfigError(f"{opt}: {exc}") from None
     if args.can_interface == "slcan":
         host = args.listen.rpartition(":")[0]
         if host not in ("127.0.0.1", "localhost"):
@@ -132,10 +147,11 @@ def _check_options(args) -> None:
                 "(127.0.0.1:PORT)")
 
 
-def _ball_loop(plant, sender, channel, stop):
+def _ball_loop(plant, sender, channel, stop, tracker=None):
     """The camera: the plant's ball through `channel` (`sim_hal.sensor_models.BallChannel`:
     exposures on its grid in plant time, varphi from the plant's history, noise, delay),
-    each sample sent once it is visible, stamped on the host's monotonic clock. Woken when
+    each sample sent once it is visible (and queued at the TCP `tracker` if there is one,
+    with the frame angle at its exposure), stamped on the host's monotonic clock. Woken when
     the next exposure becomes visible (then every `_BALL_POLL_S` until the plant's time,
     advanced by the drive thread, has reached it), so a sample leaves at most a poll
     interval after it is visible (waking once per period on its own grid aged the samples
@@ -161,6 +177,8 @@ def _ball_loop(plant, sender, channel, stop):
         channel.sample_from(t_plant, varphi_at)
         for b in channel.take(t_plant):
             sender.send(origin + b.t, b.varphi_rad)
+            if tracker is not None:
+                tracker.send(origin + b.t, b.varphi_rad, plant.state_at(b.t)[0])
         t_visible = origin + channel.next_exposure_s + channel.delay_s
         wait = min(dt, max(_BALL_POLL_S, t_visible - time.monotonic()))
 
@@ -200,19 +218,26 @@ def run(args) -> int:
                       f"{a.exc_type.__name__}: {a.exc_value}")
         stop.set()
     previous_hook, threading.excepthook = threading.excepthook, thread_failed
+    tell = lambda text: print(f"bfly sim-robot: {text}", file=sys.stderr, flush=True)  # noqa: E731
+    tracker = _tracker(args, tell)
     ball = threading.Thread(target=_ball_loop, daemon=True,
-                            args=(plant, sender, channel, stop))
+                            args=(plant, sender, channel, stop, tracker))
     timer = threading.Timer(args.duration, stop.set) if args.duration > 0 else None
     if timer is not None:
         timer.daemon = True           # a signal ends the process now, not at --duration
         timer.start()
     try:
-        _serve(args, dcfg, plant, port, ball, stop)
+        if args.servo_listen is not None:
+            _serve_box(args, plant, tracker, ball, stop, tell)
+        else:
+            _serve(args, dcfg, plant, port, ball, stop, tracker)
     finally:
         stop.set()
         if timer is not None:
             timer.cancel()
         sender.close()
+        if tracker is not None:
+            tracker.close()
         threading.excepthook = previous_hook
     if failed:
         print(f"bfly sim-robot: the simulation ended: {failed[0]}", file=sys.stderr)
@@ -259,7 +284,42 @@ def _settings(args):
     return dcfg, pcfg, sender, port
 
 
-def _serve(args, dcfg, plant, port: int, ball, stop) -> None:
+def _tracker(args, tell):
+    """The TCP tracker of --tracker-listen, serving (or None)."""
+    if args.tracker_listen is None:
+        return None
+    from sim_hal.ball_sensors import parse_endpoint
+    from sim_hal.tracker_server import SimTracker
+    host, port = parse_endpoint(args.tracker_listen)
+    try:
+        tracker = SimTracker(host, port, on_event=tell)
+    except OSError as exc:
+        raise ConfigError(f"--tracker-listen {args.tracker_listen}: cannot serve there: {exc}") from None
+    tracker.start()
+    return tracker
+
+
+def _serve_box(args, plant, tracker, ball, stop, tell) -> None:
+    """Serve the plant as the servo box of --servo-listen until `stop`."""
+    from sim_hal.ball_sensors import parse_endpoint
+    from sim_hal.servo_box import SimServoBox
+    host, port = parse_endpoint(args.servo_listen)
+    try:
+        box = SimServoBox(plant, host, port, on_event=tell)
+    except OSError as exc:
+        raise ConfigError(f"--servo-listen {args.servo_listen}: cannot serve there: {exc}") from None
+    try:
+        box.start()
+        print(f"SIM_ROBOT_READY servo={box.port} tracker={tracker.port if tracker else 0}",
+              flush=True)
+        ball.start()
+        while not stop.wait(0.2):
+            pass
+    finally:
+        box.close()
+
+
+def _serve(args, dcfg, plant, port: int, ball, stop, tracker=None) -> None:
     """Serve the simulated drive until `stop`: over slcan on TCP, or on a python-can
     interface; prints SIM_ROBOT_READY and starts the ball thread once it listens."""
     from sim_hal.can_drive import SimulatedDrive
@@ -267,7 +327,8 @@ def _serve(args, dcfg, plant, port: int, ball, stop) -> None:
         from sim_hal.slcan_server import serve_simulated_drive
 
         def ready(p):
-            print(f"SIM_ROBOT_READY port={p}", flush=True)
+            print(f"SIM_ROBOT_READY port={p}" + (f" tracker={tracker.port}" if tracker else ""),
+                  flush=True)
             ball.start()
         try:
             serve_simulated_drive(dcfg, plant, port, ready, stop)

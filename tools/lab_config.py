@@ -1,4 +1,5 @@
-"""The rig's configuration: [motor], [can], [camera], [realtime] and their options.
+"""The rig's configuration: [motor], [can], [camera], [realtime], [servo], [tracker] and
+their options.
 
 `bfly run` and `bfly check` take the same options (added by `add_lab_arguments`); an
 option given on the command line overrides the TOML key, the TOML overrides the default
@@ -102,18 +103,81 @@ class CameraSection:
                              latency_s=self.latency_s, min_fps_hz=self.min_fps_hz)
 
 
+def _endpoint(section: str, text: str) -> None:
+    from hal.tcp_link import parse_tcp_endpoint
+    if text:
+        try:
+            parse_tcp_endpoint(text)
+        except ValueError as exc:
+            raise ValueError(f"endpoint: {exc}") from None
+
+
+@dataclass(frozen=True)
+class ServoSection:
+    """[servo]: the paper's rig's TCP servo box (`--backend servo`, hal.servo_motor).
+
+    endpoint: "HOST:PORT" of the box; "" = not set (the lab's box is 192.168.7.2:11006:
+    name it, nothing connects to an address by default). pacing: "box" - each tick starts
+    on a state packet of the box (the default: the box samples the drive, so a tick on its
+    state acts on the freshest sample with one torque per state, as the box expects) - or
+    "clock" - bfly's own clock at --rate, taking the newest state. period_s: the box's state
+    period (the loop's default rate is 1 / period_s with pacing "box"). connect_timeout_s,
+    first_state_timeout_s: connecting, and the first state after `start`. [motor] sign and
+    zero_offset_rad apply to the box's theta as to the CAN drive's angle.
+    """
+
+    endpoint: str = ""
+    pacing: Literal["box", "clock"] = "box"
+    period_s: float = 0.0011
+    connect_timeout_s: float = 2.0
+    first_state_timeout_s: float = 0.5
+
+    def __post_init__(self) -> None:
+        from gains.config_validation import require_positive
+        _endpoint("servo", self.endpoint)
+        if self.pacing not in ("box", "clock"):
+            raise ValueError(f"pacing must be 'box' or 'clock', got {self.pacing!r}")
+        if not (isinstance(self.period_s, (int, float)) and 1e-4 <= self.period_s <= 0.1):
+            raise ValueError(f"period_s must be 0.0001..0.1 s, got {self.period_s!r}")
+        require_positive("connect_timeout_s", self.connect_timeout_s)
+        require_positive("first_state_timeout_s", self.first_state_timeout_s)
+
+
+@dataclass(frozen=True)
+class TrackerSection:
+    """[tracker]: the paper's rig's ball tracker on TCP (`--ball tracker`,
+    hal.tracker_ball): endpoint "HOST:PORT" (the lab's default 127.0.0.1:11005),
+    connect_timeout_s, future_tolerance_s (an exposure time further ahead of now is refused)."""
+
+    endpoint: str = "127.0.0.1:11005"
+    connect_timeout_s: float = 2.0
+    future_tolerance_s: float = 0.05
+
+    def __post_init__(self) -> None:
+        self.tracker_config()
+
+    def tracker_config(self):
+        from hal.tracker_ball import TrackerConfig
+        if not self.endpoint:
+            raise ValueError("endpoint: the tracker's HOST:PORT must be set")
+        return TrackerConfig(endpoint=self.endpoint, connect_timeout_s=self.connect_timeout_s,
+                             future_tolerance_s=self.future_tolerance_s)
+
+
 SECTIONS = {"motor": MotorSection, "can": CanSection, "camera": CameraSection,
-            "realtime": RealtimeConfig}
+            "realtime": RealtimeConfig, "servo": ServoSection, "tracker": TrackerSection}
 
 
 @dataclass(frozen=True)
 class LabSetup:
-    """The four sections after command-line overrides."""
+    """The rig's sections after command-line overrides."""
 
     motor: MotorSection
     can: CanSection
     camera: CameraSection
     realtime: RealtimeConfig
+    servo: ServoSection = ServoSection()
+    tracker: TrackerSection = TrackerSection()
 
 
 #: option dest -> (section, key); None default = not given
@@ -126,6 +190,8 @@ OVERRIDES = {
     "camera_source": ("camera", "source"), "camera_backend": ("camera", "backend"),
     "camera_fps": ("camera", "fps_hz"), "calib": ("camera", "calibration_file"),
     "realtime": ("realtime", "enabled"), "rt_priority": ("realtime", "priority"),
+    "servo_endpoint": ("servo", "endpoint"), "servo_pacing": ("servo", "pacing"),
+    "tracker_endpoint": ("tracker", "endpoint"),
 }
 #: options that only the CAN backend (the rig) uses
 CAN_ONLY = ("can_interface", "can_channel", "can_bitrate", "camera_source", "camera_backend",
@@ -154,6 +220,12 @@ def add_lab_arguments(p) -> None:
     a("--no-realtime", action="store_false", dest="realtime", help="[realtime] enabled = false")
     a("--rt-priority", type=int, dest="rt_priority", help="[realtime] priority (1..99)")
     a("--cpu", dest="cpu", help="[realtime] cpu_affinity, e.g. 1 or 2,3")
+    a("--servo-endpoint", dest="servo_endpoint", metavar="HOST:PORT",
+      help="[servo] endpoint: the servo box (--backend servo; the lab's 192.168.7.2:11006)")
+    a("--servo-pacing", dest="servo_pacing", choices=["box", "clock"],
+      help="[servo] pacing: ticks on the box's state packets (default) or on bfly's clock")
+    a("--tracker-endpoint", dest="tracker_endpoint", metavar="HOST:PORT",
+      help="[tracker] endpoint: the ball tracker (--ball tracker; default 127.0.0.1:11005)")
 
 
 def lab_setup(args, cfg) -> LabSetup:

@@ -32,6 +32,7 @@ BACKENDS: dict[str, dict[str, tuple[str, str]]] = {
         "can": ("hal.can_motor", "CanMotorDriver"),             # the rig: ODrive over CAN
         "sim": ("sim_hal.sim_can_motor", "SimulatedCanMotor"),  # the CAN driver, simulated drive
         "direct": ("sim_hal.direct_drive", "DirectDrive"),      # the plant, no bus (real time)
+        "servo": ("hal.servo_motor", "ServoMotorDriver"),       # the paper's rig: TCP servo box
     },
     "ball": {
         "camera": ("vision.capture", "CameraBallSensor"),       # the rig's camera + tracker
@@ -39,6 +40,7 @@ BACKENDS: dict[str, dict[str, tuple[str, str]]] = {
         "render": ("sim_hal.camera", "SimCameraSensor"),        # rendered images + tracker
         "ideal": ("sim_hal.ball_sensors", "PlantBallSensor"),   # the plant's varphi, delayed
         "direct": ("sim_hal.direct_drive", "DirectBallSensor"),  # a DirectDrive's varphi
+        "tracker": ("hal.tracker_ball", "TrackerBallSensor"),   # the paper's rig's TCP tracker
     },
 }
 
@@ -71,8 +73,9 @@ def load_backend(role: str, name: str):
 @dataclass(frozen=True)
 class Parts:
     """A robot as backend names. motor / ball: keys of BACKENDS["motor"] / ["ball"];
-    clock: "monotonic" (wall), "lockstep" (SimClock, as fast as it goes) or "paced"
-    (the simulated clock paced to the wall clock); truth: record the plant's ground truth
+    clock: "monotonic" (wall), "lockstep" (SimClock, as fast as it goes), "paced"
+    (the simulated clock paced to the wall clock) or "box" (the wall clock, ticks paced by
+    the servo box's state packets, `hal.servo_motor.BoxPacedClock`); truth: record the plant's ground truth
     (`firmware_py.truth.TruthLog`, a lone simulated robot)."""
 
     motor: str
@@ -81,13 +84,18 @@ class Parts:
     truth: bool = False
 
 
-def choose_parts(args, in_fleet: bool) -> Parts:
+def choose_parts(args, in_fleet: bool, lab=None) -> Parts:
     """`bfly run`'s options as backend names. --backend can: motor "can", ball --ball (udp
-    by default). --backend sim alone: the real CAN driver over a virtual bus to the
-    simulated drive ("sim"), ball --camera (render or ideal), lock-step clock (--clock
-    wall: paced). --backend sim in a fleet (real time, as its peers): "direct" parts."""
+    by default). --backend servo: motor "servo", ball --ball (tracker by default), the
+    clock paced by the box unless [servo] pacing (`lab`) is "clock". --backend sim alone:
+    the real CAN driver over a virtual bus to the simulated drive ("sim"), ball --camera
+    (render or ideal), lock-step clock (--clock wall: paced). --backend sim in a fleet
+    (real time, as its peers): "direct" parts."""
     if args.backend == "can":
         return Parts("can", args.ball or "udp")
+    if args.backend == "servo":
+        pacing = lab.servo.pacing if lab is not None else "box"
+        return Parts("servo", args.ball or "tracker", "box" if pacing == "box" else "monotonic")
     if in_fleet:
         return Parts("direct", "direct")
     return Parts("sim", args.camera or "render", "paced" if args.clock == "wall" else "lockstep",
@@ -102,6 +110,9 @@ def make_clock(parts: Parts):
     if parts.clock == "paced":
         from sim_hal.paced_clock import PacedSimClock
         return PacedSimClock()
+    if parts.clock == "box":
+        from hal.servo_motor import BoxPacedClock
+        return BoxPacedClock()
     return MonotonicClock()
 
 
@@ -173,6 +184,31 @@ def _can_motor(cls, b: _Build):
         raise ConfigError(str(exc)) from None
     sys.setswitchinterval(2e-4)     # hand the GIL to the CAN receive thread promptly
     return cls(mcfg, bus, b.clock)
+
+
+def _servo_motor(cls, b: _Build):
+    """The servo box of [servo] (endpoint required), [motor] sign and zero offset, the
+    law's torque limit, the loop's encoder limit as its silence watchdog; a box-paced clock
+    is attached to it with the loop's period as its window."""
+    from hal.servo_motor import BoxPacedClock, ServoMotorConfig
+    lab, a = b.lab, b.args
+    if not lab.servo.endpoint:
+        raise ConfigError("--backend servo needs the servo box's address: --servo-endpoint "
+                          "HOST:PORT or [servo] endpoint (the lab's box: 192.168.7.2:11006)")
+    try:
+        scfg = ServoMotorConfig(endpoint=lab.servo.endpoint, sign=lab.motor.sign,
+                                zero_offset_rad=lab.motor.zero_offset_rad,
+                                torque_limit_nm=b.ctl.law.lim,
+                                state_stale_s=a.stale_periods / a.rate,
+                                first_state_timeout_s=lab.servo.first_state_timeout_s,
+                                connect_timeout_s=lab.servo.connect_timeout_s)
+    except ValueError as exc:
+        raise ConfigError(f"[servo]: {exc}") from None
+    driver = cls(scfg, b.clock)
+    if isinstance(b.clock, BoxPacedClock):
+        b.clock.period_s = 1.0 / a.rate
+        b.clock.attach(driver)
+    return driver
 
 
 def _sim_can_motor(cls, b: _Build):
@@ -257,6 +293,15 @@ def _rendered_ball(cls, b: _Build):
                lambda t: tuple(plant.state_at(t)[:2]), vartheta_at=b.ctl.vartheta_at)
 
 
+def _tracker_ball(cls, b: _Build):
+    """The lab's tracker at [tracker] endpoint (--tracker-endpoint)."""
+    try:
+        tcfg = b.lab.tracker.tracker_config()
+    except ValueError as exc:
+        raise ConfigError(f"[tracker]: {exc}") from None
+    return cls(tcfg, b.clock)
+
+
 def _direct_ball(cls, b: _Build):
     """The ball sensor `direct_parts` made with the "direct" motor."""
     if b.direct_ball is None:
@@ -266,9 +311,10 @@ def _direct_ball(cls, b: _Build):
 
 #: role -> name -> builder(cls, _Build) -> the part (one per BACKENDS entry)
 _BUILDERS = {
-    "motor": {"can": _can_motor, "sim": _sim_can_motor, "direct": _direct_drive},
+    "motor": {"can": _can_motor, "sim": _sim_can_motor, "direct": _direct_drive,
+              "servo": _servo_motor},
     "ball": {"camera": _camera_ball, "udp": _udp_ball, "render": _rendered_ball,
-             "ideal": _ideal_ball, "direct": _direct_ball},
+             "ideal": _ideal_ball, "direct": _direct_ball, "tracker": _tracker_ball},
 }
 
 
