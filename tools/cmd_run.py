@@ -11,7 +11,7 @@ simulated robot over loopback UDP (--ball udp --ball-listen 127.0.0.1:PORT).
 --backend servo: the paper's rig - the drive behind a TCP servo box (--servo-endpoint
 HOST:PORT, [servo]), the ball from the lab's TCP tracker (--ball tracker, the default,
 --tracker-endpoint); each tick starts on the box's state packet ([servo] pacing "box",
-the default, at --rate 1 / [servo] period_s unless given) or on bfly's clock ("clock").
+the default, at 1 / [servo] period_s) or on bfly's clock at --rate ("clock").
 The exit code says why the run ended (0: duration reached; see firmware_py.lifecycle).
 """
 from __future__ import annotations
@@ -28,8 +28,7 @@ def add_arguments(p):
     from tools.cmd_sim import add_arguments as sim_args
     p.add_argument("--backend", choices=["sim", "can", "servo"], required=True)
     sim_args(p)
-    # --rate None: 500 Hz, or the servo box's state rate (`_default_rate`)
-    p.set_defaults(h0=0.0, duration=60.0, delay=0.015, camera_rate=60.0, rate=None)
+    p.set_defaults(h0=0.0, duration=60.0, delay=0.015, camera_rate=60.0)
     p.add_argument("--telemetry", metavar="FILE", default="out/run/telemetry.csv")
     p.add_argument("--camera", choices=["render", "ideal"],
                    help="sim: the ball through rendered images and the tracker (default), or ideal")
@@ -73,12 +72,17 @@ CAN_BUS = ("can_interface", "can_channel", "can_bitrate", "can_record")
 
 
 def _default_rate(args, cfg) -> None:
-    """--rate when not given: the servo box's state rate (1 / [servo] period_s) with the
-    box pacing the loop, else 500 Hz."""
-    if args.rate is None:
-        servo = cfg.servo
-        pacing = getattr(args, "servo_pacing", None) or servo.pacing
-        args.rate = 1.0 / servo.period_s if args.backend == "servo" and pacing == "box" else 500.0
+    """With the servo box pacing the loop ([servo] pacing "box") the rate is the box's
+    state rate, 1 / [servo] period_s; --rate is then an error (it would not be the rate).
+    Options the backend would not use are refused first."""
+    _refuse_ignored(args)
+    pacing = getattr(args, "servo_pacing", None) or cfg.servo.pacing
+    if args.backend != "servo" or pacing != "box":
+        return
+    if args.rate != args._defaults.get("rate", args.rate):
+        raise ConfigError("--rate: with [servo] pacing \"box\" the loop runs at the box's state "
+                          "rate (1 / [servo] period_s); set period_s, or --servo-pacing clock")
+    args.rate = 1.0 / cfg.servo.period_s
 
 
 def _refuse_ignored(args) -> None:
@@ -355,7 +359,6 @@ def run(args) -> int:
         lc = dataclasses.replace(lc, ki_per_rad=0.0)
     lcfg = loop_config(args, lc)
     from tools.lab_config import lab_setup
-    _refuse_ignored(args)
     in_fleet = bool(args.fleet or cfg.fleet.fleet)
     if in_fleet and args.backend == "sim" and args.camera == "render":
         raise ConfigError("a simulated fleet robot has the ideal ball channel (tools.wiring: 'direct' parts)")
