@@ -37,6 +37,7 @@ COMMANDS = {
     "monitor": ("tools.cmd_monitor", "a live web page of a robot or a fleet (or a recorded run)"),
     "excite": ("tools.cmd_excite", "run an identification experiment and record it (step, hold, chirp, rolling)"),
     "identify": ("tools.cmd_identify", "identify the plant (inertia, friction, camera, ball) from recorded runs"),
+    "replay": ("tools.cmd_replay", "the model's predictions against a recorded run (ball, frame, estimator)"),
     "log": ("tools.cmd_log", "convert a recorded run (bfly telemetry or the lab's log)"),
 }
 

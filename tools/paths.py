@@ -34,6 +34,7 @@ PATHS: dict[str, tuple[tuple[str, ...], tuple[str, ...], tuple[str, ...]]] = {
     "monitor": (("--config", "--file", "--fleet-key"), (), ()),
     "excite": (("--config",), ("--out",), ()),
     "identify": (("--config", "--runs"), ("--json", "--plot", "--toml-out"), ()),
+    "replay": (("--config", "--runs", "--table"), ("--json",), ()),
     "log": (("--config", "--input"), ("--output", "--json"), ()),
     "robust": ((), ("--json", "--plot"), ()),
 }

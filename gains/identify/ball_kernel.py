@@ -18,7 +18,7 @@ import math
 import numpy as np
 from numba import njit
 
-from gains.models.butterfly_kernels import JB_RB, M, MB, MG, path
+from gains.models.butterfly_kernels import JB_RB, M, MB, MG, path, rk4
 
 
 @njit(cache=True)
@@ -63,3 +63,24 @@ def integrate(P, T, th, dth, ddth, h, ph0, dph0, bv, cc, v0):
             return ph_out, dph_out
         ph_out[k + 1], dph_out[k + 1] = ph, dph
     return ph_out, dph_out
+
+
+@njit(cache=True)
+def integrate_full(P, T, t, u, i0, i1, th0, ph0, dth0, dph0):
+    """The full model (frame and ball, friction as P says) from the state at tick i0 to
+    tick i1, driven by the recorded torque u[i] held over [t[i], t[i+1]) (RK4, one step a
+    tick): (vartheta, varphi) at ticks i0..i1 ((i1 - i0 + 1,) each; NaN once it diverged)."""
+    n = i1 - i0 + 1
+    th_out = np.empty(n)
+    ph_out = np.empty(n)
+    th, ph, dth, dph = th0, ph0, dth0, dph0
+    th_out[0], ph_out[0] = th, ph
+    for k in range(1, n):
+        i = i0 + k - 1
+        th, ph, dth, dph, _, _ = rk4(P, T, th, ph, dth, dph, u[i], t[i + 1] - t[i])
+        if not math.isfinite(th + ph + dth + dph):
+            th_out[k:] = np.nan
+            ph_out[k:] = np.nan
+            return th_out, ph_out
+        th_out[k], ph_out[k] = th, ph
+    return th_out, ph_out

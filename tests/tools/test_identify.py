@@ -37,7 +37,9 @@ def test_identify_recovers_the_frame(frame_runs, tmp_path, fmt):
             assert main(["log", "convert", str(r), str(out), "--to", "lab", "--reduce-pi"]) == 0
             runs.append(out)
     js = tmp_path / "id.json"
-    assert main(["identify", *map(str, runs), "--json", str(js)]) == 0
+    png = tmp_path / "id.png"
+    assert main(["identify", *map(str, runs), "--json", str(js), "--plot", str(png)]) == 0
+    assert png.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
     f = json.loads(js.read_text())["frame"]
     assert f["frame_inertia_kgm2"]["value"] == pytest.approx(J_TRUE, rel=0.02)
     for k in ("coulomb_pos_nm", "coulomb_neg_nm"):

@@ -1,0 +1,77 @@
+"""The run-time estimator replayed over a recorded run: what it would have estimated.
+
+`replay_estimator(seg, params, table, est_cfg)` feeds the production `StateEstimator` and
+`PhaseTracker` (`firmware_py`) the run's ticks in order: the encoder sample of each tick,
+the newest camera sample exposed at or before it (a recording keeps the exposure time, not
+the arrival: the estimator sees each sample delay_s after its exposure, default 0) and the
+torque applied over the previous tick. It returns the ball innovations (camera minus
+prediction at the exposure time), the samples used and rejected, and the phase theta,
+period nu, self-time tau and lateness h = t_ref - tau along the run, with t_ref the run's
+own clock (t_ref = t, the loop's default without a fleet; for a lab log, whose t starts at 0,
+h's changes are what count).
+"""
+from __future__ import annotations
+
+import math
+
+import numpy as np
+
+
+def _ball_sample(seg, j: int):
+    from hal.interfaces import BallSample
+    x, y, v = float(seg.cam_x_m[j]), float(seg.cam_y_m[j]), float(seg.cam_varphi_rad[j])
+    if math.isfinite(x) and math.isfinite(y):
+        return BallSample(float(seg.cam_t_s[j]), x, y, 1.0, None)
+    return BallSample(float(seg.cam_t_s[j]), math.nan, math.nan, 1.0, v)
+
+
+def replay_estimator(seg, params, table, est_cfg, offset_rad: float = 0.0,
+                     delay_s: float = 0.0, every_s: float = 0.01) -> dict:
+    """The estimator over one segment (module docstring): a JSON-able dict with the
+    innovation RMS / max (rad), counts, and the series t, theta, nu, tau, h (every every_s)."""
+    from firmware_py.estimate import StateEstimator
+    from firmware_py.phase import PhaseTracker
+    from gains.models.butterfly import Butterfly
+    from gains.models.butterfly_fast import FastButterfly
+    from gains.table import IDX
+    from hal.interfaces import EncoderSample
+    fm = FastButterfly(Butterfly(params), viscous_nms=(est_cfg.frame_viscous_nms, 0.0),
+                       coulomb_nm=(est_cfg.frame_coulomb_nm, 0.0))
+    est = StateEstimator(fm, est_cfg)
+    iv = IDX["x_star_3"]
+    est.dphi_prior = lambda ph: float(table.lookup(ph)[iv])
+    tracker = PhaseTracker(table)
+    t, th, dth, u = seg.t_s, seg.vartheta_rad + offset_rad, seg.dvartheta_rad_s, seg.torque_nm
+    tc = seg.cam_t_s + delay_s
+    m, j, used = len(tc), -1, 0
+    innov, series, t_next = [], [], -math.inf
+    ball = None
+    for i in range(len(t)):
+        ti = float(t[i])
+        while j + 1 < m and tc[j + 1] <= ti:
+            j += 1
+            ball = _ball_sample(seg, j)
+        x = est.update(ti, EncoderSample(ti, float(th[i]), float(dth[i])), ball,
+                       float(u[i - 1]) if i else 0.0)
+        if x is None:
+            continue
+        if est.ball_used != used:
+            used = est.ball_used
+            innov.append(est.innovation)
+        ph = tracker.update(x)
+        if ti >= t_next:
+            t_next = ti + every_s
+            series.append((ti, ph.theta, ph.nu, ph.tau, ti - ph.tau))
+    e = np.asarray(innov, dtype=float)
+    s = np.asarray(series, dtype=float).reshape(-1, 5)
+    h = s[:, 4]
+    return {"segment": seg.label, "ball_samples_used": int(est.ball_used),
+            "ball_samples_rejected": int(est.rejected), "ball_lost": bool(est.ball_lost),
+            "innovation_rms_rad": float(np.sqrt(np.mean(e * e))) if len(e) else math.nan,
+            "innovation_max_rad": float(np.max(np.abs(e))) if len(e) else math.nan,
+            "periods": int(s[-1, 2] - s[0, 2]) if len(s) else 0,
+            "h_start_s": float(h[0]) if len(h) else math.nan,
+            "h_end_s": float(h[-1]) if len(h) else math.nan,
+            "series": {"t_s": s[:, 0].tolist(), "theta_rad": s[:, 1].tolist(),
+                       "nu": s[:, 2].astype(int).tolist(), "tau_s": s[:, 3].tolist(),
+                       "h_s": h.tolist()}}
