@@ -146,6 +146,8 @@ class CanMotorDriver(MotorDriver):
         self._error_report: tuple[int, int] | None = None
         self._probe: tuple[float, float] | None = None     # (clock t, wall t) sent
         self._next_probe_t = now
+        self._first_hb_error: int | None = None
+        self._other_nodes: set[int] = set()
         self.last_decode_error = ""
 
     # -- lifecycle hooks -------------------------------------------------------------
@@ -159,7 +161,7 @@ class CanMotorDriver(MotorDriver):
             self._link, self._owns_link = CanLink(arg, owns_bus=False), False
         self._stats["frames_discarded_on_open"] += len(self._link.drain())
         self._reset_state(self.clock.now())
-        self._send("Clear_Errors", {"Identify": 0})
+        # no Clear_Errors here: what the drive latched before is read first (`latched_errors`)
 
     def _arm_hook(self) -> None:
         self._send_arm_requests()
@@ -245,6 +247,8 @@ class CanMotorDriver(MotorDriver):
             return
         if frame.node_id != self.config.node_id:
             self._stats["frames_other_node"] += 1
+            if frame.name in ("Heartbeat", "Get_Encoder_Estimates"):
+                self._other_nodes.add(frame.node_id)
             return
         handler = None if frame.is_request else self._HANDLERS.get(frame.name)
         if handler is None:
@@ -255,6 +259,8 @@ class CanMotorDriver(MotorDriver):
     def _on_heartbeat(self, sig, now: float, msg) -> None:
         self._stats["heartbeats"] += 1
         hb = self._hb = _Heartbeat(now, int(sig["Axis_State"]), int(sig["Axis_Error"]))
+        if self._first_hb_error is None:
+            self._first_hb_error = hb.error
         closed = hb.state == AxisState.CLOSED_LOOP_CONTROL
         if self._armed and hb.error == 0:
             if closed:
@@ -356,8 +362,10 @@ class CanMotorDriver(MotorDriver):
         age = now - (hb.t if hb else self._t_open)
         if age > self.config.heartbeat_timeout_s:
             what = "no heartbeat" if hb else "no heartbeat ever"
+            heard = (f"; heard node(s) {self.heard_nodes}: [motor] node_id / --node-id"
+                     if self.heard_nodes else "")
             return (f"{what} from drive node {n} for {age * 1e3:.1f} ms "
-                    f"(timeout {self.config.heartbeat_timeout_s * 1e3:.1f} ms)")
+                    f"(timeout {self.config.heartbeat_timeout_s * 1e3:.1f} ms){heard}")
         return None
 
     def _encoder_fault(self, now: float) -> str | None:
@@ -411,6 +419,20 @@ class CanMotorDriver(MotorDriver):
             return AxisState(self._hb.state)
         except ValueError:
             return self._hb.state
+
+    @property
+    def latched_errors(self) -> tuple[int, tuple[int, int] | None] | None:
+        """What the drive had latched when the bus was opened (nothing is cleared before it
+        is read): (the first heartbeat's Axis_Error, the last Get_Error answer (Active_Errors,
+        Disarm_Reason) or None), or None before the first heartbeat (`read` drains)."""
+        if self._first_hb_error is None:
+            return None
+        return self._first_hb_error, self._error_report
+
+    @property
+    def heard_nodes(self) -> list[int]:
+        """Other node ids that sent heartbeats or encoder frames (a wrong [motor] node_id)."""
+        return sorted(self._other_nodes)
 
     @property
     def error_report(self) -> tuple[int, int] | None:

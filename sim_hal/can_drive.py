@@ -42,7 +42,7 @@ from hal.can_codec import (ERROR_TABLES, AxisState, CanDecodeError, CanSimpleCod
                            ControlMode, InputMode, default_codec)
 from hal.can_state import BusState, error_frame
 from hal.interfaces import Clock, MonotonicClock, SimClock
-from sim_hal.can_drive_config import REALTIME_WATCHDOG_MIN_S, SimDriveConfig
+from sim_hal.can_drive_config import LOCKSTEP_WATCHDOG_S, REALTIME_WATCHDOG_S, SimDriveConfig
 from sim_hal.plant_protocol import FramePlant
 
 TWO_PI = 2.0 * math.pi
@@ -89,12 +89,12 @@ class SimulatedDrive:
         self._origin = 0.0
         self.axis_state = AxisState.IDLE
         self._last_cmd_t = None
-        self._wd = config.watchdog_timeout_s
+        self._wd = LOCKSTEP_WATCHDOG_S if config.watchdog_timeout_s is None else config.watchdog_timeout_s
         self.control_mode = ControlMode.POSITION_CONTROL
         self.input_mode = InputMode.PASSTHROUGH
         self.input_torque = 0.0          # as received: N*m, or A if a torque constant is set
-        self.axis_error = 0
-        self.disarm_reason = 0
+        self.axis_error = config.latched_error       # a fault from before any controller
+        self.disarm_reason = config.latched_error
         self.bus_state: BusState | None = None
 
     # -- running ---------------------------------------------------------------------
@@ -136,11 +136,11 @@ class SimulatedDrive:
         """Run on the monotonic (or given) clock until stop_event is set. Blocking.
 
         In real time the drive shares a host with the controller, whose process can stall
-        for ~0.1 s: the axis watchdog waits at least REALTIME_WATCHDOG_MIN_S there.
+        for ~0.1 s: an axis watchdog whose timeout is not given waits REALTIME_WATCHDOG_S.
         """
         clock = clock or MonotonicClock()
-        if self._wd:
-            self._wd = max(self._wd, REALTIME_WATCHDOG_MIN_S)
+        if self.config.watchdog_timeout_s is None:
+            self._wd = REALTIME_WATCHDOG_S
         self._start(clock.now())
         while not stop_event.is_set():
             now = clock.now() - self._origin

@@ -7,8 +7,11 @@ from typing import Literal
 from gains.config_validation import require_finite, require_positive
 from hal.can_codec import MAX_NODE_ID, AxisError
 
-#: the axis watchdog of a drive run in real time waits at least this long, s
-REALTIME_WATCHDOG_MIN_S = 0.5
+#: the axis watchdog of a drive run in real time whose timeout is not given, s (its host
+#: may stall the controller's process for ~0.1 s; a lab ODrive: 0.1 s)
+REALTIME_WATCHDOG_S = 0.5
+#: ... and in lock-step (the simulated clock has no host stalls), s
+LOCKSTEP_WATCHDOG_S = 0.1
 
 
 @dataclass(frozen=True)
@@ -30,9 +33,13 @@ class SimDriveConfig:
     can_silence_at_s: from this time the drive stops sending and listening (None: never).
     error_at_s: at this time the drive latches `error_code` and goes IDLE (None: never).
     watchdog_timeout_s: in closed loop, no Set_Input_Torque for this long latches
-      WATCHDOG_TIMER_EXPIRED and goes IDLE (the ODrive's axis watchdog; 0: off; in real
-      time at least REALTIME_WATCHDOG_MIN_S).
+      WATCHDOG_TIMER_EXPIRED and goes IDLE (the ODrive's axis watchdog; 0: off; None:
+      LOCKSTEP_WATCHDOG_S in lock-step, REALTIME_WATCHDOG_S in real time; a number is
+      used as given).
     error_code: the error bits injected at error_at_s (default DRV_FAULT).
+    latched_error: error bits the drive holds from before any controller (0: none), as a
+      drive that faulted earlier: IDLE, reported in its heartbeat and Get_Error until a
+      Clear_Errors (`bfly run` refuses to arm on them unless --clear-errors).
     seed: seed of the fault random generator.
     bus_off_at_s / error_passive_at_s: inject that bus state (an error frame) at this
       time (None: never); bus-off also silences the drive.
@@ -56,8 +63,9 @@ class SimDriveConfig:
     can_delay_s: float = 0.0
     can_silence_at_s: float | None = None
     error_at_s: float | None = None
-    watchdog_timeout_s: float = 0.1
+    watchdog_timeout_s: float | None = None
     error_code: int = int(AxisError.DRV_FAULT)
+    latched_error: int = 0
     seed: int = 0
     bus_off_at_s: float | None = None
     error_passive_at_s: float | None = None
@@ -83,9 +91,12 @@ class SimDriveConfig:
         require_finite("encoder_offset_turns", self.encoder_offset_turns)
         if not 0.0 <= self.can_drop <= 1.0:
             raise ValueError(f"can_drop must be a probability 0..1, got {self.can_drop!r}")
-        require_positive("watchdog_timeout_s", self.watchdog_timeout_s, allow_zero=True)
+        if self.watchdog_timeout_s is not None:
+            require_positive("watchdog_timeout_s", self.watchdog_timeout_s, allow_zero=True)
         for name in ("can_silence_at_s", "error_at_s", "bus_off_at_s", "error_passive_at_s"):
             if getattr(self, name) is not None:
                 require_finite(name, getattr(self, name))
+        if isinstance(self.latched_error, bool) or not 0 <= self.latched_error < 1 << 32:
+            raise ValueError(f"latched_error must be 32-bit error bits, got {self.latched_error!r}")
         if not 0 < self.error_code < 1 << 32:
             raise ValueError(f"error_code must be non-zero 32-bit error bits, got {self.error_code!r}")

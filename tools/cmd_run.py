@@ -34,8 +34,13 @@ def add_arguments(p):
                    help="sim: the ball through rendered images and the tracker (default), or ideal")
     p.add_argument("--dropout", action="append", default=[], metavar="T0,T1",
                    help="sim: camera delivers no frame for exposures in [T0, T1) (repeatable)")
-    p.add_argument("--encoder-stale-periods", type=float, default=3.0, dest="stale_periods",
-                   help="encoder samples older than this many control periods stop the robot")
+    p.add_argument("--encoder-stale-periods", type=float, default=None, dest="stale_periods",
+                   help="encoder samples older than this many control periods stop the robot "
+                        "(default: 3 on the simulated clock or with the loop in real time, "
+                        "else 0.1 s; tools/run_guards.py)")
+    p.add_argument("--clear-errors", action="store_true", dest="clear_errors",
+                   help="can: clear the drive's latched errors before arming (and say which); "
+                        "without it a drive holding any but WATCHDOG_TIMER_EXPIRED is refused")
     p.add_argument("--can-drop", type=float, dest="can_drop", help="sim: frame drop probability")
     p.add_argument("--can-delay", type=float, dest="can_delay", help="sim: extra frame delay, s")
     p.add_argument("--can-silence-at", type=float, default=None, dest="can_silence_at",
@@ -64,11 +69,11 @@ def add_arguments(p):
 SIM_ONLY = ("camera", "dropout", "can_drop", "can_delay", "can_silence_at", "can_bus_off_at",
             "can_error_passive_at", "clock")
 #: options only the rig uses beyond the lab options
-CAN_ONLY_EXTRA = ("ball", "ball_listen", "ball_from", "tracker_endpoint")
+CAN_ONLY_EXTRA = ("ball", "ball_listen", "ball_from", "tracker_endpoint", "clear_errors")
 #: options only --backend servo uses
 SERVO_ONLY = ("servo_endpoint", "servo_pacing")
 #: the CAN bus options (not for --backend servo)
-CAN_BUS = ("can_interface", "can_channel", "can_bitrate", "can_record")
+CAN_BUS = ("can_interface", "can_channel", "can_bitrate", "can_record", "clear_errors")
 
 
 def _default_rate(args, cfg) -> None:
@@ -265,8 +270,31 @@ def _build(args, cfg, table, lc, lab):
     return clock, robot.driver, robot.ball, truth, ctl, loop_ctl, member
 
 
+def _guards(args, lcfg, clock, driver, rt, prog):
+    """The encoder watchdog and the drive's latched errors (`tools.run_guards`), said at the
+    start; returns (the LoopConfig with the chosen limit, the JSON's record of both)."""
+    import dataclasses
+    from hal.can_motor import CanMotorConfig
+    from hal.interfaces import SimClock
+    from tools.run_guards import encoder_watchdog, inspect_drive
+    simulated = isinstance(clock, SimClock)
+    periods, line = encoder_watchdog(args.stale_periods, args.rate, simulated,
+                                     rt.applied)
+    prog(f"run: {line}")
+    if isinstance(getattr(driver, "config", None), CanMotorConfig):
+        driver.config = dataclasses.replace(driver.config, encoder_stale_s=periods / args.rate)
+    drive = None
+    if not simulated and callable(getattr(driver, "clear_errors", None)):
+        drive = inspect_drive(driver, clock, args.clear_errors,
+                              lambda text: print(f"bfly run: {text}", file=sys.stderr))
+    return (dataclasses.replace(lcfg, encoder_stale_periods=periods),
+            {"encoder_watchdog_s": periods / args.rate, "encoder_watchdog": line,
+             "drive_errors": drive})
+
+
 def _run_loop(args, lc, lcfg, lab, prog, clock, driver, ball, loop_ctl, sink, member, recording=None):
     from firmware_py.loop import ControlLoop, open_loop_telemetry
+    from tools.run_guards import DriveRefused
     if lcfg.gc_freeze:
         # the start-up's objects collected and frozen before the receive threads start: the
         # loop's own collect before its first tick then takes ~0 instead of 50-70 ms (numba,
@@ -284,19 +312,22 @@ def _run_loop(args, lc, lcfg, lab, prog, clock, driver, ball, loop_ctl, sink, me
                     print(f"bfly run: warning: {w}", file=sys.stderr)
                 rt = _realtime(args, lab, prog, driver, ball, member, locked)
                 try:
+                    lcfg, guards = _guards(args, lcfg, clock, driver, rt, prog)
                     off = clock.wall_offset()
                     tel = open_loop_telemetry(args.telemetry, loop_ctl, lcfg, metadata={
                         "backend": args.backend, "law": lc.law, "h0_s": args.h0,
                         "realtime": rt.as_dict(), "config": _lab_dict(lab),
-                        "unix_minus_loop_s": None if off is None else -off})
+                        "unix_minus_loop_s": None if off is None else -off, **guards})
                     if recording is not None:     # after the CSV exists: it follows that file
                         recording.start()
                     res = ControlLoop(driver, ball, clock, loop_ctl, lcfg, tel, sink=sink).run()
-                    return res, rt.as_dict()
+                    return res, dict(rt.as_dict(), **guards)
                 finally:
                     rt.restore()
             finally:
                 ball.close()
+    except DriveRefused:
+        raise
     except Exception as exc:                  # opening the device failed: nothing ran
         raise ConfigError(f"cannot start the {args.backend} backend: {type(exc).__name__}: {exc}") from None
 
@@ -344,6 +375,7 @@ def _leave_fleet(member, clock, result) -> dict:
 
 def run(args) -> int:
     from firmware_py.loop import telemetry_columns
+    from tools.run_guards import DriveRefused
     from tools.config import load_config
     from tools.wiring import law_and_table, loop_config
     _check_options(args)
@@ -380,8 +412,13 @@ def run(args) -> int:
         if sink is not None:
             prog(f"live stream bfly/{sink.fleet}/{sink.robot_id}/telemetry at {args.stream_rate:g} Hz "
                  f"-> {' '.join(args.stream_connect)} (watch: bfly monitor; off: --no-stream)")
-        result, rt = _run_loop(args, lc, lcfg, lab, prog, clock, driver, ball, loop_ctl, sink,
-                               member, recording)
+        try:
+            result, rt = _run_loop(args, lc, lcfg, lab, prog, clock, driver, ball, loop_ctl,
+                                   sink, member, recording)
+        except DriveRefused as exc:
+            from firmware_py.lifecycle import ExitCode
+            print(f"bfly run: stopped: {exc}", file=sys.stderr)
+            return int(ExitCode.DRIVE_FAULT)
         if member is not None:
             fleet_rep = _leave_fleet(member, clock, result)
     finally:
@@ -390,9 +427,15 @@ def run(args) -> int:
         if member is not None:
             member.close()
         rec_summary = recording.finish() if recording is not None else None
+    return _finish(args, lc, table, truth, result, rt, fleet_rep, prog, rec_summary)
+
+
+def _finish(args, lc, table, truth, result, rt: dict, fleet_rep, prog, rec_summary) -> int:
+    """The run's JSON, plot and summary; returns its exit code."""
     m = _run_metrics(args, lc, truth, result, fleet_rep)
     _note_recording(m, rec_summary, args, prog)
-    m["realtime"] = rt
+    guards = {k: rt.pop(k) for k in ("encoder_watchdog_s", "encoder_watchdog", "drive_errors")}
+    m.update(guards, realtime=rt)
     if args.plot:
         _plot(args, table, m)
         prog(f"plot written to {args.plot}")

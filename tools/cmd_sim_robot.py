@@ -11,8 +11,8 @@ drive behind a TCP servo box (`sim_hal.servo_box`, a state every 1.1 ms) in plac
 CAN drive; --tracker-listen 127.0.0.1:PORT adds the lab's TCP ball tracker
 (`sim_hal.tracker_server`, the same camera samples as the UDP ones), with either drive.
 Prints `SIM_ROBOT_READY port=<tcp port>` once serving (with the servo box:
-`SIM_ROBOT_READY servo=<port> tracker=<port or 0>`); stops on SIGINT/SIGTERM or after
---duration (exit 0).
+`SIM_ROBOT_READY servo=<port> tracker=<port or 0>`); stops after --duration (exit 0)
+or on SIGINT / SIGTERM (exit 130 / 143, as every bfly command).
 
 Between controllers the robot rests: until a controller's first non-zero torque the
 plant is held on the reference orbit (the lab's launch); when the ball falls the plant
@@ -58,6 +58,13 @@ def add_arguments(p):
                    help="0.5: no Get_Version answer, 0.5.x error bits")
     p.add_argument("--watchdog", choices=["on", "off"], default="on",
                    help="the drive's axis watchdog (off: a cut-off drive keeps its torque)")
+    p.add_argument("--watchdog-timeout-s", type=float, default=None, dest="watchdog_timeout",
+                   help="the axis watchdog's timeout, s (default 0.5: a simulated drive shares "
+                        "the host with its controller, whose process may stall for 0.1 s; a "
+                        "lab ODrive is set to 0.1, docs/lab.md)")
+    p.add_argument("--latched-error", type=lambda v: int(v, 0), default=0, dest="latched_error",
+                   metavar="BITS", help="error bits the drive holds from before (e.g. 0x20 "
+                   "DRV_FAULT): IDLE until a Clear_Errors, as a drive that faulted earlier")
     p.add_argument("--node-id", type=int, default=0, dest="node_id")
     p.add_argument("--gear-ratio", type=float, default=1.0, dest="gear_ratio")
     p.add_argument("--encoder-offset-turns", type=float, default=0.0, dest="encoder_offset_turns",
@@ -209,8 +216,13 @@ def run(args) -> int:
     sys.setswitchinterval(2e-4)         # the drive, link and camera threads share the GIL
     _realtime(args.rt_priority)
     stop = threading.Event()
+    signals: list[int] = []
+
+    def on_signal(signum, _frame):
+        signals.append(signum)
+        stop.set()
     for sig in (signal.SIGINT, signal.SIGTERM):
-        signal.signal(sig, lambda *_: stop.set())
+        signal.signal(sig, on_signal)
     failed: list[str] = []
 
     def thread_failed(a):                   # a simulation thread died: report it, stop
@@ -242,7 +254,7 @@ def run(args) -> int:
     if failed:
         print(f"bfly sim-robot: the simulation ended: {failed[0]}", file=sys.stderr)
         return 1
-    return 0
+    return 128 + signals[0] if signals else 0
 
 
 def _realtime(priority: int | None) -> None:
@@ -270,7 +282,8 @@ def _settings(args):
                               can_delay_s=args.can_delay, can_silence_at_s=args.can_silence_at,
                               seed=args.seed, heartbeat_rate_hz=args.heartbeat_rate,
                               bitrate_bit_s=args.bitrate, firmware=args.firmware,
-                              watchdog_timeout_s=0.1 if args.watchdog == "on" else 0.0,
+                              watchdog_timeout_s=_watchdog_s(args),
+                              latched_error=args.latched_error,
                               node_id=args.node_id, gear_ratio=args.gear_ratio,
                               encoder_offset_turns=args.encoder_offset_turns,
                               bus_off_at_s=args.bus_off_at, error_passive_at_s=args.error_passive_at)
@@ -317,6 +330,17 @@ def _serve_box(args, plant, tracker, ball, stop, tell) -> None:
             pass
     finally:
         box.close()
+
+
+def _watchdog_s(args) -> float:
+    """The axis watchdog's timeout of --watchdog / --watchdog-timeout-s, s (0: off)."""
+    if args.watchdog == "off":
+        return 0.0
+    from sim_hal.can_drive_config import REALTIME_WATCHDOG_S
+    t = REALTIME_WATCHDOG_S if args.watchdog_timeout is None else args.watchdog_timeout
+    if not (math.isfinite(t) and 0.01 <= t <= 10):
+        raise ConfigError(f"--watchdog-timeout-s: must be in [0.01, 10] s, got {t!r}")
+    return t
 
 
 def _serve(args, dcfg, plant, port: int, ball, stop, tracker=None) -> None:

@@ -10,10 +10,7 @@ the user's words (the drive setting to change, for firmware 0.5.x or 0.6.x as me
 from __future__ import annotations
 
 import collections
-import json
 import math
-import shutil
-import subprocess
 import time
 from dataclasses import dataclass, field
 
@@ -21,6 +18,7 @@ from hal.can_bus import CanLink, CanLinkError
 from hal.can_codec import (AxisState, CanDecodeError, ControlMode, ERROR_TABLES, InputMode,
                            default_codec, error_names, firmware_line)
 from hal.interfaces import BackendUnavailable
+from tools.preflight_drive import latched_verdict, socketcan_facts
 
 TWO_PI = 2.0 * math.pi
 #: bits/s that are still fine / the most we accept, as a fraction of the bitrate
@@ -28,6 +26,9 @@ LOAD_WARN, LOAD_FAIL = 0.5, 0.8
 #: heartbeats per heartbeat timeout: below HB_FAIL one lost heartbeat stops the robot;
 #: below HB_GOOD drive errors are seen late
 HB_FAIL, HB_GOOD = 2.0, 4.0
+#: the drive's watchdog PASSes if the drive dropped out within this (+ one heartbeat period,
+#: the measurement's resolution) of the last command, s: the 0.1 s of docs/lab.md, twice
+WATCHDOG_GOOD_S = 0.2
 
 
 @dataclass
@@ -70,28 +71,6 @@ def odrive_setting(fw: str, what: str, value) -> str:
 
 
 SAVE = "then odrv0.save_configuration()"
-
-
-def socketcan_facts(channel: str) -> dict | None:
-    """`ip -details -json link show CHANNEL`: up, state, bitrate (None if unknown)."""
-    ip = shutil.which("ip")
-    if ip is None:
-        return None
-    try:
-        out = subprocess.run([ip, "-details", "-json", "link", "show", "dev", channel],
-                             capture_output=True, text=True, timeout=5)
-    except (OSError, subprocess.TimeoutExpired):
-        return None
-    if out.returncode != 0:
-        return {"exists": False, "error": out.stderr.strip()}
-    try:
-        link = json.loads(out.stdout)[0]
-    except (ValueError, IndexError):
-        return None
-    info = link.get("linkinfo", {}).get("info_data", {})
-    return {"exists": True, "up": "UP" in link.get("flags", []), "state": info.get("state"),
-            "bitrate": info.get("bittiming", {}).get("bitrate"),
-            "kind": link.get("linkinfo", {}).get("info_kind")}
 
 
 class Traffic:
@@ -197,6 +176,8 @@ class CanProbe:
         asks = [0.0, 0.3, 0.6] if ask_version else []
         t0 = time.monotonic()
         self.link.request_status()
+        if ask_version:
+            self._request("Get_Error")        # the latched errors' detail (nothing is cleared)
         while time.monotonic() < t_end:
             if asks and time.monotonic() - t0 >= asks[0] and traffic.version is None:
                 asks.pop(0)
@@ -357,10 +338,20 @@ class CanProbe:
                 return time.monotonic()
         return None
 
-    def _idle(self) -> None:
+    def _idle(self, clear: bool = False) -> None:
+        """Zero torque, IDLE; clear=True also Clear_Errors (only after the watchdog probe,
+        which latched WATCHDOG_TIMER_EXPIRED itself: errors found are never cleared)."""
         self._send("Set_Input_Torque", {"Input_Torque": 0.0})
         self._send("Set_Axis_State", {"Axis_Requested_State": AxisState.IDLE})
-        self._send("Clear_Errors", {"Identify": 0})
+        if clear:
+            self._send("Clear_Errors", {"Identify": 0})
+
+    def drive_errors(self, tr: Traffic, fw: str) -> Check:
+        """What the drive has latched, read before anything is cleared (`latched_verdict`)."""
+        hb = tr.last.get((self.node, "Heartbeat"), {})
+        status, value, fix, bits = latched_verdict(
+            int(hb.get("Axis_Error", 0)), tr.last.get((self.node, "Get_Error")), fw)
+        return Check("drive errors", status, value, fix, data={"bits": bits})
 
     def watchdog(self, fw: str, hb_rate_hz: float) -> Check:
         """Closed loop at zero torque, then silence: the drive must drop out by itself."""
@@ -373,7 +364,7 @@ class CanProbe:
         t_cmd = time.monotonic()
         try:
             armed = None
-            t_end = time.monotonic() + hb_wait
+            t_end = time.monotonic() + 3.0 * hb_wait    # retried: a loaded host may lose one
             while armed is None and time.monotonic() < t_end:
                 # a request may be lost on a loaded bus or host: ask again (idempotent)
                 self._send("Set_Controller_Mode", {"Control_Mode": ControlMode.TORQUE_CONTROL,
@@ -394,18 +385,24 @@ class CanProbe:
             out = self._wait_state(tr, lambda hb: hb["Axis_State"] != AxisState.CLOSED_LOOP_CONTROL,
                                    self.watchdog_wait_s + hb_wait)
         finally:
-            self._idle()
+            self._idle(clear=True)
         hb = tr.last.get((self.node, "Heartbeat"), {})
         if out is None:
             return Check("drive watchdog", "WARN", f"off: still in closed loop {self.watchdog_wait_s:g} s "
                          "after the last command - a drive cut off from bfly (cable, crash) keeps "
                          "its last torque", fix)
         err = int(hb.get("Axis_Error", 0))
-        value = (f"the drive left closed loop {1e3 * (out - t_cmd):.0f} ms after the last command "
+        took = out - t_cmd
+        value = (f"the drive left closed loop {1e3 * took:.0f} ms after the last command "
                  f"({error_names(err, fw)})")
-        if err & bit:
-            return Check("drive watchdog", "PASS", value)
-        return Check("drive watchdog", "WARN", value + ", not by its watchdog", fix)
+        if not err & bit:
+            return Check("drive watchdog", "WARN", value + ", not by its watchdog", fix)
+        good = WATCHDOG_GOOD_S + 1.0 / max(hb_rate_hz, 0.1)
+        if took > good:
+            return Check("drive watchdog", "WARN", value + f": slower than {good * 1e3:.0f} ms "
+                         "(0.2 s + a heartbeat period) - a cut-off drive keeps its last torque "
+                         "that long", fix)
+        return Check("drive watchdog", "PASS", value)
 
     def _angle(self) -> float | None:
         tr = self.listen(0.15, ask_version=False)
@@ -453,10 +450,17 @@ class CanProbe:
                               if n != "bus load"]
             self._await_version(tr)
             fw_check, fw = self.firmware(tr)
-            out += [fw_check, self.heartbeat_rate(tr, fw), self.encoder_rate(tr, fw), self.bus_load(tr)]
+            errors = self.drive_errors(tr, fw)
+            out += [fw_check, errors, self.heartbeat_rate(tr, fw), self.encoder_rate(tr, fw),
+                    self.bus_load(tr)]
             hb = tr.rate_hz(self.node, "Heartbeat", self.measure_s)
-            out.append(Check("drive watchdog", "SKIP", "--skip watchdog") if "watchdog" in self.skip
-                       else self.watchdog(fw, hb))
+            if "watchdog" in self.skip:
+                out.append(Check("drive watchdog", "SKIP", "--skip watchdog"))
+            elif errors.status == "FAIL":      # probing would clear what it found
+                out.append(Check("drive watchdog", "SKIP", "the drive has latched errors (see "
+                                 "'drive errors'); not probed, nothing cleared"))
+            else:
+                out.append(self.watchdog(fw, hb))
             out.append(Check("encoder sign", "SKIP", "--skip sign") if "sign" in self.skip
                        else self.encoder_sign(ask))
         finally:
@@ -467,5 +471,5 @@ class CanProbe:
         return out
 
 
-_LATER = ("can state", "drive node", "firmware", "heartbeat rate", "encoder rate", "bus load",
+_LATER = ("can state", "drive node", "firmware", "drive errors", "heartbeat rate", "encoder rate", "bus load",
           "drive watchdog", "encoder sign")

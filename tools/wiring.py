@@ -166,7 +166,7 @@ class _Build:
     def motor_config(self):
         try:
             return self.lab.motor.motor_config(
-                encoder_stale_s=self.args.stale_periods / self.args.rate,
+                encoder_stale_s=(self.args.stale_periods or 3.0) / self.args.rate,
                 torque_limit_nm=self.ctl.law.lim)
         except ValueError as exc:
             raise ConfigError(str(exc)) from None
@@ -381,6 +381,6 @@ def loop_config(args, lc):
     try:
         return LoopConfig(rate_hz=args.rate, duration_s=args.duration,
                           torque_limit_nm=lc.torque_limit_nm,
-                          encoder_stale_periods=args.stale_periods)
+                          encoder_stale_periods=getattr(args, "stale_periods", None) or 3.0)
     except ValueError as exc:
         raise ConfigError(str(exc)) from None

@@ -18,11 +18,15 @@ BFLY = [sys.executable, "-m", "tools.cli"]
 
 #: robot name -> sim-robot options
 ROBOTS = {
-    "good": [],
+    "good": ["--watchdog-timeout-s", "0.1"],           # as docs/lab.md sets a lab ODrive
     "odrive_defaults": ["--encoder-rate-hz", "100", "--heartbeat-rate-hz", "10"],
     "no_watchdog_125k": ["--watchdog", "off", "--bitrate", "125000"],
-    "fw05_slow_heartbeat": ["--firmware", "0.5", "--heartbeat-rate-hz", "2"],
+    "fw05_slow_heartbeat": ["--firmware", "0.5", "--heartbeat-rate-hz", "2",
+                            "--watchdog-timeout-s", "0.1"],
     "silent": ["--can-silence-at", "0"],
+    # a drive that faulted before (DRV_FAULT latched), with the simulated drive's default
+    # real-time watchdog (0.5 s: slower than bfly check passes)
+    "latched": ["--latched-error", "0x20"],
 }
 
 
@@ -59,6 +63,17 @@ def _run(robot, config, tmp):
                        cwd=ROOT, capture_output=True, text=True, timeout=120)
     assert p.returncode != 2, p.stderr
     return p.returncode, read_telemetry_metadata(tel), read_telemetry(tel)
+
+
+def _run_cli(robot, tmp, *extra):
+    """`bfly run --backend can` from options: (exit code, stderr, telemetry written)."""
+    tel = tmp / f"cli_{robot['tcp']}_{len(extra)}.csv"
+    p = subprocess.run(BFLY + ["run", "--backend", "can", "--can-interface", "slcan", "--can-channel",
+                               f"socket://127.0.0.1:{robot['tcp']}", "--ball", "udp", "--ball-listen",
+                               f"127.0.0.1:{robot['udp']}", "--h0", "0", "--duration", "0.5",
+                               "--no-stream", "--quiet", "--telemetry", str(tel), *extra],
+                       cwd=ROOT, capture_output=True, text=True, timeout=120)
+    return p.returncode, p.stderr, tel.exists()
 
 
 def _toml(tmp, robot) -> Path:
@@ -101,7 +116,10 @@ PLAN = {
     "good": [("toml", (), True), ("run", (), True)],
     "odrive_defaults": [("defaults", ("--skip", "watchdog"), False),
                         ("wrong_node_no_camera", ("--node-id", "5", "--ball", "camera", "--camera-source",
-                                                  "/nonexistent/cam.avi", "--skip", "watchdog"), False)],
+                                                  "/nonexistent/cam.avi", "--skip", "watchdog"), False),
+                        ("run_wrong_node", ("--node-id", "5"), "cli")],
+    "latched": [("latched", (), False), ("run_latched", (), "cli"),
+                ("run_clear", ("--clear-errors",), "cli"), ("after_clear", (), False)],
     "no_watchdog_125k": [("at_125k", ("--can-bitrate", "125000"), False),
                          ("at_1M", ("--can-bitrate", "1000000", "--skip", "watchdog"), False)],
     "fw05_slow_heartbeat": [("fw05", (), False)],
@@ -127,9 +145,11 @@ def _start(names):
 def _work(tmp, robots, out, errors, name):
     try:
         for key, extra, toml in PLAN[name]:
-            cfg = _toml(tmp, robots[name]) if toml else None
+            cfg = _toml(tmp, robots[name]) if toml is True else None
             if key == "run":
                 out[key] = _run(robots[name], cfg, tmp)
+            elif toml == "cli":
+                out[key] = _run_cli(robots[name], tmp, *extra)
             else:
                 out[key] = _check(robots[name], *extra, config=cfg)
     except Exception as exc:  # noqa: BLE001 - reported below
@@ -145,7 +165,7 @@ def results(tmp_path_factory):
     out, errors, procs = {}, [], []
     try:
         for group in (["good"], ["odrive_defaults", "silent"],
-                      ["no_watchdog_125k", "fw05_slow_heartbeat"]):
+                      ["no_watchdog_125k", "fw05_slow_heartbeat"], ["latched"]):
             robots, started = _start(group)
             procs += started
             threads = [threading.Thread(target=_work, args=(tmp, robots, out, errors, n))
@@ -189,6 +209,42 @@ def test_good_drive_from_the_toml_passes(results):
     for name in ("heartbeat rate", "encoder rate"):
         assert c[name]["status"] in ("PASS", "WARN"), seen
     assert "WATCHDOG_TIMER_EXPIRED" in c["drive watchdog"]["value"]
+
+
+def test_latched_drive_error_fails_the_check_and_is_not_cleared(results):
+    """Issue 24 bug 9: a drive holding DRV_FAULT was all PASS (the check cleared it first)."""
+    rc, c = results["latched"]
+    assert rc == 1
+    e = c["drive errors"]
+    assert e["status"] == "FAIL" and "DRV_FAULT" in e["value"] and "0x20" in e["value"], e
+    assert "disarm reason DRV_FAULT" in e["value"] and "--clear-errors" in e["fix"]
+    assert c["drive watchdog"]["status"] == "SKIP"          # probing would have cleared it
+    # bfly run refuses to arm on it (exit 4, nothing written), naming it and the way out
+    rc, err, wrote = results["run_latched"]
+    assert rc == 4 and "refused to arm" in err and "DRV_FAULT" in err and "--clear-errors" in err, err
+    assert not wrote
+    # --clear-errors clears it and says so; afterwards the check finds nothing latched
+    rc, err, wrote = results["run_clear"]
+    assert "cleared drive node 0's latched errors 0x20 (DRV_FAULT)" in err, err
+    rc, c = results["after_clear"]
+    assert c["drive errors"]["status"] == "PASS", c["drive errors"]
+
+
+def test_a_slow_drive_watchdog_is_a_warn_not_a_pass(results):
+    """Issue 24 bug 13: 581 ms measured for a 0.1 s watchdog was a PASS. The simulated
+    drive's default real-time watchdog is 0.5 s: slower than 0.2 s + a heartbeat period."""
+    rc, c = results["after_clear"]
+    w = c["drive watchdog"]
+    assert w["status"] == "WARN" and "slower than" in w["value"], w
+    took = float(re.search(r"left closed loop (\d+) ms", w["value"]).group(1))
+    assert took >= 450                                      # the drive's 0.5 s, measured
+    assert "watchdog_timeout = 0.1" in w["fix"]
+
+
+def test_run_with_a_wrong_node_id_names_the_node_that_answered(results):
+    rc, err, _ = results["run_wrong_node"]
+    assert rc == 4 and "no heartbeat ever from drive node 5" in err, err
+    assert "heard node(s) [0]" in err, err
 
 
 def test_wrong_node_and_camera_that_does_not_open(results):
