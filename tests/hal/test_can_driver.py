@@ -454,7 +454,8 @@ def test_recording_with_can_logger(tmp_path, suffix):
     ids = {m.arbitration_id for m in frames}
     assert len(frames) == st["link"]["tx"] + st["link"]["rx"] + 2   # + disarm's two
     assert st["link"]["record_errors"] == 0
-    assert {0x001, 0x009, 0x00E, 0x007, 0x00B, 0x018} <= ids
+    assert {0x001, 0x009, 0x00E, 0x007, 0x00B} <= ids
+    assert 0x018 not in ids          # nothing cleared on open: latched errors are read first
 
 
 def test_simulated_can_motor_backend_lock_step():

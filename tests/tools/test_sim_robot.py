@@ -18,6 +18,7 @@ from firmware_py.loop import ControlLoop, ControlOutput, LoopConfig
 from gains.models.butterfly import ButterflyParams
 from gains.table import IDX, GainTable
 from hal.can_bus import CanBusConfig
+from hal.can_codec import AxisError
 from hal.can_motor import CanMotorConfig, CanMotorDriver
 from hal.interfaces import MonotonicClock
 from sim_hal.plant import BallOff, ButterflyPlant, HeldOnOrbit
@@ -85,13 +86,19 @@ class _SmallTorque:
 
 
 def _controller_run(port: int, seconds: float):
+    """A controller as `bfly run` starts one: the drive's latched errors read, then what a
+    controller that went away left (WATCHDOG_TIMER_EXPIRED alone) cleared; returns (the
+    loop's result, the latched bits found)."""
+    from tools.run_guards import inspect_drive
     clock = MonotonicClock()
     drv = CanMotorDriver(CanMotorConfig(encoder_stale_s=0.2, torque_limit_nm=0.1),
                          CanBusConfig(interface="slcan", channel=f"socket://127.0.0.1:{port}"),
                          clock)
     cfg = LoopConfig(rate_hz=200.0, duration_s=seconds, encoder_stale_periods=40)
     with drv:
-        return ControlLoop(drv, None, clock, _SmallTorque(), cfg).run(install_signal_handlers=False)
+        found = inspect_drive(drv, clock, clear_errors=False, say=lambda text: None)
+        res = ControlLoop(drv, None, clock, _SmallTorque(), cfg).run(install_signal_handlers=False)
+        return res, found["latched"]
 
 
 @pytest.mark.timeout(60)
@@ -106,7 +113,8 @@ def test_sim_robot_serves_a_second_controller_after_the_first_one_dropped_the_ba
         assert line.startswith("SIM_ROBOT_READY port="), robot.stderr.read()
         port = int(line.strip().split("=")[1])
         threading.Thread(target=lambda: err.extend(robot.stderr), daemon=True).start()
-        first = _controller_run(port, 1.5)
+        first, latched = _controller_run(port, 1.5)
+        assert latched == 0
         assert first.exit_code == ExitCode.OK, first.stop_reason
         deadline = time.monotonic() + 5.0
         while not any("at rest" in e for e in err) and time.monotonic() < deadline:
@@ -114,9 +122,12 @@ def test_sim_robot_serves_a_second_controller_after_the_first_one_dropped_the_ba
         assert any("the ball fell" in e for e in err), err
         assert any("at rest" in e for e in err), err
         assert robot.poll() is None
-        second = _controller_run(port, 0.5)
+        second, latched = _controller_run(port, 0.5)
+        # the first controller went away without disarming: the drive's watchdog latched
+        print(f"\n[sim-robot] second controller found latched 0x{latched:x}")
+        assert latched in (0, int(AxisError.WATCHDOG_TIMER_EXPIRED))
         assert second.exit_code == ExitCode.OK, second.stop_reason
     finally:
         robot.terminate()
         robot.wait(timeout=10)
-    assert robot.returncode == 0, err
+    assert robot.returncode == 143, err          # SIGTERM, as every bfly command (issue 24.11)
