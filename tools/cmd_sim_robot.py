@@ -216,13 +216,7 @@ def run(args) -> int:
     sys.setswitchinterval(2e-4)         # the drive, link and camera threads share the GIL
     _realtime(args.rt_priority)
     stop = threading.Event()
-    signals: list[int] = []
-
-    def on_signal(signum, _frame):
-        signals.append(signum)
-        stop.set()
-    for sig in (signal.SIGINT, signal.SIGTERM):
-        signal.signal(sig, on_signal)
+    signals = _stop_on_signals(stop)
     failed: list[str] = []
 
     def thread_failed(a):                   # a simulation thread died: report it, stop
@@ -255,6 +249,19 @@ def run(args) -> int:
         print(f"bfly sim-robot: the simulation ended: {failed[0]}", file=sys.stderr)
         return 1
     return 128 + signals[0] if signals else 0
+
+
+def _stop_on_signals(stop: threading.Event) -> list[int]:
+    """SIGINT / SIGTERM set `stop`; returns the list the signals received are appended to
+    (the exit code is 128 + the first, as every bfly command)."""
+    signals: list[int] = []
+
+    def on_signal(signum, _frame):
+        signals.append(signum)
+        stop.set()
+    for sig in (signal.SIGINT, signal.SIGTERM):
+        signal.signal(sig, on_signal)
+    return signals
 
 
 def _realtime(priority: int | None) -> None:
