@@ -6,7 +6,8 @@ viscous friction (`gains.identify.frame`); segments with the ball identify the c
 geometry - the encoder's offset to the camera's vertical, the pivot in the camera, the
 centre path's fit in mm RMS - and the ball's rolling damping (`gains.identify.ball`).
 --config gives what is known (geometry, ball); --toml-out writes the [plant] (and
-[estimator]) TOML that `bfly gains --config` and `bfly sim --config --friction` use.
+[estimator]) TOML that `bfly gains --config` and `bfly sim --config --friction` use. A
+[plant] rim_points_file (a measured rim) is fitted and its residual reported (mm RMS/max).
 """
 from __future__ import annotations
 
@@ -16,7 +17,8 @@ from gains.config_validation import ConfigError
 
 
 def add_arguments(p):
-    p.add_argument("runs", nargs="+", metavar="RUN", help="bfly telemetry or lab logs")
+    p.add_argument("runs", nargs="*", metavar="RUN",
+                   help="bfly telemetry, MCAP or lab logs (none: only the [plant] rim points' fit)")
     p.add_argument("--json", metavar="FILE", help="the result as JSON ('-' = stdout)")
     p.add_argument("--plot", metavar="FILE.png", help="a figure of the fits")
     p.add_argument("--toml-out", dest="toml_out", metavar="FILE",
@@ -57,13 +59,30 @@ def _identify_ball(ball, params, r: dict) -> None:
         r["notes"].append(f"rolling: {exc}")
 
 
+def _rim(params):
+    """The fit of [plant] rim_points_file as a dict, None without one."""
+    if not params.rim_points_file:
+        return None
+    try:
+        return params.rim_fit().as_dict()
+    except ValueError as exc:
+        raise ConfigError(str(exc)) from None
+
+
 def run(args) -> int:
     from tools.common import emit_json
     from tools.config import load_config
     from tools.run_files import read_all
     cfg = load_config(args.config)
-    segs = read_all(args.runs)
-    r = identify(segs, cfg.plant)
+    rim = _rim(cfg.plant)
+    if not args.runs and rim is None:
+        raise ConfigError("nothing to identify: give recorded runs (or a [plant] "
+                          "rim_points_file in --config for the rim's fit alone)")
+    segs = read_all(args.runs) if args.runs else []
+    r = identify(segs, cfg.plant) if segs else {"runs": [], "n_frame_only": 0, "n_ball": 0,
+                                                  "notes": []}
+    if rim is not None:
+        r["rim"] = rim
     if args.toml_out:
         from gains.files import atomic_write
         from tools.identify_report import plant_toml

@@ -38,6 +38,11 @@ def format_report(r: dict) -> str:
                 f"  viscous        {_pm(b['viscous_ball_nms'], 1e6, ' uN*m*s/rad')}",
                 f"  Coulomb        {_pm(b['coulomb_ball_nm'], 1e6, ' uN*m')}",
                 f"  residual RMS   {b['residual_rms_rad'] * 1e3:.3g} mrad over {b['n_samples']} samples"]
+    m = r.get("rim")
+    if m:
+        out += ["rim (from the measured points):",
+                f"  {len(m['rim_coeffs_m'])} cosine terms over {m['n_points']} points: "
+                f"{m['rms_mm']:.3g} mm RMS, {m['max_mm']:.3g} mm max"]
     for n in r.get("notes", []):
         out.append(f"note: {n}")
     return "\n".join(out)
@@ -46,7 +51,9 @@ def format_report(r: dict) -> str:
 def _toml_value(v) -> str:
     if isinstance(v, bool):
         return "true" if v else "false"
-    if isinstance(v, (int, float)):
+    if isinstance(v, int):
+        return str(v)
+    if isinstance(v, float):
         return repr(float(v)) if math.isfinite(v) else "nan"
     if isinstance(v, (list, tuple)):
         return "[" + ", ".join(_toml_value(x) for x in v) + "]"
@@ -78,7 +85,8 @@ def plant_toml(r: dict, params) -> str:
                      f"angle to the camera's vertical: subtract it from [motor] zero_offset_rad")
     lines.append("[plant]")
     lines += [f"{k} = {_toml_value(v)}" for k, v in plant.items()
-              if not (k == "path_file" and not v) and not (k == "rim_coeffs_m" and not v)]
+              if not (k in ("path_file", "rim_coeffs_m", "rim_points_file") and not v)
+              and not (k == "rim_terms" and not plant.get("rim_points_file"))]
     if est:
         lines += ["", "[estimator]"] + [f"{k} = {_toml_value(v)}" for k, v in est.items()]
     return "\n".join(lines) + "\n"

@@ -36,6 +36,11 @@ class ButterflyParams:
     path_file: optional JSON file with the centre path {"A_m": [...]}; empty = shipped path.
     rim_coeffs_m: optional rim cosine series (the older published frame:
       (0.1095, -0.0405)); when given, the centre path is the rim offset by R_b.
+    rim_points_file: optional measured rim (CSV x, y or JSON points_m, metres, pivot at the
+      origin: a CAD export or a traced photo), fitted by a rim_terms cosine series
+      (`gains.identify.rim`; `bfly identify --config` reports the fit) and used as
+      rim_coeffs_m. One of path_file, rim_coeffs_m, rim_points_file at most. The plate
+      distance is 2 half_gap_m and ball_radius_m the ball's, both as measured.
     viscous_frame_nms, coulomb_frame_nm, viscous_ball_nms, coulomb_ball_nm: the joints'
       friction (N*m*s/rad, N*m; `bfly identify --toml-out` writes the rig's), which the
       simulated plant uses with `bfly sim --friction`; the design's model is frictionless,
@@ -49,6 +54,8 @@ class ButterflyParams:
     half_gap_m: float = 0.0135
     path_file: str = ""
     rim_coeffs_m: tuple[float, ...] = ()
+    rim_points_file: str = ""
+    rim_terms: int = 8
     viscous_frame_nms: float = 2.0e-4
     coulomb_frame_nm: float = 2.2e-3
     viscous_ball_nms: float = 1.0e-7
@@ -68,7 +75,11 @@ class ButterflyParams:
                 raise ValueError(f"{name} = {getattr(self, name)!r} is implausible (at most {hi:g})")
         if any(abs(c) > 10.0 for c in self.rim_coeffs_m):
             raise ValueError(f"rim_coeffs_m must be within +-10 m, got {self.rim_coeffs_m}")
-        if self.path_file or self.rim_coeffs_m:
+        if sum(map(bool, (self.path_file, self.rim_coeffs_m, self.rim_points_file))) > 1:
+            raise ValueError("give the frame's shape once: path_file, rim_coeffs_m or rim_points_file")
+        if not 1 <= self.rim_terms <= 65:
+            raise ValueError(f"rim_terms must lie in 1..65, got {self.rim_terms}")
+        if self.path_file or self.rim_coeffs_m or self.rim_points_file:
             self.centre_path()          # a bad path file or rim is refused here, naming it
 
     @property
@@ -84,9 +95,18 @@ class ButterflyParams:
     def centre_path(self) -> CentrePath:
         if self.rim_coeffs_m:
             return CentrePath.from_rim(self.rim_coeffs_m, self.rolling_radius_m)
+        if self.rim_points_file:
+            return CentrePath.from_rim(self.rim_fit().coeffs_m, self.rolling_radius_m)
         if self.path_file:
             return CentrePath.from_file(self.path_file)
         return CentrePath.default()
+
+    def rim_fit(self):
+        """The fit of rim_points_file (`gains.identify.rim.RimFit`); ValueError without one."""
+        from gains.identify.rim import fit_rim, load_points
+        if not self.rim_points_file:
+            raise ValueError("no rim_points_file in [plant]")
+        return fit_rim(load_points(self.rim_points_file), self.rim_terms)
 
     def as_dict(self) -> dict:
         return {"g_m_s2": self.g_m_s2, "ball_mass_kg": self.ball_mass_kg,

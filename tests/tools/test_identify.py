@@ -58,13 +58,19 @@ def test_a_frame_only_experiment_refuses_a_ball_on_the_frame(tmp_path, capsys):
                  "--out", str(out)]) == 2
 
 
-def test_the_ball_runs_give_the_camera_geometry_and_the_rolling_damping(tmp_path):
+@pytest.mark.parametrize("fmt", ["bfly", "lab"])
+def test_the_ball_runs_give_the_camera_geometry_and_the_rolling_damping(tmp_path, fmt):
     cfg = tmp_path / "rig.toml"
     cfg.write_text("[plant]\nviscous_ball_nms = 5e-6\ncoulomb_ball_nm = 0.0\n")
     common = ["--config", str(cfg), "--sim-offset", "0.03", "--sim-pivot-mm", "1.5,-1"]
     runs = [_excite(tmp_path, "rolling", "--experiment", "rolling", "--duration", "8", *common),
             _excite(tmp_path, "held", "--experiment", "chirp", "--ball-held", "--duration", "5",
                     *common)]
+    if fmt == "lab":
+        labs = [tmp_path / (r.stem + ".log") for r in runs]
+        for r, out in zip(runs, labs):
+            assert main(["log", "convert", str(r), str(out), "--to", "lab"]) == 0
+        runs = labs
     js, toml = tmp_path / "id.json", tmp_path / "plant.toml"
     assert main(["identify", "--config", str(cfg), *map(str, runs), "--json", str(js),
                  "--toml-out", str(toml)]) == 0
