@@ -32,6 +32,11 @@ from hal.interfaces import (Clock, DriveFault, DriveStatus, EncoderSample, Monot
 from hal.servo_codec import ServoDecodeError, ServoStream, decode_state, encode_command
 from hal.tcp_link import TcpLink, TcpLinkError, parse_tcp_endpoint
 
+#: bytes read off the socket per pump (decoding them takes ~0.1 ms)
+READ_BYTES = 4096
+#: the kernel's send buffer for the commands: a box that leaves ~16 KB (500 commands,
+#: half a second) unread is not reading them
+SEND_BUFFER_BYTES = 16384
 #: float slack when comparing an age with a limit that is a whole number of periods
 _AGE_EPS_S = 1e-9
 
@@ -94,7 +99,8 @@ class ServoMotorDriver(MotorDriver):
     def _open_hook(self) -> None:
         cfg = self.config
         link = TcpLink("servo box", cfg.endpoint, cfg.connect_timeout_s,
-                       max_read_bytes=16384, max_queued_bytes=4096)
+                       max_read_bytes=READ_BYTES, max_queued_bytes=4096,
+                       send_buffer_bytes=SEND_BUFFER_BYTES)
         try:
             link.connect()
         except TcpLinkError as exc:
@@ -130,21 +136,21 @@ class ServoMotorDriver(MotorDriver):
 
     # -- I/O -------------------------------------------------------------------------
     def pump(self) -> int:
-        """Take every state waiting on the socket (stamped now); returns how many. Raises
-        DriveFault for a lost connection or a corrupted packet."""
+        """Take the states waiting on the socket (stamped now), at most READ_BYTES of them
+        (128 states: a box that floods cannot hold the loop; one period's state is 32
+        bytes); returns how many. Raises DriveFault for a lost connection or a corrupted
+        packet."""
         link = self._link
         n = 0
         try:
-            while True:
-                data = link.receive()
-                if not data:
-                    return n
-                now = self.clock.now()
-                for st in self._stream.feed(data):
-                    self._on_state(st, now)
-                    n += 1
-                if len(data) < link.max_read_bytes:
-                    return n
+            data = link.receive()
+            if not data:
+                return n
+            now = self.clock.now()
+            for st in self._stream.feed(data):
+                self._on_state(st, now)
+                n += 1
+            return n
         except TcpLinkError as exc:
             raise DriveFault(str(exc)) from None
         except ServoDecodeError as exc:

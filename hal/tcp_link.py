@@ -8,7 +8,8 @@
 
 Nothing blocks the caller past `connect`: a read takes at most `max_read_bytes` per call
 (a peer that floods cannot hold the loop), a send that the peer does not read is queued
-up to `max_queued_bytes`. Every failure (the peer closed, a socket error, a peer that
+up to `max_queued_bytes` (beyond the kernel's send buffer, `send_buffer_bytes` if given).
+Every failure (the peer closed, a socket error, a peer that
 stopped reading) sets `failed` to one line naming the device and its endpoint and raises
 `TcpLinkError`; after that the link stays failed.
 """
@@ -40,13 +41,15 @@ class TcpLink:
     """One TCP connection to a device (see module doc)."""
 
     def __init__(self, what: str, endpoint: str, connect_timeout_s: float = 2.0,
-                 max_read_bytes: int = 65536, max_queued_bytes: int = 65536) -> None:
+                 max_read_bytes: int = 65536, max_queued_bytes: int = 65536,
+                 send_buffer_bytes: int | None = None) -> None:
         self.what = what
         self.endpoint = endpoint
         self.addr = parse_tcp_endpoint(endpoint)
         self.connect_timeout_s = float(connect_timeout_s)
         self.max_read_bytes = int(max_read_bytes)
         self.max_queued_bytes = int(max_queued_bytes)
+        self.send_buffer_bytes = send_buffer_bytes
         self.sock: socket.socket | None = None
         self.failed: str | None = None
         self._out = bytearray()
@@ -62,6 +65,8 @@ class TcpLink:
                                f"{exc.strerror or exc}") from None
         s.setblocking(False)
         s.setsockopt(socket.IPPROTO_TCP, socket.TCP_NODELAY, 1)
+        if self.send_buffer_bytes:
+            s.setsockopt(socket.SOL_SOCKET, socket.SO_SNDBUF, int(self.send_buffer_bytes))
         self.sock = s
 
     def _fail(self, why: str) -> TcpLinkError:

@@ -27,6 +27,11 @@ from hal.tracker_codec import (START_FIELDS, TrackerDecodeError, TrackerStream, 
                                number)
 
 
+#: bytes read per `latest()` (36 frames, ~0.1 ms to decode: a tracker that floods cannot
+#: hold the loop; a 200 Hz tracker sends one frame per 5 ms)
+READ_BYTES = 2048
+
+
 @dataclass(frozen=True)
 class TrackerConfig:
     """endpoint: "HOST:PORT" of the tracker (the lab's: 127.0.0.1:11005).
@@ -60,7 +65,7 @@ class TrackerBallSensor(BallSensor):
         if self._link is not None:
             return
         link = TcpLink("tracker", self.config.endpoint, self.config.connect_timeout_s,
-                       max_read_bytes=65536, max_queued_bytes=4096)
+                       max_read_bytes=READ_BYTES, max_queued_bytes=4096)
         try:
             link.connect()
             link.send(encode_packet([(n, t, v) for (n, t), v in

@@ -7,8 +7,9 @@ the lab box's rate): it takes the client's commands, integrates the plant over t
 since the last period with the torque held, and - while the client has sent `start` and
 not `stop` - sends one state packet (t: epoch us at the sample, theta, dtheta). `torque`
 sets the torque (clamped to max_torque_nm; ignored before `start`), `stop` zeroes it and
-ends the stream. The box's own watchdog: no torque command for command_timeout_s while
-streaming zeroes the torque. One client at a time (another is closed at once).
+ends the stream (told to on_event with the torque it replaced). The box's own watchdog:
+no torque command for command_timeout_s while streaming zeroes the torque. One client at
+a time (another is closed at once).
 
 Nothing a client does can hold the period: sockets are non-blocking, a period reads at
 most `READ_BYTES` from the client, a client that sends a corrupted packet (wrong magic,
@@ -156,6 +157,8 @@ class SimServoBox:
             if cmd.cmd == "start":
                 c.streaming, self._t_cmd = True, now
             elif cmd.cmd == "stop":
+                self._tell(f"servo client {c.addr[0]}:{c.addr[1]} sent stop (torque before it "
+                           f"{self.torque_nm:g} N*m)")
                 c.streaming, self.torque_nm = False, 0.0
             elif c.streaming:
                 self.torque_nm = min(max(cmd.torque_nm, -self.max_torque_nm), self.max_torque_nm)

@@ -42,7 +42,8 @@ REALTIME_MODULES = frozenset({
     "test_fleet_auth.py", "test_fleet_auth_zenoh.py", "test_fleet_procs.py", "test_fleet_run.py",
     "test_fleet_zenoh.py", "test_lab_doc.py", "test_lab_setup.py", "test_loop.py",
     "test_loop_direct_drive.py", "test_loop_realtime.py", "test_monitor.py",
-    "test_monitor_browser.py", "test_rig_servers.py", "test_servo_driver.py",
+    "test_monitor_browser.py", "test_rig_hostile_peers.py", "test_rig_servers.py",
+    "test_servo_driver.py",
     "test_servo_hil.py", "test_sim_robot.py", "test_slcan_bulk.py", "test_stream.py",
     "test_recording.py", "test_telemetry.py", "test_vision_capture.py",
 })

@@ -10,6 +10,9 @@ bitrate, the drive's watchdog (probed: closed loop at zero torque, then silence)
 encoder sign (interactive: you turn the frame), the camera (rate, exposure, latency, the
 ball found) and its calibration, real-time privileges and the kernel, the fleet clock
 (`tools.preflight_fleet`: the same fleet options and [fleet] as `bfly run`).
+--backend servo: the paper's rig instead ([servo], [tracker], `tools.preflight_servo`):
+the servo box's connection, state rate and jitter, packets, `stop` and the torque clamp,
+and the tracker's frame rate and delay (--ball tracker, its default).
 What each FAIL means: docs/lab.md. Exit code 0: no FAIL; 1: a FAIL; 2: bad options.
 """
 from __future__ import annotations
@@ -23,12 +26,13 @@ from tools.common import emit_json
 
 def add_arguments(p):
     from tools.lab_config import add_lab_arguments
-    p.add_argument("--backend", choices=["can"], default="can",
-                   help="the rig (rehearse with `bfly sim-robot` and --can-interface slcan)")
+    p.add_argument("--backend", choices=["can", "servo"], default="can",
+                   help="the rig (rehearse with `bfly sim-robot` and --can-interface slcan, or "
+                        "--servo-listen / --tracker-listen)")
     p.add_argument("--rate", type=float, default=500.0, help="the loop's control rate, Hz")
     p.add_argument("--encoder-stale-periods", type=float, default=3.0, dest="stale_periods")
-    p.add_argument("--ball", choices=["camera", "udp"], default="camera",
-                   help="ball source as for bfly run (udp: a simulated robot's)")
+    p.add_argument("--ball", choices=["camera", "udp", "tracker"],
+                   help="ball source as for bfly run (default camera; --backend servo: tracker)")
     p.add_argument("--ball-listen", default="127.0.0.1:47001", dest="ball_listen")
     p.add_argument("--ball-from", dest="ball_from", help="--ball udp: the only sender accepted "
                    "(default: any local sender; bfly run's default is the listen port + 1)")
@@ -79,20 +83,33 @@ def collect(args, lab, cfg=None) -> list:
     def ball_side():
         if "camera" in args.skip:
             ball.append(Check("camera", "SKIP", "--skip camera"))
+        elif args.ball == "tracker":
+            from tools.preflight_servo import tracker_checks
+            ball.extend(tracker_checks(lab, args.measure_s))
         elif args.ball == "udp":
             ball.extend(host.udp_ball_checks(args.ball_listen, args.measure_s, args.ball_from))
         else:
             ball.extend(host.camera_checks(lab, args.measure_s))
     th = threading.Thread(target=ball_side, name="bfly-check-ball", daemon=True)
     th.start()
-    probe = CanProbe(lab, needs, args.measure_s, args.watchdog_wait_s, tuple(args.skip))
-    out = probe.run(None if args.non_interactive else _ask)
+    if args.backend == "servo":
+        from tools.preflight_servo import servo_checks
+        lim = (cfg.control if cfg is not None else _default_cfg().control).torque_limit_nm
+        out = servo_checks(lab, lim, args.stale_periods, args.measure_s)
+    else:
+        probe = CanProbe(lab, needs, args.measure_s, args.watchdog_wait_s, tuple(args.skip))
+        out = probe.run(None if args.non_interactive else _ask)
     th.join()
     out += ball
     out += [Check("rt privileges", "SKIP", "--skip realtime")] if "realtime" in args.skip \
         else host.realtime_checks(lab)
     out += fleet_checks(args, cfg)
     return out
+
+
+def _default_cfg():
+    from tools.config import load_config
+    return load_config(None)
 
 
 def fleet_checks(args, cfg) -> list:
@@ -118,6 +135,7 @@ def run(args) -> int:
     from tools.config import load_config
     from tools.lab_config import lab_setup
     _options(args)
+    args.ball = args.ball or ("tracker" if args.backend == "servo" else "camera")
     cfg = load_config(args.config)
     lab = lab_setup(args, cfg)
     from tools.run_fleet import member_config
@@ -128,7 +146,8 @@ def run(args) -> int:
     doc = {"ok": not fails, "summary": summary,
            "checks": [{"name": c.name, "status": c.status, "value": c.value, "fix": c.fix}
                       for c in checks],
-           "config": {n: to_dict(getattr(lab, n)) for n in ("motor", "can", "camera", "realtime")}}
+           "config": {n: to_dict(getattr(lab, n))
+                      for n in ("motor", "can", "camera", "realtime", "servo", "tracker")}}
     to_stdout = emit_json(doc, args.json)
     if not args.quiet and not to_stdout:
         for c in checks:
