@@ -281,8 +281,11 @@ def _guards(args, lcfg, clock, driver, rt, prog):
     periods, line = encoder_watchdog(args.stale_periods, args.rate, simulated,
                                      rt.applied)
     prog(f"run: {line}")
-    if isinstance(getattr(driver, "config", None), CanMotorConfig):
-        driver.config = dataclasses.replace(driver.config, encoder_stale_s=periods / args.rate)
+    from hal.servo_motor import ServoMotorConfig
+    cfg = getattr(driver, "config", None)
+    age = {CanMotorConfig: "encoder_stale_s", ServoMotorConfig: "state_stale_s"}.get(type(cfg))
+    if age is not None:
+        driver.config = dataclasses.replace(cfg, **{age: periods / args.rate})
     drive = None
     if not simulated and callable(getattr(driver, "clear_errors", None)):
         drive = inspect_drive(driver, clock, args.clear_errors,

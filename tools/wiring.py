@@ -199,7 +199,7 @@ def _servo_motor(cls, b: _Build):
         scfg = ServoMotorConfig(endpoint=lab.servo.endpoint, sign=lab.motor.sign,
                                 zero_offset_rad=lab.motor.zero_offset_rad,
                                 torque_limit_nm=b.ctl.law.lim,
-                                state_stale_s=a.stale_periods / a.rate,
+                                state_stale_s=(a.stale_periods or 3.0) / a.rate,
                                 first_state_timeout_s=lab.servo.first_state_timeout_s,
                                 connect_timeout_s=lab.servo.connect_timeout_s)
     except ValueError as exc:
