@@ -84,9 +84,8 @@ class ControlLoop:
                  telemetry: TelemetryWriter | None = None, sink: "TickSink | None" = None) -> None:
         if not (callable(getattr(controller, "ready", None)) and callable(getattr(controller, "step", None))):
             raise TypeError(f"controller {type(controller).__name__} needs ready() and step()")
-        self.driver = driver
-        self.ball = ball
-        self.clock = clock
+        self.driver, self.ball, self.clock = driver, ball, clock
+        self._measurement = getattr(driver, "measurement", None) or (lambda: None)   # drv_* columns
         self.controller = controller
         self.config = config if config is not None else LoopConfig()
         if not isinstance(self.config, LoopConfig):
@@ -404,7 +403,7 @@ class ControlLoop:
     def _write_row(self, k, deadline, start, t_written, skipped, enc, b, req, cmd, clipped, fvals) -> None:
         try:
             row = telemetry_row(k, int(self.lifecycle.state), deadline, start, t_written, skipped,
-                                enc, b, req, cmd, clipped, fvals)
+                                enc, b, req, cmd, clipped, fvals, self._measurement())
             if self.telemetry is not None:
                 self.telemetry.write(row)
         except Exception as exc:

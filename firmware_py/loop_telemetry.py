@@ -29,7 +29,12 @@ BASE_COLUMNS: tuple[tuple[str, str], ...] = (
     ("ball_t_s", "%.15g"), ("ball_varphi_rad", "%.12g"), ("ball_x_m", "%.10g"),
     ("ball_y_m", "%.10g"), ("ball_quality", "%.6g"),
     ("torque_request_nm", "%.10g"), ("torque_cmd_nm", "%.10g"), ("clipped", "%d"),
+    # the drive's own measurements (hal.interfaces.DriveMeasurement; NaN: not reported)
+    ("drv_t_s", "%.15g"), ("drv_torque_target_nm", "%.8g"), ("drv_torque_nm", "%.8g"),
+    ("drv_iq_setpoint_a", "%.6g"), ("drv_iq_a", "%.6g"), ("drv_bus_voltage_v", "%.6g"),
+    ("drv_bus_current_a", "%.6g"), ("drv_fet_temp_c", "%.5g"), ("drv_motor_temp_c", "%.5g"),
 )
+_NO_DRIVE = (_NAN,) * 9
 FIELD_FORMAT = "%.10g"
 
 
@@ -63,11 +68,13 @@ def open_loop_telemetry(path, controller, config: LoopConfig, metadata: dict | N
 
 
 def telemetry_row(k: int, state: int, deadline: float, start: float, t_written: float,
-                  skipped: int, enc, b, req, cmd: float, clipped: int, fvals: tuple) -> tuple:
+                  skipped: int, enc, b, req, cmd: float, clipped: int, fvals: tuple,
+                  drv=None) -> tuple:
     """One tick's row in BASE_COLUMNS order, then the controller's field values `fvals`.
 
     enc / b: the tick's EncoderSample / BallSample or None (NaN columns); req: the
-    controller's request (NaN if it is not a number); times in s on the loop clock.
+    controller's request (NaN if it is not a number); drv: the drive's DriveMeasurement
+    or None (NaN columns); times in s on the loop clock.
     """
     if enc is not None:
         e = (enc.t, enc.angle_rad, enc.velocity_rad_s, int(enc.status))
@@ -78,5 +85,8 @@ def telemetry_row(k: int, state: int, deadline: float, start: float, t_written: 
     else:
         bv = (_NAN, _NAN, _NAN, _NAN, _NAN)
     r = req if isinstance(req, (int, float)) else _NAN
+    d = _NO_DRIVE if drv is None else (drv.t, drv.torque_target_nm, drv.torque_nm, drv.iq_setpoint_a,
+                                       drv.iq_a, drv.bus_voltage_v, drv.bus_current_a,
+                                       drv.fet_temp_c, drv.motor_temp_c)
     return (k, state, deadline, start, start - deadline, t_written - start, skipped) + e + bv \
-        + (r, cmd, clipped) + fvals
+        + (r, cmd, clipped) + d + fvals

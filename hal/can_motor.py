@@ -21,7 +21,9 @@ Supervision (`check(now)`, raises DriveFault): link failure, a bus-off or error-
 controller (error frames, `hal.can_state`; counted apart from malformed frames), an error in the heartbeat,
 no heartbeat for > heartbeat_timeout_s, no encoder frame for encoder_stale_s or more,
 and while armed: not in CLOSED_LOOP_CONTROL within heartbeat_timeout_s of arming, or
-leaving it afterwards. Malformed frames are counted (`stats`) and ignored.
+leaving it afterwards; a temperature or bus voltage the drive reports beyond the config's
+limits. Malformed frames are counted (`stats`) and ignored. The drive's own measurements
+(`measurement()`) are asked for by RTR request: `hal.can_measure`.
 """
 from __future__ import annotations
 
@@ -34,10 +36,11 @@ from typing import Literal
 
 from gains.config_validation import require_finite, require_positive
 from hal.can_bus import CanBusConfig, CanLink, CanLinkError
+from hal.can_measure import MEASURED, MeasurementRequests
 from hal.can_codec import (ERROR_TABLES, MAX_NODE_ID, AxisState, CanDecodeError, CanSimpleCodec,
                            ControlMode, InputMode, default_codec, error_names)
-from hal.interfaces import (Clock, DriveFault, DriveStatus, EncoderSample, MonotonicClock,
-                            MotorDriver)
+from hal.interfaces import (Clock, DriveFault, DriveMeasurement, DriveStatus, EncoderSample,
+                            MonotonicClock, MotorDriver)
 
 TWO_PI = 2.0 * math.pi
 #: float slack when comparing an age with a limit that is a whole number of periods
@@ -63,6 +66,9 @@ class CanMotorConfig:
       is garbage (counted as a decode error), not a measurement.
     firmware: the drive's firmware line, "0.5" or "0.6" (and later): which error-bit
       table names the heartbeat's error bits (`bfly check` asks the drive: Get_Version).
+    measure_period_s: each drive measurement is asked for once per this period, s (0: none).
+    max_fet_temp_c / max_motor_temp_c / min_bus_voltage_v: a reported temperature at or
+      above, or bus voltage below, is a fault (degC, V; 0: no limit).
     """
 
     node_id: int = 0
@@ -77,6 +83,10 @@ class CanMotorConfig:
     max_velocity_rad_s: float = 200.0
     max_angle_rad: float = 1.0e6
     firmware: Literal["0.5", "0.6"] = "0.6"
+    measure_period_s: float = 0.1
+    max_fet_temp_c: float = 90.0
+    max_motor_temp_c: float = 90.0
+    min_bus_voltage_v: float = 10.0
 
     def __post_init__(self) -> None:
         if self.firmware not in ERROR_TABLES:
@@ -95,6 +105,8 @@ class CanMotorConfig:
         require_positive("rtt_probe_period_s", self.rtt_probe_period_s, allow_zero=True)
         require_positive("max_velocity_rad_s", self.max_velocity_rad_s)
         require_positive("max_angle_rad", self.max_angle_rad)
+        for name in ("measure_period_s", "max_fet_temp_c", "max_motor_temp_c", "min_bus_voltage_v"):
+            require_positive(name, getattr(self, name), allow_zero=True)
 
 
 @dataclass(frozen=True, slots=True)
@@ -148,6 +160,7 @@ class CanMotorDriver(MotorDriver):
         self._next_probe_t = now
         self._first_hb_error: int | None = None
         self._other_nodes: set[int] = set()
+        self._measured = MeasurementRequests(self.config, now)
         self.last_decode_error = ""
 
     # -- lifecycle hooks -------------------------------------------------------------
@@ -207,6 +220,8 @@ class CanMotorDriver(MotorDriver):
         for msg in msgs:
             self._handle(msg, now if off is None else _received_at(msg, off, now))
         self._maybe_probe(now)
+        if now >= self._measured.next_t:
+            self._measured.request(now, self._link, self.codec, self._stats)
         s, hb = self._sample, self._hb
         if s is not None and hb is not None and (s.status, s.error_code) != (self._status(), hb.error):
             # a heartbeat newer than the sample: report the drive's state as of now
@@ -302,8 +317,16 @@ class CanMotorDriver(MotorDriver):
         self._rtt.append(rtt)
         del self._rtt[:-1000]
 
+    def _on_measurement(self, sig, now: float, msg) -> None:
+        self._stats["measurements"] += 1
+        self._measured.on_answer(sig, now)
+
     _HANDLERS = {"Heartbeat": _on_heartbeat, "Get_Encoder_Estimates": _on_encoder,
-                 "Get_Error": _on_error_report}
+                 "Get_Error": _on_error_report, **dict.fromkeys(MEASURED, _on_measurement)}
+
+    def measurement(self) -> DriveMeasurement | None:
+        """The drive's newest measurements (NaN: not reported yet), None if not requested."""
+        return self._measured.value if self.config.measure_period_s > 0 else None
 
     def _maybe_probe(self, now: float) -> None:
         period = self.config.rtt_probe_period_s
@@ -343,7 +366,7 @@ class CanMotorDriver(MotorDriver):
         """
         self._require_open()
         for probe in (self._link_fault, self._heartbeat_fault, self._encoder_fault,
-                      self._arm_fault):
+                      self._arm_fault, self._measured.fault):
             reason = probe(now)
             if reason:
                 raise DriveFault(reason)
@@ -446,7 +469,7 @@ class CanMotorDriver(MotorDriver):
         keys = ("frames_rx", "frames_tx", "decode_errors", "frames_other_node",
                 "frames_ignored", "heartbeats", "encoder_frames", "torque_writes",
                 "torque_clamped", "tx_errors", "arm_retries", "disarm_retries",
-                "rtt_probes_lost", "frames_discarded_on_open")
+                "rtt_probes_lost", "frames_discarded_on_open", "measure_requests", "measurements")
         out: dict = {k: self._stats[k] for k in keys}
         rtt = self._rtt
         out.update(rtt_count=len(rtt), rtt_last_s=rtt[-1] if rtt else None,

@@ -63,6 +63,33 @@ class EncoderSample:
     error_code: int = 0
 
 
+_NAN = math.nan
+
+
+@dataclass(frozen=True, slots=True)
+class DriveMeasurement:
+    """What the drive measures about itself (its answers to measurement requests); a
+    quantity it has not reported yet is NaN.
+
+    t: receive time of the newest answer, s (loop clock).
+    torque_target_nm / torque_nm: the drive's torque set point and its estimate of the
+      torque it applies, at the output (frame joint; gear ratio and sign applied), N*m.
+    iq_setpoint_a / iq_a: motor (q axis) current set point and measurement, A.
+    bus_voltage_v / bus_current_a: DC bus voltage, V, and current, A.
+    fet_temp_c / motor_temp_c: inverter (FET) and motor thermistor temperatures, degC.
+    """
+
+    t: float = _NAN
+    torque_target_nm: float = _NAN
+    torque_nm: float = _NAN
+    iq_setpoint_a: float = _NAN
+    iq_a: float = _NAN
+    bus_voltage_v: float = _NAN
+    bus_current_a: float = _NAN
+    fet_temp_c: float = _NAN
+    motor_temp_c: float = _NAN
+
+
 @dataclass(frozen=True, slots=True)
 class BallSample:
     """One ball measurement from a camera.
@@ -265,6 +292,11 @@ class MotorDriver(abc.ABC):
         """(name, native thread id) of the threads this backend runs to receive for the
         loop (a CAN receive thread), for real-time scheduling. Default: none."""
         return []
+
+    def measurement(self) -> DriveMeasurement | None:
+        """The drive's own newest measurements (torque, current, bus, temperatures), or
+        None if this backend has none. Never blocks (the loop reads it every tick)."""
+        return None
 
 
 class BallSensor(abc.ABC):

@@ -5,7 +5,8 @@ driver runs unchanged in simulation. It integrates a `FramePlant` with the torqu
 between events (substeps <= substep_s, split at every frame event), sends
 Get_Encoder_Estimates cyclically with the encoder's quantization, sends heartbeats,
 and obeys Set_Axis_State / Set_Controller_Mode / Set_Input_Torque / Clear_Errors / Estop
-and Get_* requests (RTR or empty payload). Torque reaches the plant only in
+and Get_* requests (RTR or empty payload): Get_Iq, Get_Bus_Voltage_Current and
+Get_Temperature from its electrical and thermal model (`sim_hal.drive_model`). Torque reaches the plant only in
 CLOSED_LOOP_CONTROL with TORQUE_CONTROL + PASSTHROUGH, after `command_latency_s`, and
 clamped to the drive's own `max_torque_nm`. Entering IDLE zeroes the torque input.
 
@@ -43,6 +44,7 @@ from hal.can_codec import (ERROR_TABLES, AxisState, CanDecodeError, CanSimpleCod
 from hal.can_state import BusState, error_frame
 from hal.interfaces import Clock, MonotonicClock, SimClock
 from sim_hal.can_drive_config import LOCKSTEP_WATCHDOG_S, REALTIME_WATCHDOG_S, SimDriveConfig
+from sim_hal.drive_model import DriveModel
 from sim_hal.plant_protocol import FramePlant
 
 TWO_PI = 2.0 * math.pi
@@ -96,6 +98,7 @@ class SimulatedDrive:
         self.axis_error = config.latched_error       # a fault from before any controller
         self.disarm_reason = config.latched_error
         self.bus_state: BusState | None = None
+        self.model = DriveModel(config.model_params())
 
     # -- running ---------------------------------------------------------------------
     def _start(self, origin: float) -> None:
@@ -211,11 +214,22 @@ class SimulatedDrive:
             self._latch_error(int(self._errors.WATCHDOG_TIMER_EXPIRED))
 
     def _integrate_to(self, t: float) -> None:
+        t0 = self._t
         while self._t < t - _EPS_S:
             dt = min(self.config.substep_s, t - self._t)
             self.plant.step(self.applied_torque_nm, dt)
             self._t += dt
         self._t = max(self._t, t)
+        if self._t > t0:
+            self._advance_model(t0, self._t - t0)
+
+    def _advance_model(self, t0: float, dt: float) -> None:
+        """The drive's electrical and thermal model over [t0, t0 + dt] (torque held)."""
+        cfg = self.config
+        k = cfg.sign * cfg.gear_ratio
+        closed = self.axis_state == AxisState.CLOSED_LOOP_CONTROL
+        self.model.advance(t0, dt, self.applied_torque_nm / k, k * self.plant.frame_velocity_rad_s,
+                           self.motor_torque_nm if closed else 0.0)
 
     def _fire(self, t: float, kind: int, payload) -> None:
         if kind == _RX:
@@ -392,7 +406,9 @@ class SimulatedDrive:
                    "Get_Error": self._error_signals,
                    "Get_Torques": self._torque_signals,
                    "Get_Version": self._version_signals,
-                   "Get_Bus_Voltage_Current": self._bus_signals}.get(name)
+                   "Get_Bus_Voltage_Current": self.model.bus_signals,
+                   "Get_Iq": self.model.iq_signals,
+                   "Get_Temperature": self.model.temperature_signals}.get(name)
         if signals is None or (name == "Get_Version" and self.config.firmware == "0.5"):
             self._stats["frames_ignored"] += 1       # 0.5.x has no Get_Version
             return
@@ -415,15 +431,15 @@ class SimulatedDrive:
         return {"Active_Errors": self.axis_error, "Disarm_Reason": self.disarm_reason}
 
     def _torque_signals(self) -> dict:
-        estimate = self.applied_torque_nm * self.config.sign / self.config.gear_ratio
-        return {"Torque_Target": self.motor_torque_nm, "Torque_Estimate": estimate}
+        """At the motor, N*m; in A where bfly sends current (the drive's torque constant
+        is then 1, as on the rig)."""
+        cfg = self.config
+        estimate = self.applied_torque_nm * cfg.sign / cfg.gear_ratio
+        kt = cfg.torque_constant_nm_per_a or 1.0
+        return {"Torque_Target": self.motor_torque_nm / kt, "Torque_Estimate": estimate / kt}
 
     @staticmethod
     def _version_signals() -> dict:
         return {"Protocol_Version": 2, "Hw_Version_Major": 0, "Hw_Version_Minor": 0,
                 "Hw_Version_Variant": 0, "Fw_Version_Major": 0, "Fw_Version_Minor": 6,
                 "Fw_Version_Revision": 0, "Fw_Version_Unreleased": 1}
-
-    @staticmethod
-    def _bus_signals() -> dict:
-        return {"Bus_Voltage": 24.0, "Bus_Current": 0.0}

@@ -46,6 +46,11 @@ class SimDriveConfig:
     firmware: "0.6" (answers Get_Version, 0.6 error bits) or "0.5" (see module doc).
     bitrate_bit_s: the drive's CAN bitrate; an slcan server bridges frames only to a
       client that opened the channel at the same bitrate (`sim_hal.slcan_server`).
+    bus_voltage_v / ambient_temp_c: the supply voltage, V, and the ambient temperature,
+      degC, of the drive's model (`sim_hal.drive_model`: Iq, bus current and sag, FET and
+      motor temperatures, answered to Get_Iq / Get_Bus_Voltage_Current / Get_Temperature).
+    overheat_at_s / overheat_c: from this time (None: never) the FET reads overheat_c
+      hotter (an injected over-temperature).
     """
 
     node_id: int = 0
@@ -71,6 +76,19 @@ class SimDriveConfig:
     error_passive_at_s: float | None = None
     firmware: Literal["0.5", "0.6"] = "0.6"
     bitrate_bit_s: int = 1_000_000
+    bus_voltage_v: float = 24.0
+    ambient_temp_c: float = 25.0
+    overheat_at_s: float | None = None
+    overheat_c: float = 80.0
+
+    def model_params(self):
+        """The drive's electrical and thermal model (`sim_hal.drive_model`) of this config:
+        its supply voltage, ambient, injected over-temperature; Kt = the torque constant
+        when the drive takes current, else the model's default motor."""
+        from sim_hal.drive_model import DriveModelParams
+        kt = {"kt_nm_per_a": self.torque_constant_nm_per_a} if self.torque_constant_nm_per_a else {}
+        return DriveModelParams(supply_voltage_v=self.bus_voltage_v, ambient_c=self.ambient_temp_c,
+                                overheat_at_s=self.overheat_at_s, overheat_c=self.overheat_c, **kt)
 
     def __post_init__(self) -> None:
         if self.firmware not in ("0.5", "0.6"):
@@ -98,5 +116,6 @@ class SimDriveConfig:
                 require_finite(name, getattr(self, name))
         if isinstance(self.latched_error, bool) or not 0 <= self.latched_error < 1 << 32:
             raise ValueError(f"latched_error must be 32-bit error bits, got {self.latched_error!r}")
+        self.model_params()             # the model's own validation
         if not 0 < self.error_code < 1 << 32:
             raise ValueError(f"error_code must be non-zero 32-bit error bits, got {self.error_code!r}")

@@ -10,6 +10,7 @@ option given on the command line overrides the TOML key, the TOML overrides the 
 from __future__ import annotations
 
 import dataclasses
+import math
 from dataclasses import dataclass
 from typing import Literal
 
@@ -31,6 +32,9 @@ class MotorSection:
     measures it). torque_constant_nm_per_a: 0 if the drive takes N*m, else Kt (A sent).
     max_velocity_rad_s / max_angle_rad: plausibility limits of encoder frames.
     heartbeat_timeout_s: longest accepted heartbeat gap. firmware: "0.5" / "0.6" error bits.
+    max_fet_temp_c / max_motor_temp_c / min_bus_voltage_v: the run stops (zero torque, one
+    line) when the drive reports a temperature at or above, or a bus voltage below, these
+    (0: no limit); set them under the drive's own trip levels.
     """
 
     node_id: int = _DRIVER["node_id"]
@@ -42,6 +46,9 @@ class MotorSection:
     max_angle_rad: float = _DRIVER["max_angle_rad"]
     heartbeat_timeout_s: float = _DRIVER["heartbeat_timeout_s"]
     firmware: Literal["0.5", "0.6"] = _DRIVER["firmware"]
+    max_fet_temp_c: float = _DRIVER["max_fet_temp_c"]
+    max_motor_temp_c: float = _DRIVER["max_motor_temp_c"]
+    min_bus_voltage_v: float = _DRIVER["min_bus_voltage_v"]
 
     def __post_init__(self) -> None:
         self.motor_config()          # the driver's own validation
@@ -55,15 +62,26 @@ class MotorSection:
 class CanSection:
     """[can]: interface ("socketcan", "slcan", "virtual"), channel ("can0", a serial port,
     socket://127.0.0.1:PORT), bitrate_bit_s (the bus's nominal bit rate), record_file
-    (record all traffic: .blf/.asc/.log/.csv/.trc; "" = none)."""
+    (record all traffic: .blf/.asc/.log/.csv/.trc; "" = none), measure_rate_hz (how often
+    each of the drive's own measurements - torque, Iq, bus voltage and current, FET and
+    motor temperature - is requested, into the telemetry's drv_* columns; 0 = never)."""
 
     interface: Literal["socketcan", "slcan", "virtual"] = "virtual"
     channel: str = "bfly"
     bitrate_bit_s: int = 1_000_000
     record_file: str = ""
+    measure_rate_hz: float = 1.0 / _DRIVER["measure_period_s"]
 
     def __post_init__(self) -> None:
         self.bus_config()
+        self.measure_period_s()
+
+    def measure_period_s(self) -> float:
+        """The driver's measure_period_s (ValueError for a negative or non-finite rate)."""
+        r = self.measure_rate_hz
+        if not (isinstance(r, (int, float)) and math.isfinite(r) and r >= 0):
+            raise ValueError(f"measure_rate_hz must be >= 0 (0: no measurements), got {r!r}")
+        return 1.0 / r if r > 0 else 0.0
 
     def bus_config(self):
         from hal.can_bus import CanBusConfig

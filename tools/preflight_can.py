@@ -461,6 +461,8 @@ class CanProbe:
                                  "'drive errors'); not probed, nothing cleared"))
             else:
                 out.append(self.watchdog(fw, hb))
+            from tools.preflight_measure import drive_measurements
+            out.append(Check("drive measures", *drive_measurements(self, fw)))
             out.append(Check("encoder sign", "SKIP", "--skip sign") if "sign" in self.skip
                        else self.encoder_sign(ask))
         finally:
@@ -472,4 +474,4 @@ class CanProbe:
 
 
 _LATER = ("can state", "drive node", "firmware", "drive errors", "heartbeat rate", "encoder rate", "bus load",
-          "drive watchdog", "encoder sign")
+          "drive watchdog", "drive measures", "encoder sign")

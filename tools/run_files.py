@@ -255,6 +255,7 @@ def write_telemetry(segments, path, metadata: dict | None = None) -> Path:
     meta = {"command": "bfly log convert",
             "sources": sorted({s.source for s in segments}), **(metadata or {})}
     active, nan = int(LifecycleState.ACTIVE), math.nan
+    no_drive = (nan,) * sum(n.startswith("drv_") for n, _ in BASE_COLUMNS)   # the log has none
     with TelemetryWriter(path, cols, fmts, meta, flush_every_rows=2000) as w:
         k = 0
         for si, seg in enumerate(segments):
@@ -269,7 +270,7 @@ def write_telemetry(segments, path, metadata: dict | None = None) -> Path:
                     ball = (nan, nan, nan, nan, nan)
                 u = float(seg.torque_nm[i])
                 w.write((k, active, t, t, 0.0, nan, 0, t, seg.vartheta_rad[i],
-                         seg.dvartheta_rad_s[i], nan) + ball + (u, u, 0, si))
+                         seg.dvartheta_rad_s[i], nan) + ball + (u, u, 0) + no_drive + (si,))
                 k += 1
     return Path(path)
 

@@ -167,7 +167,8 @@ class _Build:
         try:
             return self.lab.motor.motor_config(
                 encoder_stale_s=(self.args.stale_periods or 3.0) / self.args.rate,
-                torque_limit_nm=self.ctl.law.lim)
+                torque_limit_nm=self.ctl.law.lim,
+                measure_period_s=self.lab.can.measure_period_s())
         except ValueError as exc:
             raise ConfigError(str(exc)) from None
 

@@ -46,6 +46,11 @@ KNOWN_FRAMES = [
      "0000000100000002"),
     (7, "Get_Torques", {"Torque_Target": 3.0, "Torque_Estimate": 0.5}, 0x0FC,
      "000040400000003f"),
+    (7, "Get_Iq", {"Iq_Setpoint": 3.0, "Iq_Measured": 0.5}, 0x0F4, "000040400000003f"),
+    (7, "Get_Temperature", {"FET_Temperature": 3.0, "Motor_Temperature": 0.5}, 0x0F5,
+     "000040400000003f"),
+    (1, "Get_Bus_Voltage_Current", {"Bus_Voltage": 24.0, "Bus_Current": -0.5}, 0x037,
+     "0000c041000000bf"),
 ]
 
 

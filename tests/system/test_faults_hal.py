@@ -503,3 +503,46 @@ if __name__ == "__main__":  # pragma: no cover
     import tempfile
     with tempfile.TemporaryDirectory() as d:
         print(json.dumps(measured_numbers(Path(d)), indent=1, default=str))
+
+
+# -- the drive's own measurements (issue 26) ----------------------------------------------
+def test_drive_measurements_follow_the_command(tmp_path):
+    """The drive's torque target (asked every 0.1 s by RTR) is a command the loop sent a
+    tick or two before; its estimate is what it applies; Iq = torque / Kt; bus and
+    temperatures come from the simulated drive's model."""
+    run = run_stack(tmp_path / "meas.csv", duration_s=3.0)
+    assert run.result.exit_code == ExitCode.OK, run.result.stop_reason
+    tel = run.tel
+    t, cmd, tgt = tel["drv_t_s"], tel["torque_cmd_nm"], tel["drv_torque_target_nm"]
+    new = np.flatnonzero(np.isfinite(tgt) & np.concatenate(([True], tgt[1:] != tgt[:-1])))
+    new = new[(new > 5) & (tel["state"][new] == ACTIVE) & (tel["state"][new - 5] == ACTIVE)]
+    assert new.size >= 15                                    # 10 Hz over the active ~2.5 s
+    hits = [np.min(np.abs(cmd[k - 4:k + 1] - tgt[k])) <= 1e-6 * max(1.0, abs(tgt[k])) for k in new]
+    assert np.mean(hits) >= 0.95
+    est = tel["drv_torque_nm"][new]
+    assert np.allclose(est, tgt[new], atol=1e-6)
+    kt = SimDriveConfig().model_params().kt_nm_per_a
+    iq = tel["drv_iq_a"]
+    new = np.flatnonzero(np.isfinite(iq) & np.concatenate(([True], iq[1:] != iq[:-1])))
+    new = new[(new > 5) & (tel["state"][new] == ACTIVE)]
+    hits = [np.min(np.abs(cmd[k - 4:k + 1] - kt * iq[k])) <= 1e-5 for k in new]
+    assert new.size >= 15 and np.mean(hits) >= 0.95        # Iq = the applied torque / Kt
+    assert 23.5 < np.nanmin(tel["drv_bus_voltage_v"]) <= np.nanmax(tel["drv_bus_voltage_v"]) < 24.01   # regen: > 24 V
+    assert 25.0 <= np.nanmin(tel["drv_fet_temp_c"]) <= np.nanmax(tel["drv_fet_temp_c"]) < 30.0
+    assert np.all(np.diff(t[np.isfinite(t)]) >= 0) and run.driver_stats["measurements"] >= 100
+
+
+@pytest.mark.parametrize("drive, words", [({"overheat_at_s": 2.0}, "over temperature: FET temperature"),
+                                          ({"bus_voltage_v": 9.0}, "under voltage: bus 9.00 V < 10 V")])
+def test_drive_limits_stop_the_run_in_one_line_with_zero_torque(tmp_path, drive, words):
+    run = run_stack(tmp_path / "lim.csv", drive=drive, duration_s=3.0)
+    assert run.result.exit_code == ExitCode.DRIVE_FAULT
+    reason = run.result.stop_reason
+    assert words in reason and "\n" not in reason and "before the drive's own trip" in reason
+    assert_safe_end(run)
+    if "overheat_at_s" in drive:
+        # each measurement is asked for every 0.1 s: the stop follows within that and a tick
+        assert 2.0 <= run.t_stop <= 2.0 + 0.1 + 2 * PERIOD_S
+        assert run.tel["drv_fet_temp_c"][-1] >= 90.0
+    else:                                         # never armed into torque: stopped at once
+        assert run.t_stop <= 0.1 + 2 * PERIOD_S and not np.any(run.tel["state"] == ACTIVE)

@@ -312,3 +312,13 @@ def test_toml_drives_bfly_run_with_realtime_in_the_header(results):
     # point here is that the TOML's drive, bus and real-time settings ran the loop
     assert len(tel["tick"]) > 0 and np.isfinite(tel["enc_angle_rad"]).any()
     assert meta["trailer"] is not None                      # flushed, with its trailer
+
+
+def test_check_reports_the_drives_own_measurements(results):
+    """The simulated drive answers Get_Bus_Voltage_Current / Get_Temperature / Get_Iq /
+    Get_Torques from its model: bfly check prints bus voltage and temperatures."""
+    _, c = results["toml"]
+    m = c["drive measures"]
+    assert m["status"] == "PASS", m
+    assert re.search(r"bus 2[34]\.\d\d V", m["value"]) and "FET 25." in m["value"] and "motor 25." in m["value"]
+    assert "torque +0.000 N*m" in m["value"] or "torque -0.000 N*m" in m["value"]
