@@ -380,9 +380,11 @@ def bench_fleet(ctx: BenchContext) -> list[Figure]:
 
 
 def bench_monitor(ctx: BenchContext) -> list[Figure]:
-    """`bfly monitor --file` of 10 minutes at 500 Hz (tools.bench_monitor)."""
+    """`bfly monitor --file` of 10 minutes at 500 Hz (tools.bench_monitor) and `bfly monitor`
+    under a hostile publisher (tools.bench_monitor_hostile)."""
     from tools.bench_monitor import bench_monitor as run
-    return run(ctx)
+    from tools.bench_monitor_hostile import hostile_monitor
+    return run(ctx) + hostile_monitor(ctx)
 
 
 SECTION_FUNCS = {"gains": bench_gains, "control": bench_control, "sim": bench_sim,

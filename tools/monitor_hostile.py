@@ -3,8 +3,8 @@
 `MonitorAttacker` opens a plain Zenoh session (loopback, multicast and gossip off, no
 fleet key) that connects to the monitor's endpoint and puts, on the stream's keys:
 
-- `xss()`: one robot whose every string field carries markup (`XSS`: an image whose
-  `onerror` sets `window.__xss`), no samples - each must reach the page as text;
+- `xss()`: robots whose every string field, and a fleet name, carry markup (`XSS`: an
+  image whose `onerror` sets `window.__xss`) - each must reach the page as text;
 - `flood(rows_per_s, seconds)`: one robot sending messages of 2,000 rows (the monitor's
   per-message cap) at `rows_per_s`;
 - `many_robots(n)`: n robots, one small message each;
@@ -12,7 +12,8 @@ fleet key) that connects to the monitor's endpoint and puts, on the stream's key
   every message is malformed.
 
 Used by `tests/tools/test_monitor_hostile.py` (bounded in time) and `bfly bench monitor`
-(`tools.bench_monitor_hostile`: the monitor's memory and poll time under each).
+(`tools.bench_monitor_hostile`: the monitor's memory and poll time under each; `python -m
+tools.monitor_hostile ENDPOINT FLOOD_S ROBOTS` runs the whole attack from its own process).
 """
 from __future__ import annotations
 
@@ -74,9 +75,13 @@ class MonitorAttacker:
         self.sent += 1
 
     def xss(self, fleet: str = "evil", robot_id: int = 666) -> None:
-        self.put(key_telemetry(fleet, robot_id), message(robot_id, [], xss_status(), fleet=fleet))
+        """Markup in every status field of two robots (one live, one that said goodbye) and
+        in a fleet name (a robot key), each with a few samples so that its charts draw."""
+        rows = rows_at(time.monotonic() % 1000, 5)
+        self.put(key_telemetry(fleet, robot_id), message(robot_id, rows, xss_status(), fleet=fleet))
         final = dict(xss_status(), final=True)
-        self.put(key_telemetry(fleet, robot_id + 1), message(robot_id + 1, [], final, fleet=fleet))
+        self.put(key_telemetry(fleet, robot_id + 1), message(robot_id + 1, rows, final, fleet=fleet))
+        self.put(key_telemetry(XSS, 1), message(1, rows, xss_status(), fleet=XSS))
 
     def flood(self, rows_per_s: float, seconds: float, robot_id: int = 0) -> int:
         """Rows offered (2,000 a message, paced to rows_per_s)."""
@@ -107,3 +112,28 @@ class MonitorAttacker:
             self.put(key, body)
         for bad in (b"{", b"[" * 100_000, b"\xff\xfe", b"[]", b'{"rows": 5}', b"null"):
             self.put(key, bad)
+
+
+def main(argv=None) -> int:
+    """`python -m tools.monitor_hostile ENDPOINT FLOOD_S ROBOTS`: the whole attack (markup,
+    bad times, 100,000 rows/s for FLOOD_S s, ROBOTS robots) from its own process (so that
+    whoever measures the monitor does not share an interpreter with the attacker); prints
+    one JSON line: rows offered, messages sent, time.monotonic() at each phase's start."""
+    import sys
+    ep, flood_s, robots = (sys.argv[1:] if argv is None else argv)[:3]
+    out = {"t_start": time.monotonic()}
+    with MonitorAttacker(ep) as a:
+        a.xss()
+        a.bad_times()
+        out["t_flood"] = time.monotonic()
+        out["offered"] = a.flood(100_000, float(flood_s))
+        out["t_robots"] = time.monotonic()
+        a.many_robots(int(robots))
+        out["t_end"] = time.monotonic()
+        out["sent"] = a.sent
+    print(json.dumps(out), flush=True)
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())

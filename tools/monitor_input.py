@@ -34,9 +34,11 @@ messages (`replay`: the sequence number under the tag must grow within a boot;
 """
 from __future__ import annotations
 
+import heapq
 import json
 import math
 from array import array
+from itertools import islice
 from dataclasses import dataclass, field
 
 from firmware_py.stream import STREAM_COLUMNS
@@ -51,7 +53,7 @@ TRACK_RATE_ROWS_S = 1000.0
 TRACK_BURST_ROWS = 4000.0
 UNAUTH_RATE_ROWS_S = 5_000.0
 UNAUTH_BURST_ROWS = 10_000.0
-MAX_RESPONSE_ROWS = 20_000
+MAX_RESPONSE_ROWS = 10_000
 
 NCOL = len(STREAM_COLUMNS)
 I_T = STREAM_COLUMNS.index("t")
@@ -170,26 +172,36 @@ class TokenBucket:
 
 def row_out(r) -> list:
     """A stored row [seq, x, *STREAM_COLUMNS] as JSON-able values (non-finite -> null)."""
-    out = [int(r[0])]
-    out += [v if -math.inf < v < math.inf else None for v in r[1:]]
-    return out
+    out = r.tolist() if isinstance(r, array) else list(r)
+    out[0] = int(out[0])
+    try:
+        if math.isfinite(sum(out)):               # the common case: all finite, no scan
+            return out
+    except TypeError:                             # a None among them
+        pass
+    return [out[0]] + [v if v is not None and -math.inf < v < math.inf else None for v in out[1:]]
 
 
 def newer(rows, since: int) -> list:
-    """The rows with seq > since of a seq-ordered deque, oldest first: O(new rows)."""
+    """The rows with seq > since of a seq-ordered deque, oldest first (bisection: a few
+    index operations, then a copy of the new rows)."""
     if not since:
         return list(rows)
-    out = []
-    for r in reversed(rows):
-        if r[0] <= since:
-            break
-        out.append(r)
-    out.reverse()
-    return out
+    n = len(rows)
+    if not n or rows[-1][0] <= since:
+        return []
+    lo, hi = 0, n
+    while lo < hi:
+        mid = (lo + hi) // 2
+        if rows[mid][0] <= since:
+            lo = mid + 1
+        else:
+            hi = mid
+    return list(islice(rows, lo, None))
 
 
 def cutoff(lists: list, budget: int) -> int:
-    """The seq below or at which `budget` of the rows of `lists` lie (budget >= 1)."""
-    import numpy as np
-    seqs = np.fromiter((r[0] for lst in lists for r in lst), dtype=float)
-    return int(np.partition(seqs, budget - 1)[budget - 1])
+    """The seq at or below which `budget` of the rows of `lists` lie (each list seq-ordered;
+    1 <= budget <= their rows): a k-way merge of their seqs, O(budget log len(lists))."""
+    merged = heapq.merge(*[(r[0] for r in lst) for lst in lists if lst])
+    return int(next(islice(merged, budget - 1, None)))

@@ -4,6 +4,7 @@
     GET /static/<file>     its script, style and the vendored uPlot (no build step, nothing
                            fetched from the internet: every file is in this package)
     GET /api/data?since=N  `MonitorState.snapshot(N)`: samples newer than sequence number N
+                           (header Server-Timing: cpu;dur=MS, the CPU time it took)
 
 Every request must name the server in its Host header as the page does: the listen
 address or a loopback name (localhost, 127.x.y.z, [::1]) with the port; with
@@ -20,6 +21,7 @@ from __future__ import annotations
 
 import json
 import math
+import time
 from pathlib import Path
 
 STATIC = Path(__file__).resolve().parent / "monitor_static"
@@ -90,9 +92,13 @@ def make_app(state, host: str | None = None, port: int | None = None, allow_any_
                 since = int(self.get_argument("since", "0"))
             except ValueError:
                 raise tornado.web.HTTPError(400, "since must be an integer") from None
+            c0 = time.thread_time()
+            body = to_json(state.snapshot(max(0, since)))
             self.set_header("Content-Type", "application/json")
             self.set_header("Cache-Control", "no-store")
-            self.write(to_json(state.snapshot(max(0, since))))
+            # the server's CPU time for this answer (what the host's load does not change)
+            self.set_header("Server-Timing", f"cpu;dur={(time.thread_time() - c0) * 1e3:.2f}")
+            self.write(body)
 
     class Index(Checked):
         def get(self) -> None:

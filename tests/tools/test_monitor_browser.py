@@ -145,3 +145,77 @@ def test_monitor_page_shows_a_fleet_live(tmp_path):
         if fleet is not None:
             _stop(fleet)
         _stop(mon)
+
+
+_DOM_CHECK = """(xss) => {
+    const S = window.bfly;
+    return {fired: window.__xss || 0,
+            markup: document.querySelectorAll('body img, body [onerror]').length,
+            table: document.querySelector('#robots tbody').textContent,
+            tabs: [...document.querySelectorAll('#tabs button')].map(b => b.textContent),
+            source: document.getElementById('source').textContent,
+            shown: document.body.innerText.split(xss).length - 1,
+            robots: S ? S.robots.size : 0};
+}"""
+
+
+def _check_page(page, hport: int, want_robots: int) -> dict:
+    """Open the page, let it draw, click every robot's tab; what the DOM holds then."""
+    from tools.monitor_hostile import XSS
+    errors: list[str] = []
+    page.on("pageerror", lambda e: errors.append(str(e)))
+    page.goto(f"http://127.0.0.1:{hport}/")
+    page.wait_for_function(f"() => window.bfly && window.bfly.robots.size >= {want_robots}", timeout=20_000)
+    page.wait_for_timeout(800)
+    for i in range(page.locator("#tabs button").count()):       # re-drawn on each click
+        page.locator("#tabs button").nth(i).click()
+        page.wait_for_timeout(150)
+    page.mouse.move(300, 700)                 # a chart's legend and cursor
+    page.wait_for_timeout(300)
+    got = page.evaluate(_DOM_CHECK, XSS)
+    assert not errors, errors
+    return got
+
+
+def test_markup_from_a_stream_or_a_file_never_reaches_the_dom(tmp_path):
+    """Bug 1: a rejected.* value `<img src=x onerror=...>` landed as HTML in the robots
+    table. A hostile publisher puts markup in every status field and in a fleet name; a
+    hostile file in its trailer and header. The page shows each as text: no element is
+    made of it and its handler never runs."""
+    import importlib
+    import json as _json
+    from firmware_py.fleet_zenoh import free_loopback_port
+    from tools.monitor_hostile import XSS, MonitorAttacker
+    zport, hport = free_loopback_port(), free_loopback_port()
+    ep = f"tcp/127.0.0.1:{zport}"
+    mon = _bfly("monitor", "--zenoh-listen", ep, "--http", f"127.0.0.1:{hport}", "--stale-s", "30")
+    fmon = None
+    try:
+        assert mon.stdout.readline().startswith("bfly monitor: http://")
+        with MonitorAttacker(ep) as a:
+            a.xss()
+        # a recorded file with markup in its trailer's stop reason and its header
+        p = tmp_path / "hostile.csv"
+        importlib.import_module("tests.tools.test_monitor")._write(p, 50)
+        lines = p.read_text().splitlines()
+        head = _json.loads(lines[0][1:])
+        head["loop_config"]["torque_limit_nm"] = XSS
+        lines[0] = "# " + _json.dumps(head)
+        lines[-1] = "# " + _json.dumps({"trailer": {"stop_reason": XSS, "exit_code": XSS}})
+        p.write_text("\n".join(lines) + "\n")
+        fport = free_loopback_port()
+        fmon = _bfly("monitor", "--file", str(p), "--http", f"127.0.0.1:{fport}")
+        assert fmon.stdout.readline().startswith("bfly monitor: http://")
+        with sync_playwright() as pw:
+            browser = pw.chromium.launch(executable_path=CHROMIUM, args=BROWSER_ARGS)
+            live = _check_page(browser.new_page(viewport={"width": 1400, "height": 1250}), hport, 3)
+            rec = _check_page(browser.new_page(viewport={"width": 1400, "height": 1250}), fport, 1)
+            browser.close()
+        for got in (live, rec):
+            assert got["fired"] == 0 and got["markup"] == 0, got
+        assert XSS in live["table"] and f"{XSS}/1" in live["tabs"] and live["shown"] >= 5, live
+        assert XSS in rec["table"] and rec["shown"] >= 1, rec
+    finally:
+        _stop(mon)
+        if fmon is not None:
+            _stop(fmon)

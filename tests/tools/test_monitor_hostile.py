@@ -108,7 +108,7 @@ def test_markup_in_a_key_or_a_status_is_kept_as_data_and_a_string_never_summed()
 
 def test_rows_are_capped_per_message_per_second_and_per_robot():
     """Bug 2: 400,000 rows in 3 s grew the monitor by 414 MB. Per message 2,000 rows, per
-    robot 1,000 rows/s (bursts 4,000), all robots without the key 20,000 rows/s."""
+    robot 1,000 rows/s (bursts 4,000), all robots without the key 5,000 rows/s."""
     st, clock = _state()
     k = key_telemetry("evil", 0)
     assert st.on_message(k, _msg(rows=rows_at(100.0, 5000)))
@@ -162,7 +162,7 @@ def test_silent_robots_make_room_and_gone_robots_are_dropped():
 
 def test_an_answer_is_capped_and_the_page_gets_the_rest_without_gaps():
     st, clock = _state()
-    for i in range(12):                               # 12 robots x 2,000 rows > 20,000
+    for i in range(12):                               # 12 robots x 2,000 rows > 10,000
         clock.t += 1.0                                # (within the rate caps)
         st.on_message(key_telemetry("lab", i), _msg(i, rows=rows_at(1.0, 2000)))
     got, since, polls = {}, 0, 0
@@ -175,7 +175,8 @@ def test_an_answer_is_capped_and_the_page_gets_the_rest_without_gaps():
         since = snap["seq"]
         if not snap["more"]:
             break
-    assert polls == 2 and all(len(v) == len(set(v)) == 2000 for v in got.values()) and len(got) == 12
+    assert polls == math.ceil(24_000 / MI.MAX_RESPONSE_ROWS) and len(got) == 12
+    assert all(len(v) == len(set(v)) == 2000 for v in got.values())
 
 
 def _tagged(st_key, rid, seq, boot=5, rows=()):
