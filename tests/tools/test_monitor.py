@@ -13,6 +13,7 @@ import pytest
 from firmware_py.controller import FIELDS
 from firmware_py.fleet_zenoh import free_loopback_port
 from firmware_py.loop import LoopConfig, open_loop_telemetry
+from firmware_py.loop_telemetry import BASE_COLUMNS
 from gains.config_validation import ConfigError
 from tools.cmd_monitor import parse_http
 from tools.monitor import MonitorState
@@ -30,7 +31,8 @@ def _write(path, n, spike_at=None, skip_at=None, clip_at=None, trailer=True, cut
         h = 1.0 - k / n
         fields = tuple(h if f == "h" else (math.nan if f == "s" and k % 2 else 0.0) for f in FIELDS)
         w.write((k, 2, t, t, 4e-3 if k == spike_at else 1e-5, 2e-5, 1 if k == skip_at else 0,
-                 t, 0.0, 0.0, 8, t, 0.0, 0.0, 0.0, 1.0, 0.0, 0.0, 1 if k == clip_at else 0) + fields)
+                 t, 0.0, 0.0, 8, t, 0.0, 0.0, 0.0, 1.0, 0.0, 0.0, 1 if k == clip_at else 0)
+                + (math.nan,) * (len(BASE_COLUMNS) - 19) + fields)      # drv_*: not reported
     w.close(trailer={"stop_reason": "duration reached", "exit_code": 0} if trailer else None)
     if cut:
         with open(path, "a") as fh:
