@@ -38,7 +38,15 @@ class ControllerConfig:
     ("ball stalled") when the *measured* ball phase advanced at less than stall_rate over
     the last stall_window (`firmware_py.safety.StallMonitor`); min_dphi_rad_s: ... or the
     estimate of dvarphi stayed below it for stall_window (the estimate alone, noisy, never
-    decides faster than the measurement)."""
+    decides faster than the measurement).
+    stall_ref_gap_s g0 / stall_window_max_s: for camera samples g > g0 apart the window is
+    stall_window_s (g / g0)^(1/3) (at most stall_window_max_s): the least-squares slope of n
+    samples of noise sigma over a window W moves by sigma sqrt(12 / (n W^2)) = sigma
+    sqrt(12 g / W^3), so this keeps the slope's noise near that of a camera at g0 (for 3.5
+    mrad: 0.013 rad/s at 500 Hz and 0.12 s; 0.016 at 100 Hz and 0.02 at 60 Hz with 0.18 s,
+    against 0.029 and 0.05 with 0.12 s, when a 60-100 Hz camera's noise alone read a ball
+    moving at 0.05-0.1 rad/s as stalled, issue 23); a held ball is caught ~0.75 W after the
+    hold (plus the camera's delay), within 0.2 s at 60 Hz and 20 ms."""
 
     tube_xi1_rad: float = 1.0
     tube_xi3_rad_s: float = 3.0
@@ -48,11 +56,23 @@ class ControllerConfig:
     min_dphi_rad_s: float = 0.02
     stall_window_s: float = 0.12
     stall_rate_rad_s: float = 0.05
+    stall_ref_gap_s: float = 0.002
+    stall_window_max_s: float = 0.18
 
     def __post_init__(self):
         for k in ("tube_xi1_rad", "tube_xi3_rad_s", "ready_xi1_rad", "ready_xi3_rad_s", "min_dphi_rad_s",
-                  "stall_window_s", "stall_rate_rad_s"):
+                  "stall_window_s", "stall_rate_rad_s", "stall_ref_gap_s", "stall_window_max_s"):
             require_positive(k, getattr(self, k))
+
+
+def stall_window(cfg: ControllerConfig, gap_s: float) -> float:
+    """The stall monitor's window for camera samples gap_s apart (s): stall_window_s at
+    gap_s <= stall_ref_gap_s (or unknown, 0), else stall_window_s (gap_s / stall_ref_gap_s)^(1/3)
+    up to stall_window_max_s (see ControllerConfig)."""
+    w, g0 = cfg.stall_window_s, cfg.stall_ref_gap_s
+    if gap_s <= g0 * 1.0005:
+        return w
+    return min(cfg.stall_window_max_s, max(w, w * (gap_s / g0) ** (1.0 / 3.0)))
 
 
 class ReferenceStage(Protocol):
@@ -152,6 +172,7 @@ class Controller:
         self.stall = StallMonitor(cfg.stall_window_s, cfg.stall_rate_rad_s)
         self._slow_since = None
         self._m_fed = None        # the estimator's last `measured` given to the stall monitor
+        self._stall_gap = 0.0     # the camera spacing the stall window was set for, s
         self.u_prev = 0.0
         self.last = None          # (phase, LawOutput) of the last step
         self._enc_hist: deque = deque(maxlen=512)   # (t, vartheta) for the camera geometry
@@ -183,6 +204,9 @@ class Controller:
                 h.append((te, enc.angle_rad))
         x = est.update(t, enc, ball, self.u_prev)
         m = est.measured
+        if est.ball_gap_s != self._stall_gap:
+            self._stall_gap = est.ball_gap_s
+            self.stall.window = stall_window(self.cfg, est.ball_gap_s)
         if m is not None and m is not self._m_fed:
             # each measured sample once (StallMonitor.add ignores a repeat; skipping it is
             # a call less on the ticks between camera samples)
@@ -194,7 +218,7 @@ class Controller:
         """Why the ball counts as stalled at t, or None (see ControllerConfig)."""
         if self.stall.stalled():
             return (f"ball stalled: its measured phase advanced at {self.stall.rate():.3f} rad/s over the "
-                    f"last {self.cfg.stall_window_s:g} s (< {self.cfg.stall_rate_rad_s:g} rad/s)")
+                    f"last {self.stall.window:.3g} s (< {self.cfg.stall_rate_rad_s:g} rad/s)")
         if x[3] >= self.cfg.min_dphi_rad_s:
             self._slow_since = None
             return None
@@ -257,6 +281,7 @@ class Controller:
         elif self.sync_ramp:
             self._ramp_sync(t)
         law.u_comp = -self.comp * self._compensated(t)
+        law.ball_gap_s = self.estimator.ball_gap_s
         out = law(ph, t_ref, x)
         self.u_prev = out.torque_nm
         self.last = (ph, out)

@@ -100,6 +100,7 @@ class StateEstimator:
         self.innovation = 0.0
         self.d_hat = 0.0          # estimated unmodelled frame torque (friction), N*m
         self.measured = None      # (exposure time, varphi) of the newest valid ball sample
+        self.ball_gap_s = 0.0     # the camera's sample spacing, s: a running mean (0 until two samples)
         # the per-tick calls and settings, looked up once (the estimator runs every tick)
         # (the model's compiled kernels, called with its constants P and table T)
         self._heun_steps, self._input_gain = model.K.heun_steps, model.K.input_gain
@@ -220,6 +221,10 @@ class StateEstimator:
             self.rejected += 1
             return
         gap = tc - self._last_ball_t if self._last_ball_t is not None else 0.02
+        if self._last_ball_t is not None and 0.0 < gap <= cfg.max_ball_gap_s:
+            # (the spacing of the samples used: a rejected or missing one widens it)
+            g = self.ball_gap_s
+            self.ball_gap_s = gap if not g else g + 0.05 * (gap - g)
         # min(max(gap, 1e-3), 0.05) and min(0.9, 2 w gap) as the builtins evaluate them
         # (the same value for every input, NaN included), without three calls per sample
         gap = 1e-3 if 1e-3 > gap else gap

@@ -87,6 +87,13 @@ class LawConfig:
     sync_ramp_s: from its first tick with a reference the sync term's braking (early, sat < 0)
     is bounded, -sat <= a ramp from 0 to 1 over this long (the controller sets
     `SyncLaw.sync_scale`; 0 = none); pushing (late) is not: a step of it never stalled a ball.
+    brake_gap_exponent q, brake_gain_gap_exponent qk / brake_ref_gap_s g0: while braking the
+    time scaling's exponent is p (g / g0)^q and the gain k_early (g / g0)^qk for camera
+    samples g > g0 apart (the controller sets `SyncLaw.ball_gap_s` from the estimator): a
+    slower camera leaves the ball's slowest speed per period more spread by its noise (the
+    noise density sigma^2 g), so the braking fades sooner as the ball slows, and brakes a
+    little harder near the orbit's speed to keep the catch-up's pace (issue 23); at
+    g <= g0 (the control rate) and with q = qk = 0 the law is unchanged.
     """
 
     law: str = "sync"
@@ -105,6 +112,9 @@ class LawConfig:
     brake_floor: float = 0.0      # governor: braking fades to 0 as rho falls to this (0 = off)
     brake_margin: float = 0.3     # ... over this much rho above the floor
     brake_rho_max: float = 1.0    # the time scaling's rho is clipped here while braking (RHO_MAX: not)
+    brake_gap_exponent: float = 0.5   # braking: rho^(p (gap / brake_ref_gap_s)^this), gap = camera spacing
+    brake_gain_gap_exponent: float = 0.11  # ... and k_early (gap / brake_ref_gap_s)^this
+    brake_ref_gap_s: float = 0.002    # ... at and below this camera spacing: p and k_early
 
     def __post_init__(self):
         if self.law not in LAWS:
@@ -127,6 +137,10 @@ class LawConfig:
         require_positive("torque_comp_ramp_s", self.torque_comp_ramp_s, allow_zero=True)
         if not (1.0 <= self.brake_rho_max <= RHO_MAX):
             raise ValueError(f"brake_rho_max must lie in [1, {RHO_MAX}], got {self.brake_rho_max!r}")
+        if not (0.0 <= self.brake_gap_exponent <= 2.0 and 0.0 <= self.brake_gain_gap_exponent <= 0.5):
+            raise ValueError(f"brake_gap_exponent must lie in [0, 2] and brake_gain_gap_exponent in [0, 0.5], "
+                             f"got {self.brake_gap_exponent!r}, {self.brake_gain_gap_exponent!r}")
+        require_positive("brake_ref_gap_s", self.brake_ref_gap_s)
         if self.torque_comp > 1.5:
             raise ValueError(f"torque_comp must lie in 0..1.5, got {self.torque_comp!r}")
         if self.rate_exponent > 4:
@@ -184,6 +198,10 @@ class SyncLaw(OrbitalLaw):
         self.sigma = 0.0
         self._theta_prev = None
         self.brake_rho_max = cfg.brake_rho_max
+        self.ball_gap_s = 0.0      # the camera's sample spacing, s (the controller's; 0: unknown)
+        self._gq, self._g0 = cfg.brake_gap_exponent, cfg.brake_ref_gap_s
+        self._gqk = cfg.brake_gain_gap_exponent
+        self._pb_gap, self._pb, self._kb = None, self.p, self.k_early   # braking exponent, gain per gap
 
     def __call__(self, phase, t_ref: float, x=None) -> LawOutput:
         r = phase.row
@@ -212,16 +230,18 @@ class SyncLaw(OrbitalLaw):
                         # (no wind-up while the robot is still catching up)
                         inside = -eps < sc < eps
                         self.sigma += dth * (eps * sat - self.k0 * self.sigma - ((s - h) if inside else 0.0))
-            k = self.k_late if sc > 0 else self.k_early
+            k = self.k_late if sc > 0 else self.k_early if self.ball_gap_s <= self._g0 * 1.0005 else \
+                self._brake_gain()
             b = self.sync_scale         # the ramp-in bounds the braking side (sat < 0) only
             if sat < -b:
                 sat = -b
             usy = -k * sat / r[_B]
             if self.p and x is not None:
                 rho = x[3] / r[_DTH]
-                top = self.brake_rho_max if usy * r[_B] > 0.0 else RHO_MAX
+                braking = usy * r[_B] > 0.0
+                top = self.brake_rho_max if braking else RHO_MAX
                 rho = 0.0 if rho <= 0.0 else top if rho > top else rho
-                usy *= rho ** self.p
+                usy *= rho ** (self._brake_exponent() if braking else self.p)
             if self.floor and x is not None and usy * r[_B] > 0.0:
                 # braking (early): bounded by the distance of dvarphi from its floor
                 g = (x[3] / r[_DTH] - self.floor) / self.margin
@@ -231,6 +251,26 @@ class SyncLaw(OrbitalLaw):
         req = uff + ust + usy
         u, c = _clip(req, self.lim)
         return _make_output((u, req, c, uff, ust, usy, s, h))    # LawOutput(...), ~0.1 us less
+
+
+    def _brake_exponent(self) -> float:
+        """p (g / g0)^q for the camera spacing g = ball_gap_s (p at g <= g0 or q = 0)."""
+        g = self.ball_gap_s
+        if g <= self._g0 * 1.0005:
+            return self.p
+        if g != self._pb_gap:
+            self._braking_for(g)
+        return self._pb
+
+    def _brake_gain(self) -> float:
+        """k_early (g / g0)^qk for the camera spacing g = ball_gap_s > g0."""
+        if self.ball_gap_s != self._pb_gap:
+            self._braking_for(self.ball_gap_s)
+        return self._kb
+
+    def _braking_for(self, g: float) -> None:
+        r = g / self._g0
+        self._pb_gap, self._pb, self._kb = g, self.p * r ** self._gq, self.k_early * r ** self._gqk
 
 
 class LqrLaw(OrbitalLaw):

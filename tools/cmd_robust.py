@@ -1,14 +1,15 @@
 """`bfly robust`: the robustness matrix on the lab plant (friction and sensor noise on).
 
 A grid of initial lateness h0 x start phase theta0 x camera delay x frame-inertia error x
-seeds for one or more law variants (`sync` the default law, `paper21` the paper's (21)
-exactly, `lqr17` the saturated LQR (17), `sync-unramped` the previous default (torque
-compensation at once, braking time-scaled up to rho 2.5), `sync-governed` with the braking
-governor); the full grid or a seeded sample of it. Cells run
-on local worker processes (`--jobs`) or on a Dask distributed cluster (`--scheduler`).
+seeds x camera rate (`--camera-rate`, 0 = the control rate) for one or more law variants
+(`sync` the default law, `paper21` the paper's (21) exactly, `lqr17` the saturated LQR
+(17), `sync-unramped` the previous default (torque compensation at once, braking
+time-scaled up to rho 2.5), `sync-governed` with the braking governor); the full grid or a
+seeded sample of it. Cells run on local worker processes (`--jobs`) or on a Dask distributed cluster (`--scheduler`).
 Prints the table (survived %, converged %, time to converge, true lateness RMS after
 converging, peak torque) and the worst cells with the command that reproduces each.
-`--quick` runs the CI subset and checks the acceptance on it (exit code 1 if it fails).
+`--quick` runs the CI subset (with 100 and 60 Hz camera cells) and checks the acceptance on
+it (exit code 1 if it fails); a full-length run reports the acceptance it misses.
 """
 from __future__ import annotations
 
@@ -42,7 +43,7 @@ def add_arguments(p):
     p.add_argument("--inertia", help="frame-inertia errors (default -0.1,0,0.1)")
     p.add_argument("--camera-rate", dest="camera_rate",
                    help="ball camera rates, Hz, comma-separated (0 = the control rate; default 0; "
-                        "--quick: its own cells)")
+                        "--quick: its own, at the control rate, 100 and 60 Hz)")
     p.add_argument("--seeds", help="noise seeds, comma-separated integers (default 1; --quick: 2, the seed on "
                                    "which the earlier default lost the ball from the slow phases)")
     p.add_argument("--duration", type=float, default=0.0,

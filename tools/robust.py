@@ -40,9 +40,11 @@ H0_QUICK = (-40.0, -2.0, 15.0)
 THETA0_QUICK = (round(math.pi / 4, 4), round(math.pi / 2, 4))
 DELAY_QUICK = (0.008, 0.015)
 INERTIA_QUICK = (-0.1, 0.1)
-#: ... and its real-camera cells (issue 23), camera rate Hz -> (h0s, theta0s, delays, inertias)
-#: (empty until the early side holds its ball at these rates)
-CAMERA_QUICK: dict = {}
+#: ... and its real-camera cells (issue 23): blocks of (camera rate Hz, h0s, theta0s, delays,
+#: inertias), from the slow phase pi/2 (40 s early only at 15 ms: a 240 s cell)
+CAMERA_QUICK = ((100.0, (-40.0, -2.0, 15.0), (round(math.pi / 2, 4),), (0.015,), (-0.1, 0.1)),
+                (100.0, (-2.0, 15.0), (round(math.pi / 2, 4),), (0.008,), (-0.1, 0.1)),
+                (60.0, (-20.0, -2.0, 15.0), (round(math.pi / 2, 4),), (0.015,), (-0.1, 0.1)))
 #: a cell ends once the true |h| has stayed inside BAND_MIN_S for this long, s
 HOLD_AFTER_CONVERGED_S = 12.0
 
@@ -84,7 +86,7 @@ def quick_cells(laws, seeds, duration_s: float = 0.0) -> list[Cell]:
     """The quick subset (CI): the hard corners at the control rate (H0_QUICK x THETA0_QUICK x
     DELAY_QUICK x INERTIA_QUICK) and CAMERA_QUICK's cells at its camera rates."""
     cells = grid(laws, H0_QUICK, THETA0_QUICK, DELAY_QUICK, INERTIA_QUICK, seeds, duration_s)
-    for cam, (h0s, ths, ds, es) in CAMERA_QUICK.items():
+    for cam, h0s, ths, ds, es in CAMERA_QUICK:
         cells += grid(laws, h0s, ths, ds, es, seeds, duration_s, (cam,))
     return cells
 

@@ -84,3 +84,21 @@ def test_on_the_orbit_with_a_delayed_camera_the_robot_activates_near_xi_zero():
                                                            duration_s=1.0, record_every=1))
     xi3 = r.series["xi3"][:250]
     assert xi3.size > 100 and float(abs(xi3).max()) < 0.02
+
+
+def test_stall_window_by_camera_gap_and_the_estimators_spacing():
+    """Issue 23: the stall window is 0.12 s at the control rate (or before the spacing is
+    known) and 0.12 (g / 0.002)^(1/3) s, at most 0.18 s, for a camera g apart; the
+    estimator's running spacing of the samples it used is the camera's."""
+    import pytest
+    from firmware_py.controller import ControllerConfig, stall_window
+    c = ControllerConfig()
+    assert stall_window(c, 0.0) == stall_window(c, 0.002) == 0.12
+    assert stall_window(c, 1 / 190) == pytest.approx(0.12 * (1 / 190 / 0.002) ** (1 / 3))
+    assert stall_window(c, 0.01) == stall_window(c, 1 / 60) == 0.18
+    est = _estimator()
+    assert est.ball_gap_s == 0.0
+    for k in range(200):                     # 500 Hz ticks, a 60 Hz camera
+        t = k * 0.002
+        est.update(t, _enc(t), _ball(math.floor(t * 60) / 60), 0.0)
+    assert est.ball_gap_s == pytest.approx(1 / 60, rel=1e-6)
