@@ -3,7 +3,7 @@
 `bfly run --backend servo --ball tracker`, the loop paced by the box's state packets.
 
     .venv/bin/python scripts/servo_hil.py [--h0 15] [--duration 60] [--kill-after S]
-        [--stale-periods 100] [--law sync|lqr|...]
+        [--stale-periods 100] [--law sync|lqr|...] [--rt-priority P]
 
 Prints one JSON object: the run's metrics (t_converge_s, final_abs_h, diverged, ...),
 the tick timing from its telemetry (median / p99 / max spacing of the active ticks, ms,
@@ -17,6 +17,9 @@ processes; tests/tools/test_servo_hil.py is the short version).
 periods). 3 is the loop's default and what a real-time lab PC holds; this VM stalls a
 process 20-50 ms now and then, which a 3.3 ms watchdog rightly stops on, so the default
 here is 100 (0.11 s). A killed robot is found by the closed connection, not by silence.
+--rt-priority P: both processes at SCHED_FIFO (`bfly run --realtime --rt-priority P`,
+`bfly sim-robot --rt-priority P-1`; needs the privilege), as on a lab PC: other work on
+the host then does not stall the pair.
 """
 from __future__ import annotations
 
@@ -34,10 +37,10 @@ ROOT = Path(__file__).resolve().parents[1]
 BFLY = [sys.executable, "-m", "tools.cli"]
 
 
-def _robot(duration: float):
+def _robot(duration: float, rt: list[str]):
     p = subprocess.Popen(BFLY + ["sim-robot", "--servo-listen", "127.0.0.1:0", "--tracker-listen",
                                  "127.0.0.1:0", "--ball-send", "127.0.0.1:9", "--ball-source",
-                                 "127.0.0.1:0", "--duration", str(duration)],
+                                 "127.0.0.1:0", "--duration", str(duration), *rt],
                          cwd=ROOT, stdout=subprocess.PIPE, stderr=subprocess.DEVNULL, text=True)
     line = p.stdout.readline()
     if not line.startswith("SIM_ROBOT_READY servo="):
@@ -78,14 +81,16 @@ def main(argv=None) -> int:
     ap.add_argument("--kill-after", type=float, dest="kill_after")
     ap.add_argument("--stale-periods", default="100", dest="stale")
     ap.add_argument("--law", help="bfly run --law (default: bfly run's)")
+    ap.add_argument("--rt-priority", type=int, dest="rt")
     a = ap.parse_args(argv)
     out = Path(tempfile.mkdtemp(prefix="servo_hil_"))
-    robot, ports = _robot(a.duration + 30)
+    robot, ports = _robot(a.duration + 30, ["--rt-priority", str(a.rt - 1)] if a.rt else [])
     cmd = BFLY + ["run", "--backend", "servo", "--servo-endpoint", f"127.0.0.1:{ports['servo']}",
                   "--ball", "tracker", "--tracker-endpoint", f"127.0.0.1:{ports['tracker']}",
                   *(["--law", a.law] if a.law else []), "--h0", str(a.h0), "--duration", str(a.duration), "--no-stream",
                   "--encoder-stale-periods", a.stale, "--quiet", "--json", str(out / "m.json"),
-                  "--telemetry", str(out / "tel.csv")]
+                  "--telemetry", str(out / "tel.csv"),
+                  *(["--realtime", "--rt-priority", str(a.rt)] if a.rt else [])]
     run = subprocess.Popen(cmd, cwd=ROOT, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
     t_kill = None
     try:

@@ -143,10 +143,12 @@ def _check_options(args) -> None:
         raise ConfigError(f"--ball-source: {exc}") from None
     for opt, value in (("--servo-listen", args.servo_listen), ("--tracker-listen", args.tracker_listen)):
         if value is not None:
-            try:
-                parse_endpoint(value)
-            except ValueError as exc:
-                raise ConfigError(f"{opt}: {exc}") from None
+            host, sep, port = value.rpartition(":")
+            if not (sep and port.isdigit() and int(port) < 65536):
+                raise ConfigError(f"{opt}: expected 127.0.0.1:PORT (0: a free port), got {value!r}")
+            if host not in ("127.0.0.1", "localhost"):
+                raise ConfigError(f"{opt}: the simulated robot serves loopback only "
+                                  f"(127.0.0.1:PORT), got {value!r}")
     if args.can_interface == "slcan":
         host = args.listen.rpartition(":")[0]
         if host not in ("127.0.0.1", "localhost"):
