@@ -78,7 +78,8 @@ CAN_BUS = ("can_interface", "can_channel", "can_bitrate", "can_record", "clear_e
 
 def _default_rate(args, cfg) -> None:
     """With the servo box pacing the loop ([servo] pacing "box") the rate is the box's
-    state rate, 1 / [servo] period_s; --rate is then an error (it would not be the rate).
+    state rate, 1 / [servo] period_s; a --rate other than its default is then an error (it
+    would not be the rate; argparse cannot tell a given default from none).
     Options the backend would not use are refused first."""
     _refuse_ignored(args)
     pacing = getattr(args, "servo_pacing", None) or cfg.servo.pacing
