@@ -135,9 +135,13 @@ def test_a_signal_stops_the_run_at_zero_torque_on_the_box_pace(robot, tmp_path, 
             run.kill()
             run.wait()
     t = _ended(run, err, code, f"signal {sig.name}", tmp_path)
-    if rows > 1000:           # every tick on a state: one every 1.1 ms (the simulated box's)
+    if rows > 1000:
+        # every tick on a state of its own (its encoder stamp is new), one about every 1.1 ms
+        # (the simulated box's period; a loaded VM slows the box itself)
+        enc = read_columns(str(tmp_path / "tel.csv"), ("enc_t_s",))["enc_t_s"][:-1]
+        fresh = float(np.mean(np.diff(enc) > 0))
         spacing = float(np.median(np.diff(t["t_start_s"][:-1])))
-        assert 0.0009 < spacing < 0.0014, spacing
+        assert fresh > 0.8 and 0.0009 < spacing < 0.0025, (fresh, spacing)
     assert robot.wait_event("sent stop (torque before it 0 N*m)"), robot.events
     m = json.loads((tmp_path / "m.json").read_text())
     assert m["backend"] == "servo" and m["rate_hz"] == pytest.approx(1 / 0.0011)
