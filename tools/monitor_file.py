@@ -368,6 +368,7 @@ def write_synthetic(path, minutes: float = 10.0, rate_hz: float = 500.0) -> int:
     motion; returns the row count. For the `--file` benchmark only."""
     from firmware_py.controller import FIELDS
     from firmware_py.loop import LoopConfig, open_loop_telemetry
+    from firmware_py.loop_telemetry import BASE_COLUMNS
 
     class _Fields:
         telemetry_fields = FIELDS
@@ -375,10 +376,11 @@ def write_synthetic(path, minutes: float = 10.0, rate_hz: float = 500.0) -> int:
     n = int(round(minutes * 60 * rate_hz))
     w = open_loop_telemetry(path, _Fields(), LoopConfig(rate_hz=rate_hz), flush_every_rows=5000)
     nf = len(FIELDS)
+    no_drive = (math.nan,) * (len(BASE_COLUMNS) - 19)          # drv_*: not reported
     with w:
         for k in range(n):
             t = 100.0 + k / rate_hz
             s = math.sin(0.7 * t)
             w.write((k, 2, t, t + 2e-5, 2e-5, 3e-5, 0, t, s, 1.0, 8, t, 0.1, 0.01, 0.02, 1.0,
-                     0.02 * s, 0.02 * s, 0) + (0.01 * s,) * nf)
+                     0.02 * s, 0.02 * s, 0) + no_drive + (0.01 * s,) * nf)
     return n

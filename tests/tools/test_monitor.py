@@ -163,3 +163,11 @@ def test_file_with_a_comment_between_rows_is_read_line_by_line(tmp_path):
     p.write_text("\n".join(text))
     tr = load_track(p)
     assert tr.status["rows"] == 500 and max(r[5] for r in tr.rows) == pytest.approx(4e-3)
+
+
+def test_the_benchs_synthetic_file_is_of_the_loops_layout(tmp_path):
+    """`bfly bench monitor`'s file follows the loop's columns (it broke when drv_* came)."""
+    from tools.monitor_file import write_synthetic
+    n = write_synthetic(tmp_path / "s.csv", 0.05, 500.0)
+    tr = load_track(tmp_path / "s.csv")
+    assert n == 1500 and len(tr.rows) == 1500 and tr.status["state"] == "ACTIVE"
