@@ -29,8 +29,22 @@ class IdleController:
         return ControlOutput(0.0)
 
 
+class WideIdleController(IdleController):
+    """Zero torque with the production controller's telemetry fields (rows as wide as a
+    real run's), their values a smooth function of the encoder: the recording benchmark."""
+
+    def __init__(self) -> None:
+        from firmware_py.controller import FIELDS
+        self.telemetry_fields = FIELDS
+
+    def step(self, t, enc, ball):
+        a = enc.angle_rad if enc is not None else 0.0
+        return ControlOutput(0.0, fields={n: a * (i + 1) + 1e-3 * t for i, n in enumerate(self.telemetry_fields)})
+
+
 def measure_timing(rate_hz: float = 500.0, duration_s: float = 2.0,
-                   telemetry_path: str | None = None, stream=None, realtime=None) -> dict:
+                   telemetry_path: str | None = None, stream=None, realtime=None,
+                   record: str | None = None, wide: bool = False) -> dict:
     """Run the loop in real time (MonotonicClock) with a zero-torque controller on a
     `sim_hal.direct_drive.DirectDrive` frame, and return its timing.
 
@@ -41,15 +55,17 @@ def measure_timing(rate_hz: float = 500.0, duration_s: float = 2.0,
     end, for context), lateness_first_ms / lateness_max_rest_ms (tick 0 / the others),
     and with a stream stream_messages / stream_samples. realtime: a
     `firmware_py.realtime.RealtimeConfig` applied to this thread for the run (undone after);
-    `realtime` in the result says what was applied and the warnings.
-    Blocks for duration_s.
+    `realtime` in the result says what was applied and the warnings. record: also record
+    the telemetry (telemetry_path required) to this MCAP file as `--record` does (the
+    recorder process following the CSV); `recording` in the result is its summary.
+    wide: rows as wide as a production run's (`WideIdleController`). Blocks for duration_s.
     """
     from hal.interfaces import MonotonicClock
     from sim_hal.direct_drive import DirectDrive
     from sim_hal.plant_protocol import RigidFramePlant
 
     clock = MonotonicClock()
-    controller = IdleController()
+    controller = WideIdleController() if wide else IdleController()
     cfg = LoopConfig(rate_hz=rate_hz, duration_s=duration_s)
     tel = open_loop_telemetry(telemetry_path, controller, cfg) if telemetry_path else None
     hub = sink = None
@@ -59,6 +75,10 @@ def measure_timing(rate_hz: float = 500.0, duration_s: float = 2.0,
         sink = hub.robot("bench", 0, telemetry_columns(controller), rate_hz=rate_hz)
         hub.start()
     from firmware_py.realtime import RealtimeConfig, apply_realtime
+    rec = None
+    if record is not None and tel is not None:
+        from tools.recording_live import LiveRecording
+        rec = LiveRecording(record, [(telemetry_path, "bench", 0)], {}).start()
     try:
         with DirectDrive(RigidFramePlant(), clock, record_max=16) as drive:
             rt = apply_realtime(realtime or RealtimeConfig())
@@ -69,7 +89,10 @@ def measure_timing(rate_hz: float = 500.0, duration_s: float = 2.0,
     finally:
         if hub is not None:
             hub.close()
+        summary = rec.finish() if rec is not None else None
     out = {"rate_hz": float(rate_hz), "duration_s": float(duration_s)}
+    if summary is not None:
+        out["recording"] = summary
     out.update(res.timing.as_ms())
     out["realtime"] = rt.as_dict()
     if hub is not None:

@@ -16,6 +16,7 @@ from __future__ import annotations
 
 import math
 import os
+import shutil
 import tempfile
 import time
 import traceback
@@ -32,7 +33,8 @@ from tools.bench_transport import loop_lateness_figures, realtime_can_figures
 # -- control --------------------------------------------------------------------------------
 def bench_control(ctx: BenchContext) -> list[Figure]:
     """Law per tick, controller step, loop tick over virtual CAN and slcan, CAN round
-    trip, loop lateness at 500 Hz and 1 kHz."""
+    trip, loop lateness at 500 Hz and 1 kHz, the live stream's and --record's cost, the
+    size of a 10-minute recording."""
     figs = _law_tick(ctx)
     figs += _controller_step(ctx)
     figs += _lockstep_tick(ctx)
@@ -40,6 +42,8 @@ def bench_control(ctx: BenchContext) -> list[Figure]:
     figs += loop_lateness_figures(ctx)
     from tools.bench_monitor import stream_cost
     figs += stream_cost(ctx)
+    from tools.bench_recording import recording_cost, recording_size
+    figs += recording_cost(ctx) + recording_size(ctx)
     figs += slcan_garbage_figures()
     return figs
 
@@ -159,13 +163,15 @@ def _controller_step(ctx) -> list[Figure]:
             Figure("controller_step_p99_us", pct(d, 99) / 1e3, "us", note=note)]
 
 
-def _run_args(camera: str, duration_s: float, telemetry: str):
+def _run_args(camera: str, duration_s: float, telemetry: str, rate_hz: float | None = None):
     from tools.cli import command_args
+    extra = {} if rate_hz is None else {"rate": rate_hz}
     return command_args("run", backend="sim", camera=camera, duration=duration_s, h0=0.5,
-                        telemetry=telemetry, quiet=True)
+                        telemetry=telemetry, quiet=True, **extra)
 
 
-def lockstep_run(camera: str, duration_s: float) -> dict:
+def lockstep_run(camera: str, duration_s: float, rate_hz: float | None = None,
+                 keep_telemetry=None) -> dict:
     """`bfly run --backend sim` wired by tools.wiring on a TimedSimClock: the
     real ControlLoop, Controller and CanMotorDriver over a virtual bus to the simulated
     drive; the ball through rendered images + tracker ("render") or ideal ("ideal").
@@ -173,6 +179,8 @@ def lockstep_run(camera: str, duration_s: float) -> dict:
     Returns wall time of ControlLoop.run, simulated seconds, speed, per-tick wall/CPU
     lists (s), exit code and reason, and the closed-loop varphi error of the ball
     samples the loop used against the plant's true varphi at exposure (rad).
+    rate_hz: the loop rate (default `bfly run`'s); keep_telemetry: a path the run's
+    telemetry CSV is moved to (else it is deleted).
     """
     from firmware_py.loop import ControlLoop, open_loop_telemetry
     from firmware_py.telemetry import read_telemetry
@@ -180,7 +188,7 @@ def lockstep_run(camera: str, duration_s: float) -> dict:
     from tools.lab_config import lab_setup
     with tempfile.TemporaryDirectory(prefix="bfly-bench-") as tmp:
         path = os.path.join(tmp, "telemetry.csv")
-        args = _run_args(camera, duration_s, path)
+        args = _run_args(camera, duration_s, path, rate_hz)
         cfg = default_config()
         lc, table = wiring.law_and_table(args, cfg)
         ctl = wiring.controller(args, cfg, table, lc)
@@ -202,6 +210,8 @@ def lockstep_run(camera: str, duration_s: float) -> dict:
             finally:
                 ball.close()
         data = read_telemetry(path)
+        if keep_telemetry is not None:
+            shutil.move(path, keep_telemetry)
     err = _varphi_error(data, np.asarray(hist, dtype=float).reshape(-1, 3))
     sim_s = res.n_ticks / lcfg.rate_hz
     return {"camera": camera, "wall_s": wall, "sim_s": sim_s, "speed_x_realtime": sim_s / wall,

@@ -105,10 +105,13 @@ def _null(v: str) -> str:
 class RecordingWriter:
     """One MCAP file being written (see module doc). path: created (parents too), replaced.
     metadata: {name: JSON-able dict}, each a metadata record (values JSON text).
-    chunk_s: longest wall time a message waits in an unfinished chunk (crash safety).
+    chunk_s: longest wall time a message waits in an unfinished chunk (crash safety);
+    chunk_messages: instead, end a chunk every this many messages (a conversion that
+    lays chunks out as the live recorder would at a known rate: `bfly bench`).
     A context manager; `close` writes the summary and fsyncs (idempotent)."""
 
-    def __init__(self, path, metadata: dict | None = None, chunk_s: float = 0.5) -> None:
+    def __init__(self, path, metadata: dict | None = None, chunk_s: float = 0.5,
+                 chunk_messages: int | None = None) -> None:
         from mcap.writer import CompressionType, Writer
         self.path = Path(path)
         self.path.parent.mkdir(parents=True, exist_ok=True)
@@ -117,6 +120,8 @@ class RecordingWriter:
         self._w.start(profile="", library="bfly")
         self._schemas: dict[str, int] = {}
         self.chunk_s = float(chunk_s)
+        self.chunk_messages = chunk_messages
+        self._m_flush = 0
         self._t_flush = time.monotonic()
         self.messages = 0
         self.closed = False
@@ -144,6 +149,11 @@ class RecordingWriter:
 
     def maybe_flush(self, now: float | None = None) -> None:
         """End the chunk and hand it to the OS if it is older than chunk_s."""
+        if self.chunk_messages is not None:
+            if self.messages - self._m_flush >= self.chunk_messages:
+                self._w.flush()
+                self._m_flush = self.messages
+            return
         now = time.monotonic() if now is None else now
         if now - self._t_flush >= self.chunk_s:
             self._w.flush()

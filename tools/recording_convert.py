@@ -17,7 +17,8 @@ from tools.recording_read import RecordingReadError, read_recording
 __all__ = ["csv_to_mcap", "mcap_to_csv"]
 
 
-def csv_to_mcap(sources, out, metadata: dict | None = None, chunk_s: float = 0.5) -> dict:
+def csv_to_mcap(sources, out, metadata: dict | None = None, chunk_s: float = 0.5,
+                chunk_messages: int | None = None) -> dict:
     """Convert finished telemetry CSVs to one MCAP file.
 
     sources: iterable of (csv path, fleet name, robot id). Returns {"rows": {"/bfly/<fleet>/
@@ -25,7 +26,7 @@ def csv_to_mcap(sources, out, metadata: dict | None = None, chunk_s: float = 0.5
     killed run) is recorded up to its last complete line with a "recording cut" log message.
     """
     rows, cut = {}, []
-    with RecordingWriter(out, metadata, chunk_s=chunk_s) as w:
+    with RecordingWriter(out, metadata, chunk_s=chunk_s, chunk_messages=chunk_messages) as w:
         for path, fleet, robot in sources:
             f = CsvFollower(path, w, fleet, robot)
             try:
