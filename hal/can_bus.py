@@ -59,6 +59,11 @@ class CanBusConfig:
       port (USB adapters that reset on open need ~2 s; a TCP socket needs 0).
     slcan_reader: "bulk" (`hal.slcan_bulk`: all waiting bytes per read) or "python-can"
       (python-can's own byte-per-call reader, kept for comparison in `bfly bench`).
+    node_filter: a CAN Simple node id (0..63) whose frames alone the bus delivers: on
+      SocketCAN a kernel-side filter (python-can `can_filters`, CAN_RAW_FILTER; error
+      frames still pass), so other nodes' traffic never wakes the loop's process; other
+      interfaces are not filtered (python-can would filter in Python, after the read, and
+      drop an slcan adapter's status reports); None: everything.
     """
 
     interface: str = "virtual"
@@ -68,6 +73,7 @@ class CanBusConfig:
     rx_thread: Literal["auto", "on", "off"] = "auto"
     slcan_sleep_after_open_s: float = 0.0
     slcan_reader: Literal["bulk", "python-can"] = "bulk"
+    node_filter: int | None = None
 
     def __post_init__(self) -> None:
         if not self.interface:
@@ -86,6 +92,16 @@ class CanBusConfig:
             raise ValueError(f"record_path {self.record_path!r}: suffix must be one of "
                              f"{', '.join(RECORD_SUFFIXES)}")
         check_loopback_url(self.channel)
+        if self.node_filter is not None and not (
+                isinstance(self.node_filter, int) and 0 <= self.node_filter <= 63):
+            raise ValueError(f"node_filter must be a node id 0..63 or None, got {self.node_filter!r}")
+
+    def can_filters(self) -> list[dict] | None:
+        """python-can's can_filters for node_filter on SocketCAN (node id = bits 10..5 of the
+        11-bit id), else None."""
+        if self.node_filter is None or self.interface != "socketcan":
+            return None
+        return [{"can_id": self.node_filter << 5, "can_mask": 0x7E0, "extended": False}]
 
     @property
     def uses_rx_thread(self) -> bool:
@@ -122,6 +138,8 @@ def open_python_can_bus(cfg: CanBusConfig):
         kwargs.update(bitrate=cfg.bitrate, sleep_after_open=cfg.slcan_sleep_after_open_s)
     elif cfg.interface not in ("virtual", "socketcan"):
         kwargs["bitrate"] = cfg.bitrate
+    if cfg.can_filters() is not None:
+        kwargs["can_filters"] = cfg.can_filters()
     try:
         if cfg.interface == "slcan" and cfg.slcan_reader == "bulk":
             from hal.slcan_status import StatusSlcanBus

@@ -166,7 +166,8 @@ class CanMotorDriver(MotorDriver):
     # -- lifecycle hooks -------------------------------------------------------------
     def _open_hook(self) -> None:
         arg = self._bus_arg
-        if isinstance(arg, CanBusConfig):
+        if isinstance(arg, CanBusConfig):       # only this node's frames (SocketCAN: in the kernel)
+            arg = dataclasses.replace(arg, node_filter=self.config.node_id)
             self._link, self._owns_link = CanLink.open(arg), True
         elif isinstance(arg, CanLink):
             self._link, self._owns_link = arg, False

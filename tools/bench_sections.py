@@ -44,6 +44,8 @@ def bench_control(ctx: BenchContext) -> list[Figure]:
     figs += stream_cost(ctx)
     from tools.bench_recording import recording_cost, recording_size
     figs += recording_cost(ctx) + recording_size(ctx)
+    from tools.bench_can_filter import can_filter_figures
+    figs += can_filter_figures(ctx)
     figs += slcan_garbage_figures()
     return figs
 

@@ -23,6 +23,8 @@ def add_arguments(p):
     p.add_argument("--backend", choices=["sim"], default="sim",
                    help="sim: the simulated rig (the default)")
     p.add_argument("--out", default="out/excite/run.csv", help="telemetry file to write")
+    from tools.record_options import add_record_argument
+    add_record_argument(p, "the experiment")
     p.add_argument("--duration", type=float, help="s (hold: the schedule's length)")
     p.add_argument("--torque-limit", type=float, dest="torque_limit", default=0.03, help="N*m")
     p.add_argument("--speed-limit", type=float, dest="speed_limit", default=10.0, help="rad/s")
@@ -130,6 +132,12 @@ def run(args) -> int:
     with drive:
         res = run_lockstep(ctl, drive, cam, clock, lcfg, tel, use_camera=not ecfg.frame_only)
     cam.close()
+    if args.record:          # lock-step: no real time to protect, the CSV converted after the run
+        from tools.record_options import run_metadata
+        from tools.recording_convert import csv_to_mcap
+        rep = csv_to_mcap([(args.out, "solo", 0)], args.record,
+                          {"bfly": run_metadata("excite", args, cfg, None, lcfg, excite=meta["excite"])})
+        print(f"bfly excite: recording {args.record}: {rep['messages']} messages, channels /bfly/solo/0/...")
     print(f"bfly excite: {ecfg.experiment} ran {res.t_stop_s - res.t_start_s:.3g} s "
           f"({res.exit_code.name}: {res.stop_reason}); telemetry {args.out}")
     return 0 if res.exit_code.name == "OK" else 1

@@ -115,6 +115,8 @@ def _model_arguments(p):
 def _process_arguments(p):
     """Options of the real-time process fleet."""
     p.add_argument("--workdir", help="processes: directory for the robots' CSV/JSON")
+    from tools.record_options import add_record_argument
+    add_record_argument(p, "the fleet (processes: one file, a channel set per robot)")
     p.add_argument("--bfly-run", action="store_true", dest="bfly_run",
                    help="processes: one `bfly run --backend sim --clock wall --fleet ...` per "
                         "robot on its own loopback address (the default; kept for older "
@@ -179,6 +181,8 @@ def run(args) -> int:
     table = load_table(args, cfg)
     fc = fleet_sim_config(args)
     _check_fleet_key(args)
+    from tools.fleet_record import refuse_lockstep
+    refuse_lockstep(args)
     if not args.lockstep:
         _check_processes(args, fc)
     prog = Progress(quiet=args.quiet)
@@ -249,12 +253,14 @@ def _run_processes(args, fc, lc, prog):
                     fleet_key=args.fleet_key and str(Path(args.fleet_key).resolve()),
                     stream=stream_config(args) if args.stream is not False else None,
                     hostile_at_s=args.hostile_at, **_rt(args))
+    from tools.fleet_record import fleet_recording
     stop = _wall_progress(prog)
-    try:
-        return run_fleet_of_runs(fc, plan, workdir=args.workdir, fleet=args.fleet_name,
-                                 progress=prog, law_cfg=lc)
-    finally:
-        stop.set()
+    with fleet_recording(args, fc, lc, prog) as fleet:
+        try:
+            return run_fleet_of_runs(fc, plan, workdir=args.workdir, fleet=fleet,
+                                     progress=prog, law_cfg=lc)
+        finally:
+            stop.set()
 
 
 def _check_processes(args, fc) -> None:

@@ -165,12 +165,16 @@ class LiveRecording:
         self._proc.stdin = None
         return self
 
-    def finish(self, timeout_s: float = 30.0) -> dict:
+    def finish(self, timeout_s: float = 30.0, ended: bool = False) -> dict:
         """Wait for the recorder (it ends once every CSV has its trailer); past timeout_s
-        it is sent SIGTERM (it records what there is, marks the cut)."""
+        it is sent SIGTERM (it records what there is, marks the cut). ended: the runs'
+        processes are all gone: SIGTERM at once (it still reads every CSV to its end,
+        then waits at most TERM_GRACE_S for a trailer that is not there)."""
         p = self._proc
         if p is None:
             return {}
+        if ended:
+            p.terminate()
         try:
             out, _ = p.communicate(timeout=timeout_s)
         except subprocess.TimeoutExpired:

@@ -11,13 +11,17 @@ from __future__ import annotations
 import json
 import math
 import os
+from argparse import Namespace
 
 import numpy as np
 
 
 from firmware_py.fleet_wire import PeerStatus
 from firmware_py.telemetry import read_columns
+from firmware_py.laws import LawConfig
+from tools.fleet_record import fleet_recording
 from tools.fleet_runs import RunsPlan, run_fleet_of_runs
+from tools.recording_read import read_recording
 from tools.fleet_metrics import relative_lateness
 from tools.fleet_plan import FleetSimConfig
 
@@ -32,8 +36,12 @@ def test_three_processes_sync_survive_hostile_traffic_and_drop_a_killed_robot(tm
     cfg = FleetSimConfig(robots=3, scheme="average", duration_s=14.0, rate_hz=200.0,
                          spread_s=0.3, launch_s=(0.0, 0.25, 0.5), stop_s=(math.inf, 12.5),
                          kill_s=(math.inf, math.inf, 11.0))
-    r = run_fleet_of_runs(cfg, RunsPlan(hostile_at_s=5.0, hostile_forged=0, hostile_flood=300),
-                          workdir=str(tmp_path))
+    # recorded as `bfly fleet --record` records it: one MCAP, a channel set per robot
+    args = Namespace(fleet_name=None, record=str(tmp_path / "fleet.mcap"), workdir=str(tmp_path))
+    with fleet_recording(args, cfg, LawConfig(), lambda msg: None) as fleet:
+        r = run_fleet_of_runs(cfg, RunsPlan(hostile_at_s=5.0, hostile_forged=0, hostile_flood=300),
+                              workdir=str(tmp_path), fleet=fleet)
+    _check_recording(tmp_path, fleet)
     m = r.metrics
     print(f"\n[fleet] processes: SIGKILL dropout {m['kill_dropout_s']} s, SIGTERM dropout "
           f"{m['stop_dropout_s']} s, exit codes {m['exit_codes']}, "
@@ -75,6 +83,23 @@ def test_three_processes_sync_survive_hostile_traffic_and_drop_a_killed_robot(tm
     # no effect beyond the bound of the sync term
     bound = m["sync_torque_bound_nm"]
     assert all(v is None or v <= bound * (1 + 1e-9) for v in m["max_abs_u_sync_nm"].values())
+
+
+def _check_recording(wd, fleet):
+    """Each robot's tick channel holds its CSV's rows (the killed robot's up to its last
+    complete line, then "recording cut"); the stopped ones end with their stop reason."""
+    rec = read_recording(wd / "fleet.mcap")
+    assert rec.report.complete
+    for i in range(3):
+        csv = read_columns(wd / f"telemetry_{i}.csv", ("tick", "t_start_s"))
+        ticks = [m["tick"] for _, m in rec.topics[f"/bfly/{fleet}/{i}/tick"]["messages"]]
+        logs = [m["message"] for _, m in rec.topics[f"/bfly/{fleet}/{i}/log"]["messages"]]
+        assert ticks == [int(k) for k in csv["tick"]] and len(ticks) > 500, i
+        assert len(rec.topics[f"/bfly/{fleet}/{i}/fleet"]["messages"]) > 100
+        if i == 2:
+            assert logs[-1].startswith("recording cut"), logs
+        else:
+            assert logs[-1].startswith("stopped: ") and f"bfly/{fleet}/{i}/trailer" in rec.metadata
 
 
 def _pids(wd):

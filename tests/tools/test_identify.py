@@ -23,7 +23,7 @@ def _excite(tmp_path, name, *extra):
 @pytest.fixture(scope="module")
 def frame_runs(tmp_path_factory):
     d = tmp_path_factory.mktemp("frame")
-    return [_excite(d, "step", "--experiment", "step", "--duration", "8"),
+    return [_excite(d, "step", "--experiment", "step", "--duration", "8", "--record", str(d / "step.mcap")),
             _excite(d, "hold", "--experiment", "hold", "--speeds", "1,3,6", "--hold-s", "1.5")]
 
 
@@ -47,6 +47,19 @@ def test_identify_recovers_the_frame(frame_runs, tmp_path, fmt):
     assert f["viscous_nms"]["value"] == pytest.approx(B_TRUE, rel=0.25)
     # the confidence interval covers the truth within a few of its widths
     assert abs(f["frame_inertia_kgm2"]["value"] - J_TRUE) < 5 * f["frame_inertia_kgm2"]["ci95"]
+
+
+def test_excite_record_holds_the_telemetry(frame_runs):
+    """--record: the experiment's telemetry as MCAP (same rows), its options in the metadata."""
+    from firmware_py.telemetry import read_telemetry
+    from tools.recording_read import read_recording
+    step = frame_runs[0]
+    rec = read_recording(step.with_suffix(".mcap"))
+    csv = read_telemetry(step)
+    assert rec.report.complete and rec.metadata["bfly"]["command"] == "bfly excite"
+    assert rec.metadata["bfly"]["excite"]["experiment"] == "step"
+    for c in ("tick", "torque_cmd_nm", "enc_angle_rad"):
+        assert list(rec.series("/bfly/solo/0/tick", c)) == list(csv[c]), c
 
 
 def test_a_frame_only_experiment_refuses_a_ball_on_the_frame(tmp_path, capsys):
