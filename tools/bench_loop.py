@@ -42,6 +42,14 @@ class WideIdleController(IdleController):
         return ControlOutput(0.0, fields={n: a * (i + 1) + 1e-3 * t for i, n in enumerate(self.telemetry_fields)})
 
 
+def _recorder(record, telemetry_path):
+    """The --record recorder following the bench run's CSV (started), or None."""
+    if record is None:
+        return None
+    from tools.recording_live import LiveRecording
+    return LiveRecording(record, [(telemetry_path, "bench", 0)], {}).start()
+
+
 def measure_timing(rate_hz: float = 500.0, duration_s: float = 2.0,
                    telemetry_path: str | None = None, stream=None, realtime=None,
                    record: str | None = None, wide: bool = False) -> dict:
@@ -75,10 +83,7 @@ def measure_timing(rate_hz: float = 500.0, duration_s: float = 2.0,
         sink = hub.robot("bench", 0, telemetry_columns(controller), rate_hz=rate_hz)
         hub.start()
     from firmware_py.realtime import RealtimeConfig, apply_realtime
-    rec = None
-    if record is not None and tel is not None:
-        from tools.recording_live import LiveRecording
-        rec = LiveRecording(record, [(telemetry_path, "bench", 0)], {}).start()
+    rec = _recorder(record, telemetry_path) if tel is not None else None
     try:
         with DirectDrive(RigidFramePlant(), clock, record_max=16) as drive:
             rt = apply_realtime(realtime or RealtimeConfig())

@@ -62,8 +62,8 @@ def recording_cost(ctx: BenchContext) -> list[Figure]:
             Figure("record_p99_cost_1khz_ms", judged["on"] - judged["off"], "ms", ("<=", 0.05), note=note)]
 
 
-def recording_size(ctx: BenchContext) -> list[Figure]:
-    from tools.bench_sections import lockstep_run
+def recording_size(ctx: BenchContext, lockstep_run) -> list[Figure]:
+    """lockstep_run: `tools.bench_sections.lockstep_run` (passed in: no import cycle)."""
     from tools.recording_convert import csv_to_mcap
     minutes = ctx.pick(1 / 6, 2.0)
     ctx.say(f"control: a {60 * minutes:g} s lock-step bfly run --backend sim at 1 kHz, recorded")

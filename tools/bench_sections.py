@@ -43,7 +43,7 @@ def bench_control(ctx: BenchContext) -> list[Figure]:
     from tools.bench_monitor import stream_cost
     figs += stream_cost(ctx)
     from tools.bench_recording import recording_cost, recording_size
-    figs += recording_cost(ctx) + recording_size(ctx)
+    figs += recording_cost(ctx) + recording_size(ctx, lockstep_run)
     from tools.bench_can_filter import can_filter_figures
     figs += can_filter_figures(ctx)
     figs += slcan_garbage_figures()
