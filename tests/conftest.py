@@ -36,7 +36,7 @@ def model():
 # a name here that matches no collected module is an error (pytest_collection_modifyitems).
 REALTIME_MODULES = frozenset({
     "test_ball_udp.py", "test_bench.py", "test_bus_faults.py", "test_can_driver.py",
-    "test_check.py", "test_check_fleet.py", "test_cli_gains.py", "test_cli_rough_edges.py",
+    "test_check.py", "test_check_fleet.py", "test_excite_rig.py", "test_cli_gains.py", "test_cli_rough_edges.py",
     "test_cli_signals.py", "test_faults_fleet.py", "test_faults_hal.py", "test_faults_process.py",
     "test_faults_simrobot_cli.py", "test_faults_slcan.py", "test_faults_slcan_garbage.py",
     "test_fleet_auth.py", "test_fleet_auth_zenoh.py", "test_fleet_procs.py", "test_fleet_run.py",

@@ -399,5 +399,12 @@ def bench_monitor(ctx: BenchContext) -> list[Figure]:
     return run(ctx) + hostile_monitor(ctx)
 
 
+def bench_identify(ctx: BenchContext) -> list[Figure]:
+    """`bfly identify` / `bfly replay` on 10 minutes of 1 kHz logs (tools.bench_identify)."""
+    from tools.bench_identify import bench_identify as run
+    return run(ctx)
+
+
 SECTION_FUNCS = {"gains": bench_gains, "control": bench_control, "sim": bench_sim,
-                 "vision": bench_vision, "fleet": bench_fleet, "monitor": bench_monitor}
+                 "vision": bench_vision, "fleet": bench_fleet, "monitor": bench_monitor,
+                 "identify": bench_identify}

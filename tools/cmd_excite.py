@@ -9,7 +9,9 @@ way out hold as in `bfly run`. Safe by construction: --torque-limit and --speed-
 hold, chirp without --ball-held) refuse to start while the camera sees a ball (and stop
 if one appears), ball experiments refuse without one, and the user confirms unless
 --non-interactive. `--backend sim` (the default) runs on the simulated rig
-(`tools.excite_sim`: --sim-* options for its true parameters), as fast as it goes.
+(`tools.excite_sim`: --sim-* options for its true parameters), as fast as it goes;
+`--backend can` / `servo` on the rig (`tools.excite_rig`: the drive and ball sensor that
+`bfly run` wires from the same options and config, on the wall clock).
 """
 from __future__ import annotations
 
@@ -20,8 +22,9 @@ from gains.config_validation import ConfigError
 
 def add_arguments(p):
     p.add_argument("--experiment", choices=["step", "hold", "chirp", "rolling"], required=True)
-    p.add_argument("--backend", choices=["sim"], default="sim",
-                   help="sim: the simulated rig (the default)")
+    p.add_argument("--backend", choices=["sim", "can", "servo"], default="sim",
+                   help="sim: the simulated rig (the default); can / servo: the rig, wired as "
+                        "`bfly run` wires it (the same lab options and config sections)")
     p.add_argument("--out", default="out/excite/run.csv", help="telemetry file to write")
     from tools.record_options import add_record_argument
     add_record_argument(p, "the experiment")
@@ -36,6 +39,13 @@ def add_arguments(p):
     p.add_argument("--rate", type=float, default=1000.0, help="loop rate, Hz")
     p.add_argument("--non-interactive", action="store_true", dest="non_interactive",
                    help="start without asking")
+    r = p.add_argument_group("the rig (--backend can / servo; as `bfly run`)")
+    r.add_argument("--ball", choices=["camera", "udp", "tracker"],
+                   help="ball source (default udp for can, tracker for servo)")
+    r.add_argument("--ball-listen", dest="ball_listen", help="--ball udp: loopback HOST:PORT")
+    r.add_argument("--ball-from", dest="ball_from", help="--ball udp: the only sender accepted")
+    from tools.lab_config import add_lab_arguments
+    add_lab_arguments(r)
     g = p.add_argument_group("simulated rig (--backend sim)")
     g.add_argument("--sim-inertia-error", type=float, dest="sim_inertia_error", default=0.0,
                    help="the true frame inertia's relative error against [plant] (0.2 = +20 %%)")
@@ -99,6 +109,58 @@ def _confirm(ecfg, non_interactive: bool) -> bool:
         return False
 
 
+#: options of the simulated rig (refused on the rig) and their defaults
+SIM_OPTIONS = {"sim_inertia_error": 0.0, "sim_ball": "auto", "sim_offset": 0.0,
+               "sim_pivot_mm": "0,0", "sim_ideal": False, "seed": 0}
+#: options of the rig only (refused with --backend sim)
+RIG_OPTIONS = ("ball", "ball_listen", "ball_from", "can_interface", "can_channel", "can_bitrate",
+               "can_record", "node_id", "gear_ratio", "motor_sign", "zero_offset_rad", "firmware")
+
+
+def _check_backend_options(args) -> None:
+    if args.backend == "sim":
+        given = [k for k in RIG_OPTIONS if getattr(args, k, None) is not None]
+        what = "the rig's (--backend can / servo)"
+    else:
+        given = [k for k, v in SIM_OPTIONS.items() if getattr(args, k) != v]
+        what = "the simulated rig's (--backend sim)"
+    if given:
+        raise ConfigError(f"--{given[0].replace('_', '-')} is {what} option, not for "
+                          f"--backend {args.backend}")
+    if args.backend != "sim" and getattr(args, "record", None):
+        raise ConfigError("--record is for --backend sim; on the rig write the telemetry "
+                          "(--out) and convert it: bfly log convert OUT F.mcap")
+
+
+def _run_rig(args, cfg, ecfg) -> int:
+    from firmware_py.excite import ExcitationController
+    from firmware_py.loop import LoopConfig, open_loop_telemetry
+    from tools.excite_rig import run_on_rig
+    from tools.run_guards import encoder_watchdog
+    periods, line = encoder_watchdog(None, args.rate, False, {})
+    print(f"bfly excite: {line}", file=sys.stderr)
+    args.stale_periods = periods
+    lcfg = LoopConfig(rate_hz=args.rate, duration_s=ecfg.planned_duration_s(),
+                      torque_limit_nm=ecfg.torque_limit_nm, ball_timeout_s=0.5,
+                      encoder_stale_periods=periods)
+    meta = {"command": "bfly excite", "experiment": ecfg.experiment, "backend": args.backend,
+            "excite": dict(vars(ecfg))}
+    res = run_on_rig(args, cfg, ecfg, lcfg,
+                     lambda probe: ExcitationController(ecfg, ball_probe=probe),
+                     lambda ctl: open_loop_telemetry(args.out, ctl, lcfg, metadata=meta),
+                     lambda: _confirm(ecfg, args.non_interactive))
+    if res is None:
+        print("bfly excite: not started", file=sys.stderr)
+        return 1
+    return _said(ecfg, res, args.out)
+
+
+def _said(ecfg, res, out) -> int:
+    print(f"bfly excite: {ecfg.experiment} ran {res.t_stop_s - res.t_start_s:.3g} s "
+          f"({res.exit_code.name}: {res.stop_reason}); telemetry {out}")
+    return 0 if res.exit_code.name == "OK" else int(res.exit_code) or 1
+
+
 def run(args) -> int:
     from dataclasses import replace
 
@@ -107,8 +169,11 @@ def run(args) -> int:
     from hal.interfaces import SimClock
     from tools.config import load_config
     from tools.excite_sim import camera_sees_ball_sim, run_lockstep, sim_rig
+    _check_backend_options(args)
     cfg = load_config(args.config)
     ecfg = excite_config(args)
+    if args.backend != "sim":
+        return _run_rig(args, cfg, ecfg)
     rig = rig_config(args, ecfg)
     clock = SimClock(0.0)
     plant, drive, cam = sim_rig(rig, cfg.plant, clock)
@@ -138,6 +203,4 @@ def run(args) -> int:
         rep = csv_to_mcap([(args.out, "solo", 0)], args.record,
                           {"bfly": run_metadata("excite", args, cfg, None, lcfg, excite=meta["excite"])})
         print(f"bfly excite: recording {args.record}: {rep['messages']} messages, channels /bfly/solo/0/...")
-    print(f"bfly excite: {ecfg.experiment} ran {res.t_stop_s - res.t_start_s:.3g} s "
-          f"({res.exit_code.name}: {res.stop_reason}); telemetry {args.out}")
-    return 0 if res.exit_code.name == "OK" else 1
+    return _said(ecfg, res, args.out)

@@ -7,8 +7,11 @@ For every run with the ball (bfly telemetry, an MCAP recording or a lab log:
   predictor's error, and the model's error per rim sector (where along the rim it is worst);
 - the frame's motion predicted by the full model from the recorded torque, beside constant
   velocity (the frame's inertia and friction enter here, not in the driven ball equation);
-- the run-time estimator replayed over the run (`tools.replay_estimator`): its ball
+- the run-time estimator replayed over the run (`tools.replay_estimator`, the first
+  --estimator-s of the runs in all: it runs tick by tick in Python, ~30 us a tick): its ball
   innovations and the phase and lateness it would have estimated.
+Prediction starts are --every apart, at most MAX_STARTS per run (longer runs space them
+wider, said in the JSON's every_s).
 --config gives the plant (geometry, ball, inertia, friction) and the estimator; --offset-rad
 the encoder's zero offset to the camera's vertical (`bfly identify` reports it).
 """
@@ -18,6 +21,9 @@ import math
 import sys
 
 from gains.config_validation import ConfigError
+
+#: at most this many prediction starts per run
+MAX_STARTS = 4000
 
 
 def add_arguments(p):
@@ -30,6 +36,8 @@ def add_arguments(p):
                                                    "(default: the shipped one)")
     p.add_argument("--no-estimator", action="store_true", dest="no_estimator",
                    help="skip the estimator replay")
+    p.add_argument("--estimator-s", type=float, dest="estimator_s", default=120.0,
+                   help="estimator replay: over this long of the runs in all (from the first), s")
     p.add_argument("--camera-delay", type=float, dest="camera_delay", default=0.0,
                    help="estimator replay: a camera sample reaches it this long after its exposure, s")
     p.add_argument("--json", metavar="FILE", help="the result as JSON ('-' = stdout)")
@@ -39,19 +47,27 @@ def replay(segments, params, horizons, args, cfg) -> dict:
     """The JSON-able result of `bfly replay` (see the module docstring)."""
     from gains.identify.frame import IdentifyError
     from gains.identify.predict import predict_runs
+    ball = [s for s in segments if s.has_ball]
+    every = max([args.every] + [s.duration_s / MAX_STARTS for s in ball])
     try:
-        errs = predict_runs(segments, params, horizons, args.offset_rad, every_s=args.every)
+        errs = predict_runs(segments, params, horizons, args.offset_rad, every_s=every)
     except IdentifyError as exc:
         raise ConfigError(str(exc)) from None
-    ball = [s for s in segments if s.has_ball]
     r = {"runs": [s.label for s in ball], "duration_s": sum(s.duration_s for s in ball),
+         "every_s": every,
          "horizons": [e.as_dict() for e in errs], "n_sectors": len(errs[0].sector_n)}
     if not args.no_estimator:
         from gains.table import GainTable
         from tools.replay_estimator import replay_estimator
         table = GainTable.load(args.table) if args.table else GainTable.default()
-        r["estimator"] = [replay_estimator(s, params, table, cfg.estimator, args.offset_rad,
-                                           args.camera_delay) for s in ball]
+        left, r["estimator"] = args.estimator_s, []
+        for s in ball:
+            if left <= 0:
+                break
+            e = replay_estimator(s, params, table, cfg.estimator, args.offset_rad,
+                                 args.camera_delay, max_s=left)
+            r["estimator"].append(e)
+            left -= max(e["replayed_s"], 1e-3)
     return r
 
 
@@ -98,6 +114,8 @@ def run(args) -> int:
     horizons = floats(args.horizon, None, "--horizon")
     if any(not (0 < h <= 10) for h in horizons):
         raise ConfigError(f"--horizon: each horizon must lie in (0, 10] s, got {args.horizon}")
+    if not (0 < args.estimator_s):
+        raise ConfigError(f"--estimator-s must be positive, got {args.estimator_s:g}")
     if not (0 < args.every <= 10):
         raise ConfigError(f"--every must lie in (0, 10] s, got {args.every:g}")
     cfg = load_config(args.config)

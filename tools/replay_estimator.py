@@ -26,9 +26,10 @@ def _ball_sample(seg, j: int):
 
 
 def replay_estimator(seg, params, table, est_cfg, offset_rad: float = 0.0,
-                     delay_s: float = 0.0, every_s: float = 0.01) -> dict:
-    """The estimator over one segment (module docstring): a JSON-able dict with the
-    innovation RMS / max (rad), counts, and the series t, theta, nu, tau, h (every every_s)."""
+                     delay_s: float = 0.0, every_s: float = 0.01, max_s: float = math.inf) -> dict:
+    """The estimator over one segment (module docstring; its first max_s): a JSON-able dict
+    with the innovation RMS / max (rad), counts, and the series t, theta, nu, tau, h (every
+    every_s)."""
     from firmware_py.estimate import StateEstimator
     from firmware_py.phase import PhaseTracker
     from gains.models.butterfly import Butterfly
@@ -46,7 +47,8 @@ def replay_estimator(seg, params, table, est_cfg, offset_rad: float = 0.0,
     m, j, used = len(tc), -1, 0
     innov, series, t_next = [], [], -math.inf
     ball = None
-    for i in range(len(t)):
+    n = int(np.searchsorted(t, t[0] + max_s, side="right")) if len(t) else 0
+    for i in range(n):
         ti = float(t[i])
         while j + 1 < m and tc[j + 1] <= ti:
             j += 1
@@ -65,7 +67,8 @@ def replay_estimator(seg, params, table, est_cfg, offset_rad: float = 0.0,
     e = np.asarray(innov, dtype=float)
     s = np.asarray(series, dtype=float).reshape(-1, 5)
     h = s[:, 4]
-    return {"segment": seg.label, "ball_samples_used": int(est.ball_used),
+    return {"segment": seg.label, "replayed_s": float(t[n - 1] - t[0]) if n else 0.0,
+            "ball_samples_used": int(est.ball_used),
             "ball_samples_rejected": int(est.rejected), "ball_lost": bool(est.ball_lost),
             "innovation_rms_rad": float(np.sqrt(np.mean(e * e))) if len(e) else math.nan,
             "innovation_max_rad": float(np.max(np.abs(e))) if len(e) else math.nan,

@@ -35,7 +35,7 @@ __all__ = ["RunFile", "RunFileError", "read_runs", "read_all", "write_telemetry"
 
 LAB_FIELDS = ("t", "torque", "theta", "phi", "dtheta", "dphi", "x", "y")
 _NUM = r"([-+]?(?:\d+\.?\d*|\.\d+)(?:[eE][-+]?\d+)?|[-+]?nan|[-+]?inf)"
-_LAB_RE = re.compile(",".join(f"{k}={_NUM}" for k in LAB_FIELDS) + r"\s*$")
+_LAB_RE_M = re.compile(",".join(f"{k}={_NUM}" for k in LAB_FIELDS) + r"[ \t\r]*$", re.M)
 _ESC_RE = re.compile(r"\x1b(?:\[[0-?]*[ -/]*[@-~]|\][^\x07\x1b]*(?:\x07|\x1b\\)?|[@-Z\\-_])")
 _TELEMETRY_MAGIC = '# {"format":"bfly-telemetry"'
 _MCAP_MAGIC = "\ufffdMCAP0"          # b"\x89MCAP0" read as ASCII with errors replaced
@@ -115,28 +115,21 @@ def read_all(paths) -> list[Segment]:
 
 # ------------------------------------------------------------------------ lab log
 def _lab_rows(text: str):
-    """(rows as list of 8-float lists, lines, data lines, malformed, ignored)."""
-    rows, n_data, bad, ignored = [], 0, 0, 0
+    """(rows (k, 8) float array, lines, data lines, malformed, ignored). One pass of the
+    compiled pattern over the whole text (C speed: ~10 minutes of a 1 kHz log in ~1 s);
+    a line counts as data when it carries "torque=", as malformed when that line does
+    not match or its first six values are not finite."""
+    if "\x1b" in text:
+        text = _ESC_RE.sub("", text)
     lines = text.splitlines()
-    search = _LAB_RE.search
-    for line in lines:
-        if "torque=" not in line:
-            if line.strip():
-                ignored += 1
-            continue
-        if "\x1b" in line:
-            line = _ESC_RE.sub("", line)
-        m = search(line)
-        if m is None:
-            bad += 1
-            continue
-        vals = [float(v) for v in m.groups()]
-        if not all(math.isfinite(v) for v in vals[:6]):
-            bad += 1
-            continue
-        rows.append(vals)
-        n_data += 1
-    return rows, len(lines), n_data, bad, ignored
+    torque_lines = sum(1 for line in lines if "torque=" in line)
+    ignored = sum(1 for line in lines if line.strip()) - torque_lines
+    found = _LAB_RE_M.findall(text)
+    a = np.array(found, dtype=float).reshape(-1, len(LAB_FIELDS))
+    ok = np.all(np.isfinite(a[:, :6]), axis=1)
+    a = a[ok]
+    bad = torque_lines - len(a)
+    return a, len(lines), len(a), bad, ignored
 
 
 def _read_lab(p: Path) -> RunFile:
@@ -145,11 +138,11 @@ def _read_lab(p: Path) -> RunFile:
     except OSError as exc:
         raise RunFileError(f"cannot read run file {p}: {exc.strerror or exc}") from None
     rows, n_lines, n_data, bad, ignored = _lab_rows(text)
-    if not rows:
+    if not len(rows):
         raise RunFileError(f"{p}: nothing readable: neither bfly telemetry nor a lab log "
                            f"(no 't=..,torque=..,theta=..,phi=..,dtheta=..,dphi=..,x=..,y=..' "
                            f"line among {n_lines} lines, {bad} malformed)")
-    a = np.asarray(rows, dtype=float)
+    a = rows
     cuts = np.flatnonzero(np.diff(a[:, 0]) < 0) + 1
     rf = RunFile(str(p), "lab", [], n_lines, n_data, bad, ignored)
     for i, part in enumerate(np.split(a, cuts)):
@@ -281,13 +274,15 @@ def _ball_plane_angle(seg: Segment, c: int, vartheta: float) -> float:
     return float(seg.cam_varphi_rad[c])
 
 
-def write_lab_log(segments, path, prefix: str = "[inf] [log] ", reduce_pi: bool = False,
-                  between=None) -> Path:
+def write_lab_log(segments, out_path, prefix: str = "[inf] [log] ", reduce_pi: bool = False,
+                  between=None, path=None) -> Path:
     """The segments as the lab controller logs them: one line per tick, C++'s default
     six significant digits, x, y in image axes (y down; 0, 0 without a ball; repeated
     between camera samples), t from 0 in each run. reduce_pi: theta and phi reduced by
     pi * floor(phi / pi), as some versions print them. between(i): optional text to put
-    before tick line i (a transcript's noise), or None."""
+    before tick line i (a transcript's noise), or None. A sample with an angle only (no
+    x, y: `bfly sim`'s ball channel) is written as the point at radius r(varphi) of the
+    centre path `path` (default: the shipped one)."""
     out = []
     for seg in segments:
         j = _latest_camera(seg)
@@ -301,8 +296,15 @@ def write_lab_log(segments, path, prefix: str = "[inf] [log] ", reduce_pi: bool 
                 c = j[i]
                 ph = _ball_plane_angle(seg, c, float(np.interp(seg.cam_t_s[c], seg.t_s,
                                                                seg.vartheta_rad)))
-                x = float(seg.cam_x_m[c]) if math.isfinite(seg.cam_x_m[c]) else 0.0
-                y = -float(seg.cam_y_m[c]) if math.isfinite(seg.cam_y_m[c]) else 0.0
+                if math.isfinite(seg.cam_x_m[c]) and math.isfinite(seg.cam_y_m[c]):
+                    x, y = float(seg.cam_x_m[c]), -float(seg.cam_y_m[c])
+                elif math.isfinite(ph):       # an angle only: the ball on the centre path
+                    if path is None:
+                        from gains.models.butterfly import ButterflyParams
+                        path = ButterflyParams().centre_path()
+                    a = ph - float(np.interp(seg.cam_t_s[c], seg.t_s, seg.vartheta_rad))
+                    r = float(path.r(ph))
+                    x, y = r * math.sin(a), -r * math.cos(a)
             t = float(seg.t_s[i]) - t0
             dph = (ph - phi_prev) / (t - t_prev) if math.isfinite(phi_prev) and t > t_prev else 0.0
             phi_prev, t_prev = ph, t
@@ -317,4 +319,4 @@ def write_lab_log(segments, path, prefix: str = "[inf] [log] ", reduce_pi: bool 
                        f"phi={ph:g},dtheta={float(seg.dvartheta_rad_s[i]):g},dphi={dph:g},"
                        f"x={x:g},y={y:g}")
     from gains.files import atomic_write
-    return atomic_write(path, "\n".join(out) + "\n")
+    return atomic_write(out_path, "\n".join(out) + "\n")

@@ -86,7 +86,7 @@ def _traj(integrate, P, T, grid, h, n, p0, v0, bv, cc):
                      bv, cc, COULOMB_V0_RAD_S)[0]
 
 
-def fit_start(integrate, KP, grid, h, ts, ps, p0, v0, bv, cc, iterations: int = 3):
+def fit_start(integrate, KP, grid, h, ts, ps, p0, v0, bv, cc, iterations: int = 2):
     """(varphi, dvarphi) at the grid's start that make the driven ball equation pass through
     the camera samples (ts: times from the grid's start, s; ps: varphi, rad) in the least-
     squares sense: Gauss-Newton from (p0, v0) with finite-difference sensitivities."""
