@@ -16,7 +16,8 @@ most `READ_BYTES` from the client, a client that sends a corrupted packet (wrong
 unknown command, non-finite torque) or closes is dropped (torque zero, stream ended), one
 that stops reading is dropped once `MAX_BACKLOG_BYTES` of states wait for it. Each drop is
 told to on_event(text). A period that ends after the next deadline is counted as an
-overrun and the grid skips ahead (`stats`: periods, overruns, max_period_gap_s).
+overrun and the grid skips ahead (`stats`: periods, overruns, max_period_gap_s, and
+max_period_cpu_s: the most CPU time one period's work took this thread).
 """
 from __future__ import annotations
 
@@ -70,7 +71,7 @@ class SimServoBox:
         self._thread: threading.Thread | None = None
         self.stats = dict.fromkeys(("periods", "overruns", "states_tx", "commands_rx", "clients",
                                     "clients_refused", "clients_dropped", "watchdog_zeroed"), 0)
-        self.stats["max_period_gap_s"] = 0.0
+        self.stats["max_period_gap_s"] = self.stats["max_period_cpu_s"] = 0.0
 
     # -- running ---------------------------------------------------------------------
     def start(self) -> int:
@@ -87,7 +88,9 @@ class SimServoBox:
         while not self._stop.is_set():
             now = time.monotonic()
             self.stats["max_period_gap_s"] = max(self.stats["max_period_gap_s"], now - t_last)
+            cpu = time.thread_time()
             self._period(now, now - t_last)
+            self.stats["max_period_cpu_s"] = max(self.stats["max_period_cpu_s"], time.thread_time() - cpu)
             t_last = now
             self.stats["periods"] += 1
             k += 1

@@ -14,9 +14,10 @@ theta + atan2(x, y) = varphi. Up to `MAX_CLIENTS` at once (the controller and a 
 program side by side).
 
 A serving thread accepts and reads the clients (select, at most `READ_BYTES` per client
-and wake); a client whose packet breaks the format, whose first packet is not `start`,
-that closes, or that leaves more than `MAX_BACKLOG_BYTES` of frames unread is dropped
-(told to on_event). `send` only queues and tries a non-blocking send.
+and wake, so that a wake - which holds the lock `send` takes - stays short); a client
+whose packet breaks the format, whose first packet is not `start`, that closes, or that
+leaves more than `MAX_BACKLOG_BYTES` of frames unread is dropped (told to on_event).
+`send` only queues and tries a non-blocking send.
 """
 from __future__ import annotations
 
@@ -29,7 +30,7 @@ import time
 from hal.tracker_codec import BALL_FIELDS, TrackerDecodeError, TrackerStream, encode_packet, text
 
 MAX_CLIENTS = 4
-READ_BYTES = 65536
+READ_BYTES = 4096
 MAX_BACKLOG_BYTES = 16384
 #: the kernel's send buffer for a client (small: a reader that stalls is found soon)
 SEND_BUFFER_BYTES = 8192
@@ -67,6 +68,7 @@ class SimTracker:
         self._thread: threading.Thread | None = None
         self.stats = dict.fromkeys(("frames", "frames_tx", "clients", "clients_refused",
                                     "clients_dropped"), 0)
+        self.stats["max_wake_cpu_s"] = 0.0      # the most CPU one wake of the serving thread took
 
     def start(self) -> int:
         self._thread = threading.Thread(target=self.run, daemon=True, name="SimTracker")
@@ -101,6 +103,7 @@ class SimTracker:
                 readable, _, _ = select.select(socks, [], [], _WAKE_S)
             except (OSError, ValueError):
                 continue                      # a client closed meanwhile
+            cpu = time.thread_time()
             with self._lock:
                 if self._srv in readable:
                     self._accept()
@@ -109,6 +112,7 @@ class SimTracker:
                         self._read(c)
                     if c.out and c in self._clients:
                         self._flush(c)
+            self.stats["max_wake_cpu_s"] = max(self.stats["max_wake_cpu_s"], time.thread_time() - cpu)
 
     def _accept(self) -> None:
         try:
