@@ -93,6 +93,8 @@ class ServoMotorDriver(MotorDriver):
                                      "commands_tx"), 0)
         self._sample: EncoderSample | None = None
         self.last_box_t_us: int | None = None
+        #: the decoder's line once a packet from the box did not decode (then every read raises it)
+        self.corrupted: str | None = None
         self._t_start = 0.0
 
     # -- lifecycle hooks -------------------------------------------------------------
@@ -106,7 +108,7 @@ class ServoMotorDriver(MotorDriver):
         except TcpLinkError as exc:
             raise DriveFault(str(exc)) from None
         self._link, self._stream = link, ServoStream(decode_state)
-        self._sample = None
+        self._sample, self.corrupted = None, None
         self._t_start = self.clock.now()
         if not self._send("start"):
             raise DriveFault(link.failed)
@@ -141,6 +143,8 @@ class ServoMotorDriver(MotorDriver):
         bytes); returns how many. Raises DriveFault for a lost connection or a corrupted
         packet."""
         link = self._link
+        if self.corrupted is not None:
+            raise DriveFault(self.corrupted)
         n = 0
         try:
             data = link.receive()
@@ -154,8 +158,10 @@ class ServoMotorDriver(MotorDriver):
         except TcpLinkError as exc:
             raise DriveFault(str(exc)) from None
         except ServoDecodeError as exc:
-            link.failed = link.failed or f"corrupted packet from the servo box at {link.endpoint}: {exc}"
-            raise DriveFault(link.failed) from None
+            # the stream is not trusted any more, but the socket still takes commands: the
+            # way out sends zero torque and `stop` on it
+            self.corrupted = f"corrupted packet from the servo box at {link.endpoint}: {exc}"
+            raise DriveFault(self.corrupted) from None
 
     def _on_state(self, st, now: float) -> None:
         cfg = self.config
@@ -213,8 +219,8 @@ class ServoMotorDriver(MotorDriver):
         """DriveFault (one line) if the link failed or the box went silent."""
         self._require_open()
         link, cfg = self._link, self.config
-        if link.failed:
-            raise DriveFault(link.failed)
+        if link.failed or self.corrupted:
+            raise DriveFault(link.failed or self.corrupted)
         s = self._sample
         if s is None:
             age = now - self._t_start
@@ -263,7 +269,7 @@ class BoxPacedClock(MonotonicClock):
 
     def sleep_until(self, t: float) -> None:
         drv = self.driver
-        if drv is None or not drv.is_open or drv._link is None or drv._link.failed:
+        if drv is None or not drv.is_open or drv._link is None or drv._link.failed or drv.corrupted:
             super().sleep_until(t)
             return
         p = self.period_s

@@ -115,7 +115,11 @@ def test_wrong_magic_is_one_clear_error(fake):
         _wait_sample(drv, 2)
     with pytest.raises(DriveFault, match="corrupted"):
         drv.check(time.monotonic())
-    drv.close()
+    assert fake.read(32)[8:16] == b"start\0\0\0"
+    drv.close()                      # the way out: zero torque and `stop` on the same socket
+    z, stop = fake.read(32), fake.read(32)
+    assert z[8:16] == b"torque\0\0" and struct.unpack("<d", z[24:])[0] == 0.0
+    assert stop[8:16] == b"stop\0\0\0\0"
 
 
 def test_implausible_state_is_a_corrupted_packet(fake):
