@@ -141,10 +141,10 @@ def test_20000_robots_are_capped_and_a_poll_sends_only_what_changed():
     again = st.snapshot(snap["seq"])
     assert [r["key"] for r in again["robots"]] == ["evil/3"] and len(again["robots"][0]["rows"]) == 1
     assert len(again["index"]) == MI.MAX_TRACKS
-    t0 = time.perf_counter()
+    c0 = time.thread_time()                         # CPU time: not the host's load
     for _ in range(20):
         st.snapshot(again["seq"])
-    assert (time.perf_counter() - t0) / 20 < 0.05   # measured in `bfly bench monitor`
+    assert (time.thread_time() - c0) / 20 < 0.05    # measured in `bfly bench monitor`
 
 
 def test_silent_robots_make_room_and_gone_robots_are_dropped():
