@@ -410,12 +410,15 @@ def run(args) -> int:
     try:
         if member is not None and args.fleet_name is None:
             args.fleet_name = member.cfg.fleet
+        if member is not None and member.cfg.key_file:
+            args.fleet_key = member.cfg.key_file      # [fleet] key_file tags the stream too
         recording = _recording(args, cfg, lc, lcfg, member, prog)
         hub, sink = open_stream(args, telemetry_columns(loop_ctl), lcfg.torque_limit_nm,
                                 lcfg.rate_hz, None if member is None else _fleet_view(member, clock))
         if sink is not None:
             prog(f"live stream bfly/{sink.fleet}/{sink.robot_id}/telemetry at {args.stream_rate:g} Hz "
-                 f"-> {' '.join(args.stream_connect)} (watch: bfly monitor; off: --no-stream)")
+                 f"-> {' '.join(args.stream_connect)} (watch: bfly monitor; off: --no-stream)"
+                 + ("; tagged with the fleet key" if hub.config.key is not None else ""))
         try:
             result, rt = _run_loop(args, lc, lcfg, lab, prog, clock, driver, ball, loop_ctl,
                                    sink, member, recording)
