@@ -17,7 +17,8 @@ unknown command, non-finite torque) or closes is dropped (torque zero, stream en
 that stops reading is dropped once `MAX_BACKLOG_BYTES` of states wait for it. Each drop is
 told to on_event(text). A period that ends after the next deadline is counted as an
 overrun and the grid skips ahead (`stats`: periods, overruns, max_period_gap_s, and
-max_period_cpu_s: the most CPU time one period's work took this thread).
+max_period_cpu_s: the most CPU time one period's work took this thread, cpu_overruns: the
+periods whose work took more than a period of it).
 """
 from __future__ import annotations
 
@@ -70,7 +71,8 @@ class SimServoBox:
         self._stop = threading.Event()
         self._thread: threading.Thread | None = None
         self.stats = dict.fromkeys(("periods", "overruns", "states_tx", "commands_rx", "clients",
-                                    "clients_refused", "clients_dropped", "watchdog_zeroed"), 0)
+                                    "clients_refused", "clients_dropped", "watchdog_zeroed",
+                                    "cpu_overruns"), 0)
         self.stats["max_period_gap_s"] = self.stats["max_period_cpu_s"] = 0.0
 
     # -- running ---------------------------------------------------------------------
@@ -90,7 +92,9 @@ class SimServoBox:
             self.stats["max_period_gap_s"] = max(self.stats["max_period_gap_s"], now - t_last)
             cpu = time.thread_time()
             self._period(now, now - t_last)
-            self.stats["max_period_cpu_s"] = max(self.stats["max_period_cpu_s"], time.thread_time() - cpu)
+            cpu = time.thread_time() - cpu
+            self.stats["max_period_cpu_s"] = max(self.stats["max_period_cpu_s"], cpu)
+            self.stats["cpu_overruns"] += cpu > period
             t_last = now
             self.stats["periods"] += 1
             k += 1

@@ -69,6 +69,7 @@ class SimTracker:
         self.stats = dict.fromkeys(("frames", "frames_tx", "clients", "clients_refused",
                                     "clients_dropped"), 0)
         self.stats["max_wake_cpu_s"] = 0.0      # the most CPU one wake of the serving thread took
+        self.stats["slow_wakes"] = 0            # wakes that took more than 1.1 ms of it
 
     def start(self) -> int:
         self._thread = threading.Thread(target=self.run, daemon=True, name="SimTracker")
@@ -112,7 +113,9 @@ class SimTracker:
                         self._read(c)
                     if c.out and c in self._clients:
                         self._flush(c)
-            self.stats["max_wake_cpu_s"] = max(self.stats["max_wake_cpu_s"], time.thread_time() - cpu)
+            cpu = time.thread_time() - cpu
+            self.stats["max_wake_cpu_s"] = max(self.stats["max_wake_cpu_s"], cpu)
+            self.stats["slow_wakes"] += cpu > 0.0011
 
     def _accept(self) -> None:
         try:
