@@ -336,18 +336,10 @@ def _run_loop(args, lc, lcfg, lab, prog, clock, driver, ball, loop_ctl, sink, me
         raise ConfigError(f"cannot start the {args.backend} backend: {type(exc).__name__}: {exc}") from None
 
 
-def _recording(args, cfg, lc, lcfg, member, prog):
+def _recording(args, cfg, lc, lcfg, member, prog, ball=None):
     """The --record recorder (started by _run_loop once the CSV is open), or None."""
-    if not args.record:
-        return None
-    from firmware_py.stream import DEFAULT_FLEET
-    from tools.record_options import run_metadata
-    from tools.recording_live import LiveRecording
-    robot = member.cfg.robot_id if member is not None else (args.robot_id or 0)
-    fleet = args.fleet_name or DEFAULT_FLEET
-    prog(f"recording {args.record}: channels /bfly/{fleet}/{robot}/{{tick,drive,fleet,log}}")
-    return LiveRecording(args.record, [(args.telemetry, fleet, robot)],
-                         {"bfly": run_metadata("run", args, cfg, lc, lcfg)})
+    from tools.record_options import run_recording
+    return run_recording(args, cfg, lc, lcfg, member, prog, ball)
 
 
 def _note_recording(m: dict, summary, args, prog) -> None:
@@ -412,7 +404,7 @@ def run(args) -> int:
             args.fleet_name = member.cfg.fleet
         if member is not None and member.cfg.key_file:
             args.fleet_key = member.cfg.key_file      # [fleet] key_file tags the stream too
-        recording = _recording(args, cfg, lc, lcfg, member, prog)
+        recording = _recording(args, cfg, lc, lcfg, member, prog, ball)
         hub, sink = open_stream(args, telemetry_columns(loop_ctl), lcfg.torque_limit_nm,
                                 lcfg.rate_hz, None if member is None else _fleet_view(member, clock))
         if sink is not None:

@@ -109,17 +109,23 @@ class CsvFollower:
             self._fd = None
 
 
-def _record(out: str, sources, metadata: dict, chunk_s: float, parent: int | None) -> dict:
+def _record(out: str, sources, metadata: dict, chunk_s: float, parent: int | None,
+            frames=()) -> dict:
     """The recorder process's work (see module doc); returns its summary."""
+    from tools.recording_frames import FrameFollower
     term = []
     signal.signal(signal.SIGTERM, lambda *_: term.append(time.monotonic()))
     signal.signal(signal.SIGINT, signal.SIG_IGN)
     cut = None
     with RecordingWriter(out, metadata, chunk_s=chunk_s) as w:
         followers = [CsvFollower(p, w, f, r) for p, f, r in sources]
+        by_robot = {(f.fleet, f.robot): f for f in followers}
+        cams = [FrameFollower(d, w, by_robot[(fl, r)]) for d, fl, r in frames if (fl, r) in by_robot]
         while True:
             for f in followers:
                 f.poll()
+            for c in cams:
+                c.poll()
             w.maybe_flush()
             if all(f.done for f in followers):
                 break
@@ -134,10 +140,14 @@ def _record(out: str, sources, metadata: dict, chunk_s: float, parent: int | Non
                         f.rec_cut(cut)
                 break
             time.sleep(POLL_S)
+        for c in cams:
+            c.poll()
         for f in followers:
             f.close()
         summary = {"path": out, "messages": w.messages, "cut": cut,
                    "rows": {f"/bfly/{f.fleet}/{f.robot}": f.rows for f in followers}}
+        if cams:
+            summary["frames"] = {f"/bfly/{c.csv.fleet}/{c.csv.robot}": c.frames for c in cams}
     return summary
 
 
@@ -145,10 +155,14 @@ class LiveRecording:
     """The recorder process of one run (or fleet): `start()`, and after the run(s) closed
     their telemetry `finish()` (waits for the file, returns the recorder's summary dict).
 
-    out: the .mcap path; sources: [(csv path, fleet, robot id)]; metadata: {name: dict}.
+    out: the .mcap path; sources: [(csv path, fleet, robot id)]; metadata: {name: dict};
+    frames: [(directory, fleet, robot id)] of camera frames (`vision.frame_tap.FrameTap`)
+    recorded on that robot's camera channel.
     """
 
-    def __init__(self, out, sources, metadata: dict | None = None, chunk_s: float = 0.5) -> None:
+    def __init__(self, out, sources, metadata: dict | None = None, chunk_s: float = 0.5,
+                 frames=()) -> None:
+        self.frames = [(str(d), str(f), str(r)) for d, f, r in frames]
         self.out = str(out)
         self.sources = [(str(p), str(f), str(r)) for p, f, r in sources]
         self.metadata = metadata or {}
@@ -157,7 +171,8 @@ class LiveRecording:
 
     def start(self) -> "LiveRecording":
         spec = json.dumps({"out": self.out, "sources": self.sources, "metadata": self.metadata,
-                           "chunk_s": self.chunk_s, "parent": os.getpid()}, default=str)
+                           "chunk_s": self.chunk_s, "parent": os.getpid(), "frames": self.frames},
+                          default=str)
         self._proc = subprocess.Popen([sys.executable, "-m", "tools.recording_live"],
                                       stdin=subprocess.PIPE, stdout=subprocess.PIPE, text=True)
         self._proc.stdin.write(spec)
@@ -181,6 +196,13 @@ class LiveRecording:
             p.terminate()
             out, _ = p.communicate(timeout=TERM_GRACE_S + 10.0)
         self._proc = None
+        for d, _, _ in self.frames:      # the frame files are removed once recorded
+            for leftover in Path(d).glob("*.part"):
+                leftover.unlink(missing_ok=True)
+            try:
+                Path(d).rmdir()
+            except OSError:
+                pass
         try:
             return json.loads(out.strip().splitlines()[-1])
         except (ValueError, IndexError):
@@ -196,7 +218,7 @@ def main() -> int:
     except OSError:
         pass
     summary = _record(spec["out"], spec["sources"], spec.get("metadata") or {},
-                      float(spec.get("chunk_s", 0.5)), spec.get("parent"))
+                      float(spec.get("chunk_s", 0.5)), spec.get("parent"), spec.get("frames") or ())
     print(json.dumps(summary), flush=True)
     return 0
 

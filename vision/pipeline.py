@@ -35,6 +35,7 @@ class FrameProcessor:
                  path=None, path_tolerance_m: float = 0.006, min_quality: float = 0.2) -> None:
         self.tracker = tracker
         self.calibration = calibration
+        self.frame_tap = None        # optional callable(frame, t_exposure), see process
         self.model = CameraModel(calibration)
         self.path = path
         self.path_tolerance_m = float(path_tolerance_m)
@@ -66,6 +67,8 @@ class FrameProcessor:
         frame: (H, W) uint8 grey or (H, W, 3) BGR of the calibration's size.
         t_exposure: monotonic s; vartheta_at_exposure: frame angle (rad) at exposure, if known.
         """
+        if self.frame_tap is not None:       # e.g. vision.frame_tap.FrameTap (a recording)
+            self.frame_tap(frame, t_exposure)
         h, w = frame.shape[:2]
         if (w, h) != (self.calibration.width_px, self.calibration.height_px):
             raise ValueError(f"frame is {w}x{h}, calibration is for "

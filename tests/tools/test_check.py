@@ -322,3 +322,19 @@ def test_check_reports_the_drives_own_measurements(results):
     assert m["status"] == "PASS", m
     assert re.search(r"bus 2[34]\.\d\d V", m["value"]) and "FET 25." in m["value"] and "motor 25." in m["value"]
     assert "torque +0.000 N*m" in m["value"] or "torque -0.000 N*m" in m["value"]
+
+
+def test_hil_run_logs_the_drives_measured_torque_following_the_command(results):
+    """The HIL pair over slcan (`bfly run --backend can` against `bfly sim-robot`): the
+    drive's own torque target and estimate, asked for by RTR at 10 Hz, are commands the loop
+    sent shortly before (real time across processes: within the 50 ms before the answer)."""
+    _, _, tel = results["run"]
+    t, cmd = tel["t_start_s"], tel["torque_cmd_nm"]
+    drv_t, tgt, est = tel["drv_t_s"], tel["drv_torque_target_nm"], tel["drv_torque_nm"]
+    assert np.isfinite(tel["drv_bus_voltage_v"]).any() and np.isfinite(tel["drv_fet_temp_c"]).any()
+    new = np.flatnonzero(np.isfinite(tgt) & np.concatenate(([True], drv_t[1:] != drv_t[:-1])))
+    new = [k for k in new if tel["state"][k] == 2 and abs(tgt[k]) > 1e-4]       # ACTIVE, torque on
+    for k in new:
+        window = cmd[(t >= drv_t[k] - 0.05) & (t <= t[k])]
+        assert np.min(np.abs(window - tgt[k])) <= 1e-6 * max(1.0, abs(tgt[k])), (k, tgt[k])
+        assert est[k] == tgt[k]                          # the simulated drive applies its target

@@ -186,8 +186,37 @@ def test_bfly_run_sim_record_equals_csv(tmp_path):
     assert main(["log", "convert", str(tel), str(tmp_path / "again.mcap")]) == 0
     again = read_recording(tmp_path / "again.mcap")
     assert again.topics["/bfly/solo/0/tick"]["messages"] == tick["messages"]
+    # the drive's own measurements are in the tick and drive channels (the simulated CAN drive)
+    drv = rec.topics["/bfly/solo/0/drive"]["messages"]
+    assert len(drv) >= 40 and all(m["drv_bus_voltage_v"] > 23 for _, m in drv if m["drv_bus_voltage_v"] is not None)
+    # bfly replay reads the recording as it reads the CSV
+    for src, name in ((out, "rep_mcap.json"), (tel, "rep_csv.json")):
+        assert main(["replay", str(src), "--no-estimator", "--json", str(tmp_path / name)]) == 0
+    a, b = (json.loads((tmp_path / n).read_text())["horizons"] for n in ("rep_mcap.json", "rep_csv.json"))
+    assert json.dumps(a) == json.dumps(b)
 
 
 def test_record_must_be_mcap(tmp_path, capsys):
     assert main(["run", "--backend", "sim", "--record", str(tmp_path / "x.csv")]) == 2
     assert "*.mcap" in capsys.readouterr().err
+
+
+def test_record_frames_of_a_rendered_camera(tmp_path):
+    """--record-frames 5: the camera's frames as foxglove.CompressedImage JPEGs at <= 5 Hz
+    of exposure time, of the camera's size, on the robot's camera channel."""
+    import base64
+
+    import cv2
+    out = tmp_path / "cam.mcap"
+    assert main(["run", "--backend", "sim", "--quiet", "--no-stream", "--duration", "1.5", "--camera", "render",
+                 "--telemetry", str(tmp_path / "t.csv"), "--record", str(out), "--record-frames", "5"]) == 0
+    rec = read_recording(out)
+    cam = rec.topics["/bfly/solo/0/camera"]
+    assert cam["schema"]["title"] == "foxglove.CompressedImage"
+    t = [ns for ns, _ in cam["messages"]]
+    assert 4 <= len(t) <= 9 and all(b - a >= 0.2e9 - 1e6 for a, b in zip(t, t[1:]))
+    img = cv2.imdecode(np.frombuffer(base64.b64decode(cam["messages"][0][1]["data"]), np.uint8),
+                       cv2.IMREAD_UNCHANGED)
+    assert img.shape[:2] == (480, 640) and cam["messages"][0][1]["format"] == "jpeg"
+    assert not (tmp_path / "cam.mcap.frames").exists()        # the frame files were taken
+    assert main(["run", "--backend", "sim", "--record-frames", "5"]) == 2    # needs --record
