@@ -21,12 +21,18 @@ from tools.bench_common import BenchContext, Figure
 BFLY = [sys.executable, "-m", "tools.cli"]
 
 
-def _bfly(*args, cwd=None) -> float:
+def _bfly(*args, cwd=None, cpu: list | None = None) -> float:
+    """Run `bfly args`; its wall time, s (cpu: the child's user + system CPU s appended)."""
+    import resource
+    before = resource.getrusage(resource.RUSAGE_CHILDREN)
     t0 = time.perf_counter()
     r = subprocess.run([*BFLY, *args], capture_output=True, text=True, cwd=cwd)
     dt = time.perf_counter() - t0
+    after = resource.getrusage(resource.RUSAGE_CHILDREN)
     if r.returncode != 0:
         raise RuntimeError(f"bfly {' '.join(args)}: exit {r.returncode}: {r.stderr.strip()[-400:]}")
+    if cpu is not None:
+        cpu.append(after.ru_utime - before.ru_utime + after.ru_stime - before.ru_stime)
     return dt
 
 
@@ -58,10 +64,15 @@ def bench_identify(ctx: BenchContext) -> list[Figure]:
         orbit_s = _tile([d / "orbit.mcap"], minutes, d / "orbit.log")
         ctx.say(f"identify: bfly identify on {frame_s + ball_s:.0f} s, "
                 f"bfly replay on {orbit_s:.0f} s of 1 kHz lab logs")
-        t_id = _bfly("identify", str(d / "frame.log"), str(d / "ball.log"), "--json", str(d / "id.json"))
-        t_rp = _bfly("replay", str(d / "orbit.log"), "--json", str(d / "rp.json"))
+        cpu: list[float] = []
+        t_id = _bfly("identify", str(d / "frame.log"), str(d / "ball.log"), "--json",
+                     str(d / "id.json"), cpu=cpu)
+        t_rp = _bfly("replay", str(d / "orbit.log"), "--json", str(d / "rp.json"), cpu=cpu)
     scale = 10.0 / minutes
     note = (f"a bfly process start to exit on {minutes:g} min of 1 kHz lab logs"
             + ("" if minutes == 10 else f" (x {scale:g} for the 10-min target)"))
+    cpu_note = "the process's user + system CPU time (what a loaded host does not inflate much)"
     return [Figure("identify_10min_1khz_s", t_id * scale, "s", ("<=", 10.0), note=note),
-            Figure("replay_10min_1khz_s", t_rp * scale, "s", ("<=", 20.0), note=note)]
+            Figure("identify_10min_1khz_cpu_s", cpu[0] * scale, "s", note=cpu_note),
+            Figure("replay_10min_1khz_s", t_rp * scale, "s", ("<=", 20.0), note=note),
+            Figure("replay_10min_1khz_cpu_s", cpu[1] * scale, "s", note=cpu_note)]

@@ -56,6 +56,8 @@ def add_arguments(p):
                    help="the encoder zero's offset from the camera's vertical, rad")
     g.add_argument("--sim-pivot-mm", dest="sim_pivot_mm", default="0,0",
                    help="the true pivot in the camera's coordinates, mm (x,y)")
+    g.add_argument("--sim-camera-delay", type=float, dest="sim_camera_delay", default=0.0,
+                   help="the camera's latency, s (samples stamped at exposure, seen this late)")
     g.add_argument("--sim-ideal", action="store_true", dest="sim_ideal",
                    help="no friction, no noise (default: the lab plant's friction and noise)")
     g.add_argument("--seed", type=int, default=0)
@@ -90,6 +92,7 @@ def rig_config(args, ecfg):
         return SimRigConfig(ball=ball, rate_hz=args.rate, inertia_error=args.sim_inertia_error,
                             friction=not args.sim_ideal, noise=not args.sim_ideal,
                             pivot_m=(px * 1e-3, py * 1e-3), offset_rad=args.sim_offset,
+                            camera_delay_s=args.sim_camera_delay,
                             seed=args.seed)
     except ValueError as exc:
         raise ConfigError(str(exc)) from None
@@ -111,7 +114,7 @@ def _confirm(ecfg, non_interactive: bool) -> bool:
 
 #: options of the simulated rig (refused on the rig) and their defaults
 SIM_OPTIONS = {"sim_inertia_error": 0.0, "sim_ball": "auto", "sim_offset": 0.0,
-               "sim_pivot_mm": "0,0", "sim_ideal": False, "seed": 0}
+               "sim_pivot_mm": "0,0", "sim_ideal": False, "seed": 0, "sim_camera_delay": 0.0}
 #: options of the rig only (refused with --backend sim)
 RIG_OPTIONS = ("ball", "ball_listen", "ball_from", "can_interface", "can_channel", "can_bitrate",
                "can_record", "node_id", "gear_ratio", "motor_sign", "zero_offset_rad", "firmware")

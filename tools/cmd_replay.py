@@ -10,8 +10,8 @@ For every run with the ball (bfly telemetry, an MCAP recording or a lab log:
 - the run-time estimator replayed over the run (`tools.replay_estimator`, the first
   --estimator-s of the runs in all: it runs tick by tick in Python, ~30 us a tick): its ball
   innovations and the phase and lateness it would have estimated.
-Prediction starts are --every apart, at most MAX_STARTS per run (longer runs space them
-wider, said in the JSON's every_s).
+Prediction starts are --every apart, about MAX_STARTS in all at most (longer recordings
+space them wider, said in the JSON's every_s).
 --config gives the plant (geometry, ball, inertia, friction) and the estimator; --offset-rad
 the encoder's zero offset to the camera's vertical (`bfly identify` reports it).
 """
@@ -22,8 +22,8 @@ import sys
 
 from gains.config_validation import ConfigError
 
-#: at most this many prediction starts per run
-MAX_STARTS = 4000
+#: at most about this many prediction starts in all (longer recordings space them wider)
+MAX_STARTS = 6000
 
 
 def add_arguments(p):
@@ -48,7 +48,7 @@ def replay(segments, params, horizons, args, cfg) -> dict:
     from gains.identify.frame import IdentifyError
     from gains.identify.predict import predict_runs
     ball = [s for s in segments if s.has_ball]
-    every = max([args.every] + [s.duration_s / MAX_STARTS for s in ball])
+    every = max(args.every, sum(s.duration_s for s in ball) / MAX_STARTS)
     try:
         errs = predict_runs(segments, params, horizons, args.offset_rad, every_s=every)
     except IdentifyError as exc:

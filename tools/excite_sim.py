@@ -2,7 +2,7 @@
 
 `SimRigConfig`: the rig's true parameters and sensors (the plant's inertia off by
 inertia_error, friction, torque noise, encoder quantization and velocity noise, the camera's
-rate, position noise, pivot offset and the encoder's zero offset) and where the ball is
+rate, delay, position noise, pivot offset and the encoder's zero offset) and where the ball is
 (`ball`: "off" - taken off the frame, "on" - free on the rim, "held" - held by hand).
 `sim_rig` builds (plant, drive, camera) on a SimClock (`sim_hal.rig`); `run_lockstep`
 runs one `ControlLoop` with the experiment's controller against them, stepped as fast as
@@ -33,6 +33,7 @@ class SimRigConfig:
     torque_noise_nm: float = 2e-4
     camera_rate_hz: float = 190.0
     camera_noise_m: float = 3e-4
+    camera_delay_s: float = 0.0
     pivot_m: tuple[float, float] = (0.0, 0.0)
     offset_rad: float = 0.0
     ball_start_rad: float = ROLLING_START_RAD
@@ -44,6 +45,8 @@ class SimRigConfig:
         require_positive("rate_hz", self.rate_hz)
         require_positive("camera_rate_hz", self.camera_rate_hz)
         require_positive("camera_noise_m", self.camera_noise_m, allow_zero=True)
+        if not 0.0 <= self.camera_delay_s <= 0.2:
+            raise ValueError(f"camera_delay_s must lie in [0, 0.2] s, got {self.camera_delay_s!r}")
         require_positive("torque_noise_nm", self.torque_noise_nm, allow_zero=True)
         if not -0.9 < self.inertia_error < 10:
             raise ValueError("inertia_error must lie in (-0.9, 10)")
@@ -79,7 +82,7 @@ def sim_rig(rig: SimRigConfig, params, clock):
     drive = DirectDrive(seen, clock, counts_per_rev=COUNTS_PER_REV if n else None,
                         max_substep_s=1.0 / rig.rate_hz, record_max=1,
                         velocity_noise_rad_s=VELOCITY_NOISE_RAD_S if n else 0.0, seed=rig.seed)
-    cam = RigCamera(drive, params.centre_path(), rig.camera_rate_hz, 0.0, rig.pivot_m,
+    cam = RigCamera(drive, params.centre_path(), rig.camera_rate_hz, rig.camera_delay_s, rig.pivot_m,
                     rig.camera_noise_m if n else 0.0, rig.seed + 1)
     return plant, drive, cam
 

@@ -32,6 +32,10 @@ def format_report(r: dict) -> str:
                 f"  frame offset   {_pm(g['offset_rad'], 1.0, ' rad')} (true vartheta = encoder + offset)",
                 f"  pivot          x {g['pivot_m'][0] * 1e3:.3g} mm, y {g['pivot_m'][1] * 1e3:.3g} mm ({piv})",
                 f"  centre path    {g['path_rms_mm']:.3g} mm RMS over {g['n_samples']} camera samples"]
+        d = g.get("camera_delay_s")
+        out.append(f"  camera delay   {_pm(d, 1e3, ' ms')} (sample stamps after exposure)" if d else
+                   "  camera delay   not identifiable from these runs (the frame must turn: "
+                   "a chirp with the ball held)")
     b = r.get("rolling")
     if b:
         out += ["ball (rolling):",

@@ -223,17 +223,22 @@ def _bfly_segment(c: dict, t: np.ndarray, rows: np.ndarray, src: str, index: int
     return Segment(src, index, "bfly", t[rows], c["torque_cmd_nm"][rows],
                    c["enc_angle_rad"][rows], c["enc_velocity_rad_s"][rows], c["ball_t_s"][idx],
                    c["ball_x_m"][idx], c["ball_y_m"][idx], c["ball_varphi_rad"][idx],
-                   {"format": "bfly-telemetry"})
+                   {"format": "bfly-telemetry", "cam_arrival_t_s": t[idx]})
 
 
 # ------------------------------------------------------------------------ writers
 def _latest_camera(seg: Segment) -> np.ndarray:
     """For each tick the index of the newest camera sample at or before it (-1: none, or
-    older than a few camera periods: no ball)."""
-    j = np.searchsorted(seg.cam_t_s, seg.t_s, side="right") - 1
+    older than a few camera periods: no ball). A sample counts from the tick at which it
+    arrived where the source knows it (bfly telemetry: meta cam_arrival_t_s), as the lab
+    controller logs it, else from its exposure."""
+    stamps = seg.meta.get("cam_arrival_t_s", seg.cam_t_s)
+    if len(stamps) != len(seg.cam_t_s):
+        stamps = seg.cam_t_s
+    j = np.searchsorted(stamps, seg.t_s, side="right") - 1
     if len(seg.cam_t_s) >= 2:
         lost = _LOST_PERIODS / seg.camera_rate_hz()
-        old = (j >= 0) & (seg.t_s - seg.cam_t_s[np.maximum(j, 0)] > lost)
+        old = (j >= 0) & (seg.t_s - stamps[np.maximum(j, 0)] > lost)
         j[old] = -1
     return j
 

@@ -8,7 +8,10 @@ squares on |p - c| - r(varphi) over every camera sample of every ball segment an
 the path's residual (mm RMS). The pivot is only kept when the runs determine it (its
 standard error below `PIVOT_STD_MAX_M`; a ball rolling in the top dip alone does not, a
 run with the ball held while the frame turns does); else it stays at (0, 0) and delta is
-fitted alone.
+fitted alone. Camera delay: where the frame turns (a held-ball chirp), the samples' times
+are shifted by tau (the encoder read at t_c - tau) and tau fitted with the geometry; a
+source that stamps samples at exposure (bfly telemetry) gives ~0, one that stamps them on
+arrival (the lab's log: the first tick that shows a sample) its latency.
 
 Rolling damping. Over each segment in which the ball rolls on the frame, the model's ball
 equation (`ball_kernel`) driven by the measured frame motion (encoder + delta, smoothed)
@@ -26,10 +29,18 @@ import numpy as np
 from gains.identify.frame import Estimate, IdentifyError, smooth, uniform_dt
 
 PIVOT_STD_MAX_M = 5e-4
+#: the camera delay is fitted only where the frame turns at least this fast (RMS at the
+#: camera samples, rad/s) and kept only when its standard error is below DELAY_STD_MAX_S
+DELAY_MIN_SPEED_RAD_S = 0.5
+DELAY_STD_MAX_S = 2e-3
 COULOMB_V0_RAD_S = 0.05
 #: a segment whose ball moves less than this on the frame (rad) is not rolling (held)
 ROLLING_MIN_RANGE_RAD = 0.1
 ROLLING_MAX_S = 40.0
+#: the rolling fit uses the first this much rolling in all (s): each segment adds its own
+#: initial state to the output-error fit, and beyond a minute the damping's interval
+#: hardly narrows while the cost grows with the square of the segments
+ROLLING_TOTAL_S = 80.0
 
 
 @dataclass(frozen=True)
@@ -42,11 +53,13 @@ class GeometryFit:
     pivot_identified: bool
     path_rms_mm: float
     n_samples: int
+    camera_delay_s: Estimate | None = None
 
     def as_dict(self) -> dict:
         return {"offset_rad": self.offset_rad.as_dict(), "pivot_m": list(self.pivot_m),
                 "pivot_std_m": list(self.pivot_std_m), "pivot_identified": self.pivot_identified,
-                "path_rms_mm": self.path_rms_mm, "n_samples": self.n_samples}
+                "path_rms_mm": self.path_rms_mm, "n_samples": self.n_samples,
+                "camera_delay_s": None if self.camera_delay_s is None else self.camera_delay_s.as_dict()}
 
 
 @dataclass(frozen=True)
@@ -64,13 +77,26 @@ class RollingFit:
 
 def _points(segs):
     """(vartheta_enc, x, y) of every camera sample with a position, each (k,)."""
-    th, xs, ys = [], [], []
+    th, x, y, _ = _points_delayed(segs)
+    return th, x, y
+
+
+def _points_delayed(segs):
+    """(vartheta_enc, x, y, th_at) as `_points`, th_at(tau): vartheta_enc at each sample's
+    time minus tau (a camera whose samples are stamped tau after their exposure); and the
+    frame's speed at the samples via th_at's attribute `speed`."""
+    parts, xs, ys, sp = [], [], [], []
     for s in segs:
         ok = np.isfinite(s.cam_x_m) & np.isfinite(s.cam_y_m)
-        th.append(np.interp(s.cam_t_s[ok], s.t_s, s.vartheta_rad))
+        parts.append((s.cam_t_s[ok], s.t_s, s.vartheta_rad))
         xs.append(s.cam_x_m[ok])
         ys.append(s.cam_y_m[ok])
-    return np.concatenate(th), np.concatenate(xs), np.concatenate(ys)
+        sp.append(np.interp(s.cam_t_s[ok], s.t_s, s.dvartheta_rad_s))
+
+    def th_at(tau: float) -> np.ndarray:
+        return np.concatenate([np.interp(tc - tau, t, th) for tc, t, th in parts])
+    th_at.speed = np.concatenate(sp)
+    return th_at(0.0), np.concatenate(xs), np.concatenate(ys), th_at
 
 
 class TabulatedPath:
@@ -103,7 +129,7 @@ def _solve(fun, p0):
 
 def fit_geometry(segs, params) -> GeometryFit:
     """The camera geometry from ball segments (see the module docstring)."""
-    th, x, y = _points(segs)
+    th, x, y, th_at = _points_delayed(segs)
     if len(th) < 20:
         raise IdentifyError("fewer than 20 camera samples with a position (x, y): the "
                             "geometry needs the camera's ball centre, not only an angle")
@@ -113,9 +139,30 @@ def fit_geometry(segs, params) -> GeometryFit:
     if not ok:
         p, sd, res = _solve(lambda q: _geometry_residual(q, th, x, y, path, False), [0.0])
         p, sd = np.r_[p, 0.0, 0.0], np.r_[sd, math.nan, math.nan]
+    delay = _fit_delay(th_at, x, y, path, p, bool(ok))
+    if delay is not None:
+        res = _geometry_residual(p if ok else p[:1], th_at(delay.value), x, y, path, bool(ok))
     return GeometryFit(Estimate(float(p[0]), float(sd[0])), (float(p[1]), float(p[2])),
                        (float(sd[1]), float(sd[2])), bool(ok),
-                       float(np.sqrt(np.mean(res ** 2)) * 1e3), len(th))
+                       float(np.sqrt(np.mean(res ** 2)) * 1e3), len(th), delay)
+
+
+def _fit_delay(th_at, x, y, path, p, fit_pivot: bool):
+    """The camera delay tau (s) with the geometry p refitted, where the frame turns fast
+    enough at the camera samples (RMS speed >= DELAY_MIN_SPEED_RAD_S) for the runs to
+    determine it (its standard error below DELAY_STD_MAX_S); else None."""
+    if np.sqrt(np.mean(th_at.speed ** 2)) < DELAY_MIN_SPEED_RAD_S:
+        return None
+    q0 = np.r_[p[:3] if fit_pivot else p[:1], 0.0]
+
+    def fun(q):
+        return _geometry_residual(q[:-1], th_at(q[-1] * 1e-3), x, y, path, fit_pivot)
+    q, sd, _ = _solve(fun, q0)
+    tau, tau_sd = q[-1] * 1e-3, sd[-1] * 1e-3
+    if not (np.isfinite(tau) and tau_sd < DELAY_STD_MAX_S and abs(tau) < 0.5):
+        return None
+    p[:len(q) - 1] = q[:-1]
+    return Estimate(float(tau), float(tau_sd))
 
 
 def camera_varphi(seg, geo: GeometryFit | None) -> np.ndarray:
@@ -177,7 +224,12 @@ def _rolling_residual(q, PT, motion, tc, ph_c, h, n, v0):
 
 def fit_rolling(segs, params, geo: GeometryFit | None, h: float = 0.002) -> RollingFit:
     """The ball's viscous and Coulomb rolling friction (output error, module docstring)."""
-    rolls = rolling_segments(segs, geo)
+    rolls, total = [], 0.0
+    for s, ph in rolling_segments(segs, geo):      # the first ROLLING_TOTAL_S of rolling
+        if total >= ROLLING_TOTAL_S:
+            break
+        rolls.append((s, ph))
+        total += min(ROLLING_MAX_S, float(s.cam_t_s[-1] - s.cam_t_s[0]))
     if not rolls:
         raise IdentifyError("no segment in which the ball rolls on the frame (run `bfly "
                             "excite --experiment rolling`)")

@@ -94,3 +94,19 @@ def test_the_ball_runs_give_the_camera_geometry_and_the_rolling_damping(tmp_path
     assert g["path_rms_mm"] < 1.0
     assert r["rolling"]["viscous_ball_nms"]["value"] == pytest.approx(5e-6, rel=0.25)
     assert ButterflyParams.from_file(toml).viscous_ball_nms == pytest.approx(5e-6, rel=0.25)
+
+
+def test_the_camera_delay_from_a_held_ball_chirp(tmp_path):
+    """bfly telemetry stamps camera samples at exposure (delay ~0); the lab's log at the
+    first tick that shows them (the camera's latency + up to one 1 ms tick)."""
+    run = _excite(tmp_path, "held", "--experiment", "chirp", "--ball-held", "--duration", "4",
+                  "--sim-camera-delay", "0.012", "--sim-offset", "0.03")
+    lab = tmp_path / "held.log"
+    assert main(["log", "convert", str(run), str(lab), "--to", "lab"]) == 0
+    got = {}
+    for name, f in (("bfly", run), ("lab", lab)):
+        js = tmp_path / f"{name}.json"
+        assert main(["identify", str(f), "--json", str(js)]) == 0
+        got[name] = json.loads(js.read_text())["geometry"]["camera_delay_s"]["value"]
+    assert abs(got["bfly"]) < 1e-3
+    assert 0.012 <= got["lab"] < 0.0135
