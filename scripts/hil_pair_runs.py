@@ -4,7 +4,8 @@
 
 Each run starts `bfly sim-robot --can-interface slcan --listen 127.0.0.1:PORT` and, once it
 prints SIM_ROBOT_READY, `bfly run --backend can --can-interface slcan --can-channel
-socket://127.0.0.1:PORT --h0 2 --duration 60` (no other option: the telemetry goes to the
+socket://127.0.0.1:PORT --ball udp --h0 2 --duration 60` (the README's pair with the
+issue's --h0 and --duration; no other option: the telemetry goes to the
 run's default, out/run/telemetry.csv, in a fresh work directory per run, kept and printed),
 then SIGTERMs the sim-robot. One line per run: the run's exit code, the encoder watchdog it
 chose (its start-up line), its stop reason, final |h| and the loop lateness p99 / max from
@@ -86,7 +87,7 @@ def one_run(bfly: str, duration: float, wd: str) -> dict:
         if not line.startswith("SIM_ROBOT_READY"):
             return {"rc": None, "why": f"sim-robot did not start: {robot.stderr.read()[-300:]}"}
         run = subprocess.run([bfly, "run", "--backend", "can", "--can-interface", "slcan",
-                              "--can-channel", f"socket://127.0.0.1:{port}", "--h0", "2",
+                              "--can-channel", f"socket://127.0.0.1:{port}", "--ball", "udp", "--h0", "2",
                               "--duration", f"{duration:g}", *ball_run], cwd=wd, capture_output=True,
                              text=True, timeout=duration + 120)
     finally:

@@ -17,6 +17,7 @@ from pathlib import Path
 
 import pytest
 
+from telemetry_wait import rows_flushed, wait_rows
 from tools.fleet_runs import REPO
 
 BFLY = [sys.executable, "-m", "tools.cli"]
@@ -49,6 +50,20 @@ def _wait_for(path: Path, text: str, timeout_s: float) -> None:
     raise AssertionError(f"{text!r} never appeared in {path}: {path.read_text() if path.exists() else ''}")
 
 
+def test_waiting_for_rows_does_not_need_a_given_tick(tmp_path):
+    """Issue 24 bug 12: a robot whose tick 40 was skipped never writes that row; the test
+    above waited for it 60 s. Rows flushed are counted instead (a cut last line is not)."""
+    path = tmp_path / "telemetry_0.csv"
+    ticks = [0, 3] + list(range(7, 40)) + list(range(45, 70))
+    path.write_text('# {"format": "bfly-telemetry"}\ntick,state\n'
+                    + "".join(f"{k},2\n" for k in ticks) + "70,")
+    assert "\n40," not in path.read_text()
+    assert rows_flushed(path) == len(ticks) == 60
+    t0 = time.monotonic()
+    assert wait_rows(path, 50, 5.0) == 60 and time.monotonic() - t0 < 1.0
+    assert wait_rows(tmp_path / "absent.csv", 1, 0.2) == 0
+
+
 def _term_and_wait(p: subprocess.Popen, timeout_s: float) -> float:
     t0 = time.monotonic()
     p.send_signal(signal.SIGTERM)
@@ -71,7 +86,8 @@ def test_sigterm_to_a_process_fleet_stops_its_robots_and_writes_the_partial_resu
     try:
         _wait_for(err, f"launched robot {robots - 1}", 90)
         for i in range(robots):                       # every loop running (50 rows flushed)
-            _wait_for(tmp_path / "rel_wd" / f"telemetry_{i}.csv", "\n40,", 60)
+            # a number of rows, not the row of tick 40: a skipped tick has none (issue 24.12)
+            wait_rows(tmp_path / "rel_wd" / f"telemetry_{i}.csv", 50, 60, alive=lambda: p.poll() is None)
             assert p.poll() is None and not (tmp_path / "rel_wd" / f"run_{i}.json").exists(), \
                 f"robot {i} ended before the SIGTERM: {err.read_text()[-2000:]}"
         time.sleep(2.0)
