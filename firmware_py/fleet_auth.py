@@ -27,6 +27,9 @@ import stat
 TAG_SIZE = 32
 KEY_MIN_BYTES = 16
 KEY_MAX_BYTES = 4096
+#: a key with fewer distinct byte values is refused (32 random bytes have ~30; a typed
+#: pass phrase ~15; one character repeated 1)
+KEY_MIN_DISTINCT = 8
 
 
 class FleetKeyError(ValueError):
@@ -37,9 +40,11 @@ class FleetKeyError(ValueError):
 def load_fleet_key(path: str) -> bytes:
     """The key bytes of `path` (the whole file, 16..4096 bytes). FleetKeyError if the
     file is not a regular file, is readable or writable by group or others (mode & 0o077:
-    `chmod 600 FILE`), or has a bad size. Symbolic links are not followed."""
+    `chmod 600 FILE`), has a bad size, or has fewer than KEY_MIN_DISTINCT distinct byte
+    values (guessable: one character repeated). Symbolic links are not followed; a FIFO
+    or device is refused without blocking (opened O_NONBLOCK)."""
     try:
-        fd = os.open(path, os.O_RDONLY | getattr(os, "O_NOFOLLOW", 0))
+        fd = os.open(path, os.O_RDONLY | os.O_NONBLOCK | getattr(os, "O_NOFOLLOW", 0))
     except OSError as exc:
         raise FleetKeyError(f"fleet key {path}: cannot open: {exc.strerror or exc}") from None
     try:
@@ -57,6 +62,10 @@ def load_fleet_key(path: str) -> bytes:
         os.close(fd)
     if len(key) < KEY_MIN_BYTES:
         raise FleetKeyError(f"fleet key {path}: shorter than {KEY_MIN_BYTES} bytes")
+    if len(set(key)) < KEY_MIN_DISTINCT:
+        raise FleetKeyError(f"fleet key {path}: only {len(set(key))} distinct byte values in "
+                            f"{len(key)} bytes (at least {KEY_MIN_DISTINCT}): guessable; make "
+                            "one of random bytes (docs/fleet.md)")
     return key
 
 

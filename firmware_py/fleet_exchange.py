@@ -19,6 +19,8 @@ counted by reason:
 1. schema (`decode`): length, magic, version, flags, status, fleet-name charset, finite
    and in-range numbers (|tau| <= 1e9 s, |sender time| <= 1e12 s, 0 <= dtau_dt <= 100);
    with a key: the tag (`unauthenticated` without one, `bad_mac` if it does not verify);
+   without a key a tagged message is `keyed_sender` (a fleet half keyed would otherwise
+   run half coupled: the unkeyed robots following the keyed ones, which ignore them);
 2. flood (`on_message`, before decoding): token buckets per claimed robot id (rate
    `flood_factor * publish_rate_hz`) and for the whole fleet, so a 10 kHz flood costs one
    bucket update per message;
@@ -86,7 +88,8 @@ from firmware_py.fleet_peer import (PeerStream, TokenBucket, accept, clock_check
                                     pair_check, pending_msg, rate_check, saw, sequence_check,
                                     stale_boot)
 from firmware_py.fleet_wire import (MESSAGE_MAX, ROBOT_ID_MAX, U32_MAX, MessageRejected,
-                                    PeerStatus, SelfTimeMessage, decode, encode, peek_robot_id)
+                                    PeerStatus, SelfTimeMessage, decode, encode, peek_robot_id,
+                                    peek_tagged)
 from firmware_py.reference import PeerTaus
 
 Sender = Callable[[bytes, float], None]
@@ -97,7 +100,8 @@ REJECT_REASONS = (
     "bad_status", "bad_fleet_name", "non_finite", "out_of_range", "flood", "wrong_fleet",
     "key_mismatch", "own_id_conflict", "replay", "seq_jump", "sender_clock",
     "implausible_rate", "duplicate_id", "inconsistent_stream", "untrusted", "bad_key",
-    "bad_time", "internal_error", "unauthenticated", "bad_mac", "same_boot_id", "stale_boot")
+    "bad_time", "internal_error", "unauthenticated", "bad_mac", "same_boot_id", "stale_boot",
+    "keyed_sender")
 
 
 @dataclass(frozen=True, slots=True)
@@ -276,6 +280,8 @@ class FleetExchange:
         if self.key:
             return self._on_keyed_message(data, now, key_robot_id)
         rid = peek_robot_id(data) if isinstance(data, (bytes, bytearray, memoryview)) else None
+        if rid is not None and peek_tagged(data):
+            return self._reject("keyed_sender")
         if rid is not None and len(data) <= MESSAGE_MAX:
             if not self._fleet_bucket.take(now):
                 return self._reject("flood")

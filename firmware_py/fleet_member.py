@@ -16,9 +16,11 @@ to the host's monotonic clock for the time sources (`firmware_py.fleet_clock`).
 
 Zenoh: peer mode on the explicit listen and connect endpoints, multicast scouting off,
 endpoints loopback-only (127.0.0.0/8) unless `allow_non_loopback`. `zenoh_config_file` is
-a Zenoh JSON5 configuration passed through unchanged (routers, TLS, namespaces): endpoints
-given here are set on top of it, and multicast scouting is switched off unless the file
-says something about `multicast` itself.
+a Zenoh JSON5 configuration passed through (routers, TLS, namespaces): endpoints given
+here are set on top of it, and multicast scouting is switched off unless the file says
+something about `multicast` itself. What the result opens beyond loopback (`exposure`:
+endpoints off 127.0.0.0/8, Zenoh's all-interfaces default listen endpoint, multicast
+scouting) is refused unless `allow_non_loopback`, and then said (`tools.run_fleet`).
 """
 from __future__ import annotations
 
@@ -113,19 +115,62 @@ class _MemberNode(ZenohFleet):
             c = zenoh_config(self.config)
             c.insert_json5("listen/endpoints", json.dumps(list(m.listen_endpoints)))
             return c
-        import zenoh
-        try:
-            c = zenoh.Config.from_file(m.zenoh_config_file)
-            text = open(m.zenoh_config_file, encoding="utf-8").read()
-        except Exception as exc:
-            raise ValueError(f"zenoh config {m.zenoh_config_file}: {exc}") from None
-        if m.listen_endpoints:
-            c.insert_json5("listen/endpoints", json.dumps(list(m.listen_endpoints)))
-        if m.connect_endpoints:
-            c.insert_json5("connect/endpoints", json.dumps(list(m.connect_endpoints)))
-        if "multicast" not in text:
-            c.insert_json5("scouting/multicast/enabled", "false")
+        c = file_config(m)
+        exposed = exposure(c)
+        if exposed and not m.allow_non_loopback:
+            raise ValueError(refusal(m.zenoh_config_file, exposed))
         return c
+
+
+def file_config(m: FleetMemberConfig):
+    """The zenoh.Config of m.zenoh_config_file with the member's endpoints set on top and
+    multicast scouting off unless the file mentions it (ValueError if it does not load)."""
+    import zenoh
+    try:
+        c = zenoh.Config.from_file(m.zenoh_config_file)
+        with open(m.zenoh_config_file, encoding="utf-8") as fh:
+            text = fh.read()
+    except Exception as exc:
+        raise ValueError(f"zenoh config {m.zenoh_config_file}: {exc}") from None
+    if m.listen_endpoints:
+        c.insert_json5("listen/endpoints", json.dumps(list(m.listen_endpoints)))
+    if m.connect_endpoints:
+        c.insert_json5("connect/endpoints", json.dumps(list(m.connect_endpoints)))
+    if "multicast" not in text:
+        c.insert_json5("scouting/multicast/enabled", "false")
+    return c
+
+
+def _get(c, key: str, default):
+    raw = c.get_json(key)
+    value = json.loads(raw) if raw else None
+    return default if value is None else value
+
+
+def exposure(c) -> list[str]:
+    """What a zenoh.Config opens beyond loopback, in words: listen / connect endpoints off
+    127.0.0.0/8 (Zenoh's default listen endpoint, when none is set, is tcp/[::]:0 - every
+    interface) and multicast scouting (on unless set false; it sends on the LAN)."""
+    mode = _get(c, "mode", "peer")
+    out = []
+    for what in ("listen", "connect"):
+        eps = _get(c, f"{what}/endpoints", [])
+        if isinstance(eps, dict):                   # per mode, as Zenoh's defaults are
+            eps = eps.get(mode, [])
+        for ep in eps:
+            try:
+                check_endpoint(ep)
+            except ValueError:
+                out.append(f"{what}s on {ep}")
+    if _get(c, "scouting/multicast/enabled", True) is not False:
+        out.append("multicast scouting on")
+    return out
+
+
+def refusal(path: str, exposed: list[str]) -> str:
+    return (f"--zenoh-config {path}: {', '.join(exposed)} - off loopback; set its "
+            "endpoints to tcp/127.x.y.z:PORT and scouting/multicast/enabled false, or "
+            "give --allow-non-loopback (allow_non_loopback = true) to mean it")
 
 
 def loop_to_mono_of(clock):

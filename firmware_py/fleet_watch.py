@@ -19,6 +19,10 @@ microseconds):
   schedule moves, a clock offset does not), and `warn(text)` is called once per peer when
   a judged offset exceeds `bound_s` (`WARN_S`, 5 ms, `bfly check`'s WARN bound).
 
+- a fleet half keyed (`key_warnings`): messages refused as `unauthenticated` (this robot
+  has the fleet key, a sender has none) or `keyed_sender` (the other way round) are told
+  once each by `warn(text)`: such a fleet runs uncoupled, every robot on its own.
+
 Contract: never raises into the loop (an internal error is counted and the watch goes
 quiet); allocates one small tuple per change and per sample.
 """
@@ -31,6 +35,13 @@ import statistics
 WARN_S = 0.005
 #: above this `bfly check` fails, s
 FAIL_S = 0.050
+#: rejection reasons of a fleet half keyed -> what the warning says
+KEY_MIX = {
+    "unauthenticated": "without the fleet key's tag - a robot of this fleet runs without "
+                       "--fleet-key (or another process publishes); give every robot the same key",
+    "keyed_sender": "tagged with a fleet key this robot does not have - other robots run with "
+                    "--fleet-key, this one without; give every robot the same key",
+}
 
 
 class _PeerOffset:
@@ -72,6 +83,8 @@ class FleetWatch:
         self._next = -math.inf
         self._window_end = -math.inf
         self._active: tuple[int, ...] | None = None
+        self._key_told: set[str] = set()
+        self.key_warnings: list[str] = []
 
     def sample(self, t: float, *_ignored) -> None:
         """Called after every tick (loop time t, s); see the module docstring."""
@@ -86,8 +99,23 @@ class FleetWatch:
                 self.changes.append((t, self.to_mono(t), active))
             if self.schedule:
                 self._offsets(t, peers)
+            self._key_mix()
         except Exception:                      # the loop must not see it
             self.errors += 1
+
+    def _key_mix(self) -> None:
+        counters = getattr(self.exchange, "counters", None)
+        if counters is None or len(self._key_told) == len(KEY_MIX):
+            return
+        c = counters()
+        for reason, text in KEY_MIX.items():
+            n = c.get("rejected." + reason, 0)
+            if n and reason not in self._key_told:
+                self._key_told.add(reason)
+                line = f"{n} self-time message(s) refused: {text}"
+                self.key_warnings.append(line)
+                if self.warn is not None:
+                    self.warn(line)
 
     def _offsets(self, t: float, peers: dict) -> None:
         res = self.agent.result
@@ -137,6 +165,8 @@ class FleetWatch:
         out = {"active_changes": [[round(a, 6), round(b, 6), list(c)] for a, b, c in self.changes]}
         if self.errors:
             out["watch_errors"] = self.errors
+        if self.key_warnings:
+            out["key_warnings"] = list(self.key_warnings)
         if self.schedule:
             out["schedule_offsets"] = {
                 "bound_s": self.bound_s, "warnings": list(self.warnings),

@@ -59,6 +59,8 @@ HEADER_SIZE = HEADER.size                     # 40
 FLEET_NAME_MAX = 32
 MESSAGE_MAX = HEADER_SIZE + FLEET_NAME_MAX + TAG_SIZE    # 104 (with a tag)
 ROBOT_ID_OFFSET = 4
+#: the flags byte's offset in the header
+FLAGS_OFFSET = 7
 ROBOT_ID_MAX = 255
 U32_MAX = 0xFFFF_FFFF
 TAU_ABS_MAX_S = 1e9
@@ -217,6 +219,14 @@ def _decode(data, key: bytes | None) -> SelfTimeMessage:
     _check_fields(fleet, robot_id, seq, boot_id, sender_t, tau, status, dtau_dt)
     return SelfTimeMessage(fleet, robot_id, seq, boot_id, sender_t, tau, PeerStatus(status),
                            dtau_dt)
+
+
+def peek_tagged(data: bytes) -> bool:
+    """True if the message claims a fleet key's tag (FLAG_AUTH), without decoding."""
+    try:
+        return len(data) > FLAGS_OFFSET and bool(data[FLAGS_OFFSET] & FLAG_AUTH)
+    except TypeError:
+        return False
 
 
 def peek_robot_id(data: bytes) -> int | None:

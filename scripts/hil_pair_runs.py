@@ -7,13 +7,14 @@ prints SIM_ROBOT_READY, `bfly run --backend can --can-interface slcan --can-chan
 socket://127.0.0.1:PORT --ball udp --h0 2 --duration 60` (the README's pair with the
 issue's --h0 and --duration; no other option: the telemetry goes to the
 run's default, out/run/telemetry.csv, in a fresh work directory per run, kept and printed),
-then SIGTERMs the sim-robot. One line per run: the run's exit code, the encoder watchdog it
-chose (its start-up line), its stop reason, final |h| and the loop lateness p99 / max from
-the telemetry, the sim-robot's exit code, the 1-minute load average before and after. The
-last line counts the runs that ran through (exit code 0). PORT is a free loopback port; the
-ball goes over the commands' default UDP ports (47001/47002), so run one at a time; if
-another process on the host holds them, the one substitution made is a free port pair for
-the ball (`--ball-send` / `--ball-listen`, said in the run's line).
+then SIGTERMs the sim-robot. One line per run: the run's exit code, the real time both
+processes chose and the encoder watchdog (their start-up lines), its stop reason, final
+|h| and the loop lateness p99 / max from the telemetry, the sim-robot's exit code, the
+1-minute load average before and after. The last line counts the runs that ran through
+(exit code 0). PORT is a free loopback port; the ball goes over the commands' default UDP
+ports (47001/47002), so run one at a time; if another process on the host holds them, the
+one substitution made is a free port pair for the ball (`--ball-send` / `--ball-listen`,
+said in the run's line).
 """
 from __future__ import annotations
 
@@ -101,6 +102,10 @@ def one_run(bfly: str, duration: float, wd: str) -> dict:
            "note": note}
     m = re.search(r"run: (encoder watchdog [^\n]*)", run.stderr)
     out["watchdog"] = m.group(1) if m else None
+    m = re.search(r"run: ((?:not )?real time[^\n;]*)", run.stderr)
+    out["rt"] = m.group(1) if m else "real time: as configured"
+    m = re.search(r"bfly sim-robot: ((?:not )?real time[^\n(]*)", robot_err)
+    out["robot_rt"] = m.group(1).strip() if m else None
     m = re.search(r"^stopped: (.*)$", run.stdout, re.M)
     out["why"] = m.group(1) if m else run.stderr.strip()[-300:]
     m = re.search(r"^final \|h\|\s+(\S+ s)", run.stdout, re.M)
@@ -126,7 +131,8 @@ def main(argv=None) -> int:
         fmt = (lambda v: "-" if v is None else f"{v:.2f}")
         load = r.get("load", (float("nan"),) * 2)
         print(f"run {i + 1}: exit {r['rc']} in {time.monotonic() - t0:.0f} s; "
-              f"{r.get('watchdog')}; {r['why']}; final |h| {r.get('final_h')}; lateness p99/max "
+              f"run {r.get('rt')}, sim-robot {r.get('robot_rt')}; {r.get('watchdog')}; "
+              f"{r['why']}; final |h| {r.get('final_h')}; lateness p99/max "
               f"{fmt(r.get('late_p99_ms'))}/{fmt(r.get('late_max_ms'))} ms; sim-robot exit "
               f"{r.get('robot_rc')}; load {load[0]:.2f} -> {load[1]:.2f}; {r.get('note') or 'as printed'}; "
               f"{wd}", flush=True)

@@ -154,8 +154,23 @@ def _fleet_size(args) -> None:
 CROSS = {"fleet": _fleet_size}
 
 
+#: options naming a fleet: a Zenoh key expression's chunk (`bfly/<fleet>/...`), so only
+#: the fleet name charset ('/' would split it, '*' / '#' publish on a wildcard)
+FLEET_NAMES = {"--fleet": "fleet", "--fleet-name": "fleet_name"}
+
+
+def _names(args) -> None:
+    from firmware_py.fleet_wire import FLEET_NAME_RE
+    for flag, dest in FLEET_NAMES.items():
+        value = getattr(args, dest, None)
+        if isinstance(value, str) and FLEET_NAME_RE.fullmatch(value) is None:
+            raise ConfigError(f"{flag}: a fleet name is 1-32 of A-Z a-z 0-9 _ -, got {value!r}")
+
+
 def check_bounds(command: str, args) -> None:
-    """Raise ConfigError (one line naming the option) for the first value out of range."""
+    """Raise ConfigError (one line naming the option) for the first value out of range
+    or a fleet name outside its charset."""
+    _names(args)
     for flag, b in BOUNDS.get(command, {}).items():
         value = getattr(args, _dest(flag, b), None)
         if value is None or (isinstance(value, (list, tuple)) and not value):

@@ -101,7 +101,8 @@ def collect(args, lab, cfg=None) -> list:
         out = probe.run(None if args.non_interactive else _ask)
     th.join()
     out += ball
-    out += [Check("rt privileges", "SKIP", "--skip realtime")] if "realtime" in args.skip \
+    out += [Check(n, "SKIP", "--skip realtime") for n in ("rt privileges", "rt settings")] \
+        if "realtime" in args.skip \
         else host.realtime_checks(lab)
     out += fleet_checks(args, cfg)
     return out

@@ -36,8 +36,7 @@ def add_arguments(p):
                    help="sim: camera delivers no frame for exposures in [T0, T1) (repeatable)")
     p.add_argument("--encoder-stale-periods", type=float, default=None, dest="stale_periods",
                    help="encoder samples older than this many control periods stop the robot "
-                        "(default: 3 on the simulated clock or with the loop in real time, "
-                        "else 0.1 s; tools/run_guards.py)")
+                        "(default: 3 on the simulated clock, else 0.1 s; tools/run_guards.py)")
     p.add_argument("--clear-errors", action="store_true", dest="clear_errors",
                    help="can: clear the drive's latched errors before arming (and say which); "
                         "without it a drive holding any but WATCHDOG_TIMER_EXPIRED is refused")
@@ -196,6 +195,17 @@ def _realtime(args, lab, prog, driver, ball, member, locked=None):
                                            if k != "threads")
              + "".join(f"; {n}: {t['policy']} {t['priority']}" for n, t in threads.items()))
     return rep
+
+
+def _lab_with_realtime(args, lab, prog):
+    """The lab setup with `tools.run_guards.realtime_default` applied (said in one line)."""
+    from gains.config_validation import load_toml
+    from tools.run_guards import realtime_default
+    sets = bool(args.config) and "enabled" in load_toml(args.config).get("realtime", {})
+    lab, line = realtime_default(args, lab, sets)
+    if line:
+        prog(f"run: {line}")
+    return lab
 
 
 def _lab_dict(lab) -> dict:
@@ -391,7 +401,7 @@ def run(args) -> int:
     if in_fleet and args.backend == "sim" and args.camera == "render":
         raise ConfigError("a simulated fleet robot has the ideal ball channel (tools.wiring: 'direct' parts)")
     args.camera = args.camera or ("ideal" if in_fleet and args.backend == "sim" else "render")
-    lab = lab_setup(args, cfg)
+    lab = _lab_with_realtime(args, lab_setup(args, cfg), prog)
     clock, driver, ball, truth, ctl, loop_ctl, member = _build(args, cfg, table, lc, lab)
     Path(args.telemetry).parent.mkdir(parents=True, exist_ok=True)
     prog(f"run: backend {args.backend}, law {lc.law}, h0 = {args.h0:g} s, {args.rate:g} Hz, "

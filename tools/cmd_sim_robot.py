@@ -83,11 +83,11 @@ def add_arguments(p):
     p.add_argument("--can-delay", type=float, default=0.0, dest="can_delay")
     p.add_argument("--can-silence-at", type=float, default=None, dest="can_silence_at")
     p.add_argument("--seed", type=int, default=0)
-    p.add_argument("--rt-priority", type=int, dest="rt_priority", metavar="1..99",
+    p.add_argument("--rt-priority", type=int, dest="rt_priority", metavar="0..99",
                    help="SCHED_FIFO at this priority for every thread of the simulated robot "
-                        "(set before they start; a warning if not permitted): a host whose "
-                        "other work stalls the drive's encoder stream beyond the controller's "
-                        "watchdog (the HIL fleet on a loaded 2-core machine)")
+                        "(set before they start): a host whose other work stalls the drive's "
+                        f"encoder stream. Default {DEFAULT_RT_PRIORITY} where permitted (root or "
+                        "an rtprio limit; said at start), 0: normal scheduling")
     p.add_argument("--duration", type=float, default=0.0, help="seconds to serve (0: until a signal)")
     p.add_argument("--servo-listen", dest="servo_listen", metavar="127.0.0.1:PORT",
                    help="be the paper's servo box on this TCP port (instead of the CAN drive)")
@@ -253,6 +253,11 @@ def run(args) -> int:
     return 128 + signals[0] if signals else 0
 
 
+#: the simulated robot's SCHED_FIFO priority where permitted: below a real-time
+#: controller's loop (50) on the same host, above everything under the normal scheduler
+DEFAULT_RT_PRIORITY = 10
+
+
 def _stop_on_signals(stop: threading.Event) -> list[int]:
     """SIGINT / SIGTERM set `stop`; returns the list the signals received are appended to
     (the exit code is 128 + the first, as every bfly command)."""
@@ -268,8 +273,18 @@ def _stop_on_signals(stop: threading.Event) -> list[int]:
 
 def _realtime(priority: int | None) -> None:
     """SCHED_FIFO for this (main) thread, inherited by the threads it starts afterwards
-    (`firmware_py.realtime`; no memory locking); a refusal is one warning line."""
+    (`firmware_py.realtime`; no memory locking); a refusal is one warning line. None:
+    DEFAULT_RT_PRIORITY if permitted (one line saying so), else normal scheduling; 0: normal."""
     if priority is None:
+        from tools.run_guards import fifo_allowed
+        why = fifo_allowed(DEFAULT_RT_PRIORITY)
+        print(f"bfly sim-robot: {'not real time: ' + why if why else 'real time by default: SCHED_FIFO '}"
+              f"{'' if why else DEFAULT_RT_PRIORITY} (--rt-priority 0: normal scheduling)",
+              file=sys.stderr, flush=True)
+        if why:
+            return
+        priority = DEFAULT_RT_PRIORITY
+    if priority == 0:
         return
     from firmware_py.realtime import RealtimeConfig, apply_realtime
     try:

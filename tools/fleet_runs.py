@@ -147,8 +147,9 @@ def robot_command(cfg: FleetSimConfig, plan: RunsPlan, rp: RobotPlan, fleet: str
         cmd += ["--fleet-key", str(Path(plan.fleet_key).resolve())]
     prio = plan.rt_priority if plan.rt_priority is not None else (
         plan.hil_rt_priority if plan.hil else None)
-    if prio:
-        cmd += ["--realtime", f"--rt-priority={prio}"]
+    # without a priority the robot runs as it did before `bfly run` took real time by
+    # default (issue 24.10): the fleet chooses for all of its robots
+    cmd += ["--realtime", f"--rt-priority={prio}"] if prio else ["--no-realtime"]
     s = plan.stream
     if s is not None and getattr(s, "enabled", True):
         cmd += ["--stream-rate", repr(s.rate_hz), "--fleet-name", fleet,
@@ -175,7 +176,7 @@ def _hil_pair(rp: RobotPlan, wd: Path, helpers: dict, cfg: FleetSimConfig,
     that drive it."""
     i = rp.robot_id
     can_port, ball_port, src_port = _free_port(), _free_port(), _free_port()
-    rt = () if plan.hil_rt_priority is None else (f"--rt-priority={plan.hil_rt_priority}",)
+    rt = (f"--rt-priority={plan.hil_rt_priority or 0}",)
     helpers[f"sim_robot_{i}"] = _popen(_bfly(
         "sim-robot", "--listen", f"127.0.0.1:{can_port}", "--ball-send", f"127.0.0.1:{ball_port}",
         "--ball-source", f"127.0.0.1:{src_port}", "--duration", cfg.duration_s + 60.0,

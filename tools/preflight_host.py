@@ -167,11 +167,39 @@ def realtime_checks(lab) -> list[Check]:
                      "but [realtime] enabled = false", "set [realtime] enabled = true (or --realtime)")
     else:
         priv = Check("rt privileges", "PASS", f"SCHED_FIFO {rt.priority} and mlockall allowed ({who})")
+    settings = rt_settings_check(rt)
     if facts["preempt_rt"]:
         kern = Check("kernel", "PASS", f"PREEMPT_RT: {facts['kernel']}")
     else:
         kern = Check("kernel", "WARN", f"not PREEMPT_RT ({facts['preempt']}): {facts['kernel']}",
                      "install a real-time kernel (Debian: linux-image-rt-amd64; Ubuntu: `pro "
                      "enable realtime-kernel`), disable CPU frequency scaling")
-    return [priv, kern]
+    return [priv, settings, kern]
+
+
+#: the loop's priority above which `bfly check` warns: the kernel's threaded interrupt
+#: handlers (the CAN adapter's, the NIC's) run SCHED_FIFO 50
+IRQ_THREAD_PRIORITY = 50
+
+
+def rt_settings_check(rt) -> Check:
+    """[realtime] priority and cpu_affinity against this host: CPUs it does not have (or
+    may not use) FAIL; a loop priority above the threaded interrupts WARNs."""
+    usable = sorted(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else []
+    missing = [c for c in rt.cpu_affinity if usable and c not in usable]
+    where = (f"cpu_affinity {list(rt.cpu_affinity)} of usable CPUs {usable}"
+             if rt.cpu_affinity else f"cpu_affinity [] (any of {usable})")
+    if missing:
+        return Check("rt settings", "FAIL", f"cpu_affinity {list(rt.cpu_affinity)}: CPU(s) "
+                     f"{missing} not on this host (usable CPUs {usable}): the loop would not be "
+                     "pinned", f"[realtime] cpu_affinity = [{usable[-1]}] (or --cpu "
+                     f"{usable[-1]}): a usable CPU; [] leaves the loop where the kernel puts it")
+    if rt.priority > IRQ_THREAD_PRIORITY:
+        top = " and level with the kernel's own migration and watchdog threads" if rt.priority >= 99 else ""
+        return Check("rt settings", "WARN", f"priority {rt.priority}: above the kernel's threaded "
+                     f"interrupts (SCHED_FIFO {IRQ_THREAD_PRIORITY}, the CAN adapter's among them)"
+                     f"{top} - a loop that overruns starves them; {where}",
+                     f"[realtime] priority = {IRQ_THREAD_PRIORITY} (ros2_control's; the I/O "
+                     "threads run one above by default)")
+    return Check("rt settings", "PASS", f"priority {rt.priority}; {where}")
 

@@ -83,7 +83,48 @@ def member_config(args, cfg):
         given = [f"--{n.replace('_', '-')}" for n in FLEET_ONLY if getattr(args, n, None) is not None]
         if given:
             raise ConfigError(f"{', '.join(given)} need --fleet NAME (or [fleet] fleet)")
+    _refuse_exposure(m)
     return m
+
+
+def exposure_of(m) -> list[str]:
+    """What the member's Zenoh session opens beyond loopback (`fleet_member.exposure`):
+    from its --zenoh-config file, or its explicit endpoints off 127.0.0.0/8."""
+    from firmware_py.fleet_config import check_endpoint
+    from firmware_py.fleet_member import exposure, file_config
+    if m.zenoh_config_file:
+        try:
+            return exposure(file_config(m))
+        except ValueError as exc:
+            raise ConfigError(f"fleet: {exc}") from None
+    out = []
+    for what, eps in (("listen", m.listen_endpoints), ("connect", m.connect_endpoints)):
+        for ep in eps:
+            try:
+                check_endpoint(ep)
+            except ValueError:
+                out.append(f"{what}s on {ep}")
+    return out
+
+
+def _refuse_exposure(m) -> None:
+    """A --zenoh-config that opens the session beyond loopback needs --allow-non-loopback
+    (ConfigError naming what it opens); the explicit endpoints are checked by the config."""
+    if m.enabled and m.zenoh_config_file and not m.allow_non_loopback:
+        exposed = exposure_of(m)
+        if exposed:
+            from firmware_py.fleet_member import refusal
+            raise ConfigError(f"fleet: {refusal(m.zenoh_config_file, exposed)}")
+
+
+def say_exposure(m) -> None:
+    """With --allow-non-loopback, one warning line naming what is open beyond loopback."""
+    if m.enabled and m.allow_non_loopback:
+        exposed = exposure_of(m)
+        if exposed:
+            warn(f"fleet {m.fleet}: Zenoh {', '.join(exposed)} (--allow-non-loopback): "
+                 "any host that reaches it can talk to this fleet"
+                 + ("" if m.key_file else "; without --fleet-key it trusts them all"))
 
 
 def sim_tau0(member, h0_s: float) -> float:
@@ -117,6 +158,7 @@ def open_member(args, cfg, clock):
     m = member_config(args, cfg)
     if not m.enabled:
         return None
+    say_exposure(m)
     try:
         member = FleetMember(m, clock, clock_offset_s=args.clock_offset or 0.0,
                              clock_drift_ppm=args.clock_drift_ppm or 0.0,

@@ -1,25 +1,34 @@
 """`bfly run`'s decisions before the first tick, each said in one line at the start.
 
 - The encoder watchdog (`encoder_watchdog`): how old the newest encoder sample may be
-  before the robot stops. 3 control periods (6 ms at 500 Hz) where the loop's clock cannot
-  be held up by the host: the simulated clock, or the loop at real-time priority; without
-  real time `NON_REALTIME_ENCODER_STALE_S` (0.1 s, the drive's own command watchdog of
-  docs/lab.md): a process under the normal scheduler - its CAN receive thread, or a
-  simulated drive's process - is descheduled for several ms on a busy host, and the
-  README's HIL pair stopped on "encoder stale ... 6.3 ms (limit 6.00 ms)" in most runs on a
-  quiet 2-core host. `--encoder-stale-periods N` sets it outright.
+  before the robot stops. 3 control periods (6 ms at 500 Hz) on the simulated clock (no
+  host stalls there); on the host's clock `REALTIME_ENCODER_STALE_S` (0.1 s, the drive's
+  own command watchdog of docs/lab.md), real time or not: the README's HIL pair stopped on
+  "encoder stale ... 6.3 ms (limit 6.00 ms)" in most runs on a quiet 2-core host, and with
+  both processes at SCHED_FIFO on a loaded one still (6.7 ms: the loopback TCP and the
+  sender are not all real time); this VM stalls a process for 20-50 ms at times.
+  `--encoder-stale-periods N` sets it outright (3 for a rig on a PREEMPT_RT kernel).
 - The drive's latched errors (`inspect_drive`): read before anything is cleared (the
   first heartbeat's Axis_Error, Get_Error's Active_Errors and Disarm_Reason). A
   WATCHDOG_TIMER_EXPIRED alone - what a controller leaves that went away without
   disarming - is cleared and said; anything else refuses to arm (`DriveRefused`, exit 4)
   unless `--clear-errors`, which clears and says what it cleared.
+- Real time (`realtime_default`): with a real drive (`--backend can` / `servo`: the rig,
+  or the README's pair with `bfly sim-robot`) and neither --realtime / --no-realtime nor
+  `[realtime] enabled` in the TOML, the loop takes real time where this user may
+  (SCHED_FIFO at `[realtime] priority` permitted: root, or an rtprio limit): on a 2-core
+  host under the normal scheduler the loop runs 10-20 ms late at p99 while other work
+  runs, and the robot falls off its orbit. Said in one line either way.
 """
 from __future__ import annotations
 
-#: the encoder age limit of a loop that does not run at real-time priority, s
-NON_REALTIME_ENCODER_STALE_S = 0.1
-#: the periods of the encoder age limit where the loop's clock cannot be held up
-REALTIME_STALE_PERIODS = 3.0
+import os
+import threading
+
+#: the encoder age limit of a loop on the host's clock, s
+REALTIME_ENCODER_STALE_S = 0.1
+#: the periods of the encoder age limit on the simulated clock
+SIM_STALE_PERIODS = 3.0
 
 
 class DriveRefused(Exception):
@@ -29,20 +38,54 @@ class DriveRefused(Exception):
 def encoder_watchdog(stale_periods: float | None, rate_hz: float, simulated: bool,
                      applied: dict) -> tuple[float, str]:
     """(periods, the start-up line) of the encoder age limit: stale_periods if given, else
-    3 periods on a simulated clock or with the loop at SCHED_FIFO/RR (`applied`: the
-    real-time report's `applied`), else NON_REALTIME_ENCODER_STALE_S (see module doc)."""
+    3 periods on a simulated clock, else REALTIME_ENCODER_STALE_S (module doc); `applied`
+    (the real-time report's) is named in the line."""
     period_ms = 1e3 / rate_hz
     if stale_periods is not None:
         p, why = float(stale_periods), "--encoder-stale-periods"
     elif simulated:
-        p, why = REALTIME_STALE_PERIODS, "3 periods: the simulated clock"
-    elif applied.get("sched_policy") in ("SCHED_FIFO", "SCHED_RR"):
-        p, why = REALTIME_STALE_PERIODS, f"3 periods: the loop runs at {applied['sched_policy']}"
+        p, why = SIM_STALE_PERIODS, "3 periods: the simulated clock"
     else:
-        p = max(REALTIME_STALE_PERIODS, NON_REALTIME_ENCODER_STALE_S * rate_hz)
-        why = ("the loop is not real time (--realtime / [realtime] enabled for 3 periods; "
-               "--encoder-stale-periods to choose)")
+        p = max(SIM_STALE_PERIODS, REALTIME_ENCODER_STALE_S * rate_hz)
+        pol = applied.get("sched_policy") or "the normal scheduler"
+        why = (f"the host's clock, the loop at {pol}: the drive's own watchdog; "
+               "--encoder-stale-periods to choose")
     return p, f"encoder watchdog {p * period_ms:.3g} ms ({why})"
+
+
+def fifo_allowed(priority: int) -> str | None:
+    """None if this process may run a thread at SCHED_FIFO `priority` (tried in a
+    throw-away thread), else why not."""
+    result: dict = {}
+
+    def probe():
+        try:
+            os.sched_setscheduler(0, os.SCHED_FIFO, os.sched_param(priority))
+        except (OSError, AttributeError) as exc:
+            result["err"] = str(exc)
+    th = threading.Thread(target=probe, name="bfly-rt-probe")
+    th.start()
+    th.join()
+    return result.get("err")
+
+
+def realtime_default(args, lab, config_sets_enabled: bool):
+    """(lab, the start-up line or None): the module doc's default. config_sets_enabled:
+    the TOML has `[realtime] enabled`."""
+    import dataclasses
+    if args.backend not in ("can", "servo") or getattr(args, "realtime", None) is not None \
+            or config_sets_enabled or lab.realtime.enabled:
+        return lab, None
+    prio = lab.realtime.priority
+    why = fifo_allowed(prio)
+    if why is not None:
+        return lab, (f"not real time: SCHED_FIFO {prio} not permitted ({why}; docs/lab.md, "
+                     "Real time)")
+    rt = dataclasses.replace(lab.realtime, enabled=True)
+    who = "root" if os.geteuid() == 0 else "rtprio limit"
+    return (dataclasses.replace(lab, realtime=rt),
+            f"real time by default: SCHED_FIFO {prio} is permitted ({who}); --no-realtime or "
+            "[realtime] enabled = false to run without")
 
 
 def _poll(driver, clock, until, wait_s: float):
@@ -98,4 +141,5 @@ def _clean(driver):
     return True if s is not None and s.error_code == 0 else None
 
 
-__all__ = ["encoder_watchdog", "inspect_drive", "DriveRefused", "NON_REALTIME_ENCODER_STALE_S"]
+__all__ = ["encoder_watchdog", "inspect_drive", "DriveRefused", "REALTIME_ENCODER_STALE_S",
+           "realtime_default", "fifo_allowed"]

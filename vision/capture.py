@@ -26,6 +26,7 @@ from __future__ import annotations
 
 import math
 import os
+import stat
 import re
 import threading
 import time
@@ -109,6 +110,22 @@ def settings_problems(settings: list[Setting], cfg: "CaptureConfig") -> tuple[li
     return warn, err
 
 
+def file_source_problem(path: str) -> str | None:
+    """Why a video file or device path cannot be a capture source without blocking, or
+    None: missing, a directory, a FIFO or socket (OpenCV's open blocks on a FIFO until a
+    writer comes). Regular files and character devices (/dev/video0) are fine."""
+    try:
+        mode = os.stat(path).st_mode
+    except OSError:
+        return f"video source not found: {path}"
+    for test, what in ((stat.S_ISFIFO, "a FIFO"), (stat.S_ISSOCK, "a socket"),
+                       (stat.S_ISDIR, "a directory")):
+        if test(mode):
+            return (f"video source {path} is {what}, not a video file or camera device "
+                    "(for a live stream use a device index or a GStreamer pipeline)")
+    return None
+
+
 def open_capture(source: str, backend: str = "auto") -> tuple[cv2.VideoCapture, str]:
     """Open a VideoCapture for a device index, file or GStreamer pipeline.
 
@@ -127,8 +144,9 @@ def open_capture(source: str, backend: str = "auto") -> tuple[cv2.VideoCapture, 
             raise HalError("GStreamer pipeline given but this OpenCV has no GStreamer support")
         cap, kind = cv2.VideoCapture(s, cv2.CAP_GSTREAMER), "gstreamer"
     else:
-        if not os.path.exists(s):
-            raise HalError(f"video source not found: {s}")
+        problem = file_source_problem(s)
+        if problem:
+            raise HalError(problem)
         cap, kind = cv2.VideoCapture(s, api if backend in ("auto", "ffmpeg") else cv2.CAP_ANY), "file"
     if not cap.isOpened():
         cap.release()

@@ -10,7 +10,6 @@ import argparse
 import csv
 import math
 import sys
-from pathlib import Path
 
 import cv2
 import numpy as np
@@ -195,8 +194,10 @@ def _track(args, BallTracker, TrackerConfig) -> int:
     if args.encoder_log and calib is None:
         raise ValueError("--encoder-log needs --calib (varphi needs plane positions)")
     enc = read_encoder_log(args.encoder_log) if args.encoder_log else None
-    if not Path(args.video).exists():
-        raise ValueError(f"video not found: {args.video}")
+    from vision.capture import file_source_problem
+    problem = file_source_problem(args.video)
+    if problem:
+        raise ValueError(problem)
     cap = cv2.VideoCapture(args.video)
     if not cap.isOpened():
         raise ValueError(f"cannot open video {args.video}")

@@ -90,6 +90,18 @@ def test_key_file_permissions(tmp_path):
         load_fleet_key(str(tmp_path))
 
 
+def test_a_guessable_key_and_a_fifo_are_refused(tmp_path):
+    """Issue 24 bugs 7 and 8: 32 bytes of one repeated character were accepted; a FIFO
+    blocked the open until something wrote to it."""
+    for data in (b"a" * 32, b"ab" * 16, b"0123456" * 5):
+        with pytest.raises(FleetKeyError, match="distinct byte values"):
+            load_fleet_key(_key_file(tmp_path / "weak.key", data=data))
+    assert load_fleet_key(_key_file(tmp_path / "phrase.key", data=b"correct horse battery staple"))
+    os.mkfifo(tmp_path / "fifo.key", 0o600)
+    with pytest.raises(FleetKeyError, match="regular"):      # at once, no writer needed
+        load_fleet_key(str(tmp_path / "fifo.key"))
+
+
 # --------------------------------------------------------------------------- exchange
 RATE = 60.0
 
@@ -202,3 +214,25 @@ def test_bfly_run_fleet_key_option_and_config_refuse_a_loose_key(tmp_path, capsy
     assert main(base + ["--config", str(cfg)]) == 2
     assert "group/others" in capsys.readouterr().err
     assert not (tmp_path / "t.csv").exists()
+
+
+def test_a_fleet_half_keyed_is_uncoupled_and_says_so():
+    """Issue 24 bug 7: robot 1 with the key, robot 0 without: robot 0 took robot 1's tagged
+    messages (it followed the keyed robot, which refused it) with nothing on stderr. Now
+    each refuses the other's messages, counted, and its FleetWatch warns once."""
+    from firmware_py.fleet_watch import FleetWatch
+    unkeyed, keyed = Robot(0, None, 100), Robot(1, KEY, 111)
+    for k in range(30):
+        t = k / RATE
+        assert not unkeyed.ex.on_message(keyed.send(t), t + 0.002)
+        assert not keyed.ex.on_message(unkeyed.send(t), t + 0.002)
+    assert unkeyed.ex.rejected() == {"keyed_sender": 30}
+    assert keyed.ex.rejected() == {"unauthenticated": 30}
+    assert unkeyed.ex.active_peers(t) == () and keyed.ex.active_peers(t) == ()
+    for robot, words in ((unkeyed, "this one without"), (keyed, "runs without --fleet-key")):
+        told = []
+        watch = FleetWatch(robot.ex, agent=None, warn=told.append)
+        for k in range(3):
+            watch.sample(k)
+        assert len(told) == 1 and words in told[0] and told[0].startswith("30 "), told
+        assert watch.report()["key_warnings"] == told

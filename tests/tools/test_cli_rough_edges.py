@@ -64,6 +64,11 @@ def here(tmp_path, monkeypatch):
     Path("existing.json").write_text("{}\n")
     Path("report_file").write_text("a file where a directory is expected\n")
     os.mkfifo("fifo")
+    os.mkfifo("key.fifo", 0o600)
+    Path("any.json5").write_text('{listen: {endpoints: ["tcp/0.0.0.0:7447"]}}\n')
+    Path("mcast.json5").write_text('{listen: {endpoints: ["tcp/127.0.0.1:7447"]}, '
+                                   'scouting: {multicast: {enabled: true}}}\n')
+    Path("nolisten.json5").write_text('{connect: {endpoints: ["tcp/127.0.0.1:7447"]}}\n')
     os.symlink("existing.json", "link.json")
     _full_device("full")
     yield tmp_path
@@ -212,6 +217,25 @@ CASES = [
      "--square-m"),
     ("track --ball-radius-px 0", ["track", "v.avi", "--ball-radius-px", "0", "--csv", "o.csv"],
      "--ball-radius-px"),
+    # isolation weakened without a word (issue 24, bug 7): a Zenoh file that listens on every
+    # interface, joins multicast, or leaves Zenoh's all-interfaces default listen endpoint
+    ("run --zenoh-config 0.0.0.0", ["run", "--backend", "sim", "--clock", "wall", "--fleet", "f",
+                                    "--zenoh-config", "any.json5"], "listens on tcp/0.0.0.0:7447"),
+    ("run --zenoh-config multicast", ["run", "--backend", "sim", "--clock", "wall", "--fleet", "f",
+                                      "--zenoh-config", "mcast.json5"], "multicast scouting on"),
+    ("run --zenoh-config no listen", ["run", "--backend", "sim", "--clock", "wall", "--fleet", "f",
+                                      "--zenoh-config", "nolisten.json5"], "listens on tcp/[::]:0"),
+    # hangs on FIFOs (bug 8)
+    ("run --fleet-key FIFO", ["run", "--backend", "sim", "--clock", "wall", "--fleet", "f",
+                              "--zenoh-listen", "tcp/127.0.0.1:7447", "--fleet-key", "key.fifo"],
+     "not a regular file"),
+    ("fleet --fleet-key FIFO", ["fleet", "--fleet-key", "key.fifo"], "not a regular file"),
+    # fleet names: '/' never reached the monitor, '*' / '#' published on a wildcard (bug 11)
+    ("run --fleet-name a/b", ["run", "--backend", "sim", "--fleet-name", "a/b"], "--fleet-name"),
+    ("run --fleet-name *", ["run", "--backend", "sim", "--fleet-name", "*"], "--fleet-name"),
+    ("fleet --fleet-name #", ["fleet", "--fleet-name", "#"], "--fleet-name"),
+    ("run --fleet **", ["run", "--backend", "sim", "--fleet", "**"], "--fleet"),
+    ("monitor --fleet a/b", ["monitor", "--fleet", "a/b"], "--fleet"),
     # a refused CAN start leaves no telemetry file
     ("run: refused CAN start", ["run", "--backend", "can", "--can-interface", "slcan", "--can-channel",
                                 f"socket://127.0.0.1:{PORT}", "--telemetry", "can_tel.csv", "--quiet"],

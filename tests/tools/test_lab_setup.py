@@ -244,3 +244,19 @@ def test_realtime_checks_report_kernel_and_privileges():
     if os.geteuid() == 0:
         assert checks["rt privileges"].status == "PASS"
 
+
+
+def test_realtime_settings_the_host_cannot_give_are_not_a_pass():
+    """Issue 24 bug 11: cpu_affinity [64] on a 2-CPU host and priority 99 were PASS."""
+    def settings(**kw):
+        lab = LabSetup(MotorSection(), CanSection(), CameraSection(), RealtimeConfig(enabled=True, **kw))
+        return {c.name: c for c in realtime_checks(lab)}["rt settings"]
+    usable = sorted(os.sched_getaffinity(0))
+    far = settings(cpu_affinity=(64 + usable[-1],))
+    assert far.status == "FAIL" and f"[{64 + usable[-1]}] not on this host" in far.value, far
+    assert f"cpu_affinity = [{usable[-1]}]" in far.fix
+    top = settings(priority=99)
+    assert top.status == "WARN" and "above the kernel's threaded interrupts" in top.value, top
+    assert "priority = 50" in top.fix
+    ok = settings(priority=50, cpu_affinity=(usable[-1],))
+    assert ok.status == "PASS" and f"usable CPUs {usable}" in ok.value, ok

@@ -154,3 +154,21 @@ def test_bfly_track_offline(tmp_path, video, capsys):
     assert rc == 1 and "missing key" in capsys.readouterr().err
     rc = track_main([path, "--csv", str(out)])
     assert rc == 1 and "--ball-radius-px" in capsys.readouterr().err
+
+
+@pytest.mark.timeout(20)
+def test_a_fifo_or_directory_source_is_refused_without_blocking(tmp_path, video, no_thread_leak, capsys):
+    """Issue 24 bug 8: a [camera] source FIFO blocked OpenCV's open until a writer came."""
+    import os
+    _, r, _ = video
+    os.mkfifo(tmp_path / "cam.fifo")
+    for src, what in ((tmp_path / "cam.fifo", "a FIFO"), (tmp_path, "a directory")):
+        s = CameraBallSensor(CaptureConfig(source=str(src)), r.camera)
+        t0 = time.monotonic()
+        with pytest.raises(HalError, match=what):
+            s.open()
+        assert time.monotonic() - t0 < 1.0
+        s.close()
+    assert track_main([str(tmp_path / "cam.fifo"), "--ball-radius-px", "5",
+                       "--csv", str(tmp_path / "o.csv")]) == 1
+    assert "is a FIFO" in capsys.readouterr().err
