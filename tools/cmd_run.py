@@ -335,6 +335,8 @@ def _run_loop(args, lc, lcfg, lab, prog, clock, driver, ball, loop_ctl, sink, me
                     if recording is not None:     # after the CSV exists: it follows that file
                         recording.start()
                     res = ControlLoop(driver, ball, clock, loop_ctl, lcfg, tel, sink=sink).run()
+                    if callable(getattr(clock, "report", None)):      # --clock wall's pacing
+                        guards["paced_clock"] = clock.report()
                     return res, dict(rt.as_dict(), **guards)
                 finally:
                     rt.restore()
@@ -443,7 +445,8 @@ def _finish(args, lc, table, truth, result, rt: dict, fleet_rep, prog, rec_summa
     """The run's JSON, plot and summary; returns its exit code."""
     m = _run_metrics(args, lc, truth, result, fleet_rep)
     _note_recording(m, rec_summary, args, prog)
-    guards = {k: rt.pop(k) for k in ("encoder_watchdog_s", "encoder_watchdog", "drive_errors")}
+    guards = {k: rt.pop(k) for k in ("encoder_watchdog_s", "encoder_watchdog", "drive_errors",
+                                     "paced_clock") if k in rt}
     m.update(guards, realtime=rt)
     if args.plot:
         _plot(args, table, m)
@@ -482,6 +485,12 @@ def _print_summary(m: dict, fleet_rep, result) -> None:
     from tools.cmd_sim import format_metrics
     m2 = dict(m, speed_x_realtime=None, divergence_reason=m["stop_reason"] if m["diverged"] else None)
     print(format_metrics(m2))
+    pc = m.get("paced_clock")
+    if pc:
+        print(f"paced clock      at most {pc['behind_max_ms']:.1f} ms behind the wall clock "
+              f"({pc['ticks_behind_1ms']} of {pc['ticks']} ticks > 1 ms behind, "
+              f"{pc['behind_end_ms']:.1f} ms at the end); the loop's timing is on the "
+              "simulated clock")
     if fleet_rep is not None:
         print(f"fleet: {fleet_rep['fleet']} robot {fleet_rep['robot_id']} "
               f"({fleet_rep['scheme']}), active peers {fleet_rep['active_peers']}, "
