@@ -19,8 +19,7 @@ counted by reason:
 1. schema (`decode`): length, magic, version, flags, status, fleet-name charset, finite
    and in-range numbers (|tau| <= 1e9 s, |sender time| <= 1e12 s, 0 <= dtau_dt <= 100);
    with a key: the tag (`unauthenticated` without one, `bad_mac` if it does not verify);
-   without a key a tagged message is `keyed_sender` (a fleet half keyed would otherwise
-   run half coupled: the unkeyed robots following the keyed ones, which ignore them);
+   without one a tagged message is `keyed_sender` (a fleet half keyed is not half coupled);
 2. flood (`on_message`, before decoding): token buckets per claimed robot id (rate
    `flood_factor * publish_rate_hz`) and for the whole fleet, so a 10 kHz flood costs one
    bucket update per message;
@@ -62,9 +61,8 @@ contributing, and its stream is *verified*: its tau has advanced at a plausible 
 at least `rate_baseline_s` (so a new, restarted or rebased stream counts after 0.25 s).
 
 A robot that restarts (a new boot id while the old stream stops) is accepted at once (a
-fresh stream; with a key, if its sender time is later than the old stream's). A stream silent for
-`resync_after_s`, or whose liveliness token went away,
-starts afresh too (no consistency check against its old messages). Without authentication
+fresh stream; with a key, if its sender time is later than the old stream's). A stream silent
+for `resync_after_s`, or whose liveliness token went away, starts afresh too. Without authentication
 a peer that forges messages under another robot's id can at worst get that id dropped
 (flagged untrusted) or have single messages ignored; it cannot move the id's tau
 arbitrarily without passing the rate checks. (Measured, issue 16: reusing a robot's boot id
@@ -84,24 +82,20 @@ from dataclasses import dataclass
 from typing import Callable
 
 from firmware_py.fleet_config import FleetConfig
-from firmware_py.fleet_peer import (PeerStream, TokenBucket, accept, clock_check, last_of,
-                                    pair_check, pending_msg, rate_check, saw, sequence_check,
-                                    stale_boot)
-from firmware_py.fleet_wire import (MESSAGE_MAX, ROBOT_ID_MAX, U32_MAX, MessageRejected,
-                                    PeerStatus, SelfTimeMessage, decode, encode, peek_robot_id,
-                                    peek_tagged)
+from firmware_py.fleet_peer import (PeerStream, TokenBucket, accept, clock_check, last_of, pair_check, pending_msg,
+                                    rate_check, saw, sequence_check, stale_boot)
+from firmware_py.fleet_wire import (MESSAGE_MAX, ROBOT_ID_MAX, U32_MAX, MessageRejected, PeerStatus, SelfTimeMessage,
+                                    decode, encode, peek_robot_id, peek_tagged)
 from firmware_py.reference import PeerTaus
 
 Sender = Callable[[bytes, float], None]
 """send(payload, now): hand one encoded message to the transport; must not block."""
 
 REJECT_REASONS = (
-    "bad_type", "too_short", "bad_length", "bad_magic", "bad_version", "bad_flags",
-    "bad_status", "bad_fleet_name", "non_finite", "out_of_range", "flood", "wrong_fleet",
-    "key_mismatch", "own_id_conflict", "replay", "seq_jump", "sender_clock",
-    "implausible_rate", "duplicate_id", "inconsistent_stream", "untrusted", "bad_key",
-    "bad_time", "internal_error", "unauthenticated", "bad_mac", "same_boot_id", "stale_boot",
-    "keyed_sender")
+    "bad_type", "too_short", "bad_length", "bad_magic", "bad_version", "bad_flags", "bad_status", "bad_fleet_name",
+    "non_finite", "out_of_range", "flood", "wrong_fleet", "key_mismatch", "own_id_conflict", "replay", "seq_jump",
+    "sender_clock", "implausible_rate", "duplicate_id", "inconsistent_stream", "untrusted", "bad_key", "bad_time",
+    "internal_error", "unauthenticated", "bad_mac", "same_boot_id", "stale_boot", "keyed_sender")
 
 
 @dataclass(frozen=True, slots=True)
@@ -280,7 +274,7 @@ class FleetExchange:
         if self.key:
             return self._on_keyed_message(data, now, key_robot_id)
         rid = peek_robot_id(data) if isinstance(data, (bytes, bytearray, memoryview)) else None
-        if rid is not None and peek_tagged(data):
+        if rid is not None and peek_tagged(data):             # a keyed robot's: not for us
             return self._reject("keyed_sender")
         if rid is not None and len(data) <= MESSAGE_MAX:
             if not self._fleet_bucket.take(now):

@@ -197,17 +197,6 @@ def _realtime(args, lab, prog, driver, ball, member, locked=None):
     return rep
 
 
-def _lab_with_realtime(args, lab, prog):
-    """The lab setup with `tools.run_guards.realtime_default` applied (said in one line)."""
-    from gains.config_validation import load_toml
-    from tools.run_guards import realtime_default
-    sets = bool(args.config) and "enabled" in load_toml(args.config).get("realtime", {})
-    lab, line = realtime_default(args, lab, sets)
-    if line:
-        prog(f"run: {line}")
-    return lab
-
-
 def _lab_dict(lab) -> dict:
     from gains.config_validation import to_dict
     return {name: to_dict(getattr(lab, name))
@@ -403,8 +392,10 @@ def run(args) -> int:
     if in_fleet and args.backend == "sim" and args.camera == "render":
         raise ConfigError("a simulated fleet robot has the ideal ball channel (tools.wiring: 'direct' parts)")
     args.camera = args.camera or ("ideal" if in_fleet and args.backend == "sim" else "render")
-    lab = _lab_with_realtime(args, lab_setup(args, cfg), prog)
+    lab = lab_setup(args, cfg)
     clock, driver, ball, truth, ctl, loop_ctl, member = _build(args, cfg, table, lc, lab)
+    from tools.run_guards import lab_with_realtime
+    lab = lab_with_realtime(args, lab, prog)         # once every option was accepted
     Path(args.telemetry).parent.mkdir(parents=True, exist_ok=True)
     prog(f"run: backend {args.backend}, law {lc.law}, h0 = {args.h0:g} s, {args.rate:g} Hz, "
          f"{args.duration:g} s; telemetry {args.telemetry}"

@@ -88,6 +88,16 @@ def realtime_default(args, lab, config_sets_enabled: bool):
             "[realtime] enabled = false to run without")
 
 
+def lab_with_realtime(args, lab, prog):
+    """The lab setup with `realtime_default` applied (said in one line by prog)."""
+    from gains.config_validation import load_toml
+    sets = bool(args.config) and "enabled" in load_toml(args.config).get("realtime", {})
+    lab, line = realtime_default(args, lab, sets)
+    if line:
+        prog(f"run: {line}")
+    return lab
+
+
 def _poll(driver, clock, until, wait_s: float):
     """Read the driver until until() gives a value (returned) or wait_s passed (None)."""
     t_end = clock.now() + wait_s
@@ -142,4 +152,4 @@ def _clean(driver):
 
 
 __all__ = ["encoder_watchdog", "inspect_drive", "DriveRefused", "REALTIME_ENCODER_STALE_S",
-           "realtime_default", "fifo_allowed"]
+           "realtime_default", "fifo_allowed", "lab_with_realtime"]

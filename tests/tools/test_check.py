@@ -71,7 +71,7 @@ def _run_cli(robot, tmp, *extra):
     p = subprocess.run(BFLY + ["run", "--backend", "can", "--can-interface", "slcan", "--can-channel",
                                f"socket://127.0.0.1:{robot['tcp']}", "--ball", "udp", "--ball-listen",
                                f"127.0.0.1:{robot['udp']}", "--h0", "0", "--duration", "0.5",
-                               "--no-stream", "--quiet", "--telemetry", str(tel), *extra],
+                               "--no-stream", "--quiet", "--no-realtime", "--telemetry", str(tel), *extra],
                        cwd=ROOT, capture_output=True, text=True, timeout=120)
     return p.returncode, p.stderr, tel.exists()
 
@@ -133,7 +133,10 @@ def _start(names):
         r = {"tcp": _free_port(), "udp": _free_port(socket.SOCK_DGRAM)}
         procs.append(subprocess.Popen(
             BFLY + ["sim-robot", "--listen", f"127.0.0.1:{r['tcp']}", "--ball-send",
-                    f"127.0.0.1:{r['udp']}", "--duration", "90"] + ROBOTS[name],
+                    f"127.0.0.1:{r['udp']}", "--duration", "90",
+                    # two robots and their checks at once on 2 cores: normal scheduling, as
+                    # before the simulated robot took real time by default (issue 24.10)
+                    "--rt-priority", "0"] + ROBOTS[name],
             cwd=ROOT, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True))
         robots[name] = r
     for p in procs:
