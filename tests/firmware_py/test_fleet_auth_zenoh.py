@@ -6,8 +6,9 @@ ids, replays of captured messages, under other robots' keys, altered copies). Th
 is refused and counted by every robot, no id is flagged, and the robots stay
 synchronized (spread < 0.02 s). A key file readable by others is refused.
 
-Without a key the same attack takes the fleet off sync: `python -m tests.firmware_py.test_fleet_auth_zenoh`
-runs both and prints the spreads (the numbers in docs/faults.md)."""
+Without a key the same attack takes the fleet off sync:
+`PYTHONPATH=tests python tests/firmware_py/test_fleet_auth_zenoh.py` runs both and prints
+the spreads (the numbers in docs/faults.md)."""
 from __future__ import annotations
 
 import json

@@ -8,7 +8,7 @@ python-can virtual bus to the simulated ODrive turning the simulated plant, the 
 through the ideal delayed channel or rendered images + the real tracker - with the fault
 hooks of `fault_injection` (tests/fault_injection.py) in between. Everything runs on one SimClock at 500 Hz.
 
-`python -m tests.test_faults_hal` prints the measured numbers of docs/faults.md as JSON
+`PYTHONPATH=tests python tests/system/test_faults_hal.py` prints the measured numbers of docs/faults.md as JSON
 (the same functions the tests assert on).
 """
 from __future__ import annotations
@@ -480,7 +480,7 @@ def test_fault_inside_the_law_stops_at_once(tmp_path, mode, code, words):
 
 # --------------------------------------------------------------------------- report
 def measured_numbers(tmp_path) -> dict:
-    """The numbers docs/faults.md quotes (run: python -m tests.test_faults_hal)."""
+    """The numbers docs/faults.md quotes (run: PYTHONPATH=tests python tests/system/test_faults_hal.py)."""
     out = {}
     for key, m in (("silent_bus", measure_silent_bus(tmp_path)),
                    ("drive_error", measure_drive_error(tmp_path)),

@@ -9,7 +9,7 @@ the loop (500 Hz) stops when none arrived for 3 periods (6 ms), i.e. when 6 fram
 row are lost: probability p^6 per tick, so a false stop every 1 / (500 p^6) s on average
 (p = 5 %: 35 h; 10 %: 33 min; 20 %: 31 s; 30 %: 2.7 s). The heartbeat watchdog (300 ms at
 20 Hz: 6 heartbeats in a row) trips at similar rates. The law itself converges at 50 %
-loss (watchdogs relaxed). `python -m tests.test_faults_loss` runs the seeded sweep quoted
+loss (watchdogs relaxed). `PYTHONPATH=tests python tests/system/test_faults_loss.py` runs the seeded sweep quoted
 in docs/faults.md.
 """
 from __future__ import annotations

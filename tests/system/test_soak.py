@@ -22,7 +22,7 @@ simulated plant's ground truth):
 - the run reaches its end (no fault here may stop it) and keeps its schedule.
 
 Suite default: 60 simulated seconds (seeded). Longer:
-    python -m tests.test_soak --hours 1 [--seed N] [--camera render]
+    PYTHONPATH=tests python tests/system/test_soak.py --hours 1 [--seed N] [--camera render]
 or BFLY_SOAK_S=3600 pytest tests/system/test_soak.py. The report prints the wall time.
 """
 from __future__ import annotations
@@ -356,7 +356,7 @@ def test_soak_with_random_faults(tmp_path, record_property):
 
 
 def main(argv=None) -> int:
-    p = argparse.ArgumentParser(prog="python -m tests.test_soak", description=__doc__,
+    p = argparse.ArgumentParser(prog="tests/system/test_soak.py", description=__doc__,
                                 formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("--hours", type=float, default=None, help="simulated hours")
     p.add_argument("--seconds", type=float, default=None, help="simulated seconds")
