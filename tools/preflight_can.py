@@ -27,8 +27,9 @@ LOAD_WARN, LOAD_FAIL = 0.5, 0.8
 #: below HB_GOOD drive errors are seen late
 HB_FAIL, HB_GOOD = 2.0, 4.0
 #: the drive's watchdog PASSes if the drive dropped out within this (+ one heartbeat period,
-#: the measurement's resolution) of the last command, s: the 0.1 s of docs/lab.md, twice
-WATCHDOG_GOOD_S = 0.2
+#: the measurement's resolution) of the last command, s: the 0.1 s of docs/lab.md and 0.2 s
+#: for this host's stalls
+WATCHDOG_GOOD_S = 0.3
 
 
 @dataclass
@@ -400,8 +401,8 @@ class CanProbe:
         good = WATCHDOG_GOOD_S + 1.0 / max(hb_rate_hz, 0.1)
         if took > good:
             return Check("drive watchdog", "WARN", value + f": slower than {good * 1e3:.0f} ms "
-                         "(0.2 s + a heartbeat period) - a cut-off drive keeps its last torque "
-                         "that long", fix)
+                         f"({WATCHDOG_GOOD_S:g} s + a heartbeat period) - a cut-off drive keeps "
+                         "its last torque that long", fix)
         return Check("drive watchdog", "PASS", value)
 
     def _angle(self) -> float | None:

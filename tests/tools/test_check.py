@@ -235,7 +235,7 @@ def test_latched_drive_error_fails_the_check_and_is_not_cleared(results):
 
 def test_a_slow_drive_watchdog_is_a_warn_not_a_pass(results):
     """Issue 24 bug 13: 581 ms measured for a 0.1 s watchdog was a PASS. The simulated
-    drive's default real-time watchdog is 0.5 s: slower than 0.2 s + a heartbeat period."""
+    drive's default real-time watchdog is 0.5 s: slower than 0.3 s + a heartbeat period."""
     rc, c = results["after_clear"]
     w = c["drive watchdog"]
     assert w["status"] == "WARN" and "slower than" in w["value"], w
