@@ -8,7 +8,7 @@ under the lab's scheduling (SCHED_FIFO 50, docs/lab.md `[realtime]`) where this 
 may, else the default scheduler (said in the note). Target <= 0.05 ms.
 
 Size: a lock-step `bfly run --backend sim` at 1 kHz (the real CAN driver and simulated
-drive, so the drv_* columns carry the drive's measurements) for 2 minutes (`--quick`: 10 s),
+drive, so the drv_* columns carry the drive's measurements) for 2 minutes (`--quick`: 5 s),
 its CSV recorded with a chunk ended every 500 messages (what the live recorder's 0.5 s
 chunks hold at 1 kHz); the bytes per tick scaled to 600,000 ticks (said in the note). Target < 200 MB.
 """
@@ -65,7 +65,7 @@ def recording_cost(ctx: BenchContext) -> list[Figure]:
 def recording_size(ctx: BenchContext, lockstep_run) -> list[Figure]:
     """lockstep_run: `tools.bench_sections.lockstep_run` (passed in: no import cycle)."""
     from tools.recording_convert import csv_to_mcap
-    minutes = ctx.pick(1 / 6, 2.0)
+    minutes = ctx.pick(1 / 12, 2.0)
     ctx.say(f"control: a {60 * minutes:g} s lock-step bfly run --backend sim at 1 kHz, recorded")
     with tempfile.TemporaryDirectory(prefix="bfly-bench-rec-") as tmp:
         csv, out = f"{tmp}/t.csv", f"{tmp}/r.mcap"

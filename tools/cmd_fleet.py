@@ -181,8 +181,6 @@ def run(args) -> int:
     table = load_table(args, cfg)
     fc = fleet_sim_config(args)
     _check_fleet_key(args)
-    from tools.fleet_record import refuse_lockstep
-    refuse_lockstep(args)
     if not args.lockstep:
         _check_processes(args, fc)
     prog = Progress(quiet=args.quiet)
@@ -221,6 +219,13 @@ def _run_fleet(args, fc, lc, table, cfg, prog):
         from firmware_py.estimate import EstimatorConfig
         # --torque-comp 0: the estimator without its torque observer too (the law as in the paper)
         est = EstimatorConfig(torque_observer_tau_s=0.0) if lc.torque_comp == 0 else EstimatorConfig()
+        if args.record:
+            from tools.fleet_record import LockstepRecorder, Observers
+            from tools.record_options import run_metadata
+            rec = LockstepRecorder(args.record, args.fleet_name or "lab", lc.torque_limit_nm,
+                                   {"bfly": run_metadata("fleet", args, cfg, lc)})
+            prog(f"recording {args.record}: channels /bfly/{args.fleet_name or 'lab'}/<id>/{{tick,log}}")
+            observer = Observers(observer, rec)
         res = run_fleet_lockstep(fc, table, lc, params=cfg.plant, disturbance=hostile,
                                  progress=prog, fleet=args.fleet_name or "lab", observer=observer,
                                  est_cfg=est)

@@ -31,12 +31,15 @@ CONTROL_KEYS = ("law_tick_median_us", "law_tick_p99_us", "controller_step_median
                 "can_rtt_slcan_mean_ms", "lateness_p50_500hz_ms", "lateness_p99_500hz_ms",
                 "lateness_max_500hz_ms", "overruns_500hz", "lateness_p99_1000hz_ms",
                 "slcan_garbage_no_terminator_1MB_ms", "slcan_garbage_random_1MB_ms",
-                "slcan_garbage_short_lines_1MB_ms")
+                "slcan_garbage_short_lines_1MB_ms", "lateness_p99_record_off_1khz_ms",
+                "lateness_p99_record_on_1khz_ms", "record_p99_cost_1khz_ms", "record_10min_1khz_mb",
+                "busy_bus_read_cost_virtual_unfiltered_us")
 #: figures with a target from the issues, and the target as printed
 TARGETS = {("gains", "synthesis_s"): "<= 2", ("gains", "synthesis_blas1_s"): "<= 2",
            ("gains", "lookup_median_us"): "<= 5",
            ("control", "law_tick_median_us"): "<= 20", ("control", "law_tick_p99_us"): "<= 60",
-           ("control", "lateness_p99_500hz_ms"): "<= 0.5"}
+           ("control", "lateness_p99_500hz_ms"): "<= 0.5",
+           ("control", "record_p99_cost_1khz_ms"): "<= 0.05", ("control", "record_10min_1khz_mb"): "<= 200"}
 
 
 

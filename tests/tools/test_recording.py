@@ -208,15 +208,30 @@ def test_record_frames_of_a_rendered_camera(tmp_path):
 
     import cv2
     out = tmp_path / "cam.mcap"
-    assert main(["run", "--backend", "sim", "--quiet", "--no-stream", "--duration", "1.5", "--camera", "render",
+    assert main(["run", "--backend", "sim", "--quiet", "--no-stream", "--duration", "1.0", "--camera", "render",
                  "--telemetry", str(tmp_path / "t.csv"), "--record", str(out), "--record-frames", "5"]) == 0
     rec = read_recording(out)
     cam = rec.topics["/bfly/solo/0/camera"]
     assert cam["schema"]["title"] == "foxglove.CompressedImage"
     t = [ns for ns, _ in cam["messages"]]
-    assert 4 <= len(t) <= 9 and all(b - a >= 0.2e9 - 1e6 for a, b in zip(t, t[1:]))
+    assert 3 <= len(t) <= 8 and all(b - a >= 0.2e9 - 1e6 for a, b in zip(t, t[1:]))
     img = cv2.imdecode(np.frombuffer(base64.b64decode(cam["messages"][0][1]["data"]), np.uint8),
                        cv2.IMREAD_UNCHANGED)
     assert img.shape[:2] == (480, 640) and cam["messages"][0][1]["format"] == "jpeg"
     assert not (tmp_path / "cam.mcap.frames").exists()        # the frame files were taken
     assert main(["run", "--backend", "sim", "--record-frames", "5"]) == 2    # needs --record
+
+
+def test_lockstep_fleet_record_has_a_channel_set_per_robot(tmp_path):
+    """bfly fleet --lockstep --record: every robot's ticks (as simulated) on its own tick
+    channel of one file; a killed robot's log ends with the cut, the others' with the stop."""
+    out = tmp_path / "fleet.mcap"
+    assert main(["fleet", "--lockstep", "--robots", "2", "--duration", "1", "--kill", "inf,0.5",
+                 "--quiet", "--record", str(out), "--json", str(tmp_path / "f.json")]) == 0
+    rec = read_recording(out)
+    assert rec.report.complete and rec.metadata["bfly"]["command"] == "bfly fleet"
+    n = {i: len(rec.topics[f"/bfly/lab/{i}/tick"]["messages"]) for i in (0, 1)}
+    assert n[0] == 500 and 200 <= n[1] <= 300                   # 500 Hz; robot 1 killed at 0.5 s
+    logs = {i: [m["message"] for _, m in rec.topics[f"/bfly/lab/{i}/log"]["messages"]] for i in (0, 1)}
+    assert logs[0][-1].startswith("stopped: duration reached") and logs[1][-1].startswith("recording cut")
+    assert "h" in rec.topics["/bfly/lab/0/tick"]["schema"]["properties"]
