@@ -69,8 +69,8 @@ class ExciteConfig:
         for k in ("duration_s", "torque_limit_nm", "speed_limit_rad_s", "amplitude_nm",
                   "hold_s", "chirp_f0_hz", "chirp_f1_hz"):
             require_positive(k, getattr(self, k))
-        if not self.speeds_rad_s or any(not (0 < v < self.speed_limit_rad_s)
-                                        for v in self.speeds_rad_s):
+        if self.experiment == "hold" and (not self.speeds_rad_s or any(
+                not (0 < v < self.speed_limit_rad_s) for v in self.speeds_rad_s)):
             raise ValueError(f"hold speeds must lie in (0, speed_limit_rad_s = "
                              f"{self.speed_limit_rad_s:g}), got {self.speeds_rad_s}")
 
