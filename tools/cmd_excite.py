@@ -130,9 +130,6 @@ def _check_backend_options(args) -> None:
     if given:
         raise ConfigError(f"--{given[0].replace('_', '-')} is {what} option, not for "
                           f"--backend {args.backend}")
-    if args.backend != "sim" and getattr(args, "record", None):
-        raise ConfigError("--record is for --backend sim; on the rig write the telemetry "
-                          "(--out) and convert it: bfly log convert OUT F.mcap")
 
 
 def _run_rig(args, cfg, ecfg) -> int:
@@ -148,10 +145,24 @@ def _run_rig(args, cfg, ecfg) -> int:
                       encoder_stale_periods=periods)
     meta = {"command": "bfly excite", "experiment": ecfg.experiment, "backend": args.backend,
             "excite": dict(vars(ecfg))}
-    res = run_on_rig(args, cfg, ecfg, lcfg,
-                     lambda probe: ExcitationController(ecfg, ball_probe=probe),
-                     lambda ctl: open_loop_telemetry(args.out, ctl, lcfg, metadata=meta),
-                     lambda: _confirm(ecfg, args.non_interactive))
+    recording = []
+
+    def open_telemetry(ctl):        # --record: the recorder process follows the CSV (as bfly run)
+        tel = open_loop_telemetry(args.out, ctl, lcfg, metadata=meta)
+        if args.record:
+            from tools.record_options import run_metadata
+            from tools.recording_live import LiveRecording
+            recording.append(LiveRecording(args.record, [(args.out, "solo", 0)], {"bfly": run_metadata(
+                "excite", args, cfg, None, lcfg, excite=meta["excite"])}).start())
+        return tel
+    try:
+        res = run_on_rig(args, cfg, ecfg, lcfg, lambda probe: ExcitationController(ecfg, ball_probe=probe),
+                         open_telemetry, lambda: _confirm(ecfg, args.non_interactive))
+    finally:
+        for r in recording:
+            rep = r.finish()
+            print(f"bfly excite: recording {args.record}: {rep.get('messages')} messages"
+                  + (f" (cut: {rep['cut']})" if rep.get("cut") else ""))
     if res is None:
         print("bfly excite: not started", file=sys.stderr)
         return 1

@@ -55,7 +55,7 @@ def test_on_the_rig_frame_only_refuses_the_ball_and_rolling_records(rig, tmp_pat
     assert not out.exists()
     out = tmp_path / "roll.csv"
     r = _excite(*rig, "--experiment", "rolling", "--duration", "1.5", "--rate", "200",
-                "--out", str(out))
+                "--out", str(out), "--record", str(tmp_path / "roll.mcap"))
     # the simulated robot's frame, held where the orbit left it, lets the ball roll off the
     # rim within about a second: then the loop's ball watchdog ends the run (zero torque)
     assert r.returncode == 0 or (r.returncode == 6 and "ball lost" in r.stdout), r.stderr + r.stdout
@@ -63,3 +63,10 @@ def test_on_the_rig_frame_only_refuses_the_ball_and_rolling_records(rig, tmp_pat
     seg = read_runs(out).segments[0]
     assert seg.duration_s > 0.5 and len(seg.cam_t_s) > 20
     assert np.max(np.abs(seg.torque_nm)) <= 0.03 + 1e-12         # the torque limit
+    # --record on the rig: the recorder followed the CSV while the experiment ran
+    from firmware_py.telemetry import read_telemetry
+    from tools.recording_read import read_recording
+    rec = read_recording(tmp_path / "roll.mcap")
+    assert rec.report.complete and rec.metadata["bfly"]["command"] == "bfly excite"
+    assert list(rec.series("/bfly/solo/0/tick", "tick")) == list(read_telemetry(out)["tick"])
+    assert len(rec.topics["/bfly/solo/0/drive"]["messages"]) > 0      # the drive's own measurements
