@@ -191,6 +191,8 @@ def run(args) -> int:
         atomic_write(args.json, json.dumps(results, indent=1, default=_json_default, allow_nan=False),
                      "--json")
         say(f"wrote {args.json}")
+    # a target FAIL is a measurement on this host, not an error: exit 1 only if a section
+    # could not run (README)
     return 1 if any(s["error"] for s in results["sections"].values()) else 0
 
 
