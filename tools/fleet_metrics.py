@@ -131,9 +131,11 @@ def _clock_metrics(cfg, series, events) -> dict:
             continue
         hi = np.abs(h[i])
         ok = np.where(np.isfinite(hi), hi, np.inf)
-        ts = _first_stays_below(t, ok, L, t_until, thr)
-        out["t_sync_to_schedule_s"][str(i)] = None if ts is None else ts - L
         fin = np.nonzero(np.isfinite(h[i]))[0]
+        # the window ends with the robot's record (the NaN after it is no data, not out of band)
+        end = min(t_until, float(t[fin[-1]]) + 2e-9) if fin.size else t_until
+        ts = _first_stays_below(t, ok, L, end, thr)
+        out["t_sync_to_schedule_s"][str(i)] = None if ts is None else ts - L
         out["final_h_s"][str(i)] = float(h[i, fin[-1]]) if fin.size else None
         if off is not None:
             k = np.searchsorted(t, off)
