@@ -72,8 +72,11 @@ def _printed() -> list[tuple[str, str, bool]]:
         for ln, block in lines:
             ln = ln.strip()
             if START.match(ln) and ": error:" not in ln:
-                cmd = re.sub(r"\s+#.*$", "", ln).removeprefix("$ ").strip().removesuffix("&").strip()
-                out.append((doc.name, cmd.replace("\\|", "|"), block))
+                line = re.sub(r"\s+#.*$", "", ln).removeprefix("$ ").replace("\\|", "|")
+                for cmd in re.split(r"\s+&&\s+|\s*;\s+", line):   # `A && B`: two commands
+                    cmd = cmd.strip().removesuffix("&").strip()
+                    if START.match(cmd):
+                        out.append((doc.name, cmd, block))
     return out
 
 
