@@ -88,12 +88,14 @@ def run_stack(tel_path, *, h0_s: float = 1.0, duration_s: float = 4.0, seed: int
               unplug_at_s: float | None = None, hide_ball_at_s: float | None = None,
               scene: dict | None = None, camera_cfg: dict | None = None,
               listeners=(), controller_wrapper=None, read_back: bool = True,
-              flush_every_rows: int = 50, estimator: dict | None = None) -> StackRun:
+              flush_every_rows: int = 50, estimator: dict | None = None,
+              motor: dict | None = None) -> StackRun:
     """Run the sim stack once with faults; see the module doc. Times are on the loop
     clock (s, from 0). drive: SimDriveConfig overrides (can_drop, can_silence_at_s,
     error_at_s, ...). windows: BusWindow list. corruptions: Corruption list.
     ball_faults: FaultyBallSensor keyword arguments. stalls_s: StallClock stalls.
     law_fault: (fail_at_call, "raise" | "nan"). estimator: EstimatorConfig overrides.
+    motor: CanMotorConfig overrides (the client's watchdogs).
     scene / camera_cfg: SceneConfig / SimCameraConfig overrides for camera="render". listeners: callables(run_objects)
     returning SimClock listeners to add (for soak checks). controller_wrapper(ctl): a
     Controller-protocol wrapper around the real controller (for online checks).
@@ -112,7 +114,8 @@ def run_stack(tel_path, *, h0_s: float = 1.0, duration_s: float = 4.0, seed: int
     lcfg = LoopConfig(rate_hz=RATE_HZ, duration_s=duration_s, torque_limit_nm=lc.torque_limit_nm,
                       encoder_stale_periods=stale_periods)
     dcfg = SimDriveConfig(seed=seed, **(drive or {}))
-    mcfg = CanMotorConfig(encoder_stale_s=stale_periods / RATE_HZ, torque_limit_nm=lc.torque_limit_nm)
+    mcfg = CanMotorConfig(encoder_stale_s=stale_periods / RATE_HZ, torque_limit_nm=lc.torque_limit_nm,
+                          **(motor or {}))
     corruptor = PayloadCorruptor(clock, corruptions) if corruptions else None
     motor = FaultyCanMotor(plant, clock, dcfg, mcfg, channel=f"bfly-faults-{uuid.uuid4().hex}",
                            tx_filter=corruptor)

@@ -82,13 +82,18 @@ def test_heavy_loss_trips_the_watchdog_and_stops_safely(tmp_path):
 
 
 def test_the_law_itself_converges_at_50_percent_loss(tmp_path):
-    """With the encoder watchdog at 20 periods the loss limit moves to the heartbeat
-    watchdog (7 heartbeats in a row: it trips after ~6 s on average at 50 %); this seeded
-    run reaches the schedule as fast as at 1 % loss before it does."""
-    run, t_conv = converge_run(tmp_path, drive={"can_drop": 0.5}, stale_periods=20.0,
-                               duration_s=10.0, seed=0)
+    """50 % loss both ways from t = 1 s (the robot armed and active) to the end, both
+    watchdogs relaxed (encoder 20 periods, heartbeat 2 s: 40 heartbeats in a row), so what
+    is measured is the law, not the watchdogs' lottery: at the 0.3 s heartbeat timeout 6
+    heartbeats lost in a row trip it after ~3 s on average at 50 %, and with loss from t = 0
+    the loss hits the arming in some seeds (the free plant drops the ball). Seeds 0-5 all converge
+    (7.6-9.7 s; docs/faults.md); the suite runs seed 3, the slowest."""
+    run, t_conv = converge_run(tmp_path, windows=[BusWindow(1.0, 10.0, can_drop=0.5)],
+                               stale_periods=20.0, duration_s=10.0, seed=3,
+                               motor={"heartbeat_timeout_s": 2.0})
     assert run.result.exit_code == ExitCode.OK, run.result.stop_reason
-    assert t_conv is not None and t_conv < 8.0 and final_abs_h(run) < 0.01
+    assert t_conv is not None and t_conv < 9.9 and final_abs_h(run) < 0.01
+    assert run.drive_stats["dropped_tx"] > 1000
 
 
 @pytest.mark.parametrize("delay_ms", [2.0, 10.0])
