@@ -104,6 +104,10 @@ def format_report(r: dict) -> str:
                    f"mrad (max {e['innovation_max_rad'] * 1e3:.1f}), {e['ball_samples_used']} samples used, "
                    f"{e['ball_samples_rejected']} rejected{', ball lost' if e['ball_lost'] else ''}; "
                    f"{e['periods']} periods, lateness h {e['h_start_s']:+.3f} -> {e['h_end_s']:+.3f} s")
+        v = e.get("vs_recorded")
+        if v:
+            out.append(f"  its lateness minus the run's own estimate: {v['h_minus_recorded_rms_s'] * 1e3:.3g} ms "
+                       f"RMS, {v['h_minus_recorded_max_s'] * 1e3:.3g} ms max over {v['n_compared']} ticks")
     return "\n".join(out)
 
 

@@ -3,12 +3,14 @@
 `replay_estimator(seg, params, table, est_cfg)` feeds the production `StateEstimator` and
 `PhaseTracker` (`firmware_py`) the run's ticks in order: the encoder sample of each tick,
 the newest camera sample exposed at or before it (a recording keeps the exposure time, not
-the arrival: the estimator sees each sample delay_s after its exposure, default 0) and the
+the arrival - except bfly telemetry, whose reader keeps each sample's arrival tick: there
+the estimator sees it when the loop did; else delay_s after its exposure, default 0) and the
 torque applied over the previous tick. It returns the ball innovations (camera minus
 prediction at the exposure time), the samples used and rejected, and the phase theta,
-period nu, self-time tau and lateness h = t_ref - tau along the run, with t_ref the run's
-own clock (t_ref = t, the loop's default without a fleet; for a lab log, whose t starts at 0,
-h's changes are what count).
+period nu, self-time tau and lateness h = t_ref - tau along the run, with t_ref the
+recorded reference where bfly telemetry has it (then h is compared with the lateness the
+run itself estimated: `vs_recorded`), else the run's own clock (for a lab log, whose t
+starts at 0, h's changes are what count).
 """
 from __future__ import annotations
 
@@ -43,7 +45,12 @@ def replay_estimator(seg, params, table, est_cfg, offset_rad: float = 0.0,
     est.dphi_prior = lambda ph: float(table.lookup(ph)[iv])
     tracker = PhaseTracker(table)
     t, th, dth, u = seg.t_s, seg.vartheta_rad + offset_rad, seg.dvartheta_rad_s, seg.torque_nm
-    tc = seg.cam_t_s + delay_s
+    arrival = seg.meta.get("cam_arrival_t_s")
+    tc = arrival if arrival is not None and len(arrival) == len(seg.cam_t_s) and not delay_s \
+        else seg.cam_t_s + delay_s
+    rec = seg.meta.get("recorded", {})
+    t_ref = rec.get("t_ref")
+    has_ref = t_ref is not None and len(t_ref) == len(t) and np.any(np.isfinite(t_ref))
     m, j, used = len(tc), -1, 0
     innov, series, t_next = [], [], -math.inf
     ball = None
@@ -63,10 +70,19 @@ def replay_estimator(seg, params, table, est_cfg, offset_rad: float = 0.0,
         ph = tracker.update(x)
         if ti >= t_next:
             t_next = ti + every_s
-            series.append((ti, ph.theta, ph.nu, ph.tau, ti - ph.tau))
+            tr = float(t_ref[i]) if has_ref and math.isfinite(t_ref[i]) else ti
+            series.append((ti, ph.theta, ph.nu, ph.tau, tr - ph.tau, i))
     e = np.asarray(innov, dtype=float)
-    s = np.asarray(series, dtype=float).reshape(-1, 5)
+    s = np.asarray(series, dtype=float).reshape(-1, 6)
     h = s[:, 4]
+    out_rec = {}
+    hr = rec.get("h")
+    if hr is not None and len(hr) == len(t) and len(s):
+        d = h - hr[s[:, 5].astype(int)]
+        d = d[np.isfinite(d)]
+        if len(d):
+            out_rec = {"h_minus_recorded_rms_s": float(np.sqrt(np.mean(d * d))),
+                       "h_minus_recorded_max_s": float(np.max(np.abs(d))), "n_compared": len(d)}
     return {"segment": seg.label, "replayed_s": float(t[n - 1] - t[0]) if n else 0.0,
             "ball_samples_used": int(est.ball_used),
             "ball_samples_rejected": int(est.rejected), "ball_lost": bool(est.ball_lost),
@@ -75,6 +91,7 @@ def replay_estimator(seg, params, table, est_cfg, offset_rad: float = 0.0,
             "periods": int(s[-1, 2] - s[0, 2]) if len(s) else 0,
             "h_start_s": float(h[0]) if len(h) else math.nan,
             "h_end_s": float(h[-1]) if len(h) else math.nan,
+            "vs_recorded": out_rec or None,
             "series": {"t_s": s[:, 0].tolist(), "theta_rad": s[:, 1].tolist(),
                        "nu": s[:, 2].astype(int).tolist(), "tau_s": s[:, 3].tolist(),
                        "h_s": h.tolist()}}

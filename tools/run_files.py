@@ -190,9 +190,12 @@ _BFLY_COLS = ("t_start_s", "enc_t_s", "enc_angle_rad", "enc_velocity_rad_s", "ba
 def _read_bfly(p: Path) -> RunFile:
     from firmware_py.telemetry import TelemetryError, read_columns
     try:
-        cols = read_columns(p, _BFLY_COLS)
-    except TelemetryError as exc:
-        raise RunFileError(str(exc)) from None
+        cols = read_columns(p, _BFLY_COLS + _RECORDED)     # a controller run's estimates too
+    except TelemetryError:
+        try:
+            cols = read_columns(p, _BFLY_COLS)
+        except TelemetryError as exc:
+            raise RunFileError(str(exc)) from None
     try:
         cols.update(read_columns(p, ("segment",)))
     except TelemetryError:
@@ -214,6 +217,11 @@ def _read_bfly(p: Path) -> RunFile:
     return rf
 
 
+#: the run-time estimates a bfly telemetry segment keeps (meta "recorded"; `bfly replay`
+#: compares its estimator replay with them)
+_RECORDED = ("t_ref", "h", "theta", "nu", "ball_innovation")
+
+
 def _bfly_segment(c: dict, t: np.ndarray, rows: np.ndarray, src: str, index: int) -> Segment:
     bt = c["ball_t_s"][rows]
     fin = np.isfinite(bt)
@@ -223,7 +231,8 @@ def _bfly_segment(c: dict, t: np.ndarray, rows: np.ndarray, src: str, index: int
     return Segment(src, index, "bfly", t[rows], c["torque_cmd_nm"][rows],
                    c["enc_angle_rad"][rows], c["enc_velocity_rad_s"][rows], c["ball_t_s"][idx],
                    c["ball_x_m"][idx], c["ball_y_m"][idx], c["ball_varphi_rad"][idx],
-                   {"format": "bfly-telemetry", "cam_arrival_t_s": t[idx]})
+                   {"format": "bfly-telemetry", "cam_arrival_t_s": t[idx],
+                    "recorded": {k: c[k][rows] for k in _RECORDED if k in c}})
 
 
 # ------------------------------------------------------------------------ writers

@@ -43,6 +43,10 @@ def test_the_model_predicts_the_ball_five_times_better_than_constant_velocity(no
     est = r["estimator"][0]
     assert est["ball_samples_used"] > 1500 and est["innovation_rms_rad"] < 0.02
     assert abs(est["h_end_s"] - est["h_start_s"]) < 0.1       # an on-schedule run stays so
+    # fed the ticks as the loop was (each camera sample at its arrival tick), the production
+    # estimator replayed estimates the lateness the run itself estimated
+    assert est["vs_recorded"]["n_compared"] > 1000
+    assert est["vs_recorded"]["h_minus_recorded_rms_s"] < 1e-3
     assert sum(_at(r, 0.3)["sector_n"]) == e["n"]
 
 
