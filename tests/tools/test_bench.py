@@ -154,7 +154,7 @@ def test_unknown_section_is_refused_with_exit_2(tmp_path, capsys, no_leaks):
 
 
 def test_sections_resolve_aliases_and_order():
-    assert resolve_sections([]) == ["gains", "control", "sim", "vision", "fleet", "monitor"]
+    assert resolve_sections([]) == ["gains", "control", "sim", "vision", "fleet", "monitor", "identify"]
     assert resolve_sections(["design", "control", "gains"]) == ["gains", "control"]
 
 
