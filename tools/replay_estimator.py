@@ -27,22 +27,40 @@ def _ball_sample(seg, j: int):
     return BallSample(float(seg.cam_t_s[j]), math.nan, math.nan, 1.0, v)
 
 
-def replay_estimator(seg, params, table, est_cfg, offset_rad: float = 0.0,
-                     delay_s: float = 0.0, every_s: float = 0.01, max_s: float = math.inf) -> dict:
-    """The estimator over one segment (module docstring; its first max_s): a JSON-able dict
-    with the innovation RMS / max (rad), counts, and the series t, theta, nu, tau, h (every
-    every_s)."""
+def _estimator(params, table, est_cfg):
+    """The production StateEstimator as `firmware_py.controller.Controller` builds it."""
     from firmware_py.estimate import StateEstimator
-    from firmware_py.phase import PhaseTracker
     from gains.models.butterfly import Butterfly
     from gains.models.butterfly_fast import FastButterfly
     from gains.table import IDX
-    from hal.interfaces import EncoderSample
     fm = FastButterfly(Butterfly(params), viscous_nms=(est_cfg.frame_viscous_nms, 0.0),
                        coulomb_nm=(est_cfg.frame_coulomb_nm, 0.0))
     est = StateEstimator(fm, est_cfg)
     iv = IDX["x_star_3"]
     est.dphi_prior = lambda ph: float(table.lookup(ph)[iv])
+    return est
+
+
+def _vs_recorded(h, ticks, hr, n_ticks: int):
+    """RMS / max of the replayed h minus the recorded h at the same ticks, or None."""
+    if hr is None or len(hr) != n_ticks or not len(h):
+        return None
+    d = h - hr[ticks]
+    d = d[np.isfinite(d)]
+    if not len(d):
+        return None
+    return {"h_minus_recorded_rms_s": float(np.sqrt(np.mean(d * d))),
+            "h_minus_recorded_max_s": float(np.max(np.abs(d))), "n_compared": len(d)}
+
+
+def replay_estimator(seg, params, table, est_cfg, offset_rad: float = 0.0,
+                     delay_s: float = 0.0, every_s: float = 0.01, max_s: float = math.inf) -> dict:
+    """The estimator over one segment (module docstring; its first max_s): a JSON-able dict
+    with the innovation RMS / max (rad), counts, and the series t, theta, nu, tau, h (every
+    every_s)."""
+    from firmware_py.phase import PhaseTracker
+    from hal.interfaces import EncoderSample
+    est = _estimator(params, table, est_cfg)
     tracker = PhaseTracker(table)
     t, th, dth, u = seg.t_s, seg.vartheta_rad + offset_rad, seg.dvartheta_rad_s, seg.torque_nm
     arrival = seg.meta.get("cam_arrival_t_s")
@@ -75,14 +93,7 @@ def replay_estimator(seg, params, table, est_cfg, offset_rad: float = 0.0,
     e = np.asarray(innov, dtype=float)
     s = np.asarray(series, dtype=float).reshape(-1, 6)
     h = s[:, 4]
-    out_rec = {}
-    hr = rec.get("h")
-    if hr is not None and len(hr) == len(t) and len(s):
-        d = h - hr[s[:, 5].astype(int)]
-        d = d[np.isfinite(d)]
-        if len(d):
-            out_rec = {"h_minus_recorded_rms_s": float(np.sqrt(np.mean(d * d))),
-                       "h_minus_recorded_max_s": float(np.max(np.abs(d))), "n_compared": len(d)}
+    out_rec = _vs_recorded(h, s[:, 5].astype(int), rec.get("h"), len(t))
     return {"segment": seg.label, "replayed_s": float(t[n - 1] - t[0]) if n else 0.0,
             "ball_samples_used": int(est.ball_used),
             "ball_samples_rejected": int(est.rejected), "ball_lost": bool(est.ball_lost),
@@ -91,7 +102,7 @@ def replay_estimator(seg, params, table, est_cfg, offset_rad: float = 0.0,
             "periods": int(s[-1, 2] - s[0, 2]) if len(s) else 0,
             "h_start_s": float(h[0]) if len(h) else math.nan,
             "h_end_s": float(h[-1]) if len(h) else math.nan,
-            "vs_recorded": out_rec or None,
+            "vs_recorded": out_rec,
             "series": {"t_s": s[:, 0].tolist(), "theta_rad": s[:, 1].tolist(),
                        "nu": s[:, 2].astype(int).tolist(), "tau_s": s[:, 3].tolist(),
                        "h_s": h.tolist()}}
