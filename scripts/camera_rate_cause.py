@@ -8,8 +8,9 @@ of the fix alone, the fix, and - before the fix - one factor changed at a time (
 at the control rate, no delay, no ball-camera noise, no sync ramp, the observer's bandwidth
 by sample gap), and the paper's (21) exactly. Per case: the outcome, the time to converge,
 the slowest true ball, the RMS of the estimated - true dvarphi, the true lateness RMS after
-converging, the largest braking term (u_sync * sign(b)) and the peak torque - the tables of
-docs/control.md. --trace prints, for the first selected case, the true and estimated
+converging, the slow phases' minima of the true ball speed (the slowest third of the
+per-second minima: their mean and spread), the largest braking term (u_sync * sign(b)) and
+the peak torque - the tables of docs/control.md. --trace prints, for the first selected case, the true and estimated
 dvarphi and the sync term every 0.1 s around the slowest ball.
 """
 from __future__ import annotations
@@ -34,6 +35,12 @@ RUNS = {
     "+15 s, 0, 60 Hz, +10 %": ({"camera_rate_hz": 60.0, "h0_s": 15.0, "theta0_rad": 0.0, "duration_s": 130.0},
                                {"inertia_error": 0.1}),
     "+15 s, 0, 100 Hz, +10 %": ({"h0_s": 15.0, "theta0_rad": 0.0, "duration_s": 130.0}, {"inertia_error": 0.1}),
+    # two cells of `bfly robust --camera-rate 100 --delay 0.015` (seed 1) that the 0.12 s stall
+    # window stopped with the braking half of the fix alone
+    "-40 s, 7pi/4, 100 Hz, +10 %": ({"h0_s": -40.0, "theta0_rad": 5.4978, "duration_s": 240.0,
+                                     "stop_after_converged_s": 12.0}, {"inertia_error": 0.1}),
+    "-10 s, pi, 100 Hz, -10 %": ({"h0_s": -10.0, "theta0_rad": 3.1416, "duration_s": 105.0,
+                                  "stop_after_converged_s": 12.0}, {"inertia_error": -0.1}),
 }
 #: the variants: name -> (LawConfig changes or "paper21", EstimatorConfig changes, ControllerConfig
 #: changes, SimConfig changes); each run once per variant (--variants picks)
@@ -73,7 +80,13 @@ def one(name: str, record_every: int = 5) -> dict:
     s, m = r.series, r.metrics
     b = np.interp(s["x1"] % (2 * math.pi), table.theta, table.column("b"))
     brake = s["u_sync"] * np.sign(b)              # > 0: braking (the early side)
+    t, v = s["t"], s["x3"]
+    # the slowest true ball of each simulated second (from t = 2 s), the slowest third of them:
+    # the slow phases' minima, their mean and spread (the noise's share)
+    mins = sorted(float(np.min(v[(t >= k) & (t < k + 1)])) for k in range(2, int(t[-1])))
+    slow = mins[:max(1, len(mins) // 3)] if mins else [float("nan")]
     return {"case": name, "stop": m["divergence_reason"], "t_stop": m["t_stop_s"],
+            "slow_mean": float(np.mean(slow)), "slow_std": float(np.std(slow)),
             "t_converge": m["t_converge_s"], "min_true": float(np.min(s["x3"])),
             "est_err_rms": float(np.sqrt(np.mean((s["est_x3"] - s["x3"]) ** 2))),
             "rms_h": m["true_rms_h_after_converge"],
@@ -112,12 +125,14 @@ def main() -> None:
     with get_context("spawn").Pool(a.jobs) as pool:
         rows = pool.map(one, names)
     print("| run | variant | outcome | t_converge [s] | slowest true ball [rad/s] | RMS dvarphi est - true [rad/s] | "
-          "true h RMS after converging [s] | largest braking term [N*m] | peak abs u [N*m] |")
-    print("|---|---|---|---|---|---|---|---|---|")
+          "true h RMS after converging [s] | slow phases' minima, mean / std [rad/s] | largest braking term [N*m] | "
+          "peak abs u [N*m] |")
+    print("|---|---|---|---|---|---|---|---|---|---|")
     for r in rows:
         out = f"lost at {r['t_stop']:.1f} s: {r['stop']}" if r["stop"] else "ran through"
         print(f"| {r['case']} | {out} | {_f(r['t_converge'], '{:.1f}')} | {r['min_true']:.3f} | "
-              f"{r['est_err_rms']:.3f} | {_f(r['rms_h'], '{:.4f}')} | {r['max_brake']:.4f} | {r['max_u']:.3f} |")
+              f"{r['est_err_rms']:.3f} | {_f(r['rms_h'], '{:.4f}')} | {r['slow_mean']:.3f} / {r['slow_std']:.3f} | "
+              f"{r['max_brake']:.4f} | {r['max_u']:.3f} |")
 
 
 if __name__ == "__main__":
