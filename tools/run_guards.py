@@ -136,7 +136,7 @@ def inspect_drive(driver, clock, clear_errors: bool, say) -> dict | None:
             "the cause (`bfly check` names them), then run with --clear-errors (or "
             "odrivetool odrv0.clear_errors())")
     driver.clear_errors()
-    clean = _poll(driver, clock, lambda: _clean(driver), cfg.heartbeat_timeout_s)
+    clean = _poll(driver, clock, lambda: _clean(driver), max(cfg.heartbeat_timeout_s, 1.0))
     say(f"cleared drive node {n}'s latched errors {what}"
         + (" (a controller went away without disarming)" if watchdog_only and not clear_errors
            else " (--clear-errors)")
