@@ -185,7 +185,8 @@ def test_hil_pairs_two_sim_robots_and_bfly_run_over_slcan(tmp_path):
         watch.stop()
     m = r.metrics
     print(f"\n[fleet hil] exit codes {m['exit_codes']}, sync {m['t_sync_after_launch_s']}")
-    assert m["helper_exit_codes"] == {"sim_robot_0": 0, "sim_robot_1": 0}
+    # the fleet SIGTERMs its simulated robots at the end: 143, as every bfly command (issue 24.11)
+    assert m["helper_exit_codes"] == {"sim_robot_0": 143, "sim_robot_1": 143}
     runs = m["runs"]
     assert all(v is not None and v["backend"] == "can" and v["fleet"]["scheme"] == "average"
                for v in runs.values())
