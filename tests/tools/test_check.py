@@ -330,14 +330,21 @@ def test_check_reports_the_drives_own_measurements(results):
 def test_hil_run_logs_the_drives_measured_torque_following_the_command(results):
     """The HIL pair over slcan (`bfly run --backend can` against `bfly sim-robot`): the
     drive's own torque target and estimate, asked for by RTR at 10 Hz, are commands the loop
-    sent shortly before (real time across processes: within the 50 ms before the answer)."""
+    sent before the answer came back, and recent ones (real time across processes: the
+    median lag from that command to the answer under 20 ms, none over 0.25 s)."""
     _, _, tel = results["run"]
     t, cmd = tel["t_start_s"], tel["torque_cmd_nm"]
-    drv_t, tgt, est = tel["drv_t_s"], tel["drv_torque_target_nm"], tel["drv_torque_nm"]
+    tgt, est = tel["drv_torque_target_nm"], tel["drv_torque_nm"]
     assert np.isfinite(tel["drv_bus_voltage_v"]).any() and np.isfinite(tel["drv_fet_temp_c"]).any()
-    new = np.flatnonzero(np.isfinite(tgt) & np.concatenate(([True], drv_t[1:] != drv_t[:-1])))
+    # a new Get_Torques answer: the target changes (drv_t_s is the newest answer of any of
+    # the four measurements, asked for in turn, so it changes 4 times per torque answer)
+    new = np.flatnonzero(np.isfinite(tgt) & np.concatenate(([True], tgt[1:] != tgt[:-1])))
     new = [k for k in new if tel["state"][k] == 2 and abs(tgt[k]) > 1e-4]       # ACTIVE, torque on
+    assert len(new) >= 2, new          # a 1 s run is ACTIVE for most of it: ~10 answers at 10 Hz
+    lags = []
     for k in new:
-        window = cmd[(t >= drv_t[k] - 0.05) & (t <= t[k])]
-        assert np.min(np.abs(window - tgt[k])) <= 1e-6 * max(1.0, abs(tgt[k])), (k, tgt[k])
+        sent = np.flatnonzero((t <= t[k]) & (np.abs(cmd - tgt[k]) <= 1e-6 * max(1.0, abs(tgt[k]))))
+        assert sent.size, (k, tgt[k])                    # the target is a command the loop sent
+        lags.append(t[k] - t[sent[-1]])                  # the row where the answer is first seen
         assert est[k] == tgt[k]                          # the simulated drive applies its target
+    assert np.median(lags) < 0.02 and max(lags) < 0.25, lags
