@@ -257,7 +257,7 @@ def read_telemetry_metadata(path: str | os.PathLike) -> dict:
     for i, line in enumerate(comments):
         try:
             obj = json.loads(line[1:].strip())
-        except json.JSONDecodeError:
+        except (ValueError, RecursionError):          # not JSON, or nested too deep to read
             continue
         if isinstance(obj, dict) and "trailer" in obj:
             trailer = obj["trailer"]

@@ -82,7 +82,7 @@ class CsvFollower:
         if line.startswith("#"):
             try:
                 obj = json.loads(line[1:])
-            except json.JSONDecodeError:
+            except (ValueError, RecursionError):      # not JSON, or nested too deep to read
                 return
             if self._rec is None and isinstance(obj, dict) and "trailer" not in obj:
                 self._rec = self.w.robot(self.fleet, self.robot, obj)

@@ -94,6 +94,17 @@ def test_cut_file_read_to_last_complete_chunk(tmp_path):
     assert np.array_equal(cols["h"], tel["h"][: len(ticks)], equal_nan=True) and report.cut
 
 
+def test_a_hostile_trailer_is_no_trailer(tmp_path):
+    """A comment line nested 100,000 deep (json.loads raises RecursionError) is no header
+    and no trailer: the rows convert, the file is reported cut, the readers do not raise."""
+    csv = _csv(tmp_path / "t.csv", n=50, trailer=False)
+    with open(csv, "a") as fh:
+        fh.write("# " + '{"trailer": ' * 100_000 + "0" + "}" * 100_000 + "\n")
+    assert read_telemetry_metadata(csv)["trailer"] is None
+    rep = csv_to_mcap([(csv, "solo", 0)], tmp_path / "r.mcap")
+    assert rep["rows"] == {"/bfly/solo/0": 50} and rep["cut"] == [str(csv)]
+
+
 def test_not_mcap_is_a_clear_error(tmp_path):
     p = tmp_path / "x.mcap"
     p.write_text("tick,state\n")
