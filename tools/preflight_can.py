@@ -141,6 +141,7 @@ class CanProbe:
         self.codec = default_codec()
         self.node = lab.motor.node_id
         self.link: CanLink | None = None
+        self.last_cmd_t = 0.0                 #: monotonic time of the last command sent, s
 
     # -- traffic ---------------------------------------------------------------------
     def _send(self, name: str, signals: dict | None = None) -> bool:
@@ -328,11 +329,17 @@ class CanProbe:
             return Check("bus load", "WARN", value, fix)
         return Check("bus load", "PASS", value)
 
-    def _wait_state(self, tr: Traffic, until, timeout_s: float) -> float | None:
-        """Pump until until(heartbeat signals) holds; the time it did (monotonic) or None."""
+    def _wait_state(self, tr: Traffic, until, timeout_s: float,
+                    feed_s: float | None = None) -> float | None:
+        """Pump until until(heartbeat signals) holds; the time it did (monotonic) or None.
+        feed_s: send zero torque at least this often meanwhile (keeps the drive's watchdog
+        fed while a slow heartbeat is awaited); self.last_cmd_t is the last send's time."""
         t0 = time.monotonic()
         while time.monotonic() - t0 < timeout_s:
             time.sleep(0.005)
+            if feed_s is not None and time.monotonic() - self.last_cmd_t >= feed_s:
+                self._send("Set_Input_Torque", {"Input_Torque": 0.0})
+                self.last_cmd_t = time.monotonic()
             self._pump(tr)
             hb = tr.last.get((self.node, "Heartbeat"))
             if hb is not None and until(hb):
@@ -362,7 +369,7 @@ class CanProbe:
         hb_wait = max(1.0, 3.0 / max(hb_rate_hz, 0.1))
         tr = Traffic()
         self._send("Clear_Errors", {"Identify": 0})
-        t_cmd = time.monotonic()
+        self.last_cmd_t = t_cmd = time.monotonic()
         try:
             armed = None
             t_end = time.monotonic() + 3.0 * hb_wait    # retried: a loaded host may lose one
@@ -371,11 +378,15 @@ class CanProbe:
                 self._send("Set_Controller_Mode", {"Control_Mode": ControlMode.TORQUE_CONTROL,
                                                    "Input_Mode": InputMode.PASSTHROUGH})
                 self._send("Set_Input_Torque", {"Input_Torque": 0.0})
-                t_cmd = time.monotonic()
+                self.last_cmd_t = time.monotonic()
                 self._send("Set_Axis_State", {"Axis_Requested_State": AxisState.CLOSED_LOOP_CONTROL})
+                # fed meanwhile: with a watchdog faster than the heartbeat the drive would
+                # otherwise drop out (and latch) before a heartbeat could show it armed
                 armed = self._wait_state(
                     tr, lambda hb: hb["Axis_State"] == AxisState.CLOSED_LOOP_CONTROL,
-                    min(0.25, max(t_end - time.monotonic(), 0.0)))
+                    min(max(0.25, 1.5 / max(hb_rate_hz, 0.1)), max(t_end - time.monotonic(), 0.0)),
+                    feed_s=0.02)
+            t_cmd = self.last_cmd_t
             if armed is None:
                 hb = tr.last.get((self.node, "Heartbeat"), {})
                 return Check("drive watchdog", "WARN", "not probed: the drive did not enter closed "
