@@ -577,7 +577,10 @@ def test_cross_process_slcan_and_sigkill(drive_process, record_property):
     print(f"\n[slcan cross-process] SIGKILL detected after {ticks} ticks, "
           f"{detection * 1e3:.2f} ms: {fault}; round trip mean {st['rtt_mean_s'] * 1e3:.3f} ms")
     record_property("sigkill_detection_s", detection)
-    assert fault is not None and ticks <= 3
+    # the link fault (the socket the kernel closes for the killed process), not the 0.1 s
+    # encoder watchdog: within 50 ms, the VM's stall allowance (the kernel closes a killed
+    # process's sockets after tearing down its memory: 2-4 ticks seen on a quiet host)
+    assert fault is not None and "CAN link failed" in str(fault) and detection < 0.05
 
 
 def _vcan0_missing() -> str | None:
