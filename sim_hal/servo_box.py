@@ -12,7 +12,7 @@ no torque command for command_timeout_s while streaming zeroes the torque. One c
 a time (another is closed at once).
 
 Nothing a client does can hold the period: sockets are non-blocking, a period reads at
-most `READ_BYTES` from the client, a client that sends a corrupted packet (wrong magic,
+most `sim_hal.tcp_peer.READ_BYTES` from the client, a client that sends a corrupted packet (wrong magic,
 unknown command, non-finite torque) or closes is dropped (torque zero, stream ended), one
 that stops reading is dropped once `MAX_BACKLOG_BYTES` of states wait for it. Each drop is
 told to on_event(text). A period that ends after the next deadline is counted as an
@@ -28,13 +28,11 @@ import time
 
 from hal.servo_codec import ServoDecodeError, ServoStream, decode_command, encode_state
 from hal.servo_motor import epoch_us
+from sim_hal.tcp_peer import configure_client, receive
 
 #: the lab's box streams a state about every 1.1 ms
 PERIOD_S = 0.0011
-READ_BYTES = 4096
 MAX_BACKLOG_BYTES = 8192
-#: the kernel's send buffer for a client (small: a reader that stalls is found in ~1 s)
-SEND_BUFFER_BYTES = 8192
 #: the longest interval integrated in one call (a stall longer than this is integrated in pieces)
 _MAX_STEP_S = 0.05
 
@@ -137,22 +135,16 @@ class SimServoBox:
             sock.close()
             self._tell(f"refused a second client {addr[0]}:{addr[1]} (one at a time)")
             return
-        sock.setblocking(False)
-        sock.setsockopt(socket.IPPROTO_TCP, socket.TCP_NODELAY, 1)
-        sock.setsockopt(socket.SOL_SOCKET, socket.SO_SNDBUF, SEND_BUFFER_BYTES)
+        configure_client(sock)
         self._client = _Client(sock, addr)
         self.stats["clients"] += 1
 
     def _take_commands(self, c: _Client, now: float) -> None:
-        try:
-            data = c.sock.recv(READ_BYTES)
-        except (BlockingIOError, InterruptedError):
-            return
-        except OSError as exc:
-            self._drop(c, f"failed: {exc}")
+        data, why = receive(c.sock)
+        if why:
+            self._drop(c, why)
             return
         if not data:
-            self._drop(c, "closed the connection")
             return
         try:
             cmds = c.stream.feed(data)

@@ -13,7 +13,7 @@ time moved to the wall clock), good 1, x, y the ball centre in the plane from th
 theta + atan2(x, y) = varphi. Up to `MAX_CLIENTS` at once (the controller and a lab
 program side by side).
 
-A serving thread accepts and reads the clients (select, at most `READ_BYTES` per client
+A serving thread accepts and reads the clients (select, at most `tcp_peer.READ_BYTES` per client
 and wake, so that a wake - which holds the lock `send` takes - stays short); a client
 whose packet breaks the format, whose first packet is not `start`, that closes, or that
 leaves more than `MAX_BACKLOG_BYTES` of frames unread is dropped (told to on_event).
@@ -28,12 +28,10 @@ import threading
 import time
 
 from hal.tracker_codec import BALL_FIELDS, TrackerDecodeError, TrackerStream, encode_packet, text
+from sim_hal.tcp_peer import configure_client, receive
 
 MAX_CLIENTS = 4
-READ_BYTES = 4096
 MAX_BACKLOG_BYTES = 16384
-#: the kernel's send buffer for a client (small: a reader that stalls is found soon)
-SEND_BUFFER_BYTES = 8192
 _WAKE_S = 0.005
 
 
@@ -126,22 +124,16 @@ class SimTracker:
             self.stats["clients_refused"] += 1
             sock.close()
             return
-        sock.setblocking(False)
-        sock.setsockopt(socket.IPPROTO_TCP, socket.TCP_NODELAY, 1)
-        sock.setsockopt(socket.SOL_SOCKET, socket.SO_SNDBUF, SEND_BUFFER_BYTES)
+        configure_client(sock)
         self._clients.append(_Client(sock, addr))
         self.stats["clients"] += 1
 
     def _read(self, c: _Client) -> None:
-        try:
-            data = c.sock.recv(READ_BYTES)
-        except (BlockingIOError, InterruptedError):
-            return
-        except OSError as exc:
-            self._drop(c, f"failed: {exc}")
+        data, why = receive(c.sock)
+        if why:
+            self._drop(c, why)
             return
         if not data:
-            self._drop(c, "closed the connection")
             return
         try:
             packets = c.stream.feed(data)
